@@ -1,0 +1,60 @@
+"""Every USD name usdrelight reads or authors, in one place.
+
+Stages do not import each other: they talk through these attributes (declared and documented in
+``schemas/usdRelight/schema.usda``). Keep the two in step.
+"""
+
+from __future__ import annotations
+
+# --- schema types -----------------------------------------------------------------------------
+LIGHT_PROBE = "RelightLightProbe"
+CAPTURE_API = "RelightCaptureAPI"
+MATERIAL_API = "RelightMaterialAPI"
+
+# --- shared by probes and input views ---------------------------------------------------------
+IMAGE = "relight:image"
+COLOR_SPACE = "relight:colorSpace"
+COLOR_SPACE_AUTO = "auto"
+
+# --- RelightLightProbe: user input -------------------------------------------------------------
+SPHERE_RADIUS = "relight:sphereRadius"
+CAMERA_REL = "relight:camera"
+SPHERE_CENTER_PIXEL = "relight:sphereCenterPixel"
+SPHERE_RADIUS_PIXELS = "relight:sphereRadiusPixels"
+SCENE_POINTS = "relight:correspondences:scenePoints"
+IMAGE_POINTS = "relight:correspondences:imagePoints"
+INPUT_VIEW_REL = "relight:inputView"
+USAGE = "relight:usage"
+USAGE_ESTIMATE = "estimate"
+USAGE_RELIGHT = "relight"
+REFLECTANCE = "relight:reflectance"
+
+# --- RelightLightProbe: authored by calibrate --------------------------------------------------
+CAMERA_DISTANCE = "relight:calibration:cameraDistance"
+SPHERE_CENTER_STDDEV = "relight:calibration:sphereCenterStdDev"
+RMS_ERROR = "relight:calibration:rmsError"
+RESIDUALS = "relight:calibration:residuals"
+INLIERS = "relight:calibration:inliers"
+CALIBRATION_METHOD = "relight:calibration:method"
+ELLIPSE_ANGLE = "relight:calibration:sphereEllipse:angle"
+ELLIPSE_AXES = "relight:calibration:sphereEllipse:axes"
+ELLIPSE_CENTER = "relight:calibration:sphereEllipse:center"
+
+# --- RelightLightProbe: authored by radiance ---------------------------------------------------
+RADIANCE_LATLONG = "relight:radiance:latlong"
+RADIANCE_POSITION_MAP = "relight:radiance:positionMap"
+RADIANCE_DISTORTION = "relight:radiance:distortion"
+RADIANCE_NAIVE_LATLONG = "relight:radiance:naiveLatlong"
+
+# --- RelightCaptureAPI (input views) -----------------------------------------------------------
+EXPOSURE = "relight:exposure"
+
+# --- RelightMaterialAPI ------------------------------------------------------------------------
+MATERIAL_CLUSTER = "relight:materialCluster"
+ROLE = "relight:role"
+ROLE_ESTIMATE = "estimate"
+ROLE_NEUTRAL = "neutral"
+
+# --- layer metadata (customLayerData keys) -----------------------------------------------------
+WORKING_COLOR_SPACE_KEY = "relight:workingColorSpace"
+PROVENANCE_KEY = "relight:provenance"
