@@ -1,0 +1,139 @@
+"""The ``usdrelight`` console tool: parse, call the public API, map errors to exit codes.
+
+Exit codes: 0 success; 2 invalid input (the message names the prim, attribute or file, what is
+wrong and what to do; nothing is written); 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import traceback
+from pathlib import Path
+
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+
+
+def _parse_param(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise argparse.ArgumentTypeError(f"expected STAGE.NAME=VALUE, got '{text}'")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from usdrelight import __version__
+
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", help="only print warnings and errors")
+    common.add_argument("-v", "--verbose", action="store_true", help="print debug messages")
+
+    parser = argparse.ArgumentParser(prog="usdrelight", description="Relightable USD assets from photographs and mirror-sphere lightprobes.")
+    parser.add_argument("--version", action="version", version=f"usdrelight {__version__}")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    process = commands.add_parser("process", parents=[common], help="run the processing stages on a capture stage")
+    process.add_argument("stage", type=Path, help="the capture's root layer (.usda); never modified")
+    process.add_argument("-o", "--out", type=Path, default=None, help="output folder (default: STAGE_STEM.usdrelight beside the stage)")
+    process.add_argument("--stages", default=None, help="comma-separated stages to run (default: all, in order)")
+    process.add_argument("--force", action="store_true", help="rerun stages whose inputs are unchanged")
+    process.add_argument("--preview", action="store_true", help="write PNG previews of each stage's results")
+    process.add_argument("--param", action="append", type=_parse_param, default=[], metavar="STAGE.NAME=VALUE",
+                         help="override a stage parameter (JSON value), e.g. calibrate.seed=3")
+
+    validate = commands.add_parser("validate", parents=[common], help="validate a USD file (USD validators + the capture contract)")
+    validate.add_argument("file", type=Path)
+
+    sample = commands.add_parser("sample", parents=[common], help="generate a synthetic capture with ground truth")
+    sample.add_argument("name", help="sample name (e.g. room)")
+    sample.add_argument("out", type=Path, help="output folder")
+    sample.add_argument("--seed", type=int, default=0, help="placement seed")
+    sample.add_argument("--quick", action="store_true", help="small images, few samples (for tests)")
+    return parser
+
+
+def _configure_logging(args: argparse.Namespace) -> None:
+    level = logging.WARNING if args.quiet else (logging.DEBUG if args.verbose else logging.INFO)
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s" if level > logging.DEBUG else "%(name)s: %(message)s"))
+    root = logging.getLogger("usdrelight")
+    root.handlers[:] = [handler]
+    root.setLevel(level)
+    root.propagate = False
+
+
+def _cmd_process(args: argparse.Namespace) -> int:
+    from usdrelight.pipeline import process
+
+    parameters = dict(args.param)
+    if args.preview:
+        from usdrelight.pipeline import load_stage_modules
+
+        for module in load_stage_modules():
+            if "preview" in getattr(module, "DEFAULTS", {}):
+                parameters.setdefault(f"{module.NAME}.preview", True)
+    stages = args.stages.split(",") if args.stages else None
+    result = process(args.stage, args.out, stages=stages, force=args.force, parameters=parameters)
+    print(f"result: {result.result_path}")
+    for outcome in result.outcomes:
+        for preview in outcome.report.previews:
+            print(f"preview: {preview}")
+    return EXIT_OK
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from usdrelight.usd.validate import validate
+
+    findings = validate(args.file)
+    for finding in findings:
+        if finding.severity != "info" or args.verbose:
+            print(finding)
+    errors = sum(f.severity == "error" for f in findings)
+    warnings = sum(f.severity == "warning" for f in findings)
+    print(f"{args.file}: {errors} error(s), {warnings} warning(s)")
+    return EXIT_INPUT if errors else EXIT_OK
+
+
+def _cmd_sample(args: argparse.Namespace) -> int:
+    from usdrelight.errors import InputError
+    from usdrelight.samplegen import SAMPLES
+
+    if args.name not in SAMPLES:
+        raise InputError(f"unknown sample '{args.name}'", where="usdrelight sample", fix=f"choose one of: {', '.join(SAMPLES)}")
+    log = logging.getLogger("usdrelight.sample")
+    stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info)
+    print(f"sample stage: {stage_path}")
+    return EXIT_OK
+
+
+_COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "sample": _cmd_sample}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    _configure_logging(args)
+    from usdrelight.errors import UsdRelightError
+
+    try:
+        return _COMMANDS[args.command](args)
+    except UsdRelightError as error:
+        print(f"usdrelight: error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        print("usdrelight: interrupted", file=sys.stderr)
+        return 130
+    except Exception as error:  # an internal error: say so, keep the traceback for the bug report
+        traceback.print_exc(file=sys.stderr)
+        print(f"usdrelight: internal error: {type(error).__name__}: {error} (please report it with the traceback above)",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

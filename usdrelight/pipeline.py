@@ -1,0 +1,287 @@
+"""The layered stage runner: ``usdrelight process STAGE.usda``.
+
+Stages run in a fixed order (``usdrelight.stages.STAGE_MODULES``). Each one reads the composed
+stage (the user's stage under the layers of the stages before it), authors only its own layer
+``OUTDIR/<layer>``, records provenance, and is published atomically. ``OUTDIR/result.usda``
+sublayers the stage layers (strongest = latest stage first) over the user's stage, which is never
+modified. A stage whose inputs (composed layers, asset files, parameters, tool version) are
+unchanged is skipped.
+"""
+
+from __future__ import annotations
+
+import filecmp
+import importlib
+import logging
+import os
+import shutil
+import signal
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Iterable
+
+from pxr import Sdf, Usd
+
+import usdrelight
+from usdrelight.errors import InputError, StageOrderError
+from usdrelight.stages import STAGE_MODULES
+from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.usd import capture as capture_contract
+from usdrelight.usd import layers
+
+logger = logging.getLogger("usdrelight")
+
+RESULT_LAYER = "result.usda"
+#: Development hook for the atomicity test: the named stage kills its own process (SIGKILL) after
+#: writing everything to temporary files and before publishing, like a crash or a farm preemption.
+KILL_BEFORE_PUBLISH_ENV = "USDRELIGHT_TEST_KILL_BEFORE_PUBLISH"
+
+
+@dataclass
+class StageOutcome:
+    name: str
+    status: str  # "ran" or "skipped"
+    layer_path: Path
+    report: StageReport = field(default_factory=StageReport)
+    seconds: float = 0.0
+
+
+@dataclass
+class ProcessResult:
+    out_dir: Path
+    result_path: Path
+    outcomes: list[StageOutcome]
+
+
+def load_stage_modules() -> list[ModuleType]:
+    return [importlib.import_module(name) for name in STAGE_MODULES]
+
+
+def stage_names() -> list[str]:
+    return [module.NAME for module in load_stage_modules()]
+
+
+def default_out_dir(stage_path: Path) -> Path:
+    """``<folder of the stage>/<stage stem>.usdrelight``."""
+    stage_path = Path(stage_path)
+    return stage_path.parent / f"{stage_path.stem}.usdrelight"
+
+
+def open_user_stage(stage_path: Path) -> Usd.Stage:
+    stage_path = Path(stage_path)
+    if not stage_path.is_file():
+        raise InputError("stage file not found", where=str(stage_path), fix="give the path of the capture's root .usda")
+    stage = Usd.Stage.Open(os.fspath(stage_path))
+    if stage is None:
+        raise InputError("USD cannot open the stage", where=str(stage_path), fix="check the file with 'usdrelight validate'")
+    return stage
+
+
+def _compose(user_stage_path: Path, earlier_layers: list[Path], output_layer: Sdf.Layer | None) -> Usd.Stage:
+    """A stage whose root sublayers [output, earlier (strongest first), user stage]."""
+    root = Sdf.Layer.CreateAnonymous("compose.usda")
+    user_root = Sdf.Layer.FindOrOpen(os.fspath(user_stage_path))
+    layers.copy_stage_metadata(user_root, root)
+    sublayers = [] if output_layer is None else [output_layer.identifier]
+    sublayers += [os.fspath(path.resolve()) for path in earlier_layers] + [os.fspath(Path(user_stage_path).resolve())]
+    root.subLayerPaths = sublayers
+    stage = Usd.Stage.Open(root)
+    if output_layer is not None:
+        stage.SetEditTarget(Usd.EditTarget(output_layer))
+    return stage
+
+
+def _parse_parameters(modules: list[ModuleType], parameters: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
+    """Defaults per stage, overridden by ``{"stage.key": value}`` or ``{"stage": {key: value}}``."""
+    by_stage = {module.NAME: dict(getattr(module, "DEFAULTS", {})) for module in modules}
+    for key, value in (parameters or {}).items():
+        if isinstance(value, dict):
+            items = [(f"{key}.{k}", v) for k, v in value.items()]
+        else:
+            items = [(key, value)]
+        for dotted, item in items:
+            stage_name, _, name = dotted.partition(".")
+            if stage_name not in by_stage or name not in by_stage[stage_name]:
+                known = ", ".join(f"{s}.{k}" for s, d in by_stage.items() for k in d) or "none"
+                raise InputError(f"unknown parameter '{dotted}'", where="--param", fix=f"known parameters: {known}")
+            by_stage[stage_name][name] = item
+    return by_stage
+
+
+def _select(modules: list[ModuleType], stages: Iterable[str] | None) -> list[ModuleType]:
+    if stages is None:
+        return modules
+    wanted = [s.strip() for s in stages if s.strip()]
+    names = [m.NAME for m in modules]
+    unknown = [s for s in wanted if s not in names]
+    if unknown:
+        raise InputError(f"unknown stage(s) {', '.join(unknown)}", where="--stages", fix=f"valid stages: {', '.join(names)}")
+    return [m for m in modules if m.NAME in wanted]
+
+
+def _asset_folder_for(out_dir: Path, stage_name: str, digest: str, staging: Path) -> Path:
+    """A folder name for the published assets that no current layer uses with other content."""
+    base = out_dir / stage_name / digest[:16]
+    candidate, index = base, 1
+    while candidate.exists():
+        if _same_tree(candidate, staging):
+            return candidate
+        index += 1
+        candidate = base.with_name(f"{base.name}-{index}")
+    return candidate
+
+
+def _same_tree(left: Path, right: Path) -> bool:
+    if not right.exists():
+        return not any(left.iterdir())
+    comparison = filecmp.dircmp(left, right)
+    if comparison.left_only or comparison.right_only or comparison.diff_files or comparison.funny_files:
+        return False
+    return all(filecmp.cmp(left / name, right / name, shallow=False) for name in comparison.common_files)
+
+
+def _referenced_asset_folders(layer_path: Path, stage_name: str) -> set[Path]:
+    """Asset folders OUTDIR/<stage>/<x> referenced by a published layer (by scanning its text)."""
+    if not layer_path.is_file():
+        return set()
+    layer = Sdf.Layer.FindOrOpen(os.fspath(layer_path))
+    text = layer.ExportToString()
+    root = layer_path.parent / stage_name
+    return {folder for folder in root.glob("*") if folder.is_dir() and f"./{stage_name}/{folder.name}/" in text}
+
+
+def write_result_layer(out_dir: Path, user_stage_path: Path, stage_layers: list[Path]) -> Path:
+    """(Re)write ``OUTDIR/result.usda``: stage layers, strongest first, over the user's stage."""
+    result_path = out_dir / RESULT_LAYER
+    layer = layers.new_layer("result")
+    user_root = Sdf.Layer.FindOrOpen(os.fspath(user_stage_path))
+    layers.copy_stage_metadata(user_root, layer)
+    layer.subLayerPaths = [layers.relative_asset_path(p, result_path) for p in reversed(stage_layers)] + [
+        layers.relative_asset_path(user_stage_path, result_path)
+    ]
+    layer.comment = "usdrelight result: muting a stage layer shows the state before that stage"
+    data = dict(layer.customLayerData)
+    from usdrelight.images.color import WORKING_COLOR_SPACE
+
+    data["relight:workingColorSpace"] = WORKING_COLOR_SPACE
+    data["relight:toolVersion"] = usdrelight.__version__
+    layer.customLayerData = data
+    layers.atomic_export(layer, result_path)
+    return result_path
+
+
+def _run_stage(module: ModuleType, user_stage_path: Path, out_dir: Path, earlier: list[Path],
+               parameters: dict[str, Any], force: bool) -> StageOutcome:
+    import time
+
+    from usdrelight.images.color import WORKING_COLOR_SPACE
+
+    name = module.NAME
+    layer_path = out_dir / module.LAYER
+    layer_of = {m.NAME: m.LAYER for m in load_stage_modules()}
+    missing = [req for req in getattr(module, "REQUIRES", ()) if (out_dir / layer_of[req]) not in earlier]
+    if missing:
+        raise StageOrderError(f"stage '{name}' needs the output of {', '.join(missing)}", where=str(out_dir),
+                              fix=f"run 'usdrelight process --stages {','.join(missing)},{name}' first")
+
+    reading = _compose(user_stage_path, earlier, None)
+    digest = layers.inputs_digest(reading, parameters, extra=(name, usdrelight.__version__))
+    provenance = layers.get_provenance(layer_path)
+    if not force and provenance is not None and provenance.get("inputHash") == digest:
+        logger.info("%s: up to date (inputs and parameters unchanged), skipped; --force reruns it", name)
+        return StageOutcome(name, "skipped", layer_path)
+
+    started = time.perf_counter()
+    capture = capture_contract.read_capture(reading)
+    output_layer = layers.new_layer(name)
+    layers.copy_stage_metadata(reading.GetRootLayer(), output_layer)
+    stage = _compose(user_stage_path, earlier, output_layer)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging_dir = Path(tempfile.mkdtemp(prefix=f".{name}-staging-", dir=out_dir))
+    try:
+        provisional_assets = out_dir / name / digest[:16]
+        context = StageContext(name=name, stage=stage, capture=capture, layer=output_layer, layer_path=layer_path,
+                               asset_dir=provisional_assets, staging_dir=staging_dir, parameters=dict(parameters),
+                               logger=logger)
+        report = module.run(context) or StageReport()
+        layers.write_fallback_types(output_layer)
+        layers.set_provenance(output_layer, {
+            "tool": "usdrelight", "toolVersion": usdrelight.__version__, "stage": name,
+            "parameters": {k: str(v) for k, v in sorted(parameters.items())}, "inputHash": digest,
+            "inputs": [layers.relative_asset_path(p, layer_path) for p in layers.stage_asset_paths(reading)],
+        }, WORKING_COLOR_SPACE)
+        _publish(output_layer, layer_path, out_dir, name, digest, staging_dir, provisional_assets, report)
+    finally:
+        shutil.rmtree(staging_dir, ignore_errors=True)
+    seconds = time.perf_counter() - started
+    logger.info("%s: done in %.2f s -> %s", name, seconds, layer_path)
+    for line in report.lines:
+        logger.info("%s:   %s", name, line)
+    return StageOutcome(name, "ran", layer_path, report, seconds)
+
+
+def _publish(layer: Sdf.Layer, layer_path: Path, out_dir: Path, name: str, digest: str, staging_dir: Path,
+             provisional_assets: Path, report: StageReport) -> None:
+    """Move assets into a fresh folder, then publish the layer with one rename (the commit point)."""
+    has_assets = staging_dir.exists() and any(staging_dir.iterdir())
+    if has_assets:
+        final_assets = _asset_folder_for(out_dir, name, digest, staging_dir)
+        if final_assets != provisional_assets:
+            old = f"./{name}/{provisional_assets.name}/"
+            new = f"./{name}/{final_assets.name}/"
+            text = layer.ExportToString().replace(old, new)
+            layer.ImportFromString(text)
+            report.previews = [final_assets / p.name if p.parent == provisional_assets else p for p in report.previews]
+        if not final_assets.exists():
+            final_assets.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(staging_dir, final_assets)
+    if os.environ.get(KILL_BEFORE_PUBLISH_ENV) == name:
+        handle, temporary = tempfile.mkstemp(prefix=f".{layer_path.stem}-", suffix=layer_path.suffix, dir=out_dir)
+        os.close(handle)
+        layer.Export(temporary)
+        os.kill(os.getpid(), signal.SIGKILL)
+    layers.atomic_export(layer, layer_path)
+    # Asset folders the new layer does not reference belong to the replaced layer or to killed runs.
+    referenced = _referenced_asset_folders(layer_path, name)
+    stage_assets = out_dir / name
+    if stage_assets.exists():
+        for folder in stage_assets.iterdir():
+            if folder.is_dir() and folder not in referenced:
+                shutil.rmtree(folder, ignore_errors=True)
+    for stale in out_dir.glob(f".{layer_path.stem}-*{layer_path.suffix}"):
+        stale.unlink(missing_ok=True)
+
+
+def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = None, *,
+            stages: Iterable[str] | None = None, force: bool = False,
+            parameters: dict[str, Any] | None = None) -> ProcessResult:
+    """Run the processing stages on a capture stage (the Python API of ``usdrelight process``).
+
+    stage_path : the user's root layer (never modified)
+    out_dir : output folder (default: ``<stage folder>/<stage stem>.usdrelight``)
+    stages : names of the stages to run (default: all, in pipeline order)
+    force : rerun stages even when their inputs are unchanged
+    parameters : ``{"calibrate.seed": 1}`` or ``{"calibrate": {"seed": 1}}``
+    Raises InputError (nothing written) for invalid input.
+    """
+    stage_path = Path(stage_path).resolve()
+    out_dir = Path(out_dir).resolve() if out_dir is not None else default_out_dir(stage_path).resolve()
+    modules = load_stage_modules()
+    selected = _select(modules, stages)
+    by_stage = _parse_parameters(modules, parameters)
+
+    # Pre-flight: the whole capture contract is checked before anything is written.
+    capture_contract.read_capture(open_user_stage(stage_path))
+
+    outcomes: list[StageOutcome] = []
+    for module in modules:
+        earlier = [out_dir / m.LAYER for m in modules[: modules.index(module)] if (out_dir / m.LAYER).is_file()]
+        if module not in selected:
+            continue
+        outcomes.append(_run_stage(module, stage_path, out_dir, earlier, by_stage[module.NAME], force))
+    published = [out_dir / m.LAYER for m in modules if (out_dir / m.LAYER).is_file()]
+    result_path = write_result_layer(out_dir, stage_path, published)
+    logger.info("result: %s", result_path)
+    return ProcessResult(out_dir, result_path, outcomes)
