@@ -1,0 +1,140 @@
+"""The capture contract: a valid capture reads; each invalid input exits 2 and writes nothing."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd, Vt
+
+from usdrelight import cli
+from usdrelight.errors import CaptureError, ImageError
+from usdrelight.usd import tokens
+from usdrelight.usd.capture import read_capture
+from usdrelight.usd.validate import validate
+
+
+def _edit(stage_path: Path, layer: str, edit) -> None:
+    layer_obj = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / layer))
+    stage = Usd.Stage.Open(layer_obj)
+    edit(stage)
+    layer_obj.Save()
+
+
+def test_valid_capture_round_trips(minimal_capture):
+    capture = read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    assert capture.meters_per_unit == 1.0 and capture.up_axis == "Y"
+    (probe,) = capture.probes
+    assert probe.image_size == (64, 64)
+    assert probe.sphere_radius == pytest.approx(0.05)
+    assert probe.scene_points.shape == (8, 3) and probe.image_points.shape == (8, 2)
+    assert probe.input_view == "/Set/Capture/View"
+    assert probe.intrinsics.pixel_focal == pytest.approx((200 * 64 / 36, 200 * 64 / 36))
+    (view,) = capture.views
+    assert np.allclose(view.camera.camera_center, (0, 1.5, 1.5))
+    (mesh,) = capture.meshes
+    assert mesh.triangles.shape == (12, 3) and mesh.material_cluster == "walls"
+    assert validate(minimal_capture) == [] or all(f.severity != "error" for f in validate(minimal_capture))
+
+
+def _set(path, value, type_name):
+    def edit(stage):
+        prim_path, _, name = path.rpartition(".")
+        prim = stage.GetPrimAtPath(prim_path) or stage.OverridePrim(prim_path)
+        prim.CreateAttribute(name, type_name).Set(value)
+    return edit
+
+
+def _missing_image(stage_path):
+    os.unlink(stage_path.parent / "images" / "probe.exr")
+
+
+def _unreadable_exr(stage_path):
+    path = stage_path.parent / "images" / "probe.exr"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+
+
+def _wrong_channels(stage_path):
+    from usdrelight.images.exr import write_exr
+
+    write_exr(stage_path.parent / "images" / "probe.exr", {"Z": np.ones((64, 64), np.float32), "W": np.ones((64, 64), np.float32)})
+
+
+def _remove_camera_intrinsics(stage_path):
+    layer = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / "capture.usda"))
+    layer.GetPrimAtPath("/Set/Capture/ProbeCamera").RemoveProperty(
+        layer.GetAttributeAtPath("/Set/Capture/ProbeCamera.focalLength"))
+    layer.Save()
+
+
+def _empty_mesh(stage_path):
+    _edit(stage_path, "geometry.usda", _set("/Set/Geometry/Room.faceVertexCounts", Vt.IntArray(), Sdf.ValueTypeNames.IntArray))
+    _edit(stage_path, "geometry.usda", _set("/Set/Geometry/Room.faceVertexIndices", Vt.IntArray(), Sdf.ValueTypeNames.IntArray))
+
+
+INVALID = {
+    "missing image file": (_missing_image, ImageError, "not found"),
+    "unreadable EXR": (_unreadable_exr, ImageError, "probe.exr"),
+    "wrong channel count": (_wrong_channels, ImageError, "channel"),
+    "unknown colour space": (lambda p: _edit(p, "capture.usda", _set("/Set/Capture/Probe." + tokens.COLOR_SPACE, "sRGB gamma 9", Sdf.ValueTypeNames.Token)),
+                             ImageError, "lin_rec709"),
+    "non-positive radius": (lambda p: _edit(p, "capture.usda", _set("/Set/Capture/Probe." + tokens.SPHERE_RADIUS, -0.05, Sdf.ValueTypeNames.Double)),
+                            CaptureError, "must be > 0"),
+    "array length mismatch": (lambda p: _edit(p, "capture.usda", _set("/Set/Capture/Probe." + tokens.IMAGE_POINTS,
+                                                                      Vt.Vec2fArray.FromNumpy(np.ones((5, 2), np.float32)), Sdf.ValueTypeNames.Float2Array)),
+                              CaptureError, "8 scene points but 5 image points"),
+    "too few correspondences": (lambda p: (_edit(p, "capture.usda", _set("/Set/Capture/Probe." + tokens.IMAGE_POINTS,
+                                                                         Vt.Vec2fArray.FromNumpy(np.ones((4, 2), np.float32)), Sdf.ValueTypeNames.Float2Array)),
+                                           _edit(p, "capture.usda", _set("/Set/Capture/Probe." + tokens.SCENE_POINTS,
+                                                                         Vt.Vec3fArray.FromNumpy(np.ones((4, 3), np.float32)), Sdf.ValueTypeNames.Point3fArray))),
+                                CaptureError, "at least 6"),
+    "camera without intrinsics": (_remove_camera_intrinsics, CaptureError, "focalLength"),
+    "mesh with no faces": (_empty_mesh, CaptureError, "no points or no faces"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(INVALID))
+def test_invalid_input_exits_2_and_writes_nothing(case, minimal_capture, capsys):
+    corrupt, error_type, text = INVALID[case]
+    corrupt(minimal_capture)
+    with pytest.raises(error_type) as raised:
+        read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    assert text in str(raised.value)
+    out_dir = minimal_capture.parent / "out"
+    before = sorted(p.name for p in minimal_capture.parent.rglob("*"))
+    assert cli.main(["process", os.fspath(minimal_capture), "-o", os.fspath(out_dir)]) == 2
+    message = capsys.readouterr().err
+    assert text in message and ("/Set/" in message or "probe.exr" in message)
+    assert not out_dir.exists()
+    assert sorted(p.name for p in minimal_capture.parent.rglob("*")) == before
+
+
+def test_validate_finds_a_planted_error(minimal_capture, capsys):
+    assert cli.main(["validate", os.fspath(minimal_capture)]) == 0
+    _edit(minimal_capture, "capture.usda", _set("/Set/Capture/Probe." + tokens.SPHERE_RADIUS, 0.0, Sdf.ValueTypeNames.Double))
+    assert cli.main(["validate", os.fspath(minimal_capture)]) == 2
+    out = capsys.readouterr().out
+    assert "/Set/Capture/Probe.relight:sphereRadius" in out and "1 error(s)" in out
+
+
+def test_validate_runs_usd_validators(tmp_path):
+    layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "bare.usda"))
+    Usd.Stage.Open(layer).DefinePrim("/A", "Xform")
+    layer.Save()
+    findings = validate(tmp_path / "bare.usda")
+    sources = {f.source for f in findings if f.severity == "error"}
+    assert any("StageMetadataChecker" in s for s in sources)
+
+
+def test_command_line_exit_code_as_subprocess(minimal_capture):
+    _missing_image(minimal_capture)
+    result = subprocess.run([sys.executable, "-m", "usdrelight.cli", "process", os.fspath(minimal_capture)],
+                            capture_output=True, text=True)
+    assert result.returncode == 2, result.stderr
+    assert "probe.exr" in result.stderr and "not found" in result.stderr
+    assert "Traceback" not in result.stderr
