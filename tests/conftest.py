@@ -84,3 +84,24 @@ def make_minimal_capture(folder: Path, *, n_points: int = 8, probe_size=(64, 64)
 @pytest.fixture
 def minimal_capture(tmp_path) -> Path:
     return make_minimal_capture(tmp_path / "capture")
+
+
+@pytest.fixture(scope="session")
+def quick_sample(tmp_path_factory) -> Path:
+    """A quick synthetic room capture rendered with Mitsuba (generated once per test session).
+
+    Tests must not modify it: copy it (``copy_sample``) before editing.
+    """
+    from usdrelight.samplegen import SAMPLES
+
+    return Path(SAMPLES["room"](tmp_path_factory.mktemp("quick_room"), seed=3, quick=True))
+
+
+@pytest.fixture
+def sample_copy(quick_sample, tmp_path) -> Path:
+    """A private copy of the quick sample's folder; returns its stage path."""
+    import shutil
+
+    target = tmp_path / "room"
+    shutil.copytree(quick_sample.parent, target)
+    return target / quick_sample.name

@@ -79,7 +79,8 @@ def directions_to_latlong_pixels(
     x, y, z = local[..., 0], local[..., 1], local[..., 2]
     horizontal = np.hypot(x, z)
     latitude = np.arctan2(y, horizontal)                 # accurate near the poles, unlike asin
-    longitude = np.arctan2(x, z)                         # OpenEXR: atan2(x, z); 0 at the poles
+    # OpenEXR: atan2(x, z), and 0 at the poles (explicitly: atan2(0, -0.0) would give π)
+    longitude = np.where(horizontal > 0, np.arctan2(x, z), 0.0)
     pixels = np.stack(
         [
             np.mod(width * (0.5 - longitude / (2.0 * np.pi)), width),

@@ -1,9 +1,179 @@
-"""Placeholder until the calibration stage lands (replaced in the same session)."""
+"""The ``calibrate`` stage: pose of every mirror sphere and of the camera that photographed it.
+
+Paper section 4.1 (camera distance from the sphere's outline) and 4.2 (registration from >= 6
+scene-point <-> probe-pixel correspondences), then past it: automatic sub-pixel outline detection
+(off-axis spheres are ellipses), RANSAC against mis-clicked points, and a robust nonlinear
+refinement through the exact finite-distance mirror model (usdrelight/optics/registration.py).
+
+Authors, in ``calibration.usda`` only:
+ * on each ``RelightLightProbe``: its transform (origin = sphere centre S, axes = the probe
+   camera's axes), the detected outline (``relight:sphereCenterPixel``, ``relight:sphereRadiusPixels``
+   and the ellipse) when it was not authored, ``relight:calibration:*`` (camera distance, per-point
+   residuals, RMS, inlier mask, 1-sigma uncertainty of S, method);
+ * on the prim that ``relight:camera`` targets: its world transform.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, UsdGeom, Vt
+
+from usdrelight.errors import CalibrationError
+from usdrelight.images import draw, ldr, preview
+from usdrelight.images.io import read_image
+from usdrelight.optics import outline as outline_math
+from usdrelight.optics import registration
+from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.usd import tokens
+from usdrelight.usd.capture import ProbeData
+
 NAME = "calibrate"
 LAYER = "calibration.usda"
 REQUIRES = ()
-DEFAULTS = {"seed": 0, "preview": False}
+DEFAULTS = {
+    "seed": 0,  # RANSAC seed (runs are deterministic)
+    "ransac_threshold_px": 3.0,  # inlier threshold on the exact reprojection error
+    "refine_distance": True,  # refine the camera distance D together with the pose
+    "preview": False,  # write a PNG per probe (outline, clicked points, reprojections)
+}
+METHOD = "outline-cone+linear+ransac+lm"
+REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
-def run(context):
-    raise NotImplementedError("calibrate stage is not implemented yet")
+def run(context: StageContext) -> StageReport:
+    report = StageReport()
+    parameters = context.parameters
+    for index, probe in enumerate(context.capture.probes):
+        context.progress(f"probe {index + 1}/{len(context.capture.probes)} {probe.path}")
+        image = read_image(probe.image, probe.color_space)
+        outline, detected = _outline(probe, image)
+        try:
+            result = registration.calibrate_probe(
+                probe.scene_points, probe.image_points, probe.intrinsics, probe.sphere_radius,
+                outline=outline, seed=int(parameters["seed"]),
+                ransac_threshold_px=float(parameters["ransac_threshold_px"]),
+                refine_distance=bool(parameters["refine_distance"]),
+            )
+        except CalibrationError as error:
+            raise CalibrationError(str(error), where=probe.path) from error
+        _author_probe(context, probe, result, outline if detected else None)
+        _author_camera(context, probe, result)
+        outliers = np.flatnonzero(~result.inliers)
+        report.lines.append(
+            f"{probe.path}: S = {_fmt(result.sphere_center)}, D = {result.camera_distance:.4g}, "
+            f"rms {result.rms_px:.3f} px, inliers {int(result.inliers.sum())}/{result.inliers.size}"
+            + (f" (outliers: {', '.join(map(str, outliers))})" if outliers.size else "")
+            + f", sigma(S) = {_fmt(result.sphere_center_std)}")
+        report.figures[probe.path] = {
+            "sphere_center": result.sphere_center.tolist(), "camera_center": result.camera_center.tolist(),
+            "camera_distance": float(result.camera_distance), "rms_px": float(result.rms_px),
+            "inliers": result.inliers.tolist(), "sphere_center_std": result.sphere_center_std.tolist(),
+            "linear_sphere_center": np.asarray(result.linear_sphere_center).tolist(),
+        }
+        if parameters["preview"]:
+            report.previews.append(_write_preview(context, probe, image.rgb, outline, result))
+    return report
+
+
+def _fmt(vector) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in np.asarray(vector).ravel()) + ")"
+
+
+# ------------------------------------------------------------------------------------------------
+# outline: authored or detected (section 4.1)
+# ------------------------------------------------------------------------------------------------
+
+def _outline(probe: ProbeData, image) -> tuple[object, bool]:
+    """(outline for calibrate_probe, True when it was detected here)."""
+    if probe.sphere_center_pixel is not None and probe.sphere_radius_pixels is not None:
+        return (probe.sphere_center_pixel, probe.sphere_radius_pixels), False
+    luminance = image.rgb @ REC709_LUMINANCE.astype(np.float32)
+    try:
+        detected = outline_math.detect_sphere_outline(
+            luminance, initial_center=probe.sphere_center_pixel, initial_radius=probe.sphere_radius_pixels)
+    except CalibrationError as error:
+        raise CalibrationError(
+            f"the mirror sphere was not found in {probe.image.name}: {error}", where=probe.path,
+            fix=f"author {tokens.SPHERE_CENTER_PIXEL} and {tokens.SPHERE_RADIUS_PIXELS} (pixels)") from error
+    return detected, True
+
+
+# ------------------------------------------------------------------------------------------------
+# authoring
+# ------------------------------------------------------------------------------------------------
+
+def _world_matrix(rotation: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """USD row-vector 4x4 from a world-from-local rotation (column convention) and an origin."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = np.asarray(rotation).T
+    matrix[3, :3] = origin
+    return matrix
+
+
+def _set_world_transform(prim, world: np.ndarray) -> None:
+    """Author ``xformOp:transform`` so that the prim's world transform is ``world`` (parents honoured)."""
+    xformable = UsdGeom.Xformable(prim)
+    parent_world = np.array(UsdGeom.Xformable(prim.GetParent()).ComputeLocalToWorldTransform(0.0)
+                            if prim.GetParent().IsA(UsdGeom.Xformable) else Gf.Matrix4d(1.0))
+    local = world @ np.linalg.inv(parent_world)
+    xformable.ClearXformOpOrder()
+    xformable.AddTransformOp(UsdGeom.XformOp.PrecisionDouble).Set(Gf.Matrix4d(local.tolist()))
+
+
+def _create(prim, name: str, type_name, value) -> None:
+    prim.CreateAttribute(name, type_name, custom=False).Set(value)
+
+
+def _author_probe(context: StageContext, probe: ProbeData, result, detected_outline) -> None:
+    prim = context.stage.GetPrimAtPath(probe.path)
+    _set_world_transform(prim, _world_matrix(result.camera_rotation, result.sphere_center))
+    names = Sdf.ValueTypeNames
+    _create(prim, tokens.CAMERA_DISTANCE, names.Double, float(result.camera_distance))
+    _create(prim, tokens.SPHERE_CENTER_STDDEV, names.Double3, Gf.Vec3d(*map(float, result.sphere_center_std)))
+    _create(prim, tokens.RMS_ERROR, names.Float, float(result.rms_px))
+    _create(prim, tokens.RESIDUALS, names.FloatArray, Vt.FloatArray.FromNumpy(np.asarray(result.residuals_px, np.float32)))
+    _create(prim, tokens.INLIERS, names.BoolArray, Vt.BoolArray(list(map(bool, result.inliers))))
+    _create(prim, tokens.CALIBRATION_METHOD, names.Token, result.method or METHOD)
+    if detected_outline is not None:
+        center = np.asarray(detected_outline.center, dtype=np.float64)
+        semi_axes = np.asarray(detected_outline.semi_axes, dtype=np.float64)
+        _create(prim, tokens.SPHERE_CENTER_PIXEL, names.Float2, Gf.Vec2f(*map(float, center)))
+        _create(prim, tokens.SPHERE_RADIUS_PIXELS, names.Float, float(np.sqrt(semi_axes[0] * semi_axes[1])))
+        _create(prim, tokens.ELLIPSE_CENTER, names.Float2, Gf.Vec2f(*map(float, center)))
+        _create(prim, tokens.ELLIPSE_AXES, names.Float2, Gf.Vec2f(*map(float, semi_axes)))
+        _create(prim, tokens.ELLIPSE_ANGLE, names.Float, float(detected_outline.angle))
+
+
+def _author_camera(context: StageContext, probe: ProbeData, result) -> None:
+    prim = context.stage.GetPrimAtPath(probe.camera.path)
+    _set_world_transform(prim, _world_matrix(result.camera_rotation, result.camera_center))
+
+
+# ------------------------------------------------------------------------------------------------
+# preview
+# ------------------------------------------------------------------------------------------------
+
+def _write_preview(context: StageContext, probe: ProbeData, rgb: np.ndarray, outline, result):
+    """The photo with the fitted outline, the clicked points and their reprojections."""
+    from usdrelight.optics.alhazen import scene_points_to_pixels
+
+    encoded = preview.display_encode(rgb, exposure=preview.auto_exposure(rgb))
+    canvas = np.ascontiguousarray((np.clip(encoded, 0, 1) * 255 + 0.5).astype(np.uint8))
+    if hasattr(outline, "semi_axes"):
+        ring = draw.ellipse_points(outline.center, outline.semi_axes, outline.angle)
+    else:
+        center, radius = outline
+        ring = draw.ellipse_points(center, (radius, radius), 0.0)
+    draw.draw_polyline(canvas, ring, draw.COLORS["outline"], closed=True)
+    projected, valid = scene_points_to_pixels(probe.scene_points, probe.intrinsics, result.camera_rotation,
+                                              result.camera_center, result.sphere_center, probe.sphere_radius)
+    for k in range(len(probe.image_points)):  # at most a few dozen points: a loop over markers, not pixels
+        color = draw.COLORS["inlier" if result.inliers[k] else "outlier"]
+        if valid[k]:
+            draw.draw_polyline(canvas, np.stack([probe.image_points[k], projected[k]]), draw.COLORS["link"])
+            draw.draw_markers(canvas, projected[k:k + 1], color, shape="x", size=3)
+        draw.draw_markers(canvas, probe.image_points[k:k + 1], color, shape="square", size=4)
+    write_path, asset_path = context.asset(f"{probe.path.strip('/').replace('/', '_')}_calibration.png")
+    ldr.write_png(write_path, canvas)
+    _create(context.stage.GetPrimAtPath(probe.path), tokens.CALIBRATION_PREVIEW, Sdf.ValueTypeNames.Asset, asset_path)
+    return context.asset_dir / write_path.name
