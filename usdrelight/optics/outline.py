@@ -1,0 +1,579 @@
+r"""The mirror sphere in the photograph: its outline and the cone of tangent rays (paper 4.1).
+
+Paper 4.1 assumes a sphere centred in the image and gets the camera distance from its pixel size:
+
+    tan(α_t) = (M_s / M) · tan(fov / 2),      D = R / sin(α_t)                          (4.1)
+
+(M_s the sphere's pixel diameter, M the image height, fov the vertical field of view, R the sphere
+radius). Here the same idea is generalised to a sphere anywhere in the image: the rays from the
+camera centre tangent to the sphere form a circular cone whose axis points at the sphere centre S
+and whose half-angle α_t satisfies sin(α_t) = R / D. Its intersection with the image plane is the
+sphere's outline, an ellipse (a circle only on the optical axis). Back-projecting that ellipse
+through the intrinsics gives the cone exactly (:func:`outline_cone`), hence the direction of S in
+camera space and D.
+
+Conventions: pixels as in :mod:`usdrelight.optics.camera` (top-left origin, x right, y down,
+centres at +0.5); camera space is USD's (looks down -Z, +Y up). An ellipse is (centre (2,) px,
+semi-axes (2,) px, angle rad): ``semi_axes[0] >= semi_axes[1]``, ``semi_axes[0]`` lies along the
+direction ``(cos angle, sin angle)`` in pixel coordinates (so a positive angle turns from +x towards
++y, i.e. clockwise on screen), ``angle`` in [-π/2, π/2). A conic is the symmetric (3, 3) matrix Q
+with ``[x, y, 1] Q [x, y, 1]ᵀ = 0`` on the curve and < 0 inside.
+
+Outline detection (:func:`detect_sphere_outline`) works on log-luminance: at the rim the chrome
+shows, at grazing reflection, almost exactly what is seen directly beside it, times its reflectance
+(about 0.9), so the rim is a small, *consistent* step (log 0.9 ≈ -0.1, darker inside) all around
+the sphere, while just inside it the whole hemisphere behind the sphere is compressed into a few
+pixels of busy texture. Stages: (1) coarse disc: a Hough vote of gradient directions for the centre,
+then the radius that maximises the median (over 360 rays) of the radial log-luminance derivative;
+(2) fine edges: along each ray the derivative peak near the expected rim, located sub-pixel by a
+least-squares parabola; (3) a robust ellipse: RANSAC over 5-point conics, then an IRLS
+gradient-weighted Fitzgibbon fit (Halir–Flusser form) with a Huber weight on the Sampson distance;
+(2)-(3) are repeated once with a narrow window around the fitted ellipse.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from usdrelight.errors import CalibrationError
+from usdrelight.optics.camera import Intrinsics
+
+# ---- log-luminance and smoothing
+#: Luminance below this fraction of the 99th percentile is clamped before the logarithm.
+LOG_FLOOR_RELATIVE = 1e-4
+#: Gaussian smoothing (px) for the coarse disc search and for the sub-pixel edge location.
+COARSE_SMOOTHING_SIGMA_PX = 2.0
+EDGE_SMOOTHING_SIGMA_PX = 1.0
+
+# ---- coarse disc
+#: Radius search range, as fractions of min(height, width) (the sphere fills 40-80% of the height).
+COARSE_MIN_RADIUS_FRACTION = 0.08
+COARSE_MAX_RADIUS_FRACTION = 0.5
+#: Pixels whose smoothed log-luminance gradient is below this (per px) do not vote.
+COARSE_MIN_GRADIENT = 0.004
+#: At most this many voters (a fixed-seed random subset of the rest).
+COARSE_MAX_VOTERS = 20000
+#: The accumulator has about this many cells along min(height, width).
+COARSE_ACCUMULATOR_CELLS = 160
+#: Rays cast from the centre for radial profiles.
+RAY_COUNT = 360
+#: A radius counts in the coarse profile only where at least this fraction of rays are in the image.
+MIN_RAYS_IN_IMAGE_FRACTION = 0.5
+
+# ---- sub-pixel edges along rays
+#: Profile sampling step (px) and the half-width (px) of the parabola fit around the peak.
+PROFILE_STEP_PX = 0.25
+PEAK_FIT_HALF_WIDTH_PX = 1.0
+#: Half-width of the search window around the coarse radius: max(px, fraction * radius).
+COARSE_WINDOW_MIN_PX = 6.0
+COARSE_WINDOW_FRACTION = 0.12
+#: Half-width of the search window around the first fitted ellipse.
+FINE_WINDOW_PX = 2.5
+#: Edge peaks weaker than this fraction of the median peak are dropped.
+MIN_PEAK_FRACTION = 0.3
+
+# ---- robust ellipse
+ELLIPSE_RANSAC_HYPOTHESES = 256
+ELLIPSE_RANSAC_THRESHOLD_PX = 1.0
+#: Huber threshold (px) on the Sampson distance in the IRLS refit, and its iterations.
+ELLIPSE_HUBER_PX = 0.3
+ELLIPSE_IRLS_ITERATIONS = 12
+
+# ---- acceptance
+MIN_EDGE_POINTS = 24
+MIN_INLIER_FRACTION = 0.5
+MAX_OUTLINE_RMS_PX = 1.0
+MAX_AXIS_RATIO = 2.0
+
+_FIX = "author relight:sphereCenterPixel / relight:sphereRadiusPixels on the probe"
+
+
+@dataclass(frozen=True)
+class SphereOutline:
+    """The sphere's outline in the probe photograph (pixels; see the module docstring).
+
+    center : (2,) float, px; semi_axes : (2,) float, px, major first; angle : float, rad
+    edge_points : (m, 2) float, the rim points the ellipse was fitted to (inliers), px
+    rms_px : RMS Sampson distance of the inliers, px
+    inlier_fraction : inlier rim points / rays cast (1.0 for an authored outline)
+    """
+
+    center: np.ndarray
+    semi_axes: np.ndarray
+    angle: float
+    edge_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    rms_px: float = 0.0
+    inlier_fraction: float = 1.0
+
+    @classmethod
+    def circle(cls, center, radius: float) -> "SphereOutline":
+        """An authored outline: a circle (relight:sphereCenterPixel, relight:sphereRadiusPixels)."""
+        return cls(np.asarray(center, dtype=np.float64), np.array([radius, radius], dtype=np.float64), 0.0)
+
+    @property
+    def conic(self) -> np.ndarray:
+        """(3, 3) conic matrix of the outline (negative inside)."""
+        return ellipse_to_conic(self.center, self.semi_axes, self.angle)
+
+    @property
+    def mean_radius(self) -> float:
+        """sqrt(a·b), px: the radius of the circle with the same area."""
+        return float(np.sqrt(self.semi_axes[0] * self.semi_axes[1]))
+
+
+# --------------------------------------------------------------------------------------------
+# Ellipses and conics
+# --------------------------------------------------------------------------------------------
+
+
+def ellipse_to_conic(center, semi_axes, angle: float) -> np.ndarray:
+    """Conic Q = [[M, -M c], [-cᵀM, cᵀMc - 1]] with M = U diag(1/a², 1/b²) Uᵀ, U = rot(angle)."""
+    center = np.asarray(center, dtype=np.float64)
+    a, b = np.asarray(semi_axes, dtype=np.float64)
+    u = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    quadratic = u @ np.diag([1.0 / a**2, 1.0 / b**2]) @ u.T
+    conic = np.empty((3, 3))
+    conic[:2, :2] = quadratic
+    conic[:2, 2] = conic[2, :2] = -quadratic @ center
+    conic[2, 2] = center @ quadratic @ center - 1.0
+    return conic
+
+
+def conic_to_ellipse(conic: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(centre (2,), semi_axes (2,) major first, angle in [-π/2, π/2)) of an ellipse conic.
+
+    Raises ValueError if the conic is not a real ellipse.
+    """
+    conic = 0.5 * (np.asarray(conic, dtype=np.float64) + np.asarray(conic, dtype=np.float64).T)
+    quadratic = conic[:2, :2]
+    if np.linalg.det(quadratic) <= 0:
+        raise ValueError("conic is not an ellipse (its quadratic part is not definite)")
+    center = np.linalg.solve(quadratic, -conic[:2, 2])
+    value_at_center = conic[2, 2] + conic[2, :2] @ center                 # Q(c) (linear terms halve)
+    eigenvalues, eigenvectors = np.linalg.eigh(quadratic / -value_at_center)
+    if np.any(eigenvalues <= 0):
+        raise ValueError("conic is an imaginary ellipse")
+    semi_axes = 1.0 / np.sqrt(eigenvalues)                                # ascending eigenvalues: major first
+    major = eigenvectors[:, 0]
+    angle = float(np.arctan2(major[1], major[0]))
+    angle = (angle + 0.5 * np.pi) % np.pi - 0.5 * np.pi
+    return center, semi_axes, angle
+
+
+def _conic_vector_to_matrix(vector: np.ndarray) -> np.ndarray:
+    """(…, 6) coefficients (A, B, C, D, E, F) of Ax² + Bxy + Cy² + Dx + Ey + F -> (…, 3, 3)."""
+    a, b, c, d, e, f = np.moveaxis(vector, -1, 0)
+    return np.stack(
+        [np.stack([a, b / 2, d / 2], -1), np.stack([b / 2, c, e / 2], -1), np.stack([d / 2, e / 2, f], -1)], -2
+    )
+
+
+def sampson_distance(conic: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """First-order geometric distance |Q(x)| / |∇Q(x)| of points from conics.
+
+    conic : (3, 3) or (k, 3, 3); points : (m, 2) px
+    returns : (m,) or (k, m) float64, px
+    """
+    homogeneous = np.concatenate([points, np.ones((points.shape[0], 1))], axis=1)
+    conic_times_points = np.einsum("...ij,mj->...mi", conic, homogeneous)
+    value = np.einsum("...mi,mi->...m", conic_times_points, homogeneous)
+    gradient_norm = 2.0 * np.linalg.norm(conic_times_points[..., :2], axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.abs(value) / gradient_norm
+
+
+def _normalisation(points: np.ndarray) -> np.ndarray:
+    """Similarity T (3, 3) mapping points to zero mean and unit RMS distance (conditioning)."""
+    mean = points.mean(axis=0)
+    scale = np.sqrt(np.mean(np.sum((points - mean) ** 2, axis=1))) or 1.0
+    return np.array([[1 / scale, 0, -mean[0] / scale], [0, 1 / scale, -mean[1] / scale], [0, 0, 1]])
+
+
+def fit_ellipse_direct(points: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Weighted direct least-squares ellipse fit (Fitzgibbon et al. 1999, Halir–Flusser form).
+
+    Minimises Σ w_i (xᵢᵀ Q xᵢ)² subject to 4AC − B² = 1, on normalised coordinates.
+    points : (m, 2) px, m >= 5; weights : (m,) >= 0 or None
+    returns : (3, 3) conic in pixel coordinates (negative inside); raises ValueError if none
+    """
+    normaliser = _normalisation(points)
+    x, y = (points @ normaliser[:2, :2].T + normaliser[:2, 2]).T
+    w = np.ones_like(x) if weights is None else np.sqrt(np.asarray(weights, dtype=np.float64))
+    quadratic_part = np.stack([x * x, x * y, y * y], axis=1) * w[:, None]
+    linear_part = np.stack([x, y, np.ones_like(x)], axis=1) * w[:, None]
+    s1 = quadratic_part.T @ quadratic_part
+    s2 = quadratic_part.T @ linear_part
+    s3 = linear_part.T @ linear_part
+    try:
+        linear_from_quadratic = -np.linalg.solve(s3, s2.T)
+    except np.linalg.LinAlgError as err:
+        raise ValueError("ellipse fit: degenerate points") from err
+    reduced = s1 + s2 @ linear_from_quadratic
+    constraint_inverse = np.array([[0.0, 0.0, 0.5], [0.0, -1.0, 0.0], [0.5, 0.0, 0.0]])
+    eigenvalues, eigenvectors = np.linalg.eig(constraint_inverse @ reduced)
+    eigenvectors = np.real(eigenvectors)
+    ellipse_condition = 4 * eigenvectors[0] * eigenvectors[2] - eigenvectors[1] ** 2
+    candidates = np.flatnonzero(ellipse_condition > 0)
+    if candidates.size == 0:
+        raise ValueError("ellipse fit: no elliptic solution")
+    quadratic_coefficients = eigenvectors[:, candidates[0]]
+    coefficients = np.concatenate([quadratic_coefficients, linear_from_quadratic @ quadratic_coefficients])
+    conic = normaliser.T @ _conic_vector_to_matrix(coefficients) @ normaliser
+    return _orient_inside_negative(conic)
+
+
+def _orient_inside_negative(conic: np.ndarray) -> np.ndarray:
+    """Scale a conic so that it is negative inside (positive-definite quadratic part), unit norm."""
+    sign = np.sign(conic[..., 0, 0] + conic[..., 1, 1])
+    sign = np.where(sign == 0, 1.0, sign)
+    conic = conic * sign[..., None, None]
+    return conic / np.linalg.norm(conic, axis=(-2, -1), keepdims=True)
+
+
+def _conics_through_five(samples: np.ndarray) -> np.ndarray:
+    """Conics through 5 points each: samples (k, 5, 2) normalised -> (k, 3, 3) (null vectors)."""
+    x, y = samples[..., 0], samples[..., 1]
+    design = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], axis=-1)       # (k, 5, 6)
+    _, _, vt = np.linalg.svd(design)
+    return _conic_vector_to_matrix(vt[:, -1, :])
+
+
+def _ellipse_radius_along(conic: np.ndarray, center: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """Distance from ``center`` (inside) to the conic along each direction (cos φ, sin φ), px."""
+    directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    h_center = np.append(center, 1.0)
+    quadratic = np.einsum("mi,ij,mj->m", directions, conic[:2, :2], directions)
+    linear = 2.0 * directions @ (conic[:2, :] @ h_center)
+    constant = h_center @ conic @ h_center                                # < 0 inside
+    return (-linear + np.sqrt(np.maximum(linear**2 - 4 * quadratic * constant, 0.0))) / (2 * quadratic)
+
+
+def fit_ellipse_robust(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """RANSAC over 5-point conics, then IRLS (Huber on the Sampson distance) direct fits.
+
+    points : (m, 2) px; returns : conic (3, 3), inliers (m,) bool. Raises ValueError if no ellipse.
+    """
+    m = points.shape[0]
+    if m < 5:
+        raise ValueError("fewer than 5 rim points")
+    normaliser = _normalisation(points)
+    normalised = points @ normaliser[:2, :2].T + normaliser[:2, 2]
+    pick = np.argsort(rng.random((ELLIPSE_RANSAC_HYPOTHESES, m)), axis=1)[:, :5]
+    hypotheses = normaliser.T @ _conics_through_five(normalised[pick]) @ normaliser
+    is_ellipse = np.linalg.det(hypotheses[:, :2, :2]) > 0
+    distances = sampson_distance(hypotheses, points)
+    support = np.where(is_ellipse[:, None], distances < ELLIPSE_RANSAC_THRESHOLD_PX, False).sum(axis=1)
+    inliers = distances[np.argmax(support)] < ELLIPSE_RANSAC_THRESHOLD_PX
+    if inliers.sum() < 5:
+        raise ValueError("no ellipse supported by 5 or more rim points")
+    conic = fit_ellipse_direct(points[inliers])
+    for _ in range(ELLIPSE_IRLS_ITERATIONS):
+        distance = sampson_distance(conic, points)
+        inliers = distance < 3.0 * ELLIPSE_RANSAC_THRESHOLD_PX
+        gradient = 2.0 * np.linalg.norm(
+            (np.concatenate([points, np.ones((m, 1))], axis=1) @ conic.T)[:, :2], axis=1
+        )
+        huber = np.minimum(1.0, ELLIPSE_HUBER_PX / np.maximum(distance, 1e-12))
+        # Sampson distance² = Q(x)² / |∇Q|²: weight the algebraic residual by 1 / |∇Q|² (at the last fit)
+        weights = np.where(inliers, huber / gradient**2, 0.0)
+        conic = fit_ellipse_direct(points, weights / weights.max())
+    inliers = sampson_distance(conic, points) < ELLIPSE_RANSAC_THRESHOLD_PX
+    return conic, inliers
+
+
+# --------------------------------------------------------------------------------------------
+# Image helpers (vectorized)
+# --------------------------------------------------------------------------------------------
+
+
+def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable Gaussian blur with edge replication (shifted-slice sums, no per-pixel loops)."""
+    radius = max(1, int(np.ceil(3.0 * sigma)))
+    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps /= taps.sum()
+    result = image
+    for axis in (0, 1):
+        padded = np.pad(result, [(radius, radius) if a == axis else (0, 0) for a in (0, 1)], mode="edge")
+        length = result.shape[axis]
+        result = sum(
+            tap * np.take(padded, np.arange(k, k + length), axis=axis) for k, tap in enumerate(taps)
+        )
+    return result
+
+
+def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples at continuous pixel positions (centres at +0.5); NaN outside the image."""
+    height, width = image.shape
+    u, v = x - 0.5, y - 0.5
+    inside = (u >= 0) & (v >= 0) & (u <= width - 1) & (v <= height - 1)
+    u0 = np.clip(np.floor(u).astype(np.int64), 0, width - 2)
+    v0 = np.clip(np.floor(v).astype(np.int64), 0, height - 2)
+    fu, fv = np.clip(u - u0, 0, 1), np.clip(v - v0, 0, 1)
+    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
+    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
+    return np.where(inside, top * (1 - fv) + bottom * fv, np.nan)
+
+
+def _log_luminance(image_luminance: np.ndarray) -> np.ndarray:
+    image = np.asarray(image_luminance, dtype=np.float64)
+    if image.ndim != 2 or min(image.shape) < 16:
+        raise CalibrationError(
+            f"sphere outline: expected a 2D luminance image of at least 16x16 px, got shape {image.shape}",
+            fix=_FIX,
+        )
+    if not np.all(np.isfinite(image)):
+        raise CalibrationError("sphere outline: the probe image has non-finite pixels", fix=_FIX)
+    reference = np.percentile(image, 99.0)
+    if reference <= 0:
+        raise CalibrationError("sphere outline: the probe image is black", fix=_FIX)
+    return np.log(np.maximum(image, LOG_FLOOR_RELATIVE * reference))
+
+
+def _radial_derivative(gradient_x, gradient_y, center, radii, angles) -> np.ndarray:
+    """d(log L)/dr sampled at (rays, radii): radii (rays, k) px, angles (rays,) rad."""
+    cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    x, y = center[0] + radii * cos, center[1] + radii * sin
+    return _bilinear(gradient_x, x, y) * cos + _bilinear(gradient_y, x, y) * sin
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 1: coarse disc
+# --------------------------------------------------------------------------------------------
+
+
+def _hough_center(gradient_x, gradient_y, radius_range, rng) -> np.ndarray:
+    """Centre voted by gradient directions: a rim pixel p votes for p − r·∇L/|∇L| (darker inside)."""
+    height, width = gradient_x.shape
+    magnitude = np.hypot(gradient_x, gradient_y)
+    rows, cols = np.nonzero(magnitude > COARSE_MIN_GRADIENT)
+    if rows.size < MIN_EDGE_POINTS:
+        raise CalibrationError("no sphere found: the probe image has almost no edges", fix=_FIX)
+    if rows.size > COARSE_MAX_VOTERS:
+        keep = rng.choice(rows.size, COARSE_MAX_VOTERS, replace=False)
+        rows, cols = rows[keep], cols[keep]
+    cell = max(1.0, min(height, width) / COARSE_ACCUMULATOR_CELLS)
+    radii = np.arange(radius_range[0], radius_range[1], cell)
+    unit_x = gradient_x[rows, cols] / magnitude[rows, cols]
+    unit_y = gradient_y[rows, cols] / magnitude[rows, cols]
+    vote_x = (cols + 0.5)[:, None] - radii[None, :] * unit_x[:, None]
+    vote_y = (rows + 0.5)[:, None] - radii[None, :] * unit_y[:, None]
+    cells_x, cells_y = int(np.ceil(width / cell)), int(np.ceil(height / cell))
+    ix, iy = np.floor(vote_x / cell).astype(np.int64), np.floor(vote_y / cell).astype(np.int64)
+    inside = (ix >= 0) & (iy >= 0) & (ix < cells_x) & (iy < cells_y)
+    accumulator = np.bincount(iy[inside] * cells_x + ix[inside], minlength=cells_x * cells_y)
+    accumulator = _gaussian_blur(accumulator.reshape(cells_y, cells_x).astype(np.float64), 1.0)
+    best_y, best_x = np.unravel_index(np.argmax(accumulator), accumulator.shape)
+    return np.array([(best_x + 0.5) * cell, (best_y + 0.5) * cell])
+
+
+def _coarse_radius(gradient_x, gradient_y, center, radius_range) -> float:
+    """Radius maximising the median over rays of d(log L)/dr (the rim's consistent step)."""
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    radii = np.arange(radius_range[0], radius_range[1], 0.5)
+    derivative = _radial_derivative(gradient_x, gradient_y, center, np.broadcast_to(radii, (RAY_COUNT, radii.size)), angles)
+    in_image = np.isfinite(derivative).mean(axis=0) >= MIN_RAYS_IN_IMAGE_FRACTION
+    if not np.any(in_image):
+        raise CalibrationError("no sphere found: no circle around the voted centre fits in the image", fix=_FIX)
+    with np.errstate(all="ignore"):
+        profile = np.where(in_image, np.nanmedian(np.where(np.isfinite(derivative), derivative, np.nan), axis=0), -np.inf)
+    best = int(np.argmax(profile))
+    if not profile[best] > 0:
+        raise CalibrationError("no sphere found: no consistent rim (darker inside) around the voted centre", fix=_FIX)
+    return float(radii[best])
+
+
+# --------------------------------------------------------------------------------------------
+# Stage 2: sub-pixel rim points along rays
+# --------------------------------------------------------------------------------------------
+
+
+def _rim_points(gradient_x, gradient_y, center, expected_radii, half_window) -> np.ndarray:
+    """Sub-pixel rim points: the d(log L)/dr peak near ``expected_radii`` along each ray.
+
+    expected_radii : (RAY_COUNT,) px from ``center``; returns : (m, 2) px (rays without a peak dropped)
+    """
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    offsets = np.arange(-half_window, half_window + 0.5 * PROFILE_STEP_PX, PROFILE_STEP_PX)
+    radii = expected_radii[:, None] + offsets[None, :]
+    derivative = _radial_derivative(gradient_x, gradient_y, center, radii, angles)
+    usable = np.isfinite(derivative).all(axis=1)
+    derivative = np.where(np.isfinite(derivative), derivative, -np.inf)
+    peak = np.argmax(derivative, axis=1)
+    k = int(round(PEAK_FIT_HALF_WIDTH_PX / PROFILE_STEP_PX))
+    usable &= (peak >= k) & (peak < offsets.size - k)
+    window = np.clip(peak[:, None] + np.arange(-k, k + 1)[None, :], 0, offsets.size - 1)
+    values = np.take_along_axis(derivative, window, axis=1)
+    values = np.where(np.isfinite(values), values, 0.0)
+    # least-squares parabola y = a t² + b t + c on the symmetric grid t = -k..k (steps)
+    t = np.arange(-k, k + 1, dtype=np.float64)
+    t2_centered = t**2 - np.mean(t**2)
+    curvature = values @ t2_centered / np.sum(t2_centered**2)
+    slope = values @ t / np.sum(t**2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.where(curvature < 0, -slope / (2 * curvature), np.nan)
+    strength = derivative[np.arange(RAY_COUNT), peak]
+    usable &= np.isfinite(shift) & (np.abs(shift) <= k) & (strength > 0)
+    if usable.sum() >= MIN_EDGE_POINTS:
+        usable &= strength >= MIN_PEAK_FRACTION * np.median(strength[usable])
+    radius = expected_radii + offsets[peak] + shift * PROFILE_STEP_PX
+    points = center + radius[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return points[usable]
+
+
+# --------------------------------------------------------------------------------------------
+# Detection
+# --------------------------------------------------------------------------------------------
+
+
+def _fit_rim(gradient_x, gradient_y, center, expected_radii, half_window, rng):
+    points = _rim_points(gradient_x, gradient_y, center, expected_radii, half_window)
+    if points.shape[0] < MIN_EDGE_POINTS:
+        raise CalibrationError(
+            f"no sphere found: only {points.shape[0]} of {RAY_COUNT} rays show a rim edge", fix=_FIX
+        )
+    try:
+        conic, inliers = fit_ellipse_robust(points, rng)
+        ellipse = conic_to_ellipse(conic)
+    except ValueError as err:
+        raise CalibrationError(f"no sphere found: the rim points do not form an ellipse ({err})", fix=_FIX) from err
+    return conic, ellipse, points, inliers
+
+
+def detect_sphere_outline(
+    image_luminance: np.ndarray, *, initial_center=None, initial_radius: float | None = None, seed: int = 0
+) -> SphereOutline:
+    """Find the mirror sphere's outline (an ellipse) with sub-pixel accuracy.
+
+    image_luminance : (H, W) float, linear luminance (any positive scale)
+    initial_center : (2,) px or None (then found by a Hough vote); initial_radius : px or None
+    seed : fixed seed of the voter subset and of RANSAC (results are deterministic)
+    returns : SphereOutline
+    raises : CalibrationError when no sphere is found (the message says why)
+    """
+    log_luminance = _log_luminance(image_luminance)
+    height, width = log_luminance.shape
+    rng = np.random.default_rng(seed)
+    radius_range = (COARSE_MIN_RADIUS_FRACTION * min(height, width), COARSE_MAX_RADIUS_FRACTION * min(height, width))
+
+    # ---- stage 1: coarse disc
+    coarse_gy, coarse_gx = np.gradient(_gaussian_blur(log_luminance, COARSE_SMOOTHING_SIGMA_PX))
+    if initial_center is None:
+        if initial_radius is not None:
+            radius_range = (0.8 * initial_radius, 1.2 * initial_radius)
+        center = _hough_center(coarse_gx, coarse_gy, radius_range, rng)
+    else:
+        center = np.asarray(initial_center, dtype=np.float64)
+    radius = float(initial_radius) if initial_radius is not None else _coarse_radius(coarse_gx, coarse_gy, center, radius_range)
+
+    # ---- stages 2-3, twice: a wide window around the circle, then a narrow one around the ellipse
+    edge_gy, edge_gx = np.gradient(_gaussian_blur(log_luminance, EDGE_SMOOTHING_SIGMA_PX))
+    half_window = max(COARSE_WINDOW_MIN_PX, COARSE_WINDOW_FRACTION * radius)
+    conic, (center_fit, _, _), _, _ = _fit_rim(
+        edge_gx, edge_gy, center, np.full(RAY_COUNT, radius), half_window, rng
+    )
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    expected = _ellipse_radius_along(conic, center_fit, angles)
+    conic, (center_fit, semi_axes, angle), points, inliers = _fit_rim(
+        edge_gx, edge_gy, center_fit, expected, FINE_WINDOW_PX, rng
+    )
+
+    # ---- acceptance
+    rms = float(np.sqrt(np.mean(sampson_distance(conic, points[inliers]) ** 2)))
+    inlier_fraction = float(inliers.sum()) / RAY_COUNT
+    problems = []
+    if inlier_fraction < MIN_INLIER_FRACTION:
+        problems.append(f"only {inlier_fraction:.0%} of the rim fits one ellipse")
+    if rms > MAX_OUTLINE_RMS_PX:
+        problems.append(f"rim RMS {rms:.2f} px")
+    if semi_axes[0] > MAX_AXIS_RATIO * semi_axes[1]:
+        problems.append(f"axis ratio {semi_axes[0] / semi_axes[1]:.2f} is not a sphere's outline")
+    if problems:
+        raise CalibrationError("no sphere found: " + "; ".join(problems), fix=_FIX)
+    return SphereOutline(center_fit, semi_axes, angle, points[inliers], rms, inlier_fraction)
+
+
+# --------------------------------------------------------------------------------------------
+# The cone of tangent rays (paper 4.1, generalised)
+# --------------------------------------------------------------------------------------------
+
+
+def _pixel_from_camera_matrix(intrinsics: Intrinsics) -> np.ndarray:
+    """K' with [x, y, 1]ᵀ ∝ K'·d for camera-space directions d (USD: -Z forward, y down in pixels)."""
+    fx, fy = intrinsics.pixel_focal
+    cx, cy = intrinsics.principal_point
+    return np.array([[fx, 0.0, -cx], [0.0, -fy, -cy], [0.0, 0.0, -1.0]])
+
+
+def _as_outline(outline) -> SphereOutline:
+    if isinstance(outline, SphereOutline):
+        return outline
+    center, radius = outline
+    return SphereOutline.circle(center, float(radius))
+
+
+def outline_cone(outline, intrinsics: Intrinsics) -> tuple[np.ndarray, float]:
+    """The cone of rays tangent to the sphere, from its outline: (axis_camera (3,) unit, α_t rad).
+
+    The outline conic Q_img back-projects to the cone dᵀ (K'ᵀ Q_img K') d = 0. For a sphere that
+    cone is circular, ∝ cos²α_t·I − a aᵀ: eigenvalues cos²α_t (twice) and −sin²α_t (axis a, which
+    points at S). So tan²α_t = −μ_a / μ_⟂ (μ_⟂: geometric mean of the two others, which differ
+    only by the outline's measurement error). Then D = R / sin α_t (:func:`camera_distance`).
+
+    outline : SphereOutline, or (center (2,) px, radius px) for an authored circle. A circle is the
+        exact outline only for a sphere on the optical axis; off-axis the true outline is an ellipse
+        elongated towards the image centre, and the circle gives a cone whose axis and angle are
+        off by roughly (1 − b/a) of the half-angle (e.g. ~0.3% at 8° off-axis). Prefer a detected
+        SphereOutline there.
+    returns : axis (3,) unit camera-space direction from the camera centre towards S (z < 0),
+        half_angle α_t (rad)
+    """
+    outline = _as_outline(outline)
+    pixel_from_camera = _pixel_from_camera_matrix(intrinsics)
+    cone = pixel_from_camera.T @ outline.conic @ pixel_from_camera
+    eigenvalues, eigenvectors = np.linalg.eigh(0.5 * (cone + cone.T))
+    if np.sum(eigenvalues > 0) == 1:                                      # make the lone sign negative
+        eigenvalues, eigenvectors = -eigenvalues[::-1], eigenvectors[:, ::-1]
+    if not (eigenvalues[0] < 0 < eigenvalues[1]):
+        raise CalibrationError("the sphere outline does not back-project to a cone in front of the camera", fix=_FIX)
+    axis = eigenvectors[:, 0] * (-1.0 if eigenvectors[2, 0] > 0 else 1.0)
+    tan_half_angle = np.sqrt(-eigenvalues[0] / np.sqrt(eigenvalues[1] * eigenvalues[2]))
+    return axis, float(np.arctan(tan_half_angle))
+
+
+def camera_distance(half_angle: float, sphere_radius: float) -> float:
+    """D = R / sin(α_t) (paper 4.1), in the units of ``sphere_radius``."""
+    return float(sphere_radius / np.sin(half_angle))
+
+
+def camera_distance_centered(
+    sphere_diameter_px: float, image_height_px: float, vertical_fov: float, sphere_radius: float
+) -> float:
+    """The paper's formula for a sphere centred in the image: tan α_t = (M_s/M)·tan(fov/2), D = R/sin α_t.
+
+    sphere_diameter_px : M_s; image_height_px : M; vertical_fov : rad; sphere_radius : R (scene units)
+    """
+    half_angle = np.arctan(sphere_diameter_px / image_height_px * np.tan(0.5 * vertical_fov))
+    return camera_distance(half_angle, sphere_radius)
+
+
+def project_sphere_outline(
+    sphere_center_camera: np.ndarray, sphere_radius: float, intrinsics: Intrinsics
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Analytic outline of a sphere: the image of the tangent cone (a aᵀ − cos²α_t·I), as an ellipse.
+
+    sphere_center_camera : (3,) camera space (in front: z < 0), scene units; sphere_radius : R
+    returns : center (2,) px, semi_axes (2,) px (major first), angle (rad); ValueError if the
+        outline is not an ellipse (the sphere reaches the camera plane)
+    """
+    center = np.asarray(sphere_center_camera, dtype=np.float64)
+    distance = np.linalg.norm(center)
+    if not distance > sphere_radius:
+        raise ValueError("the camera is inside the sphere")
+    axis = center / distance
+    cos_squared = 1.0 - (sphere_radius / distance) ** 2
+    cone = np.outer(axis, axis) - cos_squared * np.eye(3)
+    camera_from_pixel = np.linalg.inv(_pixel_from_camera_matrix(intrinsics))
+    conic = camera_from_pixel.T @ cone @ camera_from_pixel
+    return conic_to_ellipse(_orient_inside_negative(conic))
