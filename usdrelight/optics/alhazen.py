@@ -99,6 +99,8 @@ MISS_TOLERANCE = 1e-9
 #: Aberth iteration: relative step size at which a root counts as converged, and the cap.
 ABERTH_STEP_TOLERANCE = 1e-14
 ABERTH_MAX_ITERATIONS = 60
+#: Small turns of the Aberth starting points (radians), breaking the symmetry of the start.
+START_ANGLE_OFFSETS = np.array([0.0, 0.02, -0.02, 0.01])
 #: Bisection steps of the fallback (halves the bracket to below 1e-16 rad).
 BISECTION_STEPS = 60
 #: Points processed per block (bounds the temporaries; about 10 MB per block).
@@ -144,21 +146,23 @@ def quartic_roots_aberth(c: np.ndarray, P: np.ndarray) -> np.ndarray:
     their last iterate; root selection and verification reject them if they are wrong)
     """
     b3, b1, b0 = _monic_coefficients(c, P)
-    # The product of the roots has modulus |b0| = 1: start on the unit circle, off symmetry.
-    start_angles = 0.4 + 0.5 * np.pi * np.arange(4) + np.array([0.0, 0.1, 0.25, 0.05])
-    roots = np.broadcast_to(np.exp(1j * start_angles), (c.shape[0], 4)).copy()
+    # Start from the roots of z⁴ = −b0 = P/conj(P) = e^{2iδ}, what (Q) tends to for large c and ρ
+    # (the other terms are O(1/c + 1/ρ)): e^{i(δ/2 + kπ/2)}, slightly turned off the symmetry.
+    start_angles = 0.5 * np.angle(-b0)[:, None] + 0.5 * np.pi * np.arange(4) + START_ANGLE_OFFSETS
+    roots = np.exp(1j * start_angles)
     active = np.arange(c.shape[0])
-    coefficients = np.stack([b3, b1, b0], axis=1)
-    off_diagonal = ~np.eye(4, dtype=bool)
     for _ in range(ABERTH_MAX_ITERATIONS):
         z = roots[active]
-        k3, k1, k0 = (coefficients[active, i][:, None] for i in range(3))
+        k3, k1, k0 = b3[active, None], b1[active, None], b0[active, None]
         value = ((z + k3) * z * z + k1) * z + k0                          # z⁴ + b3 z³ + b1 z + b0
         slope = (4.0 * z + 3.0 * k3) * z * z + k1
+        z0, z1, z2, z3 = z.T
         with np.errstate(divide="ignore", invalid="ignore"):
+            # Σ_{j≠k} 1/(z_k − z_j) from the six pairwise differences
+            i01, i02, i03 = 1.0 / (z0 - z1), 1.0 / (z0 - z2), 1.0 / (z0 - z3)
+            i12, i13, i23 = 1.0 / (z1 - z2), 1.0 / (z1 - z3), 1.0 / (z2 - z3)
+            repulsion = np.stack([i01 + i02 + i03, i12 + i13 - i01, i23 - i02 - i12, -i03 - i13 - i23], axis=1)
             newton = value / slope
-            differences = z[:, :, None] - z[:, None, :]
-            repulsion = np.sum(np.where(off_diagonal, 1.0 / np.where(off_diagonal, differences, 1.0), 0.0), axis=2)
             step = newton / (1.0 - newton * repulsion)
         step = np.where(np.isfinite(step), step, 0.0)
         roots[active] = z - step

@@ -69,10 +69,17 @@ PEAK_FIT_HALF_WIDTH_PX = 1.0
 #: Half-width of the search window around the coarse radius: max(px, fraction * radius).
 COARSE_WINDOW_MIN_PX = 6.0
 COARSE_WINDOW_FRACTION = 0.12
-#: Half-width of the search window around the first fitted ellipse.
-FINE_WINDOW_PX = 2.5
 #: Edge peaks weaker than this fraction of the median peak are dropped.
 MIN_PEAK_FRACTION = 0.3
+#: Rim model fit (stage 2b): samples over ±MODEL_SAMPLE_HALF_WIDTH_PX around the expected rim,
+#: candidate rim positions every MODEL_CANDIDATE_STEP_PX within ±MODEL_SEARCH_HALF_WIDTH_PX, and the
+#: Gaussian blurs (px) tried for the optics + pixel + interpolation kernel (one is chosen per image).
+MODEL_SAMPLE_HALF_WIDTH_PX = 5.0
+MODEL_SEARCH_HALF_WIDTH_PX = 2.0
+MODEL_CANDIDATE_STEP_PX = 0.05
+MODEL_BLUR_SIGMAS_PX = (0.4, 0.55, 0.75, 1.0, 1.4, 2.0)
+#: Model-fit passes after the first (derivative-peak) ellipse.
+MODEL_PASSES = 2
 
 # ---- robust ellipse
 ELLIPSE_RANSAC_HYPOTHESES = 256
@@ -422,13 +429,78 @@ def _rim_points(gradient_x, gradient_y, center, expected_radii, half_window) -> 
     return points[usable]
 
 
+def _blurred_rim_basis_table(sigma: float, half_width: float):
+    """Rim profile basis functions of u = r − r0 (px, negative inside), blurred by N(0, σ²).
+
+    Near the rim the reflected direction turns like 2·acos(r/r0) ≈ 2·sqrt(2 (r0 − r)/r0), so the
+    log-luminance inside is a step (the reflectance, log 0.9) plus a + b·sqrt(r0 − r) + c·(r0 − r)
+    (the environment's slope across the compressed directions); outside it is smooth (the
+    environment seen directly): a + d·(r − r0). Basis: 1, H(−u), u₊, u₋, sqrt(u₋).
+    returns : (u grid (k,), basis (k, 5))
+    """
+    step = 0.005
+    u = np.arange(-half_width - 6 * sigma, half_width + 6 * sigma + step / 2, step)
+    inside = np.maximum(-u, 0.0)
+    raw = np.stack([np.ones_like(u), (u < 0).astype(np.float64), np.maximum(u, 0.0), inside, np.sqrt(inside)], axis=1)
+    kernel_u = np.arange(-int(np.ceil(5 * sigma / step)), int(np.ceil(5 * sigma / step)) + 1) * step
+    kernel = np.exp(-0.5 * (kernel_u / sigma) ** 2)
+    kernel /= kernel.sum()
+    blurred = np.stack([np.convolve(raw[:, j], kernel, mode="same") for j in range(raw.shape[1])], axis=1)
+    keep = np.abs(u) <= half_width
+    return u[keep], blurred[keep]
+
+
+def _rim_points_model(log_luminance, center, expected_radii):
+    """Sub-pixel rim points by fitting the rim profile model along each ray (no smoothing bias).
+
+    For every candidate rim position r0 (a grid around ``expected_radii``) and blur σ, the profile
+    is fitted by linear least squares in the basis of :func:`_blurred_rim_basis_table`; the
+    candidate with the least residual wins (σ: the one best over all rays; r0: per ray, refined by
+    a parabola through the residuals).
+    expected_radii : (RAY_COUNT,) px from ``center``; returns : (m, 2) px
+    """
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    offsets = np.arange(-MODEL_SAMPLE_HALF_WIDTH_PX, MODEL_SAMPLE_HALF_WIDTH_PX + 1e-9, PROFILE_STEP_PX)
+    candidates = np.arange(-MODEL_SEARCH_HALF_WIDTH_PX, MODEL_SEARCH_HALF_WIDTH_PX + 1e-9, MODEL_CANDIDATE_STEP_PX)
+    radii = expected_radii[:, None] + offsets[None, :]
+    cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    profiles = _bilinear(log_luminance, center[0] + radii * cos, center[1] + radii * sin)
+    usable = np.isfinite(profiles).all(axis=1)
+    profiles = np.where(np.isfinite(profiles), profiles, 0.0)
+    best = None
+    for sigma in MODEL_BLUR_SIGMAS_PX:
+        table_u, table = _blurred_rim_basis_table(sigma, 2 * MODEL_SAMPLE_HALF_WIDTH_PX)
+        u = offsets[None, :] - candidates[:, None]                          # (c, s)
+        basis = np.stack([np.interp(u, table_u, table[:, j]) for j in range(table.shape[1])], axis=-1)
+        hat = basis @ np.linalg.pinv(basis)                                 # (c, s, s) projections
+        fitted = np.einsum("cst,rt->crs", hat, profiles)
+        residual = np.sum((profiles[None] - fitted) ** 2, axis=2)          # (c, rays)
+        coefficients = np.einsum("cks,rs->crk", np.linalg.pinv(basis), profiles)
+        score = np.sum(np.min(residual[:, usable], axis=0)) if usable.any() else np.inf
+        if best is None or score < best[0]:
+            best = (score, residual, coefficients)
+    _, residual, coefficients = best
+    rays = np.arange(RAY_COUNT)
+    index = np.argmin(residual, axis=0)
+    interior = (index > 0) & (index < candidates.size - 1)
+    safe = np.clip(index, 1, candidates.size - 2)
+    left, middle, right = residual[safe - 1, rays], residual[safe, rays], residual[safe + 1, rays]
+    curvature = left - 2 * middle + right
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.where(curvature > 0, 0.5 * (left - right) / curvature, 0.0)
+    step_coefficient = coefficients[index, rays, 1]
+    usable &= interior & (step_coefficient < 0) & (np.abs(shift) <= 1.0)    # darker inside
+    radius = expected_radii + candidates[index] + np.clip(shift, -1, 1) * MODEL_CANDIDATE_STEP_PX
+    points = center + radius[:, None] * np.concatenate([cos, sin], axis=1)
+    return points[usable]
+
+
 # --------------------------------------------------------------------------------------------
 # Detection
 # --------------------------------------------------------------------------------------------
 
 
-def _fit_rim(gradient_x, gradient_y, center, expected_radii, half_window, rng):
-    points = _rim_points(gradient_x, gradient_y, center, expected_radii, half_window)
+def _fit_rim(points, rng):
     if points.shape[0] < MIN_EDGE_POINTS:
         raise CalibrationError(
             f"no sphere found: only {points.shape[0]} of {RAY_COUNT} rays show a rim edge", fix=_FIX
@@ -470,14 +542,13 @@ def detect_sphere_outline(
     # ---- stages 2-3, twice: a wide window around the circle, then a narrow one around the ellipse
     edge_gy, edge_gx = np.gradient(_gaussian_blur(log_luminance, EDGE_SMOOTHING_SIGMA_PX))
     half_window = max(COARSE_WINDOW_MIN_PX, COARSE_WINDOW_FRACTION * radius)
-    conic, (center_fit, _, _), _, _ = _fit_rim(
-        edge_gx, edge_gy, center, np.full(RAY_COUNT, radius), half_window, rng
-    )
+    points = _rim_points(edge_gx, edge_gy, center, np.full(RAY_COUNT, radius), half_window)
+    conic, (center_fit, _, _), _, _ = _fit_rim(points, rng)
     angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
-    expected = _ellipse_radius_along(conic, center_fit, angles)
-    conic, (center_fit, semi_axes, angle), points, inliers = _fit_rim(
-        edge_gx, edge_gy, center_fit, expected, FINE_WINDOW_PX, rng
-    )
+    for _ in range(MODEL_PASSES):
+        expected = _ellipse_radius_along(conic, center_fit, angles)
+        points = _rim_points_model(log_luminance, center_fit, expected)
+        conic, (center_fit, semi_axes, angle), points, inliers = _fit_rim(points, rng)
 
     # ---- acceptance
     rms = float(np.sqrt(np.mean(sampson_distance(conic, points[inliers]) ** 2)))

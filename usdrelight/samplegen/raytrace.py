@@ -135,13 +135,16 @@ def cast_rays(scene, origins: np.ndarray, directions: np.ndarray) -> dict[str, n
     normal = si.n
     reflected = ray.d - 2.0 * dr.dot(ray.d, normal) * normal
     spawned = si.spawn_ray(reflected)
-    valid = np.array(si.is_valid(), dtype=bool)
+    registry_id = dr.reinterpret_array(mi.UInt32, si.shape)
+    is_valid = si.is_valid()
+    dr.eval(is_valid, si.t, si.p, normal, registry_id, si.prim_index, spawned)  # one kernel, not one per field
+    valid = np.array(is_valid, dtype=bool)
     return {
         "valid": valid,
         "t": np.where(valid, np.array(si.t, dtype=np.float64), np.inf),
         "point": np.array(si.p, dtype=np.float64).T,
         "normal": np.array(normal, dtype=np.float64).T,
-        "registry_id": np.where(valid, np.array(dr.reinterpret_array(mi.UInt32, si.shape), dtype=np.int64), 0),
+        "registry_id": np.where(valid, np.array(registry_id, dtype=np.int64), 0),
         "prim_index": np.array(si.prim_index, dtype=np.int64),
         "reflected_origin": np.array(spawned.o, dtype=np.float64).T,
         "reflected_direction": np.array(spawned.d, dtype=np.float64).T,

@@ -274,6 +274,13 @@ def hdri_directory() -> Path:
     )
 
 
+#: How a world direction d (towards the sky) reads the HDRI, measured against Mitsuba's envmap.eval.
+ENVMAP_CONVENTION = (
+    "Mitsuba 3 envmap: v = inverse(to_world[:3, :3]) d; u = atan2(v.x, -v.z) / (2 pi) mod 1 "
+    "(image x / width), t = acos(v.y) / pi (image y / height, 0 = top); radiance = scale * HDRI(u, t)"
+)
+
+
 def _envmap_to_world(rotation_y_degrees: float) -> np.ndarray:
     """(4, 4) rotation about +Y (right-handed; Mitsuba's ScalarTransform4f.rotate convention)."""
     a = math.radians(rotation_y_degrees)
@@ -732,7 +739,7 @@ def truth_document(
                  "hdri_sha256": _sha256(hdri_dir / condition.hdri), "scale": condition.hdri_scale,
                  "rotation_y_degrees": condition.hdri_rotation_y,
                  "to_world": _envmap_to_world(condition.hdri_rotation_y).tolist(),
-                 "convention": "Mitsuba 3 envmap (lat-long), to_world maps the map's frame to the world"},
+                 "convention": ENVMAP_CONVENTION},
                 {"type": "area", "mesh": light.name, "radiance": list(condition.ceiling_radiance),
                  "on": bool(any(condition.ceiling_radiance)),
                  "vertices": light.vertices.tolist(), "triangles": light.triangles.tolist(),
