@@ -20,7 +20,7 @@ def _box_mesh(stage: Usd.Stage, path: str, size=(4.0, 3.0, 3.5)) -> Usd.Prim:
     points = [(-sx, 0, -sz), (sx, 0, -sz), (sx, 0, sz), (-sx, 0, sz),
               (-sx, 2 * sy, -sz), (sx, 2 * sy, -sz), (sx, 2 * sy, sz), (-sx, 2 * sy, sz)]
     # faces wound so that normals point into the room
-    faces = [(0, 1, 2, 3), (4, 7, 6, 5), (0, 4, 5, 1), (3, 2, 6, 7), (0, 3, 7, 4), (1, 5, 6, 2)]
+    faces = [(3, 2, 1, 0), (5, 6, 7, 4), (1, 5, 4, 0), (7, 6, 2, 3), (4, 7, 3, 0), (2, 6, 5, 1)]
     mesh = UsdGeom.Mesh.Define(stage, path)
     mesh.CreatePointsAttr(Vt.Vec3fArray([Gf.Vec3f(*p) for p in points]))
     mesh.CreateFaceVertexCountsAttr([4] * len(faces))

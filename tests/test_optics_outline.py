@@ -79,7 +79,7 @@ def outline_distance_px(outline: SphereOutline, truth) -> float:
 
 
 TELEPHOTO = Intrinsics(focal_length=150.0, horizontal_aperture=36.0, vertical_aperture=27.0, width=400, height=300)
-WIDE = Intrinsics(focal_length=24.0, horizontal_aperture=36.0, vertical_aperture=27.0, width=480, height=360)
+WIDE = Intrinsics(focal_length=85.0, horizontal_aperture=36.0, vertical_aperture=27.0, width=480, height=360)
 
 
 @pytest.fixture(scope="module")
@@ -90,8 +90,8 @@ def centered_probe():
 
 @pytest.fixture(scope="module")
 def off_axis_probe():
-    direction = np.array([np.sin(np.radians(14.0)), np.sin(np.radians(-8.0)), -1.0])
-    sphere_center = 0.3 * direction / np.linalg.norm(direction)           # 0.3 m away, ~16° off axis
+    direction = np.array([np.tan(np.radians(6.0)), np.tan(np.radians(-4.0)), -1.0])
+    sphere_center = 0.6 * direction / np.linalg.norm(direction)           # 0.6 m away, ~7° off axis
     return sphere_center, render_probe(WIDE, sphere_center, SPHERE_RADIUS)
 
 

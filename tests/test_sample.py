@@ -16,7 +16,8 @@ import pytest
 import usdrelight  # noqa: F401 - registers the schemas
 from usdrelight.images.exr import exr_size, read_exr
 from usdrelight.optics.camera import Intrinsics, look_at_rotation, pixel_rays_world
-from usdrelight.samplegen import SAMPLES, generate_room, raytrace, room
+from usdrelight.samplegen import SAMPLES, generate_room, raytrace
+from usdrelight.samplegen import room_scene as scene
 from usdrelight.samplegen.ellipse import sphere_outline_ellipse
 from usdrelight.usd import tokens
 
@@ -35,7 +36,7 @@ def sample(tmp_path_factory) -> Path:
     lines: list[str] = []
     stage_path = generate_room(out, seed=0, quick=True, progress=lines.append)
     assert stage_path == out / "stage.usda"
-    assert lines and lines[-1].startswith("room: done")
+    assert lines and "room: done" in lines[-1]
     return out
 
 
@@ -128,6 +129,13 @@ def test_probes_views_and_images(sample, stage, truth):
         assert np.isfinite(rgb).all() and rgb.mean() > 0
 
 
+def test_usdrelight_validate_finds_no_errors(sample):
+    from usdrelight.usd.validate import validate
+
+    errors = [str(f) for f in validate(sample / "stage.usda") if f.severity == "error"]
+    assert not errors
+
+
 def test_meshes_carry_clusters_not_albedo(stage, truth):
     from pxr import UsdGeom
 
@@ -145,12 +153,12 @@ def test_meshes_carry_clusters_not_albedo(stage, truth):
 
 
 def test_mesh_normals_face_into_the_room():
-    for surface in room.build_room_surfaces():
+    for surface in scene.build_room_surfaces():
         centroids = surface.vertices[surface.triangles].mean(axis=1)
         probes = centroids + 0.01 * surface.normals
-        assert np.all(probes > room.ROOM_MIN) and np.all(probes < room.ROOM_MAX), surface.name
+        assert np.all(probes > scene.ROOM_MIN) and np.all(probes < scene.ROOM_MAX), surface.name
         if surface.name != "Floor":  # the floor runs on under the box (hidden there)
-            assert np.all(room._distance_to_box(probes) > 0.0), surface.name
+            assert np.all(scene._distance_to_box(probes) > 0.0), surface.name
 
 
 # --- ground truth consistency ---------------------------------------------------------------
@@ -208,7 +216,7 @@ def test_outline_ellipse_matches_traced_sphere_mask(sample, truth, name):
     probe = truth["probes"][name]
     mask = read_exr(sample / probe["reflections"]).channels["sphere"] > 0.5
     e = probe["outline_ellipse"]
-    ellipse = room.sphere_outline_ellipse(
+    ellipse = sphere_outline_ellipse(
         _intrinsics(probe["intrinsics"]), *_pose(probe["camera"]), np.asarray(probe["sphere_center"]), probe["sphere_radius"]
     )
     assert ellipse.center == pytest.approx(tuple(e["center"])) and ellipse.axes == pytest.approx(tuple(e["axes"]))
@@ -240,7 +248,7 @@ def test_ellipse_of_centred_sphere_is_the_tangent_circle():
 def test_sphere_placement_and_camera_distance(truth):
     for probe in truth["probes"].values():
         center = np.asarray(probe["sphere_center"])
-        assert 0.3 <= room.nearest_surface_distance(center) <= 0.6
+        assert 0.3 <= scene.nearest_surface_distance(center) <= 0.6
         distance = np.linalg.norm(np.asarray(probe["camera"]["center"]) - center)
         assert distance == pytest.approx(probe["camera_distance"]) and 0.5 <= distance <= 1.5
 
@@ -295,25 +303,25 @@ def test_mitsuba_film_pixels_and_shape_index_aov(sample, truth):
     """A 1-spp render at pixel centres: the film's pixel (i, j) is our pixel (i + 0.5, j + 0.5),
     and shape_index (a registry id) + prim_index map to the truth triangle ids."""
     mi = raytrace.mitsuba()
-    surfaces = room.build_room_surfaces()
+    surfaces = scene.build_room_surfaces()
     view = truth["views"]["night"]
     intrinsics = _intrinsics(view["intrinsics"])
     rotation, center = _pose(view["camera"])
     sensor = raytrace.sensor_dict(intrinsics, rotation, center,
                                   sampler={"type": "stratified", "sample_count": 1, "jitter": False})
-    scene = mi.load_dict(room.mitsuba_scene_dict(surfaces, None, None, sensor, integrator={
+    geometry = mi.load_dict(scene.mitsuba_scene_dict(surfaces, None, None, sensor, integrator={
         "type": "aov", "aovs": "p:position,s:shape_index,i:prim_index"}))
-    aov = np.array(mi.render(scene, spp=1), dtype=np.float64)
+    aov = np.array(mi.render(geometry, spp=1), dtype=np.float64)
     triangle = read_exr(sample / view["triangle"]).channels["triangle"].astype(np.int64)
 
-    lookup = room.triangle_lookup(scene, surfaces)
+    lookup = scene.triangle_lookup(geometry, surfaces)
     registry = np.rint(aov[..., 3]).astype(np.int64)
     aov_triangle = np.where(aov[..., 3] > 0, lookup[registry] + np.rint(aov[..., 4]).astype(np.int64), -1)
     assert (aov_triangle == triangle).mean() > 0.999
 
     origins, directions = pixel_rays_world(raytrace.pixel_centres(intrinsics.width, intrinsics.height), intrinsics,
                                            rotation, center)
-    hits = raytrace.cast_rays(scene, origins, directions)
+    hits = raytrace.cast_rays(geometry, origins, directions)
     position = aov[..., :3].reshape(-1, 3)
     valid = hits["valid"]
     assert np.abs(position[valid] - hits["point"][valid]).max() < AOV_POSITION_TOLERANCE
@@ -343,9 +351,9 @@ def test_envmap_lookup_convention_of_truth():
     import drjit as dr
 
     mi = raytrace.mitsuba()
-    condition = room.CONDITIONS[0]
-    hdri_path = room.hdri_directory() / condition.hdri
-    to_world = room._envmap_to_world(condition.hdri_rotation_y)
+    condition = scene.CONDITIONS[0]
+    hdri_path = scene.hdri_directory() / condition.hdri
+    to_world = scene._envmap_to_world(condition.hdri_rotation_y)
     np.testing.assert_allclose(
         np.array(mi.ScalarTransform4f().rotate([0, 1, 0], condition.hdri_rotation_y).matrix), to_world, atol=1e-6
     )

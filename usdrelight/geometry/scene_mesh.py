@@ -32,7 +32,8 @@ DEGENERATE_DOUBLE_AREA = 1e-300
 
 @dataclass(eq=False)
 class SceneMesh:
-    """One triangle soup; world units of the stage.
+    """One triangle soup; world units of the stage. Treat it as immutable: per-triangle geometry is
+    computed once and cached.
 
     vertices : (V, 3) float64 world positions
     triangles : (T, 3) int64 indices into ``vertices``

@@ -59,6 +59,10 @@ COARSE_MAX_VOTERS = 20000
 COARSE_ACCUMULATOR_CELLS = 160
 #: Rays cast from the centre for radial profiles.
 RAY_COUNT = 360
+#: Rays per circle, centre search half-width (px) and rounds of the coarse circle refinement.
+COARSE_CIRCLE_RAYS = 180
+COARSE_CENTER_SEARCH_PX = 6
+COARSE_REFINE_ROUNDS = 4
 #: A radius counts in the coarse profile only where at least this fraction of rays are in the image.
 MIN_RAYS_IN_IMAGE_FRACTION = 0.5
 
@@ -78,11 +82,23 @@ MODEL_SAMPLE_HALF_WIDTH_PX = 5.0
 MODEL_SEARCH_HALF_WIDTH_PX = 2.0
 MODEL_CANDIDATE_STEP_PX = 0.05
 MODEL_BLUR_SIGMAS_PX = (0.4, 0.55, 0.75, 1.0, 1.4, 2.0)
+#: Rim search over the whole radius range (stage 2a): samples every 0.5 px over ±this half-width
+#: around each candidate radius, candidates every SEARCH_RADIUS_STEP_PX, one blur, and the least
+#: log residual ratio (smooth fit / rim fit) that counts as a rim.
+SEARCH_SAMPLE_HALF_WIDTH_PX = 5.0
+SEARCH_RADIUS_STEP_PX = 0.5
+SEARCH_BLUR_SIGMA_PX = 0.75
+SEARCH_MIN_EVIDENCE = 1.0
+SEARCH_CANDIDATES_PER_RAY = 4
+#: Ellipse RANSAC threshold (px) for the coarse rim points of stage 2a (on a 0.5 px grid).
+SEARCH_RANSAC_THRESHOLD_PX = 1.5
 #: Model-fit passes after the first (derivative-peak) ellipse.
 MODEL_PASSES = 2
 
 # ---- robust ellipse
 ELLIPSE_RANSAC_HYPOTHESES = 256
+#: Hypotheses for the first ellipse from rim candidates (several per ray: mostly outliers).
+SEARCH_RANSAC_HYPOTHESES = 6000
 ELLIPSE_RANSAC_THRESHOLD_PX = 1.0
 #: Huber threshold (px) on the Sampson distance in the IRLS refit, and its iterations.
 ELLIPSE_HUBER_PX = 0.3
@@ -257,28 +273,43 @@ def _ellipse_radius_along(conic: np.ndarray, center: np.ndarray, angles: np.ndar
     return (-linear + np.sqrt(np.maximum(linear**2 - 4 * quadratic * constant, 0.0))) / (2 * quadratic)
 
 
-def fit_ellipse_robust(points: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def fit_ellipse_robust(
+    points: np.ndarray,
+    rng: np.random.Generator,
+    threshold_px: float = ELLIPSE_RANSAC_THRESHOLD_PX,
+    hypotheses_count: int = ELLIPSE_RANSAC_HYPOTHESES,
+    groups: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over 5-point conics, then IRLS (Huber on the Sampson distance) direct fits.
 
-    points : (m, 2) px; returns : conic (3, 3), inliers (m,) bool. Raises ValueError if no ellipse.
+    points : (m, 2) px; threshold_px : RANSAC inlier distance (Sampson), px
+    groups : (m,) ascending ints or None: a hypothesis scores the number of groups (rays) with an
+        inlier, so that several candidates along one ray count once
+    returns : conic (3, 3), inliers (m,) bool. Raises ValueError if no ellipse.
     """
     m = points.shape[0]
     if m < 5:
         raise ValueError("fewer than 5 rim points")
     normaliser = _normalisation(points)
     normalised = points @ normaliser[:2, :2].T + normaliser[:2, 2]
-    pick = np.argsort(rng.random((ELLIPSE_RANSAC_HYPOTHESES, m)), axis=1)[:, :5]
+    pick = np.sort(rng.integers(0, m, (hypotheses_count, 5)), axis=1)
+    distinct = np.all(np.diff(pick, axis=1) > 0, axis=1)                  # samples with repeats are dropped
     hypotheses = normaliser.T @ _conics_through_five(normalised[pick]) @ normaliser
-    is_ellipse = np.linalg.det(hypotheses[:, :2, :2]) > 0
+    is_ellipse = distinct & (np.linalg.det(hypotheses[:, :2, :2]) > 0)
     distances = sampson_distance(hypotheses, points)
-    support = np.where(is_ellipse[:, None], distances < ELLIPSE_RANSAC_THRESHOLD_PX, False).sum(axis=1)
-    inliers = distances[np.argmax(support)] < ELLIPSE_RANSAC_THRESHOLD_PX
+    within = np.where(is_ellipse[:, None], distances < threshold_px, False)
+    if groups is None:
+        support = within.sum(axis=1)
+    else:
+        starts = np.flatnonzero(np.r_[True, np.diff(groups) > 0])
+        support = (np.add.reduceat(within, starts, axis=1) > 0).sum(axis=1)
+    inliers = distances[np.argmax(support)] < threshold_px
     if inliers.sum() < 5:
         raise ValueError("no ellipse supported by 5 or more rim points")
     conic = fit_ellipse_direct(points[inliers])
     for _ in range(ELLIPSE_IRLS_ITERATIONS):
         distance = sampson_distance(conic, points)
-        inliers = distance < 3.0 * ELLIPSE_RANSAC_THRESHOLD_PX
+        inliers = distance < threshold_px
         gradient = 2.0 * np.linalg.norm(
             (np.concatenate([points, np.ones((m, 1))], axis=1) @ conic.T)[:, :2], axis=1
         )
@@ -286,7 +317,7 @@ def fit_ellipse_robust(points: np.ndarray, rng: np.random.Generator) -> tuple[np
         # Sampson distance² = Q(x)² / |∇Q|²: weight the algebraic residual by 1 / |∇Q|² (at the last fit)
         weights = np.where(inliers, huber / gradient**2, 0.0)
         conic = fit_ellipse_direct(points, weights / weights.max())
-    inliers = sampson_distance(conic, points) < ELLIPSE_RANSAC_THRESHOLD_PX
+    inliers = sampson_distance(conic, points) < threshold_px
     return conic, inliers
 
 
@@ -391,6 +422,41 @@ def _coarse_radius(gradient_x, gradient_y, center, radius_range) -> float:
     return float(radii[best])
 
 
+def _circle_scores(gradient_x, gradient_y, centers, radii) -> np.ndarray:
+    """Median over rays of d(log L)/dr on circles: centers (k, 2), radii (k,) -> (k,) (NaN: off image)."""
+    angles = np.linspace(0.0, 2 * np.pi, COARSE_CIRCLE_RAYS, endpoint=False)
+    cos, sin = np.cos(angles), np.sin(angles)
+    x = centers[:, 0:1] + radii[:, None] * cos
+    y = centers[:, 1:2] + radii[:, None] * sin
+    derivative = _bilinear(gradient_x, x, y) * cos + _bilinear(gradient_y, x, y) * sin
+    enough = np.isfinite(derivative).mean(axis=1) >= MIN_RAYS_IN_IMAGE_FRACTION
+    with np.errstate(all="ignore"):
+        return np.where(enough, np.nanmedian(derivative, axis=1), np.nan)
+
+
+def _refine_circle(gradient_x, gradient_y, center, radius_range, radius=None):
+    """Coordinate ascent of the circle score: radius over the whole range, then a local (x, y, r) grid."""
+    for _ in range(COARSE_REFINE_ROUNDS):
+        if radius is None:
+            radius = _coarse_radius(gradient_x, gradient_y, center, radius_range)
+        shifts = np.arange(-COARSE_CENTER_SEARCH_PX, COARSE_CENTER_SEARCH_PX + 0.5)
+        radius_shifts = np.arange(-2.0, 2.01, 0.5)
+        dx, dy, dr = np.meshgrid(shifts, shifts, radius_shifts, indexing="ij")
+        centers = center + np.stack([dx.ravel(), dy.ravel()], axis=1)
+        scores = _circle_scores(gradient_x, gradient_y, centers, radius + dr.ravel())
+        if not np.any(np.isfinite(scores)):
+            break
+        best = int(np.nanargmax(scores))
+        moved = np.hypot(dx.ravel()[best], dy.ravel()[best])
+        center, radius = centers[best], radius + dr.ravel()[best]
+        if moved < 1.0:
+            break
+        radius = None if moved > 2.0 else radius
+    if radius is None:
+        radius = _coarse_radius(gradient_x, gradient_y, center, radius_range)
+    return center, radius
+
+
 # --------------------------------------------------------------------------------------------
 # Stage 2: sub-pixel rim points along rays
 # --------------------------------------------------------------------------------------------
@@ -450,6 +516,47 @@ def _blurred_rim_basis_table(sigma: float, half_width: float):
     return u[keep], blurred[keep]
 
 
+def _rim_basis(sigma: float, offsets: np.ndarray) -> np.ndarray:
+    """(s, 5) blurred rim basis sampled at ``offsets`` (px, rim at 0)."""
+    table_u, table = _blurred_rim_basis_table(sigma, 2 * MODEL_SAMPLE_HALF_WIDTH_PX)
+    return np.stack([np.interp(offsets, table_u, table[:, j]) for j in range(table.shape[1])], axis=-1)
+
+
+def _rim_points_search(log_luminance, center, radius_range) -> np.ndarray:
+    """Per ray, the radius with the strongest rim evidence over ``radius_range`` (stage 2a).
+
+    Evidence of a rim at r: log(residual of a smooth fit (1, u) / residual of the rim model) of the
+    profile sampled around r, counted only where the rim model's step is darker inside.
+    returns : points (m, 2) px (up to SEARCH_CANDIDATES_PER_RAY per ray), ray_index (m,) ascending
+    """
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    offsets = np.arange(-SEARCH_SAMPLE_HALF_WIDTH_PX, SEARCH_SAMPLE_HALF_WIDTH_PX + 1e-9, 0.5)
+    radii = np.arange(radius_range[0], radius_range[1], SEARCH_RADIUS_STEP_PX)
+    cos, sin = np.cos(angles)[:, None, None], np.sin(angles)[:, None, None]
+    sample_radii = radii[None, :, None] + offsets[None, None, :]
+    profiles = _bilinear(log_luminance, center[0] + sample_radii * cos, center[1] + sample_radii * sin)
+    usable = np.isfinite(profiles).all(axis=2)
+    profiles = np.where(np.isfinite(profiles), profiles, 0.0)
+    rim_basis = _rim_basis(SEARCH_BLUR_SIGMA_PX, offsets)
+    smooth_basis = np.stack([np.ones_like(offsets), offsets], axis=1)
+    rim_fit = profiles @ (rim_basis @ np.linalg.pinv(rim_basis)).T
+    smooth_fit = profiles @ (smooth_basis @ np.linalg.pinv(smooth_basis)).T
+    floor = 1e-12 * offsets.size
+    rim_residual = np.sum((profiles - rim_fit) ** 2, axis=2) + floor
+    smooth_residual = np.sum((profiles - smooth_fit) ** 2, axis=2) + floor
+    darker_inside = (profiles @ np.linalg.pinv(rim_basis).T)[..., 1] < 0
+    evidence = np.where(usable & darker_inside, np.log(smooth_residual / rim_residual), 0.0)
+    # the SEARCH_CANDIDATES_PER_RAY strongest local maxima of the evidence along each ray
+    padded = np.pad(evidence, ((0, 0), (1, 1)), constant_values=-np.inf)
+    local_maximum = (evidence >= padded[:, :-2]) & (evidence > padded[:, 2:]) & (evidence > SEARCH_MIN_EVIDENCE)
+    ranked = np.argsort(np.where(local_maximum, -evidence, np.inf), axis=1)[:, :SEARCH_CANDIDATES_PER_RAY]
+    keep = np.take_along_axis(local_maximum, ranked, axis=1)
+    ray_index = np.broadcast_to(np.arange(RAY_COUNT)[:, None], ranked.shape)[keep]
+    radius = radii[ranked[keep]]
+    points = center + radius[:, None] * np.stack([np.cos(angles[ray_index]), np.sin(angles[ray_index])], axis=1)
+    return points, ray_index
+
+
 def _rim_points_model(log_luminance, center, expected_radii):
     """Sub-pixel rim points by fitting the rim profile model along each ray (no smoothing bias).
 
@@ -464,9 +571,11 @@ def _rim_points_model(log_luminance, center, expected_radii):
     candidates = np.arange(-MODEL_SEARCH_HALF_WIDTH_PX, MODEL_SEARCH_HALF_WIDTH_PX + 1e-9, MODEL_CANDIDATE_STEP_PX)
     radii = expected_radii[:, None] + offsets[None, :]
     cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
-    profiles = _bilinear(log_luminance, center[0] + radii * cos, center[1] + radii * sin)
+    # linear luminance (the pixel and the lens average radiance, not its logarithm), per-ray scale
+    profiles = _bilinear(np.exp(log_luminance), center[0] + radii * cos, center[1] + radii * sin)
     usable = np.isfinite(profiles).all(axis=1)
     profiles = np.where(np.isfinite(profiles), profiles, 0.0)
+    profiles /= np.maximum(np.mean(np.abs(profiles), axis=1, keepdims=True), np.finfo(float).tiny)
     best = None
     for sigma in MODEL_BLUR_SIGMAS_PX:
         table_u, table = _blurred_rim_basis_table(sigma, 2 * MODEL_SAMPLE_HALF_WIDTH_PX)
@@ -500,13 +609,13 @@ def _rim_points_model(log_luminance, center, expected_radii):
 # --------------------------------------------------------------------------------------------
 
 
-def _fit_rim(points, rng):
+def _fit_rim(points, rng, threshold_px=ELLIPSE_RANSAC_THRESHOLD_PX, hypotheses_count=ELLIPSE_RANSAC_HYPOTHESES, weights=None):
     if points.shape[0] < MIN_EDGE_POINTS:
         raise CalibrationError(
             f"no sphere found: only {points.shape[0]} of {RAY_COUNT} rays show a rim edge", fix=_FIX
         )
     try:
-        conic, inliers = fit_ellipse_robust(points, rng)
+        conic, inliers = fit_ellipse_robust(points, rng, threshold_px, hypotheses_count, weights)
         ellipse = conic_to_ellipse(conic)
     except ValueError as err:
         raise CalibrationError(f"no sphere found: the rim points do not form an ellipse ({err})", fix=_FIX) from err
@@ -537,13 +646,14 @@ def detect_sphere_outline(
         center = _hough_center(coarse_gx, coarse_gy, radius_range, rng)
     else:
         center = np.asarray(initial_center, dtype=np.float64)
-    radius = float(initial_radius) if initial_radius is not None else _coarse_radius(coarse_gx, coarse_gy, center, radius_range)
+    if initial_radius is not None:
+        radius_range = (max(2.0, 0.85 * initial_radius), 1.15 * initial_radius)
 
-    # ---- stages 2-3, twice: a wide window around the circle, then a narrow one around the ellipse
-    edge_gy, edge_gx = np.gradient(_gaussian_blur(log_luminance, EDGE_SMOOTHING_SIGMA_PX))
-    half_window = max(COARSE_WINDOW_MIN_PX, COARSE_WINDOW_FRACTION * radius)
-    points = _rim_points(edge_gx, edge_gy, center, np.full(RAY_COUNT, radius), half_window)
-    conic, (center_fit, _, _), _, _ = _fit_rim(points, rng)
+    # ---- stage 2a: along each ray, the most rim-like place over the whole radius range
+    points, ray_index = _rim_points_search(log_luminance, center, radius_range)
+    conic, (center_fit, _, _), _, _ = _fit_rim(
+        points, rng, SEARCH_RANSAC_THRESHOLD_PX, SEARCH_RANSAC_HYPOTHESES, ray_index
+    )
     angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
     for _ in range(MODEL_PASSES):
         expected = _ellipse_radius_along(conic, center_fit, angles)

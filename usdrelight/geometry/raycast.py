@@ -1,0 +1,387 @@
+"""Ray casting against a :class:`~usdrelight.geometry.scene_mesh.SceneMesh`: one interface, two backends.
+
+* ``"embree"`` -- Intel Embree 4 through ``embreex`` (float32 BVH), for production ray counts;
+* ``"numpy"`` -- vectorized Möller–Trumbore over (rays x triangles) in float64 blocks: the reference
+  the Embree backend is tested against, and the fallback when ``embreex`` is not installed. It costs
+  O(rays x triangles): fine for scenes of a few thousand triangles.
+* ``"auto"`` -- Embree when ``import embreex`` works, else numpy (with a logged warning).
+
+Conventions (both backends)
+---------------------------
+A ray is ``x(t) = o + t d`` with ``d`` not necessarily unit: ``t`` is in units of ``|d|`` (world
+units when ``d`` is unit). A hit is a ``t`` with ``t_min < t < t_max``. Both faces of a triangle are
+hit (no culling: rooms are seen from inside). The barycentric pair ``(u, v)`` places the hit at
+``(1 - u - v) v0 + u v1 + v v2`` (Embree's convention). Rays with a non-finite origin or direction,
+a zero direction, or ``t_max <= t_min`` miss.
+
+Precision of the Embree backend
+-------------------------------
+Embree works in float32, whose resolution at coordinate ``x`` is ``|x| 2^-24``; at 10 km from the
+world origin that is ~0.6 mm. So the geometry *and* the ray origins are translated by the centre of
+the scene's bounding box (in float64) before the float32 conversion: Embree then sees coordinates of
+the size of the scene, and its decisions -- which triangle is hit, whether a hit lies within
+``(t_min, t_max)`` -- have a resolution of about :data:`FLOAT32_EPSILON` x ``scene.scale`` wherever the
+scene lies (~1e-6 m for a 5 m room), given ray origins near the scene. The reported ``t``,
+barycentrics and points are then recomputed in float64 from the hit triangle's float64 vertices
+(ray/plane intersection, barycentric dual vectors): they are exact to float64 rounding of the
+world coordinates (measured against analytic box rooms: 6e-15 m max for a room at the origin,
+6e-11 m with the room 1e4 m away, 7e-10 m at 1e5 m; numpy backend alike).
+
+What stays float32: a ray passing within ~1e-7 x scale of a triangle edge may be given either
+neighbour, and a hit within that distance of ``t_min`` or ``t_max`` may be counted or not (the
+occlusion query returns Embree's float32 decision as is) -- give occlusion tests a margin larger
+than :attr:`RayCaster.decision_resolution`.
+
+``t_min`` is applied by moving each origin to ``o + t_min d`` in float64 before the conversion (Embree
+4's Python bindings take no ``tnear``) and ``t_max`` as Embree's ``tfar = t_max - t_min``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from usdrelight.errors import EnvironmentProblem
+from usdrelight.geometry.scene_mesh import SceneMesh
+
+logger = logging.getLogger(__name__)
+
+BACKENDS = ("auto", "embree", "numpy")
+
+#: Barycentric slack (dimensionless) of the numpy backend, so that a ray through a shared edge
+#: hits one of the two triangles instead of slipping between them.
+EDGE_TOLERANCE = 1e-9
+#: A ray is parallel to a triangle when |cos(angle between d and the normal)| is below this.
+PARALLEL_COSINE = 1e-12
+#: Relative resolution of float32 (2^-23): Embree's decisions are made at about this x scene.scale.
+FLOAT32_EPSILON = float(np.finfo(np.float32).eps)
+#: Largest finite float32, used for an infinite t_max.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+#: Rays handed to Embree per call (bounds the float32 copies and result arrays: ~100 MB per chunk).
+EMBREE_RAY_CHUNK = 2**20
+#: (ray, triangle) pairs evaluated per block by the numpy backend (~8 MB per (r, k) float64 array).
+NUMPY_PAIR_CHUNK = 2**20
+
+
+@dataclass
+class RayHits:
+    """The closest hit of each of n rays.
+
+    hit : (n,) bool
+    t : (n,) float64 ray parameter of the hit (units of |d|); inf where no hit
+    triangle : (n,) int64 global triangle id; -1 where no hit
+    barycentric : (n, 2) float64 (u, v), point = (1 - u - v) v0 + u v1 + v v2; NaN where no hit
+    points : (n, 3) float64 world hit points o + t d; NaN where no hit
+    """
+
+    hit: np.ndarray
+    t: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+    points: np.ndarray
+
+    @classmethod
+    def misses(cls, n: int) -> RayHits:
+        """n rays that hit nothing."""
+        return cls(np.zeros(n, dtype=bool), np.full(n, np.inf), np.full(n, -1, dtype=np.int64),
+                   np.full((n, 2), np.nan), np.full((n, 3), np.nan))
+
+    def __len__(self) -> int:
+        return len(self.hit)
+
+
+# =============================================================================================
+# float64 geometry: Möller–Trumbore (numpy backend), plane refinement (Embree's hits)
+# =============================================================================================
+
+
+def _triangle_frames(triangle_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(v0, e1 = v1 - v0, e2 = v2 - v0, n = e1 x e2), each (k, 3), from (k, 3, 3) vertices."""
+    v0 = triangle_vertices[:, 0]
+    e1 = triangle_vertices[:, 1] - v0
+    e2 = triangle_vertices[:, 2] - v0
+    return v0, e1, e2, np.cross(e1, e2)
+
+
+@dataclass
+class TrianglePlanes:
+    """Per-triangle planes and barycentric dual vectors, for refining known hits in float64.
+
+    v0 : (T, 3) first vertex; normal : (T, 3) n = (v1 - v0) x (v2 - v0) (length 2 area);
+    dual_u, dual_v : (T, 3) a_u = (e2 x n) / |n|^2 and a_v = (n x e1) / |n|^2, so that a point p of
+    the plane has barycentrics u = a_u . (p - v0), v = a_v . (p - v0) (a_u . e1 = a_v . e2 = 1,
+    a_u . e2 = a_v . e1 = 0). Degenerate triangles have zero dual vectors.
+    """
+
+    v0: np.ndarray
+    normal: np.ndarray
+    dual_u: np.ndarray
+    dual_v: np.ndarray
+
+    @classmethod
+    def from_vertices(cls, triangle_vertices: np.ndarray) -> TrianglePlanes:
+        """From (T, 3, 3) float64 triangle vertices."""
+        v0, e1, e2, normal = _triangle_frames(triangle_vertices)
+        squared = np.einsum("ij,ij->i", normal, normal)[:, None]
+        inverse = np.divide(1.0, squared, out=np.zeros_like(squared), where=squared > 0)
+        return cls(v0, normal, np.cross(e2, normal) * inverse, np.cross(normal, e1) * inverse)
+
+    @cached_property
+    def _packed(self) -> np.ndarray:
+        """(T, 4, 3) [v0, normal, dual_u, dual_v]."""
+        return np.stack([self.v0, self.normal, self.dual_u, self.dual_v], axis=1)
+
+    def intersect(self, origins: np.ndarray, directions: np.ndarray, triangle: np.ndarray):
+        """Ray i against the plane of triangle ``triangle[i]`` (no bounds on t, u, v).
+
+        origins, directions : (n, 3) float64, same frame as the vertices; triangle : (n,) int
+        returns t (n,), u (n,), v (n,) float64 and valid (n,) bool (False where d is parallel to
+        the plane or the triangle degenerate; t, u, v are then NaN)
+        """
+        v0, normal, dual_u, dual_v = np.moveaxis(self._packed[triangle], 1, 0)  # one gather, not four
+        d_dot_n = np.einsum("ij,ij->i", directions, normal)
+        valid = np.abs(d_dot_n) > PARALLEL_COSINE * np.sqrt(
+            np.einsum("ij,ij->i", directions, directions) * np.einsum("ij,ij->i", normal, normal))
+        t = np.einsum("ij,ij->i", v0 - origins, normal) / np.where(valid, d_dot_n, np.nan)
+        local = origins - v0 + t[:, None] * directions
+        u = np.einsum("ij,ij->i", dual_u, local)
+        v = np.einsum("ij,ij->i", dual_v, local)
+        return t, u, v, valid
+
+
+def _closest_in_block(origins, directions, t_min, t_max, v0, e1, e2, normal, normal_length):
+    """Closest hit of r rays among k triangles, as (r, k) matrix products.
+
+    With n = e1 x e2 and m = o x d, Möller–Trumbore's scalar triple products expand into
+    det = -d.n, u det = m.e2 + d.(v0 x e2), v det = -m.e1 - d.(v0 x e1), t det = o.n - v0.n,
+    so that every term is an (r, 3) @ (3, k) product (no (r, k, 3) temporaries).
+    returns t (r,) (inf if none), local triangle index (r,) (-1 if none), u (r,), v (r,)
+    """
+    m = np.cross(origins, directions)
+    det = -(directions @ normal.T)
+    direction_length = np.linalg.norm(directions, axis=1)
+    front_or_back = np.abs(det) > PARALLEL_COSINE * direction_length[:, None] * normal_length[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / det
+        u = (m @ e2.T + directions @ np.cross(v0, e2).T) * inverse
+        v = -(m @ e1.T + directions @ np.cross(v0, e1).T) * inverse
+        t = (origins @ normal.T - np.einsum("ij,ij->i", v0, normal)[None, :]) * inverse
+        inside = (front_or_back & (u >= -EDGE_TOLERANCE) & (v >= -EDGE_TOLERANCE)
+                  & (u + v <= 1.0 + EDGE_TOLERANCE) & (t > t_min[:, None]) & (t < t_max[:, None]))
+    t = np.where(inside, t, np.inf)
+    best = np.argmin(t, axis=1)  # ties: the lowest triangle id
+    rows = np.arange(len(best))
+    best_t = t[rows, best]
+    found = np.isfinite(best_t)
+    return best_t, np.where(found, best, -1), u[rows, best], v[rows, best]
+
+
+class _NumpyBackend:
+    """Brute-force reference: every ray against every triangle, in blocks of NUMPY_PAIR_CHUNK pairs."""
+
+    name = "numpy"
+
+    def __init__(self, scene: SceneMesh):
+        self.center = scene.center
+        # Recentred like the Embree backend so that far-away scenes keep their float64 digits.
+        self.v0, self.e1, self.e2, self.normal = _triangle_frames(scene.triangle_vertices - self.center)
+        self.normal_length = np.linalg.norm(self.normal, axis=1)
+
+    def closest_hits(self, origins, directions, t_min, t_max):
+        """(n,) t, triangle, u, v of the closest hits; origins in world coordinates."""
+        origins = origins - self.center
+        n, triangle_count = len(origins), len(self.v0)
+        best_t, best_triangle = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        best_u, best_v = np.full(n, np.nan), np.full(n, np.nan)
+        triangle_block = max(1, min(triangle_count, NUMPY_PAIR_CHUNK))
+        ray_block = max(1, NUMPY_PAIR_CHUNK // triangle_block)
+        for ray_start in range(0, n, ray_block):
+            rays = slice(ray_start, ray_start + ray_block)
+            for first in range(0, triangle_count, triangle_block):
+                block = slice(first, first + triangle_block)
+                t, local, u, v = _closest_in_block(
+                    origins[rays], directions[rays], t_min[rays], t_max[rays],
+                    self.v0[block], self.e1[block], self.e2[block], self.normal[block], self.normal_length[block])
+                closer = t < best_t[rays]
+                best_t[rays] = np.where(closer, t, best_t[rays])
+                best_triangle[rays] = np.where(closer, local + first, best_triangle[rays])
+                best_u[rays] = np.where(closer, u, best_u[rays])
+                best_v[rays] = np.where(closer, v, best_v[rays])
+        return best_t, best_triangle, best_u, best_v
+
+    def any_hits(self, origins, directions, t_min, t_max):
+        """(n,) bool: a hit strictly within (t_min, t_max)."""
+        return self.closest_hits(origins, directions, t_min, t_max)[1] >= 0
+
+
+# =============================================================================================
+# Embree backend
+# =============================================================================================
+
+
+def embree_available() -> bool:
+    """Whether ``import embreex`` works."""
+    try:
+        import embreex  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _EmbreeBackend:
+    """Embree 4 (float32) on the recentred scene; hits refined in float64 (see the module docstring)."""
+
+    name = "embree"
+
+    def __init__(self, scene: SceneMesh):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+
+        self.center = scene.center
+        self.planes = TrianglePlanes.from_vertices(scene.triangle_vertices - self.center)
+        self._vertices32 = np.ascontiguousarray(scene.vertices - self.center, dtype=np.float32)
+        self._triangles32 = np.ascontiguousarray(scene.triangles, dtype=np.int32)
+        self._scene = rtcore_scene.EmbreeScene()
+        self._mesh = TriangleMesh(self._scene, self._vertices32, self._triangles32)  # kept alive with the scene
+
+    def _embree_rays(self, origins, directions, t_min, t_max):
+        """float32 (recentred origins moved to t_min, directions, tfar = t_max - t_min)."""
+        start = origins - self.center + t_min[:, None] * directions
+        tfar = np.minimum(t_max - t_min, FLOAT32_MAX)
+        return (np.ascontiguousarray(start, dtype=np.float32), np.ascontiguousarray(directions, dtype=np.float32),
+                tfar.astype(np.float32))
+
+    def closest_hits(self, origins, directions, t_min, t_max):
+        """(n,) t, triangle, u, v of the closest hits, refined in float64."""
+        n = len(origins)
+        best_t, best_triangle = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        best_u, best_v = np.full(n, np.nan), np.full(n, np.nan)
+        for start in range(0, n, EMBREE_RAY_CHUNK):
+            rays = slice(start, start + EMBREE_RAY_CHUNK)
+            result = self._scene.run(*self._embree_rays(origins[rays], directions[rays], t_min[rays], t_max[rays]),
+                                     output=1)
+            triangle = result["primID"].astype(np.int64)
+            hit = triangle >= 0
+            index = np.flatnonzero(hit) + start
+            t, u, v = self._refine(origins[index], directions[index], triangle[hit],
+                                   t_min[index] + result["tfar"][hit], result["u"][hit], result["v"][hit])
+            best_t[index], best_triangle[index], best_u[index], best_v[index] = t, triangle[hit], u, v
+        return best_t, best_triangle, best_u, best_v
+
+    def _refine(self, origins, directions, triangle, t32, u32, v32):
+        """float64 (t, u, v) on the hit triangle; Embree's values where the ray grazes its plane."""
+        t, u, v, valid = self.planes.intersect(origins - self.center, directions, triangle)
+        return (np.where(valid, t, t32), np.where(valid, u, u32.astype(np.float64)),
+                np.where(valid, v, v32.astype(np.float64)))
+
+    def any_hits(self, origins, directions, t_min, t_max):
+        """(n,) bool: Embree's occlusion query within (t_min, t_max) (float32 decision)."""
+        occluded = np.zeros(len(origins), dtype=bool)
+        for start in range(0, len(origins), EMBREE_RAY_CHUNK):
+            rays = slice(start, start + EMBREE_RAY_CHUNK)
+            origins32, directions32, tfar = self._embree_rays(origins[rays], directions[rays], t_min[rays],
+                                                              t_max[rays])
+            occluded[rays] = self._scene.run(origins32, directions32, dists=tfar, query="OCCLUDED") != -1
+        return occluded
+
+
+# =============================================================================================
+# Public interface
+# =============================================================================================
+
+
+def _resolve_backend(backend: str) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown ray-casting backend {backend!r}; use one of {BACKENDS}")
+    if backend == "numpy":
+        return "numpy"
+    if embree_available():
+        return "embree"
+    if backend == "embree":
+        raise EnvironmentProblem("the Embree backend needs embreex: pip install 'embreex>=2.17,<5' "
+                                 "(or use backend='numpy' for small scenes)")
+    logger.warning("embreex is not installed: ray casting falls back to the numpy backend, which costs "
+                   "O(rays x triangles) (pip install embreex for large scenes)")
+    return "numpy"
+
+
+class RayCaster:
+    """Closest-hit and occlusion queries on a scene mesh (see the module docstring for conventions).
+
+    scene_mesh : the scene; global triangle ids are its ids
+    backend : "auto" (Embree if importable, else numpy), "embree" or "numpy"
+    """
+
+    def __init__(self, scene_mesh: SceneMesh, backend: str = "auto"):
+        self.scene_mesh = scene_mesh
+        self.backend = _resolve_backend(backend)
+        self._engine = None
+        if scene_mesh.triangle_count:
+            self._engine = _EmbreeBackend(scene_mesh) if self.backend == "embree" else _NumpyBackend(scene_mesh)
+
+    @property
+    def decision_resolution(self) -> float:
+        """World distance below which hit/miss and edge decisions are uncertain (float32 for Embree)."""
+        epsilon = FLOAT32_EPSILON if self.backend == "embree" else float(np.finfo(np.float64).eps)
+        return 8.0 * epsilon * max(self.scene_mesh.scale, 1.0)
+
+    def intersect(self, origins, directions, *, t_min=0.0, t_max=np.inf) -> RayHits:
+        """Closest hit of each ray with t_min < t < t_max.
+
+        origins, directions : (n, 3) world coordinates (directions need not be unit)
+        t_min, t_max : scalar or (n,) ray-parameter bounds
+        """
+        origins, directions, t_min, t_max, valid = _prepared_rays(origins, directions, t_min, t_max)
+        n = len(origins)
+        if self._engine is None or not valid.any():
+            return RayHits.misses(n)
+        found = self._engine.closest_hits(*_castable(valid, origins, directions, t_min, t_max))
+        t, triangle, u, v = (_scattered(values, valid, n, fill)
+                             for values, fill in zip(found, (np.inf, -1, np.nan, np.nan)))
+        hit = triangle >= 0
+        t_hit = np.where(hit, t, 0.0)[:, None]
+        points = np.where(hit[:, None], origins + t_hit * directions, np.nan)
+        return RayHits(hit, t, triangle, np.stack([u, v], axis=1), points)
+
+    def occluded(self, origins, directions, t_max, *, t_min=0.0) -> np.ndarray:
+        """(n,) bool: any hit strictly between t_min and t_max (a blocked segment).
+
+        For the segment from a to b: ``occluded(a, b - a, 1 - margin, t_min=margin)`` with a margin
+        (fraction of |b - a|) above :attr:`decision_resolution` / |b - a| to ignore a and b's own surfaces.
+        """
+        origins, directions, t_min, t_max, valid = _prepared_rays(origins, directions, t_min, t_max)
+        if self._engine is None or not valid.any():
+            return np.zeros(len(origins), dtype=bool)
+        blocked = self._engine.any_hits(*_castable(valid, origins, directions, t_min, t_max))
+        return _scattered(blocked, valid, len(origins), False)
+
+
+def _castable(valid: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rows of each array where ``valid`` (the arrays themselves when all are valid: no copy)."""
+    return arrays if valid.all() else tuple(a[valid] for a in arrays)
+
+
+def _scattered(values: np.ndarray, valid: np.ndarray, n: int, fill) -> np.ndarray:
+    """(n,) array: ``values`` at the valid rows, ``fill`` elsewhere (``values`` itself if all valid)."""
+    if len(values) == n:
+        return values
+    full = np.full(n, fill, dtype=values.dtype)
+    full[valid] = values
+    return full
+
+
+def _prepared_rays(origins, directions, t_min, t_max):
+    """float64 (n, 3) origins and directions, (n,) t_min and t_max, and the (n,) mask of castable rays."""
+    origins = np.asarray(origins, dtype=np.float64).reshape(-1, 3)
+    directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    if len(origins) != len(directions):
+        raise ValueError(f"{len(origins)} origins but {len(directions)} directions")
+    n = len(origins)
+    t_min = np.broadcast_to(np.asarray(t_min, dtype=np.float64), (n,)).copy()
+    t_max = np.broadcast_to(np.asarray(t_max, dtype=np.float64), (n,)).copy()
+    valid = (np.all(np.isfinite(origins), axis=1) & np.all(np.isfinite(directions), axis=1)
+             & np.any(directions != 0.0, axis=1) & np.isfinite(t_min) & ~np.isnan(t_max) & (t_max > t_min))
+    return origins, directions, t_min, t_max, valid
