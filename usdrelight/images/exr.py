@@ -10,17 +10,16 @@ single-threaded unless ``OpenEXR.set_global_thread_count`` is called, which we d
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import logging
 import os
-import tempfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import OpenEXR
 
+from usdrelight.atomic import atomic_output_path  # noqa: F401  (re-exported for ldr)
 from usdrelight.errors import ImageError
 
 logger = logging.getLogger(__name__)
@@ -171,29 +170,6 @@ def write_exr(
     _enable_threaded_io()
     with atomic_output_path(path) as temporary_path:
         OpenEXR.File(exr_header, channels).write(temporary_path)
-
-
-@contextlib.contextmanager
-def atomic_output_path(path: str | os.PathLike) -> Iterator[str]:
-    """Yield a temporary path next to ``path``; on success it replaces ``path`` atomically.
-
-    On error the temporary file is removed and ``path`` is left as it was. A missing or read-only
-    folder gives an ImageError.
-    """
-    path = os.fspath(path)
-    folder, name = os.path.split(os.path.abspath(path))
-    try:
-        handle, temporary_path = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
-    except OSError as err:
-        raise ImageError(f"cannot write here ({err.strerror})", where=path, fix="create the folder or fix its permissions") from err
-    os.close(handle)
-    try:
-        yield temporary_path
-        os.replace(temporary_path, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.remove(temporary_path)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -12,11 +12,12 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable
 
-from pxr import Sdf, Usd, UsdGeom
+from pxr import Sdf, Usd
+
+from usdrelight.atomic import atomic_output_path
 
 from usdrelight.usd import tokens
 
@@ -133,24 +134,12 @@ def inputs_digest(stage: Usd.Stage, parameters: dict[str, Any], extra: Iterable[
 
 
 def atomic_export(layer: Sdf.Layer, destination: Path) -> None:
-    """Export ``layer`` to ``destination`` through a temporary file in the same folder.
-
-    The format follows the destination's extension (usda or usdc).
-    """
+    """Export ``layer`` to ``destination`` atomically (format from the extension: usda or usdc)."""
     destination = Path(destination)
     destination.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(
-        prefix=f".{destination.stem}-", suffix=destination.suffix, dir=destination.parent
-    )
-    os.close(handle)
-    try:
+    with atomic_output_path(destination) as temporary:
         if not layer.Export(temporary):
             raise OSError(f"USD could not export layer to {temporary}")
-        os.replace(temporary, destination)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
 
 
 def relative_asset_path(target: Path, layer_path: Path) -> str:
