@@ -45,11 +45,15 @@ from usdrelight.samplegen.room_usd import write_capture_layer, write_geometry_la
 
 
 def write_contact_sheet(path: Path, photos: list[tuple[np.ndarray, np.ndarray]]) -> None:
-    """One row per condition: input view | probe photo, each auto-exposed (an 8-bit PNG)."""
+    """One row per condition: input view | probe photo, each auto-exposed, at half size (8-bit PNG)."""
     from usdrelight.images import ldr, preview
 
+    def half_size(image: np.ndarray) -> np.ndarray:
+        h, w = image.shape[0] // 2 * 2, image.shape[1] // 2 * 2
+        return image[:h, :w].reshape(h // 2, 2, w // 2, 2, -1).mean(axis=(1, 3))
+
     rows = []
-    for view, probe in photos:
+    for view, probe in ((half_size(v), half_size(p)) for v, p in photos):
         height = max(view.shape[0], probe.shape[0])
         tiles = []
         for image in (view, probe):
@@ -119,7 +123,8 @@ def generate_room(
         probe_dict = mitsuba_scene_dict(surfaces, condition, hdri_dir, probe_sensor, sphere_center=placement.sphere_center)
         probe = render(probe_dict, quality.probe_spp, render_seed + 1)
         write_exr(out_dir / "images" / f"{condition.name}_probe.exr", {"RGB": probe[..., :3]}, half=True)
-        photos[condition.name] = (view[..., :3], probe[..., :3])
+        # As stored (half): the preview is then reproducible from the EXRs alone.
+        photos[condition.name] = tuple(a[..., :3].astype(np.float16).astype(np.float32) for a in (view, probe))
 
         say(f"room: {condition.name}: truth (reflections, correspondences, albedo, triangle ids)")
         probe_scene = mi.load_dict(probe_dict)

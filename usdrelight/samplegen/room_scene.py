@@ -237,12 +237,12 @@ CONDITIONS = (
 
 
 def hdri_directory() -> Path:
-    """Where the HDRIs are: $USDRELIGHT_HDRI_DIR, else the workspace's shared/data/hdri."""
+    """Where the HDRIs are: $USDRELIGHT_HDRI_DIR, else the copy committed in samples/hdri (CC0)."""
     candidates = []
     if os.environ.get(HDRI_DIR_ENV):
         candidates.append(Path(os.environ[HDRI_DIR_ENV]))
     repo = Path(__file__).resolve().parents[2]
-    candidates += [repo / "shared" / "data" / "hdri", repo.parent / "shared" / "data" / "hdri"]
+    candidates += [repo / "samples" / "hdri", repo.parent / "shared" / "data" / "hdri"]
     for candidate in candidates:
         if (candidate / "sunrise.exr").is_file():
             return candidate

@@ -12,6 +12,8 @@ from usdrelight.samplegen.room_scene import CLIPPING_RANGE, CONDITIONS, SPHERE_R
 
 
 def write_geometry_layer(path: Path, surfaces: list[Surface]) -> None:
+    """geometry.usda: /Room (Xform, defaultPrim) / Geometry / one triangle Mesh per surface, with
+    RelightMaterialAPI (cluster, role) and a neutral grey displayColor (the true albedo stays out)."""
     from pxr import Sdf, Usd, UsdGeom, Vt
 
     from usdrelight.usd import tokens
@@ -61,6 +63,9 @@ def _define_camera(stage, path: str, intrinsics: Intrinsics, pose: Pose | None):
 
 
 def write_capture_layer(path: Path, placements: dict[str, Placement], correspondences: dict, seed: int) -> None:
+    """capture.usda: per condition an input-view Camera (pose, RelightCaptureAPI), a probe Camera
+    (intrinsics only: its pose is estimated by calibration) and a RelightLightProbe (image, radius,
+    correspondences, usage, reflectance; no transform, no outline: both are estimated)."""
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     from usdrelight.usd import tokens
@@ -103,6 +108,7 @@ def write_capture_layer(path: Path, placements: dict[str, Placement], correspond
 
 
 def write_root_layer(path: Path) -> None:
+    """stage.usda: metadata and subLayers = [capture.usda, geometry.usda] (relative paths)."""
     from pxr import Usd
 
     stage = Usd.Stage.CreateNew(os.fspath(path))

@@ -407,3 +407,36 @@ def read_capture(stage: Usd.Stage) -> Capture:
             error.args = (f"{error.args[0]} (and {len(errors) - 1} more problem(s): run 'usdrelight validate')",)
         raise error
     return capture
+
+
+# ------------------------------------------------------------------------------------------------
+# calibrated probes (authored by the calibrate stage)
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class CalibratedProbe:
+    """A probe's pose as the calibrate stage authored it (world space, scene units)."""
+
+    sphere_center: np.ndarray  # (3,) S
+    camera_rotation: np.ndarray  # (3, 3) world-from-camera of the probe camera (= the probe's axes)
+    camera_center: np.ndarray  # (3,) C
+    camera_distance: float  # D = |C - S|
+    sphere_center_pixel: np.ndarray | None  # (2,) outline centre, pixels
+    sphere_radius_pixels: float | None
+
+
+def read_calibration(stage: Usd.Stage, probe: ProbeData) -> CalibratedProbe | None:
+    """The calibrated pose of ``probe`` in the composed ``stage``, or None if calibrate has not run."""
+    prim = stage.GetPrimAtPath(probe.path)
+    distance = _authored(prim, tokens.CAMERA_DISTANCE)
+    if distance is None:
+        return None
+    _, sphere_center = world_pose(prim)
+    camera_rotation, camera_center = world_pose(stage.GetPrimAtPath(probe.camera.path))
+    center_pixel = _authored(prim, tokens.SPHERE_CENTER_PIXEL)
+    radius_pixels = _authored(prim, tokens.SPHERE_RADIUS_PIXELS)
+    return CalibratedProbe(
+        sphere_center=sphere_center, camera_rotation=camera_rotation, camera_center=camera_center,
+        camera_distance=float(distance),
+        sphere_center_pixel=None if center_pixel is None else np.asarray(center_pixel, dtype=np.float64),
+        sphere_radius_pixels=None if radius_pixels is None else float(radius_pixels))
