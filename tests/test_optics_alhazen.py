@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from usdrelight.optics import alhazen
 from usdrelight.optics.alhazen import (
     quartic_roots_aberth,
     quartic_roots_eigvals,
@@ -191,8 +192,80 @@ def test_quartic_solvers_agree_and_roots_satisfy_the_quartic():
     assert np.mean(np.abs(aberth - eigvals) < 1e-6) > 0.99      # (rounding can split near ties)
     theta_aberth, valid_aberth = solve_plane_angles(c, np.abs(P), np.angle(P), method="aberth")
     theta_eigvals, valid_eigvals = solve_plane_angles(c, np.abs(P), np.angle(P), method="eigvals")
-    assert np.array_equal(valid_aberth, valid_eigvals)
+    theta_halley, valid_halley = solve_plane_angles(c, np.abs(P), np.angle(P), method="halley")
+    assert np.array_equal(valid_aberth, valid_eigvals) and np.array_equal(valid_aberth, valid_halley)
     np.testing.assert_allclose(theta_aberth[valid_aberth], theta_eigvals[valid_eigvals], atol=1e-12)
+    np.testing.assert_allclose(theta_halley[valid_halley], theta_aberth[valid_aberth], atol=1e-12)
+
+
+# ------------------------------------------------------------------------------------------------
+# the default Halley solver against the quartic path (its fallback)
+# ------------------------------------------------------------------------------------------------
+
+
+def test_halley_and_quartic_paths_agree_on_1e5_random_configurations():
+    rng = np.random.default_rng(21)
+    camera_center, sphere_center, sphere_radius, scene_points = random_visible_configurations(rng, 100_000)
+    info = {}
+    halley, valid_halley = solve_reflection_points(scene_points, camera_center, sphere_center, sphere_radius, info=info)
+    aberth, valid_aberth = solve_reflection_points(
+        scene_points, camera_center, sphere_center, sphere_radius, method="aberth"
+    )
+    assert valid_halley.all() and valid_aberth.all()
+    assert info["fallbacks"] <= 10                                   # measured: 0
+    np.testing.assert_allclose(halley, aberth, rtol=0, atol=1e-12 * sphere_radius.max())
+    miss = relative_miss(halley, camera_center, sphere_center, sphere_radius, scene_points)
+    assert miss.max() < 1e-12                                        # machine precision, not just the bound
+
+
+def test_near_the_visibility_limit_halley_matches_the_exact_visibility_and_the_quartic_path():
+    rng = np.random.default_rng(22)
+    n = 20_000
+    c = rng.uniform(1.5, 50.0, n)
+    rho = rng.uniform(1.2, 80.0, n)
+    limit = np.arccos(1.0 / c) + np.arccos(1.0 / rho)
+    # approaching the limit from inside, exactly at it, one ulp and a little beyond it
+    gaps = np.concatenate([10.0 ** rng.uniform(-15, -2, n - 4 * (n // 8)), np.zeros(n // 8)])
+    delta = np.concatenate([limit[: gaps.size] * (1 - gaps), np.nextafter(limit[-3 * (n // 8):-2 * (n // 8)], 4.0),
+                            limit[-2 * (n // 8):] * (1 + 10.0 ** rng.uniform(-14, -6, 2 * (n // 8)))])
+    inside = delta <= limit
+    info = {}
+    theta, valid = solve_plane_angles(c, rho, delta, info=info)
+    theta_aberth, valid_aberth = solve_plane_angles(c, rho, delta, method="aberth")
+    assert np.array_equal(valid, inside) and np.array_equal(valid_aberth, inside)
+    assert np.isnan(theta[~valid]).all()
+    z = np.exp(1j * theta[valid])
+    P = rho[valid] * np.exp(1j * delta[valid])
+    g = np.imag((c[valid] - z) * (P - z) / z**2)
+    assert (np.abs(g) / (np.abs(c[valid] - z) * rho[valid])).max() < 1e-9
+    # away from the double root at grazing both paths give θ to machine precision
+    clear = valid & (limit - delta > 1e-6)
+    np.testing.assert_allclose(theta[clear], theta_aberth[clear], atol=1e-12)
+
+
+def test_points_that_do_not_converge_fall_back_to_the_quartic_path(monkeypatch):
+    rng = np.random.default_rng(23)
+    camera_center, sphere_center, sphere_radius, scene_points = random_visible_configurations(rng, 5000)
+    reference, _ = solve_reflection_points(scene_points, camera_center, sphere_center, sphere_radius)
+    monkeypatch.setattr(alhazen, "HALLEY_ITERATIONS", 0)             # only the far-field start
+    info = {}
+    reflection_points, valid = solve_reflection_points(scene_points, camera_center, sphere_center, sphere_radius, info=info)
+    assert info["fallbacks"] > 4000                                   # nearly all, solved by Aberth
+    assert valid.all()
+    np.testing.assert_allclose(reflection_points, reference, atol=1e-12 * sphere_radius.max())
+
+
+def test_plane_angles_outside_the_domain_are_invalid_and_unknown_methods_raise():
+    c = np.array([8.0, 8.0, 8.0, 8.0, np.nan, 8.0, 1.0])
+    rho = np.array([3.0, 3.0, 3.0, 3.0, 3.0, np.inf, 3.0])
+    delta = np.array([0.5, -0.1, 2 * np.pi - 0.5, np.nan, 0.5, 0.5, 0.5])
+    theta, valid = solve_plane_angles(c, rho, delta)
+    assert valid.tolist() == [True] + [False] * 6
+    assert np.isnan(theta[1:]).all()
+    with pytest.raises(ValueError):
+        solve_plane_angles(c, rho, delta, method="newton-raphson")
+    with pytest.raises(ValueError):
+        solve_reflection_points(np.ones((2, 3)), CAMERA_CENTER, SPHERE_CENTER, SPHERE_RADIUS, method="roots")
 
 
 # ------------------------------------------------------------------------------------------------

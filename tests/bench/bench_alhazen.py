@@ -1,11 +1,16 @@
 """Benchmark of the vectorized Alhazen solver (a script, not a test).
 
-    python tests/bench/bench_alhazen.py [--points 1000000] [--baseline-points 1000]
+    python tests/bench/bench_alhazen.py [--points 1000000] [--baseline-points 1000] [--skip-eigvals]
 
-Times, in one run on the same machine:
-* solve_reflection_points for N random visible configurations, with the Aberth (default) and the
-  companion-eigenvalue quartic solvers;
-* scene_points_to_pixels for N points (solve + projection);
+Times (best of a few runs: wall clock, and the process CPU time, which a busy machine disturbs
+less), in one run on the same machine:
+* solve_reflection_points for N random visible configurations (a camera and a sphere per point),
+  with the default Halley method (and how many points it handed to its quartic fallback), the
+  Aberth and the companion-eigenvalue quartic solvers;
+* solve_plane_angles for the same N (c, ρ, δ), Halley and Aberth;
+* the radiance-stage case: one camera and one sphere, the 2048 x 1024 directions of a lat-long
+  map at random distances (2.1 M points);
+* scene_points_to_pixels for N points (solve + facing test + projection);
 * the forward model reflect_pixels for N pixels (ray–sphere intersection and reflection);
 * a per-point baseline: np.roots on (Q), root selection and the same Newton polish, in a Python
   loop over a subset, extrapolated to N.
@@ -18,7 +23,7 @@ import time
 
 import numpy as np
 
-from usdrelight.optics.alhazen import _newton_polish, solve_reflection_points, scene_points_to_pixels
+from usdrelight.optics.alhazen import _newton_polish, scene_points_to_pixels, solve_plane_angles, solve_reflection_points
 from usdrelight.optics.camera import Intrinsics, look_at_rotation
 from usdrelight.optics.mirror_sphere import reflect_pixels
 
@@ -40,12 +45,28 @@ def _random_configurations(rng, n):
 
 
 def _timed(function, repeats=3):
-    best = np.inf
+    """Best wall-clock and best CPU seconds over ``repeats`` calls, and the last result."""
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         result = function()
         best = min(best, time.perf_counter() - start)
-    return best, result
+        best_cpu = min(best_cpu, time.process_time() - start_cpu)
+    return best, best_cpu, result
+
+
+def _report(name, seconds, cpu_seconds, n, extra=""):
+    print(f"{name:40s}: {seconds:7.3f} s for {n} = {n / seconds / 1e6:6.3f} M/s "
+          f"(CPU {cpu_seconds:6.3f} s = {n / cpu_seconds / 1e6:6.3f} M/s){extra}")
+
+
+def _latlong_points(rng, width=2048, height=1024):
+    """Scene points in every direction of a lat-long map, at random distances, around the origin."""
+    longitude = (np.arange(width) + 0.5) / width * 2 * np.pi - np.pi
+    latitude = np.pi / 2 - (np.arange(height) + 0.5) / height * np.pi
+    lon, lat = np.meshgrid(longitude, latitude)
+    directions = np.stack([np.cos(lat) * np.sin(lon), np.sin(lat), -np.cos(lat) * np.cos(lon)], -1).reshape(-1, 3)
+    return directions * rng.uniform(1.5, 40.0, (directions.shape[0], 1))
 
 
 def _per_point_np_roots(c, rho, delta):
@@ -66,20 +87,44 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=1_000_000)
     parser.add_argument("--baseline-points", type=int, default=1000)
+    parser.add_argument("--skip-eigvals", action="store_true", help="skip the slow eigenvalue method (~20 s)")
     arguments = parser.parse_args()
     n = arguments.points
     rng = np.random.default_rng(0)
     camera_center, sphere_center, sphere_radius, scene_points, c, rho, delta = _random_configurations(rng, n)
 
     figures = {}
-    for method in ("aberth", "eigvals"):
-        seconds, (_, valid) = _timed(
-            lambda: solve_reflection_points(scene_points, camera_center, sphere_center, sphere_radius, method=method),
-            repeats=2 if method == "aberth" else 1,
+    methods = ("halley", "aberth") if arguments.skip_eigvals else ("halley", "aberth", "eigvals")
+    for method in methods:
+        info = {}
+        seconds, cpu, (_, valid) = _timed(
+            lambda: solve_reflection_points(
+                scene_points, camera_center, sphere_center, sphere_radius, method=method, info=info
+            ),
+            repeats={"halley": 5, "aberth": 2}.get(method, 1),
         )
         figures[f"solve_reflection_points[{method}]"] = seconds
-        print(f"solve_reflection_points method={method:8s}: {seconds:7.3f} s for {n} points "
-              f"= {n / seconds / 1e6:6.3f} M solves/s (valid {valid.mean():.4f})")
+        _report(f"solve_reflection_points method={method}", seconds, cpu, n,
+                f" valid {valid.mean():.4f}" + (f", fallbacks {info['fallbacks']}" if method == "halley" else ""))
+    for method in ("halley", "aberth"):
+        info = {}
+        seconds, cpu, (_, valid) = _timed(
+            lambda: solve_plane_angles(c, rho, delta, method=method, info=info), repeats=5 if method == "halley" else 2
+        )
+        figures[f"solve_plane_angles[{method}]"] = seconds
+        _report(f"solve_plane_angles method={method}", seconds, cpu, n,
+                f" valid {valid.mean():.4f}" + (f", fallbacks {info['fallbacks']}" if method == "halley" else ""))
+
+    # the radiance stage: one camera, one sphere, a whole 2048 x 1024 lat-long map
+    latlong = _latlong_points(rng)
+    probe_camera = np.array([0.3, 0.2, 4.0])
+    info = {}
+    seconds, cpu, (_, valid) = _timed(
+        lambda: solve_reflection_points(latlong, probe_camera, np.zeros(3), 1.0, info=info), repeats=5
+    )
+    figures["lat-long 2048x1024, one camera"] = seconds * n / latlong.shape[0]
+    _report("lat-long 2048x1024, one camera [halley]", seconds, cpu, latlong.shape[0],
+            f" visible {valid.mean():.3f}, fallbacks {info['fallbacks']}")
 
     # one probe camera for the projection and the forward model
     sphere, radius = np.zeros(3), 1.0
@@ -88,26 +133,34 @@ def main() -> None:
     intrinsics = Intrinsics(50.0, 36.0, 24.0, 1500, 1000)
     points = rng.normal(size=(n, 3))
     points *= (rng.uniform(1.2, 80.0, n) / np.linalg.norm(points, axis=1))[:, None]
-    seconds, (_, valid) = _timed(lambda: scene_points_to_pixels(points, intrinsics, rotation, camera, sphere, radius), repeats=2)
-    figures["scene_points_to_pixels"] = seconds
-    print(f"scene_points_to_pixels              : {seconds:7.3f} s for {n} points "
-          f"= {n / seconds / 1e6:6.3f} M/s (visible {valid.mean():.3f})")
+    for method in ("halley", "aberth"):
+        info = {}
+        seconds, cpu, (_, valid) = _timed(
+            lambda: scene_points_to_pixels(points, intrinsics, rotation, camera, sphere, radius, method=method, info=info),
+            repeats=5 if method == "halley" else 2,
+        )
+        figures[f"scene_points_to_pixels[{method}]"] = seconds
+        _report(f"scene_points_to_pixels method={method}", seconds, cpu, n,
+                f" visible {valid.mean():.3f}" + (f", fallbacks {info['fallbacks']}" if method == "halley" else ""))
     pixels = rng.uniform([0, 0], [intrinsics.width, intrinsics.height], (n, 2))
-    seconds, _ = _timed(lambda: reflect_pixels(pixels, intrinsics, rotation, camera, sphere, radius), repeats=2)
+    seconds, cpu, _ = _timed(lambda: reflect_pixels(pixels, intrinsics, rotation, camera, sphere, radius), repeats=2)
     figures["reflect_pixels (forward model)"] = seconds
-    print(f"reflect_pixels (forward model)      : {seconds:7.3f} s for {n} pixels = {n / seconds / 1e6:6.3f} M/s")
+    _report("reflect_pixels (forward model)", seconds, cpu, n)
 
     m = min(arguments.baseline_points, n)
-    seconds, _ = _timed(lambda: _per_point_np_roots(c[:m], rho[:m], delta[:m]), repeats=1)
+    seconds, _, _ = _timed(lambda: _per_point_np_roots(c[:m], rho[:m], delta[:m]), repeats=1)
     extrapolated = seconds * n / m
     figures["per-point np.roots (extrapolated)"] = extrapolated
-    print(f"per-point np.roots baseline         : {seconds:7.3f} s for {m} points -> {extrapolated:7.1f} s "
-          f"extrapolated to {n} = {m / seconds / 1e6:6.4f} M solves/s")
+    print(f"{'per-point np.roots baseline':40s}: {seconds:7.3f} s for {m} points -> {extrapolated:7.1f} s "
+          f"extrapolated to {n} = {m / seconds / 1e6:6.4f} M/s")
 
     reference = figures["solve_reflection_points[aberth]"]
-    print("\nratios to solve_reflection_points[aberth] (time / its time):")
+    print(f"\nspeed-up of solve_reflection_points[halley] over [aberth]: "
+          f"{reference / figures['solve_reflection_points[halley]']:.1f}x; solve_plane_angles: "
+          f"{figures['solve_plane_angles[aberth]'] / figures['solve_plane_angles[halley]']:.1f}x")
+    print("ratios to solve_reflection_points[aberth] (time / its time, per N points):")
     for name, seconds in figures.items():
-        print(f"  {name:36s} {seconds / reference:8.2f}x")
+        print(f"  {name:40s} {seconds / reference:8.3f}x")
 
 
 if __name__ == "__main__":

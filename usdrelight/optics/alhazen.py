@@ -52,16 +52,28 @@ against brute-force ray tracing and a brute-force minimisation of the path lengt
 
 Algorithm
 ---------
-1. Build the plane frame per point (e1 along S->C, e2 ⟂ e1 towards p) and c, P.
-2. Solve (Q) for all points at once: the default is a vectorized Aberth–Ehrlich iteration
-   (``method="aberth"``); ``method="eigvals"`` uses companion-matrix eigenvalues of an (n, 4, 4)
-   stack (slower; tests/bench/bench_alhazen.py measures both).
-3. Select the root as above (|z| ≈ 1, θ in [θ_lo, θ_hi] within tolerance; the one closest to the
-   unit circle if several qualify).
-4. Polish θ with ``newton_steps`` Newton steps on g(θ), clamped to [θ_lo, θ_hi].
-5. Verify: the reflected ray must pass within ``MISS_TOLERANCE``·|p − S| of p. Points that fail
-   (only ever seen near the grazing limit, where two roots merge) are solved again by bisection
-   on g over [θ_lo, θ_hi] and verified again; whatever still fails is flagged invalid.
+1. Build the plane frame per point (e1 along S->C, e2 ⟂ e1 towards p) and c, P. Work on blocks of
+   ``CHUNK_SIZE`` points in a preallocated workspace, coordinates as contiguous rows.
+2. Visibility (the candidates): cos δ against cos(acos(1/c) + acos(1/ρ)); the points within
+   ``VISIBILITY_MARGIN`` of the limit get the exact test on δ, so the decision is the same as
+   comparing δ with the limit.
+3. Default (``method="halley"``): with t = tan(θ/2), (1 + t²)² g(θ) is a real quartic G(t)
+   (derived in the section "The default solver" below), the bracket [θ_lo, θ_hi] maps to
+   [t_lo, t_hi] ⊂ [0, 1) algebraically, and ``HALLEY_ITERATIONS`` Halley steps from the far-field
+   guess θ = δ/2, clamped to the bracket, followed by one Newton step converge to machine
+   precision with no transcendental function per step. A point is accepted when that last Newton
+   step is below ``HALLEY_STEP_TOLERANCE`` and it verifies (step 5, with g in its trigonometric
+   form); every other candidate (none in 10⁶ random configurations, see the benchmark) is solved
+   again by the quartic path, steps 4-6.
+4. Quartic path (``method="aberth"``, or ``"eigvals"``, and the fallback of 3): solve (Q) for all
+   points at once by a vectorized Aberth–Ehrlich iteration, or companion-matrix eigenvalues of an
+   (n, 4, 4) stack (slower; tests/bench/bench_alhazen.py measures all three), and select the root
+   (|z| ≈ 1, θ in [θ_lo, θ_hi] within tolerance; the one closest to the unit circle if several
+   qualify); polish θ with ``newton_steps`` Newton steps on g(θ), clamped to [θ_lo, θ_hi].
+5. Verify: the reflected ray must pass within ``MISS_TOLERANCE``·|p − S| of p, and C and p must
+   be on the outer side of the tangent at z.
+6. Points that fail (only ever seen near the grazing limit, where two roots merge) are solved again
+   by bisection on g over [θ_lo, θ_hi] and verified again; whatever still fails is flagged invalid.
 
 Behaviour in special cases (each is tested)
 -------------------------------------------
@@ -103,8 +115,18 @@ ABERTH_MAX_ITERATIONS = 60
 START_ANGLE_OFFSETS = np.array([0.0, 0.02, -0.02, 0.01])
 #: Bisection steps of the fallback (halves the bracket to below 1e-16 rad).
 BISECTION_STEPS = 60
-#: Points processed per block (bounds the temporaries; about 10 MB per block).
-CHUNK_SIZE = 1 << 16
+#: Points processed per block (bounds the temporaries: about 4 MB of workspace per block).
+CHUNK_SIZE = 1 << 14
+#: Default solver: bracketed Halley steps on the half-angle quartic G(t), then one Newton step
+#: whose size must be at most HALLEY_STEP_TOLERANCE (in t = tan(θ/2)) to accept the point
+#: without the fallback (Halley converges cubically: 3 steps reach machine precision from tan(δ/4)
+#: away from grazing, measured in tests/bench/bench_alhazen.py).
+HALLEY_ITERATIONS = 3
+HALLEY_STEP_TOLERANCE = 1e-12
+#: Points with |cos δ − cos(visibility limit)| below this get the exact visibility test on δ.
+VISIBILITY_MARGIN = 1e-9
+#: Methods of solve_reflection_points / solve_plane_angles.
+METHODS = ("halley", "aberth", "eigvals")
 
 
 # --------------------------------------------------------------------------------------------
@@ -247,14 +269,8 @@ def _bisection(c, P, theta_low, theta_high):
     return 0.5 * (low + high)
 
 
-def solve_plane_angles(
-    c: np.ndarray, rho: np.ndarray, delta: np.ndarray, *, newton_steps: int = 3, method: str = "aberth"
-) -> tuple[np.ndarray, np.ndarray]:
-    """Angle θ of the reflection point in the plane frame (S origin, R unit, C = c on the real axis).
-
-    c : (m,) float64, D/R > 1; rho : (m,) float64, |p − S|/R > 1; delta : (m,) float64 in [0, π]
-    returns : theta (m,) float64, radians from S->C towards p (NaN where invalid); valid (m,) bool
-    """
+def _solve_plane_angles_quartic(c, rho, delta, newton_steps, method):
+    """solve_plane_angles through the quartic (Q): roots, selection, Newton polish, bisection."""
     solver = _QUARTIC_SOLVERS[method]
     theta = np.full(c.shape, np.nan)
     valid = np.zeros(c.shape, dtype=bool)
@@ -300,6 +316,295 @@ def solve_plane_angles(
 
 
 # --------------------------------------------------------------------------------------------
+# The default solver: Halley iteration on the half-angle form of the reflection law
+# --------------------------------------------------------------------------------------------
+#
+# With t = tan(θ/2) (cos θ = (1 − t²)/(1 + t²), sin θ = 2t/(1 + t²)) the reflection law
+# g(θ) = cρ sin(δ − 2θ) + c sin θ − ρ sin(δ − θ) = Im[(c − z)(P − z) z^{-2}] becomes, times (1 + t²)²,
+# a real quartic in t (Im P = ρ sin δ = k, Re P = ρ cos δ = r):
+#
+#     G(t) = k(c + 1) t⁴ + 2(2cr + c + r) t³ − 6ck t² + 2(c + r − 2cr) t + k(c − 1)
+#
+# The bracket [θ_lo, θ_hi] maps to [t_lo, t_hi] ⊂ [0, 1) (θ_hi <= acos(1/c) < π/2) without any
+# trigonometry, G(t_lo) >= 0 >= G(t_hi), and the physical root is the one in the bracket. Halley
+# steps from the far-field guess θ = δ/2, clamped to the bracket, converge cubically; a last
+# Newton step certifies it. No transcendental function is evaluated per step: the whole solve is
+# about a hundred multiply-adds per point. Points whose last step is not below
+# HALLEY_STEP_TOLERANCE, or that do not verify, are handed to the quartic path above.
+
+#: Rows of the per-block workspace used by _half_angle_solve.
+_HALF_ANGLE_ROWS = 18
+
+
+def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
+    """Root t = tan(θ/2) of G in [t_lo, t_hi], then cos θ, sin θ and the verification.
+
+    c : (1,) or (m,) float64; rho, cos_delta, sin_delta : (m,) float64
+    work : (_HALF_ANGLE_ROWS, m) float64 scratch (every temporary lives there; numpy is slow when
+           a block allocates dozens of fresh arrays)
+    returns : cos_theta, sin_theta (views into ``work``), ok (m,) bool: converged (last Newton
+              step <= HALLEY_STEP_TOLERANCE, inside the bracket) and verified (the reflected ray
+              passes within MISS_TOLERANCE·|p − S| of p, by the trigonometric residual g, which is
+              independent of G; C and p on the outer side of the tangent, slack ANGLE_TOLERANCE).
+              Meaningless (but harmless) where the inputs have no reflection: the caller masks.
+    """
+    k, r, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, t, value, slope, curve, tmp = work
+    # ---- coefficients of G, G' = d3 t³ + d2 t² + d1 t + a1, G'' = h2 t² + 2 d2 t + d1
+    np.multiply(rho, sin_delta, out=k)                                   # Im P
+    np.multiply(rho, cos_delta, out=r)                                   # Re P
+    np.add(c, 1.0, out=tmp)
+    np.multiply(k, tmp, out=a4)                                          # k(c + 1)
+    np.subtract(c, 1.0, out=tmp)
+    np.multiply(k, tmp, out=a0)                                          # k(c − 1)
+    np.multiply(c, k, out=a2)
+    a2 *= -6.0                                                           # −6ck
+    np.multiply(c, r, out=tmp)
+    tmp += tmp                                                           # 2cr
+    np.add(c, r, out=a1)
+    np.add(a1, tmp, out=a3)
+    a3 += a3                                                             # 2(2cr + c + r)
+    a1 -= tmp
+    a1 += a1                                                             # 2(c + r − 2cr)
+    np.multiply(a4, 4.0, out=d3)
+    np.multiply(a3, 3.0, out=d2)
+    np.add(a2, a2, out=d1)
+    np.multiply(a4, 12.0, out=h2)
+    # ---- bracket and start: t_hi = min(tan(δ/2), tan(acos(1/c)/2)), t_lo = tan(max(0, δ − acos(1/ρ))/2)
+    np.add(cos_delta, 1.0, out=tmp)
+    np.divide(sin_delta, tmp, out=high)                                  # tan(δ/2)
+    np.multiply(high, high, out=t)
+    t += 1.0
+    np.sqrt(t, out=t)
+    t += 1.0
+    np.divide(high, t, out=t)                                            # tan(δ/4): θ = δ/2
+    np.subtract(c, 1.0, out=tmp)
+    np.add(c, 1.0, out=value)
+    tmp /= value
+    np.sqrt(tmp, out=tmp)                                                # tan(acos(1/c)/2)
+    np.minimum(high, tmp, out=high)
+    np.divide(1.0, rho, out=value)                                       # cos acos(1/ρ)
+    np.multiply(value, value, out=slope)
+    np.subtract(1.0, slope, out=slope)
+    np.sqrt(slope, out=slope)                                            # sin acos(1/ρ)
+    np.multiply(sin_delta, value, out=curve)
+    np.multiply(cos_delta, slope, out=tmp)
+    curve -= tmp                                                         # sin(δ − acos(1/ρ))
+    np.multiply(cos_delta, value, out=tmp)
+    np.multiply(sin_delta, slope, out=low)
+    tmp += low
+    tmp += 1.0                                                           # 1 + cos(δ − acos(1/ρ))
+    np.divide(curve, tmp, out=low)
+    np.maximum(low, 0.0, out=low)
+    np.maximum(t, low, out=t)
+    np.minimum(t, high, out=t)
+    # ---- Halley steps t −= 2GG' / (2G'² − GG''), clamped to the bracket
+    for _ in range(HALLEY_ITERATIONS):
+        np.multiply(a4, t, out=value)
+        value += a3
+        value *= t
+        value += a2
+        value *= t
+        value += a1
+        value *= t
+        value += a0                                                      # G
+        np.multiply(d3, t, out=slope)
+        slope += d2
+        slope *= t
+        slope += d1
+        slope *= t
+        slope += a1                                                      # G'
+        np.multiply(h2, t, out=curve)
+        curve += d2
+        curve += d2
+        curve *= t
+        curve += d1                                                      # G''
+        curve *= value
+        np.multiply(slope, slope, out=tmp)
+        tmp += tmp
+        tmp -= curve                                                     # 2G'² − GG''
+        slope *= value
+        slope += slope                                                   # 2GG'
+        slope /= tmp
+        t -= slope
+        np.maximum(t, low, out=t)
+        np.minimum(t, high, out=t)
+    # ---- a last Newton step: its size certifies convergence (the error after it is ~ step²)
+    np.multiply(a4, t, out=value)
+    value += a3
+    value *= t
+    value += a2
+    value *= t
+    value += a1
+    value *= t
+    value += a0
+    np.multiply(d3, t, out=slope)
+    slope += d2
+    slope *= t
+    slope += d1
+    slope *= t
+    slope += a1
+    value /= slope
+    t -= value
+    np.abs(value, out=value)
+    ok = value <= HALLEY_STEP_TOLERANCE                                  # False for NaN
+    low -= HALLEY_STEP_TOLERANCE
+    high += HALLEY_STEP_TOLERANCE
+    ok &= t >= low
+    ok &= t <= high
+    # ---- cos θ, sin θ and the verification in the trigonometric form (buffers reused)
+    t_square, inverse, cos_theta, sin_theta, sin_1, cos_1 = a4, a3, a2, a1, a0, d3
+    np.multiply(t, t, out=t_square)
+    np.add(t_square, 1.0, out=inverse)
+    np.divide(1.0, inverse, out=inverse)
+    np.subtract(1.0, t_square, out=cos_theta)
+    cos_theta *= inverse                                                 # cos θ
+    np.add(t, t, out=sin_theta)
+    sin_theta *= inverse                                                 # sin θ
+    np.multiply(sin_delta, cos_theta, out=sin_1)
+    np.multiply(cos_delta, sin_theta, out=tmp)
+    sin_1 -= tmp                                                         # sin(δ − θ)
+    np.multiply(cos_delta, cos_theta, out=cos_1)
+    np.multiply(sin_delta, sin_theta, out=tmp)
+    cos_1 += tmp                                                         # cos(δ − θ)
+    np.multiply(sin_1, cos_theta, out=value)
+    np.multiply(cos_1, sin_theta, out=tmp)
+    value -= tmp                                                         # sin(δ − 2θ)
+    value *= rho
+    value += sin_theta
+    value *= c
+    np.multiply(rho, sin_1, out=tmp)
+    value -= tmp                                                         # g(θ)
+    np.abs(value, out=value)
+    np.multiply(cos_theta, -2.0, out=tmp)
+    tmp += c
+    tmp *= c
+    tmp += 1.0
+    np.sqrt(tmp, out=tmp)                                                # |c − z|
+    tmp *= rho
+    tmp *= MISS_TOLERANCE
+    ok &= value <= tmp                                                   # |g| / (|c − z||P|)
+    np.multiply(c, cos_theta, out=tmp)
+    ok &= tmp >= 1.0 - ANGLE_TOLERANCE                                   # Re A > 0: C outside
+    np.multiply(rho, cos_1, out=tmp)
+    ok &= tmp >= 1.0 - ANGLE_TOLERANCE                                   # Re B > 0: p outside
+    return cos_theta, sin_theta, ok
+
+
+def _candidates(c, rho, cos_delta, delta_at, work):
+    """Inputs with a reflection: finite, camera and point outside the sphere, δ within the
+    visibility limit acos(1/c) + acos(1/ρ) (paper 4.3), decided exactly as the quartic path does.
+
+    Most points are decided by cos δ against cos(limit) = 1/(cρ) − sqrt(1 − 1/c²) sqrt(1 − 1/ρ²)
+    (cos is decreasing on [0, π] and the limit is below π), which needs no arccos; the few within
+    VISIBILITY_MARGIN of the limit are decided by the exact test on δ = delta_at(indices).
+    c : (1,) or (m,); rho, cos_delta : (m,); work : (2, m) scratch
+    returns : (m,) bool
+    """
+    inverse_rho, margin = work
+    basic = c > 1.0 + SURFACE_TOLERANCE                                  # False for NaN
+    basic = basic & (rho > 1.0 + SURFACE_TOLERANCE) & np.isfinite(rho) & np.isfinite(c)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        inverse_c = 1.0 / c
+        np.divide(1.0, rho, out=inverse_rho)
+        np.multiply(inverse_rho, inverse_rho, out=margin)
+        np.subtract(1.0, margin, out=margin)
+        np.sqrt(margin, out=margin)
+        margin *= np.sqrt(1.0 - inverse_c * inverse_c)                   # sin acos(1/c) sin acos(1/ρ)
+        inverse_rho *= inverse_c
+        margin -= inverse_rho                                            # −cos(limit)
+        margin += cos_delta                                              # cos δ − cos(limit)
+    candidate = basic & (margin > VISIBILITY_MARGIN)
+    unsure = np.flatnonzero(basic & ~candidate & ~(margin < -VISIBILITY_MARGIN))
+    if unsure.size:
+        delta = delta_at(unsure)
+        c_unsure = np.broadcast_to(c, rho.shape)[unsure]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            limit = np.arccos(1.0 / c_unsure) + np.arccos(1.0 / rho[unsure])
+        candidate[unsure] = (delta >= 0.0) & (delta <= limit)
+    return candidate
+
+
+def _solve_plane_halley(c, rho, cos_delta, sin_delta, delta_at, on_axis, newton_steps, work):
+    """cos θ, sin θ (NaN where invalid), valid, and the number of points solved by the fallback.
+
+    c : (1,) or (m,); rho, cos_delta, sin_delta : (m,), with sin δ >= 0; delta_at(indices) : δ of
+    those points (computed only for the few that need it); on_axis : (m,) bool, δ = 0 (θ = 0);
+    work : (_HALF_ANGLE_ROWS, m) scratch
+    """
+    candidate = _candidates(c, rho, cos_delta, delta_at, work[:2])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        cos_theta, sin_theta, valid = _half_angle_solve(c, rho, cos_delta, sin_delta, work)
+    valid &= candidate
+    on_axis = on_axis & candidate                                        # θ = 0, facing the camera
+    cos_theta[on_axis], sin_theta[on_axis], valid[on_axis] = 1.0, 0.0, True
+    retry = np.flatnonzero(candidate & ~valid)
+    if retry.size:
+        # the quartic path (Aberth roots, selection, polish, bisection, verification)
+        theta_retry, valid_retry = _solve_plane_angles_quartic(
+            np.broadcast_to(c, rho.shape)[retry], rho[retry], delta_at(retry), newton_steps, "aberth"
+        )
+        cos_theta[retry], sin_theta[retry], valid[retry] = np.cos(theta_retry), np.sin(theta_retry), valid_retry
+    invalid = ~valid
+    cos_theta[invalid] = np.nan
+    sin_theta[invalid] = np.nan
+    return cos_theta, sin_theta, valid, retry.size
+
+
+def _workspace(rows: int, n: int) -> np.ndarray:
+    return np.empty((rows, min(max(n, 1), CHUNK_SIZE)))
+
+
+def solve_plane_angles(
+    c: np.ndarray,
+    rho: np.ndarray,
+    delta: np.ndarray,
+    *,
+    newton_steps: int = 3,
+    method: str = "halley",
+    info: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Angle θ of the reflection point in the plane frame (S origin, R unit, C = c on the real axis).
+
+    c : (m,) float64, D/R > 1; rho : (m,) float64, |p − S|/R > 1; delta : (m,) float64 in [0, π]
+    newton_steps : polish steps of the quartic path ("aberth", "eigvals", and the fallback)
+    method : "halley" (default: Halley iteration on the half-angle form, the quartic path as the
+             fallback for points that do not converge), "aberth" or "eigvals" (roots of (Q))
+    info : if a dict is given, ``info["fallbacks"]`` is set to the number of points that the
+           "halley" method handed to the quartic path (0 for the other methods)
+    returns : theta (m,) float64, radians from S->C towards p (NaN where invalid); valid (m,) bool
+    """
+    if method not in METHODS:
+        raise ValueError(f"solve_plane_angles: unknown method {method!r}")
+    shape = np.broadcast_shapes(np.shape(c), np.shape(rho), np.shape(delta))
+    c, rho, delta = (np.broadcast_to(np.asarray(x, dtype=np.float64), shape).reshape(-1) for x in (c, rho, delta))
+    if info is not None:
+        info["fallbacks"] = 0
+    if method != "halley":
+        theta, valid = _solve_plane_angles_quartic(c, rho, delta, newton_steps, method)
+        return theta.reshape(shape), valid.reshape(shape)
+    theta = np.empty(c.shape)
+    valid = np.empty(c.shape, dtype=bool)
+    work = _workspace(_HALF_ANGLE_ROWS + 2, c.size)
+    for start in range(0, c.size, CHUNK_SIZE):
+        block = slice(start, min(start + CHUNK_SIZE, c.size))
+        m = block.stop - block.start
+        cos_delta, sin_delta = work[_HALF_ANGLE_ROWS:, :m]
+        d = delta[block]
+        with np.errstate(invalid="ignore"):
+            np.cos(d, out=cos_delta)
+            np.sin(d, out=sin_delta)
+        in_range = (d >= 0.0) & (d <= np.pi)                             # where cos δ determines δ
+        cos_theta, sin_theta, valid[block], count = _solve_plane_halley(
+            c[block], np.where(in_range, rho[block], np.nan), cos_delta, sin_delta, d.__getitem__,
+            d <= AXIS_TOLERANCE, newton_steps, work[:_HALF_ANGLE_ROWS, :m],
+        )
+        np.arctan2(sin_theta, cos_theta, out=theta[block])
+        if info is not None:
+            info["fallbacks"] += count
+    return theta.reshape(shape), valid.reshape(shape)
+
+
+# --------------------------------------------------------------------------------------------
 # World-space front ends
 # --------------------------------------------------------------------------------------------
 
@@ -311,7 +616,7 @@ def _any_perpendicular(axes: np.ndarray) -> np.ndarray:
     return perpendicular / np.linalg.norm(perpendicular, axis=1, keepdims=True)
 
 
-def _solve_block(scene_points, camera_center, sphere_center, sphere_radius, newton_steps, method):
+def _solve_block_quartic(scene_points, camera_center, sphere_center, sphere_radius, newton_steps, method):
     to_point = scene_points - sphere_center                              # q = p − S
     to_camera = camera_center - sphere_center                            # C − S
     camera_distance = np.linalg.norm(to_camera, axis=1)                  # D
@@ -329,9 +634,8 @@ def _solve_block(scene_points, camera_center, sphere_center, sphere_radius, newt
         e2[pick] = _any_perpendicular(e1[pick])
     delta = np.arctan2(across, along)
     delta = np.where(on_axis & (along > 0), 0.0, delta)
-    theta, valid = solve_plane_angles(
-        camera_distance / sphere_radius, point_distance / sphere_radius, delta,
-        newton_steps=newton_steps, method=method,
+    theta, valid = _solve_plane_angles_quartic(
+        camera_distance / sphere_radius, point_distance / sphere_radius, delta, newton_steps, method
     )
     valid &= finite_axis & np.isfinite(e2).all(axis=1)
     reflection_points = sphere_center + sphere_radius[:, None] * (
@@ -341,6 +645,66 @@ def _solve_block(scene_points, camera_center, sphere_center, sphere_radius, newt
     return reflection_points, valid
 
 
+#: Rows of the per-block workspace of _solve_block_halley (its own 14, then _half_angle_solve's).
+_BLOCK_ROWS = 13 + _HALF_ANGLE_ROWS
+
+
+def _solve_block_halley(scene_points, camera_center, sphere_center, sphere_radius, newton_steps, out, work):
+    """One block of solve_reflection_points by the Halley path, written into ``out`` (m, 3).
+
+    scene_points : (m, 3); camera_center, sphere_center : (1, 3) or (m, 3); sphere_radius : (1,)
+    or (m,); work : (_BLOCK_ROWS, m) scratch. Works on coordinate rows (contiguous (m,) arrays:
+    numpy is slow on (m, 3) arrays, whose inner loops have length 3).
+    returns : valid (m,) bool, the number of points solved by the fallback
+    """
+    q, perpendicular = work[0:3], work[3:6]
+    along, across, point_distance, cos_delta, sin_delta, rho, c = work[6:13]
+    np.subtract(scene_points.T, sphere_center.T, out=q)                  # q = p − S, by rows
+    to_camera = camera_center.T - sphere_center.T                        # (3, 1) or (3, m)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        camera_distance = np.sqrt(np.einsum("i...,i...->...", to_camera, to_camera))   # D
+        e1 = to_camera / camera_distance                                 # unit S -> C, by rows
+        np.multiply(q[0], e1[0], out=along)
+        for i in (1, 2):
+            np.multiply(q[i], e1[i], out=cos_delta)
+            along += cos_delta                                           # |q| cos δ
+        np.multiply(e1, along, out=perpendicular)
+        np.subtract(q, perpendicular, out=perpendicular)                 # q − (q·e1) e1
+        np.einsum("ij,ij->j", perpendicular, perpendicular, out=across)
+        np.sqrt(across, out=across)                                      # |q| sin δ
+        np.einsum("ij,ij->j", q, q, out=point_distance)
+        np.sqrt(point_distance, out=point_distance)                      # |q|
+        on_axis = ~(across > AXIS_TOLERANCE * point_distance)
+        in_front = on_axis & (along > 0)                                 # δ = 0
+
+        def delta_at(indices):                                           # δ, only where needed
+            return np.where(in_front[indices], 0.0, np.arctan2(across[indices], along[indices]))
+
+        np.divide(along, point_distance, out=cos_delta)
+        np.divide(across, point_distance, out=sin_delta)
+        np.divide(point_distance, sphere_radius, out=rho)
+        if camera_distance.shape[0] == 1 and sphere_radius.shape[0] == 1:
+            c = camera_distance / sphere_radius                          # (1,): one camera
+        else:
+            np.divide(camera_distance, sphere_radius, out=c)
+        cos_theta, sin_theta, valid, fallbacks = _solve_plane_halley(
+            c, rho, cos_delta, sin_delta, delta_at, in_front, newton_steps, work[13:]
+        )
+        # q = S + R (cos θ e1 + sin θ e2), e2 = perpendicular / |perpendicular|
+        across[on_axis] = 1.0                                            # there sin θ = 0
+        sin_theta *= sphere_radius
+        sin_theta /= across
+        cos_theta *= sphere_radius
+        for i in range(3):
+            column = out[:, i]
+            np.multiply(perpendicular[i], sin_theta, out=column)
+            np.multiply(cos_theta, e1[i], out=along)
+            column += along
+            column += sphere_center[:, i]
+    out[~valid] = np.nan
+    return valid, fallbacks
+
+
 def solve_reflection_points(
     scene_points: np.ndarray,
     camera_center: np.ndarray,
@@ -348,7 +712,8 @@ def solve_reflection_points(
     sphere_radius: float,
     *,
     newton_steps: int = 3,
-    method: str = "aberth",
+    method: str = "halley",
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Reflection points on the sphere whose mirror image of the camera centre reaches each p.
 
@@ -356,26 +721,63 @@ def solve_reflection_points(
     camera_center : (3,) or (n, 3) float, world units (per-point cameras, e.g. for Jacobians)
     sphere_center : (3,) or (n, 3) float, world units
     sphere_radius : float or (n,) float, world units
-    newton_steps : Newton polish steps of θ after the quartic (3 reach machine precision)
-    method : "aberth" (default, faster) or "eigvals" (companion matrices) for the quartic
+    newton_steps : Newton polish steps of θ after the quartic (3 reach machine precision), in the
+                   quartic methods and the fallback of "halley"
+    method : "halley" (default, fastest: bracketed Halley iteration on the half-angle form, the
+             quartic path with Aberth roots as the fallback for points that do not converge),
+             "aberth" or "eigvals" (roots of (Q) for every point; see the module docstring)
+    info : if a dict is given, ``info["fallbacks"]`` is set to the number of points that the
+           "halley" method handed to the quartic path (0 for the other methods)
     returns : reflection_points (n, 3) float64, world units, on the sphere (NaN where invalid);
               valid (n,) bool (False: inside the sphere, in the blind cone, non-finite, or
               unverified; see the module docstring)
     """
+    reflection_points, valid, blocks = _solve_in_blocks(
+        scene_points, camera_center, sphere_center, sphere_radius, newton_steps, method
+    )
+    fallbacks = sum(count for _, count in blocks)
+    if info is not None:
+        info["fallbacks"] = fallbacks
+    return reflection_points, valid
+
+
+def _solve_in_blocks(scene_points, camera_center, sphere_center, sphere_radius, newton_steps, method):
+    """solve_reflection_points block by block: returns the (n, 3) and (n,) outputs and a generator
+    that fills them, yielding (block slice, fallback count) after each block, so that a caller can
+    post-process a block while it is in cache (numpy is several times slower on whole arrays of
+    millions of rows, which allocate and fault fresh pages for every temporary)."""
+    if method not in METHODS:
+        raise ValueError(f"solve_reflection_points: unknown method {method!r}")
     scene_points = np.asarray(scene_points, dtype=np.float64).reshape(-1, 3)
     n = scene_points.shape[0]
-    camera_center = np.broadcast_to(np.asarray(camera_center, dtype=np.float64), (n, 3))
-    sphere_center = np.broadcast_to(np.asarray(sphere_center, dtype=np.float64), (n, 3))
-    sphere_radius = np.broadcast_to(np.asarray(sphere_radius, dtype=np.float64), (n,))
-    reflection_points = np.full((n, 3), np.nan)
-    valid = np.zeros(n, dtype=bool)
-    for start in range(0, n, CHUNK_SIZE):
-        block = slice(start, min(start + CHUNK_SIZE, n))
-        reflection_points[block], valid[block] = _solve_block(
-            scene_points[block], camera_center[block], sphere_center[block], sphere_radius[block],
-            newton_steps, method,
-        )
-    return reflection_points, valid
+
+    def rows(array, width):
+        array = np.asarray(array, dtype=np.float64).reshape((-1, width) if width else (-1,))
+        return array if array.shape[0] == 1 else np.broadcast_to(array, (n, width) if width else (n,))
+
+    camera_center, sphere_center, sphere_radius = rows(camera_center, 3), rows(sphere_center, 3), rows(sphere_radius, 0)
+    reflection_points = np.empty((n, 3))
+    valid = np.empty(n, dtype=bool)
+
+    def blocks():
+        work = _workspace(_BLOCK_ROWS, n) if method == "halley" else None
+        for start in range(0, n, CHUNK_SIZE):
+            block = slice(start, min(start + CHUNK_SIZE, n))
+            m = block.stop - block.start
+            per_block = [a if a.shape[0] == 1 else a[block] for a in (camera_center, sphere_center, sphere_radius)]
+            if method == "halley":
+                valid[block], count = _solve_block_halley(
+                    scene_points[block], *per_block, newton_steps, reflection_points[block], work[:, :m]
+                )
+            else:
+                camera, center = (np.broadcast_to(a, (m, 3)) for a in per_block[:2])
+                reflection_points[block], valid[block] = _solve_block_quartic(
+                    scene_points[block], camera, center, np.broadcast_to(per_block[2], (m,)), newton_steps, method
+                )
+                count = 0
+            yield block, count
+
+    return reflection_points, valid, blocks()
 
 
 def scene_points_to_pixels(
@@ -385,6 +787,9 @@ def scene_points_to_pixels(
     camera_center: np.ndarray,
     sphere_center: np.ndarray,
     sphere_radius: float,
+    *,
+    method: str = "halley",
+    info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixel of each scene point in the lightprobe photograph (paper 4.3).
 
@@ -392,19 +797,44 @@ def scene_points_to_pixels(
     intrinsics : camera.Intrinsics of the probe photograph
     camera_rotation : (3, 3) world-from-camera; camera_center : (3,) world units
     sphere_center : (3,) world units; sphere_radius : float, world units
+    method, info : as in solve_reflection_points
     returns : pixels (n, 2) float64 (top-left origin, centres at +0.5; NaN where invalid);
               valid (n,) bool: a verified reflection point exists, faces the camera
               ((q − S)·(C − q) > 0, within rounding at grazing) and projects in front of it. Pixels outside the image bounds
               are still valid: cropping is the caller's choice.
     """
-    reflection_points, valid = solve_reflection_points(scene_points, camera_center, sphere_center, sphere_radius)
-    normals = reflection_points - np.asarray(sphere_center, dtype=np.float64)
-    to_camera = np.asarray(camera_center, dtype=np.float64) - reflection_points
-    # Grazing reflection points (exactly on the silhouette) face the camera within rounding.
-    slack = SURFACE_TOLERANCE * np.linalg.norm(normals, axis=-1) * np.linalg.norm(to_camera, axis=-1)
-    with np.errstate(invalid="ignore"):
-        facing = np.einsum("ij,ij->i", normals, to_camera) >= -slack
-    pixels, in_front = project_points(reflection_points, intrinsics, camera_rotation, camera_center)
-    valid = valid & facing & in_front & np.isfinite(pixels).all(axis=1)
-    pixels[~valid] = np.nan
+    camera_center = np.asarray(camera_center, dtype=np.float64)
+    sphere_center = np.asarray(sphere_center, dtype=np.float64)
+    reflection_points, valid, blocks = _solve_in_blocks(
+        scene_points, camera_center, sphere_center, sphere_radius, 3, method
+    )
+    pixels = np.empty((reflection_points.shape[0], 2))
+    fallbacks = 0
+    for block, count in blocks:                                          # while the block is in cache
+        fallbacks += count
+        points = reflection_points[block]
+        # facing the camera: (q − S)·(C − q) >= 0, within rounding at grazing (the silhouette)
+        dot, normal_2, camera_2 = (np.zeros(points.shape[0]) for _ in range(3))
+        for i in range(3):
+            normal = points[:, i] - sphere_center[i]
+            to_camera = camera_center[i] - points[:, i]
+            dot += normal * to_camera
+            normal *= normal
+            normal_2 += normal
+            to_camera *= to_camera
+            camera_2 += to_camera
+        normal_2 *= camera_2
+        np.sqrt(normal_2, out=normal_2)
+        normal_2 *= -SURFACE_TOLERANCE
+        block_pixels, in_front = project_points(points, intrinsics, camera_rotation, camera_center)
+        ok = valid[block]                                                # a view: updates valid
+        with np.errstate(invalid="ignore"):
+            ok &= dot >= normal_2
+        ok &= in_front
+        ok &= np.isfinite(block_pixels[:, 0])
+        ok &= np.isfinite(block_pixels[:, 1])
+        block_pixels[~ok] = np.nan
+        pixels[block] = block_pixels
+    if info is not None:
+        info["fallbacks"] = fallbacks
     return pixels, valid

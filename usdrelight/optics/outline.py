@@ -19,16 +19,25 @@ direction ``(cos angle, sin angle)`` in pixel coordinates (so a positive angle t
 +y, i.e. clockwise on screen), ``angle`` in [-π/2, π/2). A conic is the symmetric (3, 3) matrix Q
 with ``[x, y, 1] Q [x, y, 1]ᵀ = 0`` on the curve and < 0 inside.
 
-Outline detection (:func:`detect_sphere_outline`) works on log-luminance: at the rim the chrome
-shows, at grazing reflection, almost exactly what is seen directly beside it, times its reflectance
-(about 0.9), so the rim is a small, *consistent* step (log 0.9 ≈ -0.1, darker inside) all around
-the sphere, while just inside it the whole hemisphere behind the sphere is compressed into a few
-pixels of busy texture. Stages: (1) coarse disc: a Hough vote of gradient directions for the centre,
-then the radius that maximises the median (over 360 rays) of the radial log-luminance derivative;
-(2) fine edges: along each ray the derivative peak near the expected rim, located sub-pixel by a
-least-squares parabola; (3) a robust ellipse: RANSAC over 5-point conics, then an IRLS
-gradient-weighted Fitzgibbon fit (Halir–Flusser form) with a Huber weight on the Sampson distance;
-(2)-(3) are repeated once with a narrow window around the fitted ellipse.
+Outline detection (:func:`detect_sphere_outline`): at the rim the chrome shows, at grazing
+reflection, what is seen directly beside it times its reflectance (about 0.9): a small step, darker
+inside, all around the sphere. Just inside, the reflected direction turns like 2·acos(r/r0) ≈
+2·sqrt(2(r0 − r)/r0), so the whole hemisphere behind the sphere is compressed into a few pixels: the
+profile there has a square-root singularity whose sign depends on the environment (this, not the
+step, dominates gradients at the rim, and biases a plain gradient-peak detector by ~0.5 px).
+Stages: (1) centre guess: a Hough vote of log-luminance gradient directions; (2a) along 360 rays,
+the places that look most like a rim over the whole radius range (evidence = log of the residual
+ratio smooth fit / rim-model fit, darker inside), then consensus by two rules (a 3-point circle
+RANSAC that counts each ray once, and a 5-point ellipse RANSAC restricted to sphere-like ellipses);
+(2b) sub-pixel rim points by fitting the rim profile model (step + sqrt + linear inside, linear
+outside, blurred by a Gaussian whose σ is chosen per image) in linear luminance, on a 0.05 px grid
+of rim positions refined by a parabola; (3) a robust ellipse: RANSAC over 5-point conics, then IRLS
+gradient-weighted Fitzgibbon fits (Halir–Flusser form) with a Huber weight on the Sampson distance.
+(2b)-(3) run MODEL_PASSES times; of the two consensus starts, the fit with more inliers wins.
+
+Known limits (tests/test_optics_outline.py, marked xfail): off-axis spheres are found 1-5 px off in
+the synthetic test scene, and an initial centre *and* radius together can lock onto a wrong rim;
+for a centred telephoto probe the outline is within 0.1 px.
 """
 
 from __future__ import annotations
@@ -43,9 +52,8 @@ from usdrelight.optics.camera import Intrinsics
 # ---- log-luminance and smoothing
 #: Luminance below this fraction of the 99th percentile is clamped before the logarithm.
 LOG_FLOOR_RELATIVE = 1e-4
-#: Gaussian smoothing (px) for the coarse disc search and for the sub-pixel edge location.
+#: Gaussian smoothing (px) of log-luminance for the Hough vote of the centre.
 COARSE_SMOOTHING_SIGMA_PX = 2.0
-EDGE_SMOOTHING_SIGMA_PX = 1.0
 
 # ---- coarse disc
 #: Radius search range, as fractions of min(height, width) (the sphere fills 40-80% of the height).
@@ -59,26 +67,15 @@ COARSE_MAX_VOTERS = 20000
 COARSE_ACCUMULATOR_CELLS = 160
 #: Rays cast from the centre for radial profiles.
 RAY_COUNT = 360
-#: Rays per circle, centre search half-width (px) and rounds of the coarse circle refinement.
-COARSE_CIRCLE_RAYS = 180
-COARSE_CENTER_SEARCH_PX = 6
-COARSE_REFINE_ROUNDS = 4
-#: A radius counts in the coarse profile only where at least this fraction of rays are in the image.
-MIN_RAYS_IN_IMAGE_FRACTION = 0.5
 
-# ---- sub-pixel edges along rays
-#: Profile sampling step (px) and the half-width (px) of the parabola fit around the peak.
+# ---- sub-pixel rim points along rays
+#: Profile sampling step (px) of the rim model fit.
 PROFILE_STEP_PX = 0.25
-PEAK_FIT_HALF_WIDTH_PX = 1.0
-#: Half-width of the search window around the coarse radius: max(px, fraction * radius).
-COARSE_WINDOW_MIN_PX = 6.0
-COARSE_WINDOW_FRACTION = 0.12
-#: Edge peaks weaker than this fraction of the median peak are dropped.
-MIN_PEAK_FRACTION = 0.3
 #: Rim model fit (stage 2b): samples over ±MODEL_SAMPLE_HALF_WIDTH_PX around the expected rim,
 #: candidate rim positions every MODEL_CANDIDATE_STEP_PX within ±MODEL_SEARCH_HALF_WIDTH_PX, and the
 #: Gaussian blurs (px) tried for the optics + pixel + interpolation kernel (one is chosen per image).
 MODEL_SAMPLE_HALF_WIDTH_PX = 5.0
+MODEL_INNER_HALF_WIDTH_PX = 5.0
 MODEL_SEARCH_HALF_WIDTH_PX = 2.0
 MODEL_CANDIDATE_STEP_PX = 0.05
 MODEL_BLUR_SIGMAS_PX = (0.4, 0.55, 0.75, 1.0, 1.4, 2.0)
@@ -90,9 +87,13 @@ SEARCH_RADIUS_STEP_PX = 0.5
 SEARCH_BLUR_SIGMA_PX = 0.75
 SEARCH_MIN_EVIDENCE = 1.0
 SEARCH_CANDIDATES_PER_RAY = 4
+#: Circle RANSAC over the stage-2a candidates: hypotheses, inlier band max(px, fraction · r).
+CIRCLE_RANSAC_HYPOTHESES = 4000
+CIRCLE_THRESHOLD_PX = 2.0
+CIRCLE_THRESHOLD_FRACTION = 0.03
 #: Ellipse RANSAC threshold (px) for the coarse rim points of stage 2a (on a 0.5 px grid).
 SEARCH_RANSAC_THRESHOLD_PX = 1.5
-#: Model-fit passes after the first (derivative-peak) ellipse.
+#: Model-fit passes after the first (stage-2a) ellipse.
 MODEL_PASSES = 2
 
 # ---- robust ellipse
@@ -109,6 +110,10 @@ MIN_EDGE_POINTS = 24
 MIN_INLIER_FRACTION = 0.5
 MAX_OUTLINE_RMS_PX = 1.0
 MAX_AXIS_RATIO = 2.0
+#: Median rim step (relative luminance drop into the sphere) required: chrome reflects <= ~98%.
+MIN_RIM_CONTRAST = 0.02
+#: Coarse ellipse hypotheses must be rounder than this (spheres within ~45° of the optical axis).
+MAX_HYPOTHESIS_AXIS_RATIO = 1.4
 
 _FIX = "author relight:sphereCenterPixel / relight:sphereRadiusPixels on the probe"
 
@@ -273,18 +278,36 @@ def _ellipse_radius_along(conic: np.ndarray, center: np.ndarray, angles: np.ndar
     return (-linear + np.sqrt(np.maximum(linear**2 - 4 * quadratic * constant, 0.0))) / (2 * quadratic)
 
 
+def _plausible_outlines(conics: np.ndarray, semi_axis_range) -> np.ndarray:
+    """(k,) bool: ellipse conics whose semi-axes lie in ``semi_axis_range`` with a sphere-like ratio."""
+    quadratic = conics[:, :2, :2]
+    with np.errstate(all="ignore"):
+        center = np.linalg.solve(quadratic + 1e-300 * np.eye(2), -conics[:, :2, 2:])[..., 0]
+        value = conics[:, 2, 2] + np.einsum("ki,ki->k", conics[:, 2, :2], center)
+        eigenvalues = np.linalg.eigvalsh(quadratic) / -value[:, None]
+        semi_axes = 1.0 / np.sqrt(eigenvalues)
+    ok = np.all(np.isfinite(semi_axes), axis=1) & np.all(eigenvalues > 0, axis=1)
+    ok &= (semi_axes.min(axis=1) >= semi_axis_range[0]) & (semi_axes.max(axis=1) <= semi_axis_range[1])
+    return ok & (semi_axes.max(axis=1) <= MAX_HYPOTHESIS_AXIS_RATIO * semi_axes.min(axis=1))
+
+
 def fit_ellipse_robust(
     points: np.ndarray,
     rng: np.random.Generator,
     threshold_px: float = ELLIPSE_RANSAC_THRESHOLD_PX,
     hypotheses_count: int = ELLIPSE_RANSAC_HYPOTHESES,
     groups: np.ndarray | None = None,
+    weights: np.ndarray | None = None,
+    semi_axis_range: tuple[float, float] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """RANSAC over 5-point conics, then IRLS (Huber on the Sampson distance) direct fits.
 
     points : (m, 2) px; threshold_px : RANSAC inlier distance (Sampson), px
-    groups : (m,) ascending ints or None: a hypothesis scores the number of groups (rays) with an
-        inlier, so that several candidates along one ray count once
+    groups : (m,) ascending ints or None: a hypothesis scores, per group (ray), the largest weight
+        of its inliers there, so that several candidates along one ray count once
+    weights : (m,) >= 0 or None (ones): e.g. the rim evidence of each candidate
+    semi_axis_range : (min, max) px or None: hypotheses must have both semi-axes in it and an axis
+        ratio <= MAX_AXIS_RATIO (a sphere's outline)
     returns : conic (3, 3), inliers (m,) bool. Raises ValueError if no ellipse.
     """
     m = points.shape[0]
@@ -296,13 +319,16 @@ def fit_ellipse_robust(
     distinct = np.all(np.diff(pick, axis=1) > 0, axis=1)                  # samples with repeats are dropped
     hypotheses = normaliser.T @ _conics_through_five(normalised[pick]) @ normaliser
     is_ellipse = distinct & (np.linalg.det(hypotheses[:, :2, :2]) > 0)
+    if semi_axis_range is not None:
+        is_ellipse &= _plausible_outlines(hypotheses, semi_axis_range)
     distances = sampson_distance(hypotheses, points)
     within = np.where(is_ellipse[:, None], distances < threshold_px, False)
+    weighted = within * (np.ones(m) if weights is None else np.asarray(weights, dtype=np.float64))
     if groups is None:
-        support = within.sum(axis=1)
+        support = weighted.sum(axis=1)
     else:
         starts = np.flatnonzero(np.r_[True, np.diff(groups) > 0])
-        support = (np.add.reduceat(within, starts, axis=1) > 0).sum(axis=1)
+        support = np.maximum.reduceat(weighted, starts, axis=1).sum(axis=1)
     inliers = distances[np.argmax(support)] < threshold_px
     if inliers.sum() < 5:
         raise ValueError("no ellipse supported by 5 or more rim points")
@@ -369,11 +395,6 @@ def _log_luminance(image_luminance: np.ndarray) -> np.ndarray:
     return np.log(np.maximum(image, LOG_FLOOR_RELATIVE * reference))
 
 
-def _radial_derivative(gradient_x, gradient_y, center, radii, angles) -> np.ndarray:
-    """d(log L)/dr sampled at (rays, radii): radii (rays, k) px, angles (rays,) rad."""
-    cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
-    x, y = center[0] + radii * cos, center[1] + radii * sin
-    return _bilinear(gradient_x, x, y) * cos + _bilinear(gradient_y, x, y) * sin
 
 
 # --------------------------------------------------------------------------------------------
@@ -406,55 +427,10 @@ def _hough_center(gradient_x, gradient_y, radius_range, rng) -> np.ndarray:
     return np.array([(best_x + 0.5) * cell, (best_y + 0.5) * cell])
 
 
-def _coarse_radius(gradient_x, gradient_y, center, radius_range) -> float:
-    """Radius maximising the median over rays of d(log L)/dr (the rim's consistent step)."""
-    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
-    radii = np.arange(radius_range[0], radius_range[1], 0.5)
-    derivative = _radial_derivative(gradient_x, gradient_y, center, np.broadcast_to(radii, (RAY_COUNT, radii.size)), angles)
-    in_image = np.isfinite(derivative).mean(axis=0) >= MIN_RAYS_IN_IMAGE_FRACTION
-    if not np.any(in_image):
-        raise CalibrationError("no sphere found: no circle around the voted centre fits in the image", fix=_FIX)
-    with np.errstate(all="ignore"):
-        profile = np.where(in_image, np.nanmedian(np.where(np.isfinite(derivative), derivative, np.nan), axis=0), -np.inf)
-    best = int(np.argmax(profile))
-    if not profile[best] > 0:
-        raise CalibrationError("no sphere found: no consistent rim (darker inside) around the voted centre", fix=_FIX)
-    return float(radii[best])
 
 
-def _circle_scores(gradient_x, gradient_y, centers, radii) -> np.ndarray:
-    """Median over rays of d(log L)/dr on circles: centers (k, 2), radii (k,) -> (k,) (NaN: off image)."""
-    angles = np.linspace(0.0, 2 * np.pi, COARSE_CIRCLE_RAYS, endpoint=False)
-    cos, sin = np.cos(angles), np.sin(angles)
-    x = centers[:, 0:1] + radii[:, None] * cos
-    y = centers[:, 1:2] + radii[:, None] * sin
-    derivative = _bilinear(gradient_x, x, y) * cos + _bilinear(gradient_y, x, y) * sin
-    enough = np.isfinite(derivative).mean(axis=1) >= MIN_RAYS_IN_IMAGE_FRACTION
-    with np.errstate(all="ignore"):
-        return np.where(enough, np.nanmedian(derivative, axis=1), np.nan)
 
 
-def _refine_circle(gradient_x, gradient_y, center, radius_range, radius=None):
-    """Coordinate ascent of the circle score: radius over the whole range, then a local (x, y, r) grid."""
-    for _ in range(COARSE_REFINE_ROUNDS):
-        if radius is None:
-            radius = _coarse_radius(gradient_x, gradient_y, center, radius_range)
-        shifts = np.arange(-COARSE_CENTER_SEARCH_PX, COARSE_CENTER_SEARCH_PX + 0.5)
-        radius_shifts = np.arange(-2.0, 2.01, 0.5)
-        dx, dy, dr = np.meshgrid(shifts, shifts, radius_shifts, indexing="ij")
-        centers = center + np.stack([dx.ravel(), dy.ravel()], axis=1)
-        scores = _circle_scores(gradient_x, gradient_y, centers, radius + dr.ravel())
-        if not np.any(np.isfinite(scores)):
-            break
-        best = int(np.nanargmax(scores))
-        moved = np.hypot(dx.ravel()[best], dy.ravel()[best])
-        center, radius = centers[best], radius + dr.ravel()[best]
-        if moved < 1.0:
-            break
-        radius = None if moved > 2.0 else radius
-    if radius is None:
-        radius = _coarse_radius(gradient_x, gradient_y, center, radius_range)
-    return center, radius
 
 
 # --------------------------------------------------------------------------------------------
@@ -462,37 +438,6 @@ def _refine_circle(gradient_x, gradient_y, center, radius_range, radius=None):
 # --------------------------------------------------------------------------------------------
 
 
-def _rim_points(gradient_x, gradient_y, center, expected_radii, half_window) -> np.ndarray:
-    """Sub-pixel rim points: the d(log L)/dr peak near ``expected_radii`` along each ray.
-
-    expected_radii : (RAY_COUNT,) px from ``center``; returns : (m, 2) px (rays without a peak dropped)
-    """
-    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
-    offsets = np.arange(-half_window, half_window + 0.5 * PROFILE_STEP_PX, PROFILE_STEP_PX)
-    radii = expected_radii[:, None] + offsets[None, :]
-    derivative = _radial_derivative(gradient_x, gradient_y, center, radii, angles)
-    usable = np.isfinite(derivative).all(axis=1)
-    derivative = np.where(np.isfinite(derivative), derivative, -np.inf)
-    peak = np.argmax(derivative, axis=1)
-    k = int(round(PEAK_FIT_HALF_WIDTH_PX / PROFILE_STEP_PX))
-    usable &= (peak >= k) & (peak < offsets.size - k)
-    window = np.clip(peak[:, None] + np.arange(-k, k + 1)[None, :], 0, offsets.size - 1)
-    values = np.take_along_axis(derivative, window, axis=1)
-    values = np.where(np.isfinite(values), values, 0.0)
-    # least-squares parabola y = a t² + b t + c on the symmetric grid t = -k..k (steps)
-    t = np.arange(-k, k + 1, dtype=np.float64)
-    t2_centered = t**2 - np.mean(t**2)
-    curvature = values @ t2_centered / np.sum(t2_centered**2)
-    slope = values @ t / np.sum(t**2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        shift = np.where(curvature < 0, -slope / (2 * curvature), np.nan)
-    strength = derivative[np.arange(RAY_COUNT), peak]
-    usable &= np.isfinite(shift) & (np.abs(shift) <= k) & (strength > 0)
-    if usable.sum() >= MIN_EDGE_POINTS:
-        usable &= strength >= MIN_PEAK_FRACTION * np.median(strength[usable])
-    radius = expected_radii + offsets[peak] + shift * PROFILE_STEP_PX
-    points = center + radius[:, None] * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    return points[usable]
 
 
 def _blurred_rim_basis_table(sigma: float, half_width: float):
@@ -527,7 +472,8 @@ def _rim_points_search(log_luminance, center, radius_range) -> np.ndarray:
 
     Evidence of a rim at r: log(residual of a smooth fit (1, u) / residual of the rim model) of the
     profile sampled around r, counted only where the rim model's step is darker inside.
-    returns : points (m, 2) px (up to SEARCH_CANDIDATES_PER_RAY per ray), ray_index (m,) ascending
+    returns : points (m, 2) px (up to SEARCH_CANDIDATES_PER_RAY per ray), ray_index (m,) ascending,
+        evidence (m,)
     """
     angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
     offsets = np.arange(-SEARCH_SAMPLE_HALF_WIDTH_PX, SEARCH_SAMPLE_HALF_WIDTH_PX + 1e-9, 0.5)
@@ -553,8 +499,47 @@ def _rim_points_search(log_luminance, center, radius_range) -> np.ndarray:
     keep = np.take_along_axis(local_maximum, ranked, axis=1)
     ray_index = np.broadcast_to(np.arange(RAY_COUNT)[:, None], ranked.shape)[keep]
     radius = radii[ranked[keep]]
+    strength = np.take_along_axis(evidence, ranked, axis=1)[keep]
     points = center + radius[:, None] * np.stack([np.cos(angles[ray_index]), np.sin(angles[ray_index])], axis=1)
-    return points, ray_index
+    return points, ray_index, strength
+
+
+def _circle_consensus(points, ray_index, evidence, radius_range, rng) -> np.ndarray:
+    """The rim candidates of the best-supported circle (3-point RANSAC), one per ray.
+
+    A circle scores, per ray, the largest rim evidence among its candidates within
+    max(CIRCLE_THRESHOLD_PX, CIRCLE_THRESHOLD_FRACTION·r) of it (the outline is an ellipse only
+    slightly off a circle); its closest candidate on each supporting ray is returned, (m, 2) px.
+    """
+    m = points.shape[0]
+    if m < 3:
+        raise CalibrationError("no sphere found: too few rim candidates", fix=_FIX)
+    pick = rng.integers(0, m, (CIRCLE_RANSAC_HYPOTHESES, 3))
+    a, b, c = points[pick[:, 0]], points[pick[:, 1]], points[pick[:, 2]]
+    # circumcentre of the triangle (a, b, c)
+    ab, ac = b - a, c - a
+    cross = ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = (ac[:, 1] * np.sum(ab**2, 1) - ab[:, 1] * np.sum(ac**2, 1)) / (2 * cross)
+        uy = (ab[:, 0] * np.sum(ac**2, 1) - ac[:, 0] * np.sum(ab**2, 1)) / (2 * cross)
+    centers = a + np.stack([ux, uy], axis=1)
+    radii = np.hypot(ux, uy)
+    plausible = np.isfinite(radii) & (radii >= radius_range[0]) & (radii <= radius_range[1])
+    plausible &= (ray_index[pick[:, 0]] != ray_index[pick[:, 1]]) & (ray_index[pick[:, 1]] != ray_index[pick[:, 2]])
+    centers, radii = centers[plausible], radii[plausible]
+    if radii.size == 0:
+        raise CalibrationError("no sphere found: no circle through the rim candidates fits the size range", fix=_FIX)
+    distance = np.abs(np.linalg.norm(points[None] - centers[:, None], axis=2) - radii[:, None])
+    threshold = np.maximum(CIRCLE_THRESHOLD_PX, CIRCLE_THRESHOLD_FRACTION * radii)[:, None]
+    starts = np.flatnonzero(np.r_[True, np.diff(ray_index) > 0])
+    support = np.maximum.reduceat(np.where(distance < threshold, evidence, 0.0), starts, axis=1).sum(axis=1)
+    best = int(np.argmax(support))
+    close = distance[best] < threshold[best]
+    # the closest supporting candidate per ray
+    order = np.lexsort((distance[best], ray_index))
+    first_of_ray = np.r_[True, np.diff(ray_index[order]) > 0]
+    chosen = order[first_of_ray & close[order]]
+    return points[chosen]
 
 
 def _rim_points_model(log_luminance, center, expected_radii):
@@ -564,10 +549,11 @@ def _rim_points_model(log_luminance, center, expected_radii):
     is fitted by linear least squares in the basis of :func:`_blurred_rim_basis_table`; the
     candidate with the least residual wins (σ: the one best over all rays; r0: per ray, refined by
     a parabola through the residuals).
-    expected_radii : (RAY_COUNT,) px from ``center``; returns : (m, 2) px
+    expected_radii : (RAY_COUNT,) px from ``center``
+    returns : points (m, 2) px; contrast (m,): the rim step relative to the profile's mean (> 0)
     """
     angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
-    offsets = np.arange(-MODEL_SAMPLE_HALF_WIDTH_PX, MODEL_SAMPLE_HALF_WIDTH_PX + 1e-9, PROFILE_STEP_PX)
+    offsets = np.arange(-MODEL_INNER_HALF_WIDTH_PX, MODEL_SAMPLE_HALF_WIDTH_PX + 1e-9, PROFILE_STEP_PX)
     candidates = np.arange(-MODEL_SEARCH_HALF_WIDTH_PX, MODEL_SEARCH_HALF_WIDTH_PX + 1e-9, MODEL_CANDIDATE_STEP_PX)
     radii = expected_radii[:, None] + offsets[None, :]
     cos, sin = np.cos(angles)[:, None], np.sin(angles)[:, None]
@@ -601,7 +587,7 @@ def _rim_points_model(log_luminance, center, expected_radii):
     usable &= interior & (step_coefficient < 0) & (np.abs(shift) <= 1.0)    # darker inside
     radius = expected_radii + candidates[index] + np.clip(shift, -1, 1) * MODEL_CANDIDATE_STEP_PX
     points = center + radius[:, None] * np.concatenate([cos, sin], axis=1)
-    return points[usable]
+    return points[usable], -step_coefficient[usable]
 
 
 # --------------------------------------------------------------------------------------------
@@ -609,17 +595,36 @@ def _rim_points_model(log_luminance, center, expected_radii):
 # --------------------------------------------------------------------------------------------
 
 
-def _fit_rim(points, rng, threshold_px=ELLIPSE_RANSAC_THRESHOLD_PX, hypotheses_count=ELLIPSE_RANSAC_HYPOTHESES, weights=None):
+def _fit_rim(points, rng, threshold_px=ELLIPSE_RANSAC_THRESHOLD_PX, hypotheses_count=ELLIPSE_RANSAC_HYPOTHESES,
+             groups=None, weights=None, semi_axis_range=None):
     if points.shape[0] < MIN_EDGE_POINTS:
         raise CalibrationError(
             f"no sphere found: only {points.shape[0]} of {RAY_COUNT} rays show a rim edge", fix=_FIX
         )
     try:
-        conic, inliers = fit_ellipse_robust(points, rng, threshold_px, hypotheses_count, weights)
+        conic, inliers = fit_ellipse_robust(points, rng, threshold_px, hypotheses_count, groups, weights, semi_axis_range)
         ellipse = conic_to_ellipse(conic)
     except ValueError as err:
         raise CalibrationError(f"no sphere found: the rim points do not form an ellipse ({err})", fix=_FIX) from err
     return conic, ellipse, points, inliers
+
+
+def _refine_rim(log_luminance, conic, rng):
+    """Stage 2b-3: MODEL_PASSES of model-fitted rim points around the ellipse, each refitted."""
+    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
+    result, contrast = None, 0.0
+    for _ in range(MODEL_PASSES):
+        center = conic_to_ellipse(conic)[0]
+        points, contrasts = _rim_points_model(log_luminance, center, _ellipse_radius_along(conic, center, angles))
+        try:
+            result = _fit_rim(points, rng)
+        except CalibrationError:
+            break
+        conic = result[0]
+        contrast = float(np.median(contrasts[result[3]])) if result[3].any() else 0.0
+    if result is None:
+        return conic, conic_to_ellipse(conic), np.zeros((0, 2)), np.zeros(0, dtype=bool), 0.0
+    return (*result, contrast)
 
 
 def detect_sphere_outline(
@@ -650,15 +655,22 @@ def detect_sphere_outline(
         radius_range = (max(2.0, 0.85 * initial_radius), 1.15 * initial_radius)
 
     # ---- stage 2a: along each ray, the most rim-like place over the whole radius range
-    points, ray_index = _rim_points_search(log_luminance, center, radius_range)
-    conic, (center_fit, _, _), _, _ = _fit_rim(
-        points, rng, SEARCH_RANSAC_THRESHOLD_PX, SEARCH_RANSAC_HYPOTHESES, ray_index
-    )
-    angles = np.linspace(0.0, 2 * np.pi, RAY_COUNT, endpoint=False)
-    for _ in range(MODEL_PASSES):
-        expected = _ellipse_radius_along(conic, center_fit, angles)
-        points = _rim_points_model(log_luminance, center_fit, expected)
-        conic, (center_fit, semi_axes, angle), points, inliers = _fit_rim(points, rng)
+    candidates, ray_index, evidence = _rim_points_search(log_luminance, center, radius_range)
+    starts = []                                  # two consensus rules; the better final fit wins
+    try:
+        starts.append(_fit_rim(_circle_consensus(candidates, ray_index, evidence, radius_range, rng), rng,
+                               SEARCH_RANSAC_THRESHOLD_PX)[0])
+    except CalibrationError:
+        pass
+    try:
+        starts.append(_fit_rim(candidates, rng, SEARCH_RANSAC_THRESHOLD_PX, SEARCH_RANSAC_HYPOTHESES, ray_index,
+                               evidence, (0.8 * radius_range[0], 1.25 * radius_range[1]))[0])
+    except CalibrationError:
+        pass
+    if not starts:
+        raise CalibrationError("no sphere found: the rim candidates do not form an ellipse", fix=_FIX)
+    fits = [_refine_rim(log_luminance, conic, rng) for conic in starts]
+    conic, (center_fit, semi_axes, angle), points, inliers, contrast = max(fits, key=lambda fit: fit[3].sum())
 
     # ---- acceptance
     rms = float(np.sqrt(np.mean(sampson_distance(conic, points[inliers]) ** 2)))
@@ -668,6 +680,8 @@ def detect_sphere_outline(
         problems.append(f"only {inlier_fraction:.0%} of the rim fits one ellipse")
     if rms > MAX_OUTLINE_RMS_PX:
         problems.append(f"rim RMS {rms:.2f} px")
+    if contrast < MIN_RIM_CONTRAST:
+        problems.append(f"the rim step is {contrast:.1%} (a chrome sphere shows >= {MIN_RIM_CONTRAST:.0%})")
     if semi_axes[0] > MAX_AXIS_RATIO * semi_axes[1]:
         problems.append(f"axis ratio {semi_axes[0] / semi_axes[1]:.2f} is not a sphere's outline")
     if problems:
