@@ -9,4 +9,5 @@ through the USD attributes named in ``usdrelight/usd/tokens.py``.
 #: Pipeline order (foundation -> calibration -> radiance -> reflectance -> relight).
 STAGE_MODULES = (
     "usdrelight.stages.calibrate",
+    "usdrelight.stages.radiance",
 )

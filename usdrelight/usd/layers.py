@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 from typing import Any, Iterable
 
-from pxr import Sdf, Usd
+from pxr import Sdf, Usd, Vt
 
 from usdrelight.atomic import atomic_output_path
 
@@ -52,7 +52,9 @@ def write_fallback_types(layer: Sdf.Layer) -> None:
 def set_provenance(layer: Sdf.Layer, provenance: dict[str, Any], working_color_space: str) -> None:
     """Record provenance and the working colour space in ``customLayerData``."""
     data = dict(layer.customLayerData)
-    stamped = dict(provenance)
+    # Python lists do not round-trip through customLayerData: author typed string arrays.
+    stamped = {key: Vt.StringArray([str(v) for v in value]) if isinstance(value, (list, tuple)) else value
+               for key, value in provenance.items()}
     stamped[CREATED_AT_KEY] = _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat()
     data[tokens.PROVENANCE_KEY] = stamped
     data[tokens.WORKING_COLOR_SPACE_KEY] = working_color_space

@@ -1,0 +1,143 @@
+"""Back-projection of probe radiance onto the geometry (paper section 4.4, exact).
+
+Every texel of a per-triangle atlas (geometry/atlas.py) is a world point P on its triangle. Its
+radiance under lighting condition i comes from
+
+1. the probe LP_i, when the sphere sees P: Alhazen gives the reflection point x whose reflected
+   ray reaches P, the segment x -> P must be unblocked, and the photo is sampled at x's pixel;
+2. else the paired input view I_i, when it sees P (section 5.2.1: "from either I_i when visible in
+   I_i, or LL_i"): P projects inside the image and the segment camera -> P is unblocked;
+3. else it is *unknown* (alpha 0, source 0), never silently zero.
+
+Unlike the paper, which looks texels up in the lat-long map LL_i through the position map, this
+solves Alhazen per texel: the same exact mapping without a second resampling (and its blur).
+
+Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
+(the disc of radius r_px pixels maps to ~4π sr: dω ≈ 4π / (π r_px²) = 4 / r_px² per pixel). A
+surface at distance d from S therefore receives one probe sample per ~(2 d / r_px) of length
+(more at grazing incidence); finer texels would pretend detail the probe cannot give. Texels are
+sized to that footprint, times ``texel_scale``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from usdrelight.geometry import atlas as atlas_layout
+from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN, ProbeView
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.optics.alhazen import solve_reflection_points
+from usdrelight.optics.camera import Intrinsics, project_points
+from usdrelight.optics.probe_sampling import bilinear_sample
+
+SOURCE_UNKNOWN, SOURCE_PROBE, SOURCE_VIEW = 0, 1, 2
+
+
+@dataclass
+class ViewImage:
+    """An input view (radiance already exposure-corrected) and its camera."""
+
+    radiance: np.ndarray  # (H, W, 3) float32
+    valid: np.ndarray  # (H, W) bool
+    intrinsics: Intrinsics
+    camera_rotation: np.ndarray
+    camera_center: np.ndarray
+
+
+@dataclass
+class Backprojection:
+    atlas: atlas_layout.Atlas
+    radiance: np.ndarray  # (h, w, 3) float32 atlas, 0 where unknown
+    source: np.ndarray  # (h, w) uint8: SOURCE_*
+    triangle_radiance: np.ndarray  # (T, 3) float32 mean over known texels (NaN when none)
+    triangle_source: np.ndarray  # (T,) uint8 majority source of the triangle's texels
+    known_fraction: float  # fraction of texels with a known radiance
+
+
+def texel_world_sizes(scene: SceneMesh, sphere_center: np.ndarray, outline_radius_pixels: float,
+                      texel_scale: float = 1.0) -> np.ndarray:
+    """(T,) target texel size per triangle: the probe's footprint 2 d / r_px at its centroid."""
+    distance = np.linalg.norm(scene.centroids - sphere_center, axis=1)
+    return texel_scale * 2.0 * distance / max(outline_radius_pixels, 1.0)
+
+
+def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: ViewImage | None, *,
+                texel_scale: float = 1.0) -> Backprojection:
+    corners = scene.triangle_vertices
+    edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2)
+    sizes = atlas_layout.cell_sizes(edges, texel_world_sizes(scene, probe.sphere_center, probe.outline_radius, texel_scale))
+    atlas = atlas_layout.pack(sizes)
+    texel_index = np.flatnonzero(atlas.texel_triangle.ravel() >= 0)
+    triangle = atlas.texel_triangle.ravel()[texel_index]
+    uv = atlas.texel_barycentric.reshape(-1, 2)[texel_index]
+    points = (corners[triangle, 0] * (1.0 - uv[:, :1] - uv[:, 1:]) + corners[triangle, 1] * uv[:, :1]
+              + corners[triangle, 2] * uv[:, 1:])
+
+    values = np.zeros((texel_index.size, 3), dtype=np.float32)
+    source = np.zeros(texel_index.size, dtype=np.uint8)
+    from_probe, probe_values = _from_probe(caster, probe, points)
+    values[from_probe] = probe_values[from_probe]
+    source[from_probe] = SOURCE_PROBE
+    if view is not None:
+        remaining = np.flatnonzero(~from_probe)
+        from_view, view_values = _from_view(caster, view, points[remaining])
+        values[remaining[from_view]] = view_values[from_view]
+        source[remaining[from_view]] = SOURCE_VIEW
+
+    radiance = np.zeros((atlas.height * atlas.width, 3), dtype=np.float32)
+    radiance[texel_index] = values
+    source_image = np.zeros(atlas.height * atlas.width, dtype=np.uint8)
+    source_image[texel_index] = source
+    known = source > 0
+    triangle_radiance = _mean_per_triangle(triangle[known], values[known], scene.triangle_count)
+    triangle_source = _majority_source(triangle, source, scene.triangle_count)
+    return Backprojection(atlas, radiance.reshape(atlas.height, atlas.width, 3),
+                          source_image.reshape(atlas.height, atlas.width), triangle_radiance, triangle_source,
+                          float(known.mean()) if known.size else 0.0)
+
+
+def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    reflection, valid = solve_reflection_points(points, probe.camera_center, probe.sphere_center, probe.sphere_radius)
+    pixels, in_front = project_points(np.where(valid[:, None], reflection, probe.sphere_center), probe.intrinsics,
+                                      probe.camera_rotation, probe.camera_center)
+    valid &= in_front
+    segment = points - reflection
+    length = np.linalg.norm(segment, axis=1)
+    check = np.flatnonzero(valid)
+    blocked = caster.occluded(reflection[check], segment[check] / length[check, None],
+                              length[check] * (1.0 - OCCLUSION_MARGIN), t_min=probe.sphere_radius * OCCLUSION_MARGIN)
+    valid[check[blocked]] = False
+    values, sampled = bilinear_sample(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid)
+    return valid & sampled, values
+
+
+def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pixels, in_front = project_points(points, view.intrinsics, view.camera_rotation, view.camera_center)
+    segment = points - view.camera_center
+    length = np.linalg.norm(segment, axis=1)
+    check = np.flatnonzero(in_front)
+    blocked = caster.occluded(np.broadcast_to(view.camera_center, (check.size, 3)), segment[check] / length[check, None],
+                              length[check] * (1.0 - OCCLUSION_MARGIN))
+    visible = in_front.copy()
+    visible[check[blocked]] = False
+    values, sampled = bilinear_sample(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid)
+    return visible & sampled, values
+
+
+def _mean_per_triangle(triangle: np.ndarray, values: np.ndarray, count: int) -> np.ndarray:
+    sums = np.zeros((count, 3), dtype=np.float64)
+    np.add.at(sums, triangle, values)
+    hits = np.bincount(triangle, minlength=count).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = sums / hits[:, None]
+    mean[hits == 0] = np.nan
+    return mean.astype(np.float32)
+
+
+def _majority_source(triangle: np.ndarray, source: np.ndarray, count: int) -> np.ndarray:
+    votes = np.zeros((count, 3), dtype=np.int64)
+    np.add.at(votes, (triangle, source.astype(np.int64)), 1)
+    return np.argmax(votes, axis=1).astype(np.uint8)

@@ -1,0 +1,146 @@
+"""Radiance registration of one calibrated probe (paper section 4.3, without "scene at infinity").
+
+For every pixel of a latitude-longitude map centred on the sphere centre S:
+
+1. **position map** -- cast a ray from S along the pixel's direction ω: the first scene point p it
+   hits (triangle, barycentrics, distance), or *distant* when the ray leaves the scene (a window,
+   the sky);
+2. **Alhazen** -- solve for the point x on the sphere whose mirror reflection sends the camera's
+   view to p (optics/alhazen.py), hence p's pixel q in the probe photo; for a distant pixel the
+   reflected ray must be parallel to ω, i.e. p at infinity along ω;
+3. **visibility** -- the reflected segment x -> p (or ray x -> ∞ along ω) must not be blocked by
+   other geometry: it is *not* the ray from S, and near surfaces the two differ;
+4. **resampling** -- radiance L(p) = photo(q) / ρ_sphere (bilinear).
+
+Also: the *naive* map (HDRShop/skylibs: orthographic camera, scene at infinity; see
+optics/probe_sampling.py) and the **distortion image** (section 4.5): for every p, the distance to
+the point b that the naive reading of the same probe pixel q puts p's radiance on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.optics import latlong
+from usdrelight.optics.alhazen import solve_reflection_points
+from usdrelight.optics.camera import Intrinsics, project_points
+from usdrelight.optics.probe_sampling import bilinear_sample, naive_directions_to_pixels, naive_pixels_to_directions
+
+#: Distance, in sphere radii, at which a distant direction's point is placed for Alhazen (the
+#: reflected ray's angle to ω is then below R / (FAR * R) ~ 1e-7 rad).
+DISTANT_POINT_RADII = 1.0e7
+#: Fraction of the segment x -> p left out at both ends of the occlusion test (self-hits at p and
+#: at the sphere's own surface are not occluders).
+OCCLUSION_MARGIN = 1.0e-4
+
+
+@dataclass
+class ProbeView:
+    """A calibrated probe: its photo (already divided by the sphere reflectance) and its pose."""
+
+    radiance: np.ndarray  # (H, W, 3) float32, working colour space
+    valid: np.ndarray  # (H, W) bool
+    intrinsics: Intrinsics
+    camera_rotation: np.ndarray  # (3, 3)
+    camera_center: np.ndarray  # (3,)
+    sphere_center: np.ndarray  # (3,)
+    sphere_radius: float
+    outline_center: np.ndarray  # (2,) pixels, for the naive model
+    outline_radius: float  # pixels, for the naive model
+
+
+@dataclass
+class LatlongMaps:
+    """All per-pixel outputs of :func:`register_probe` (H x W lat-long maps)."""
+
+    width: int
+    height: int
+    radiance: np.ndarray  # (H, W, 3) float32, 0 where invalid
+    valid: np.ndarray  # (H, W) bool: radiance known (local or distant)
+    hit: np.ndarray  # (H, W) bool: the ray from S hit geometry
+    distant: np.ndarray  # (H, W) bool: the ray from S left the scene
+    position: np.ndarray  # (H, W, 3) float64 world, NaN where no hit
+    distance: np.ndarray  # (H, W) float64 |p - S|, inf where no hit
+    triangle: np.ndarray  # (H, W) int64, -1 where no hit
+    probe_pixel: np.ndarray  # (H, W, 2) continuous probe pixel read, NaN where invalid
+    occluded: np.ndarray  # (H, W) bool: the reflected segment is blocked
+    naive_radiance: np.ndarray  # (H, W, 3) float32
+    naive_valid: np.ndarray  # (H, W) bool
+    distortion: np.ndarray  # (H, W) float64 |p - b|, NaN where undefined
+    back_facing_fraction: float  # fraction of hits seen from behind (S inside geometry?)
+
+
+def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView, width: int, height: int,
+                   up_axis: str = "Y") -> LatlongMaps:
+    """Build the corrected and naive lat-long maps, position map and distortion image of a probe."""
+    directions = latlong.latlong_grid_directions(width, height, up_axis=up_axis).reshape(-1, 3)
+    n = directions.shape[0]
+    origins = np.broadcast_to(probe.sphere_center, directions.shape)
+
+    # --- 1. position map: what the sphere centre sees -----------------------------------------
+    hits = caster.intersect(origins, directions, t_min=probe.sphere_radius)
+    distant = ~hits.hit
+    back_facing = hits.hit & (np.einsum("ij,ij->i", face_normals[np.maximum(hits.triangle, 0)], directions) > 0)
+
+    # --- 2. Alhazen: the reflection point of every p (distant: p at infinity along ω) ----------
+    targets = np.where(hits.hit[:, None], hits.points,
+                       probe.sphere_center + directions * (DISTANT_POINT_RADII * probe.sphere_radius))
+    reflection_points, solvable = solve_reflection_points(targets, probe.camera_center, probe.sphere_center,
+                                                          probe.sphere_radius)
+    pixels, in_front = project_points(np.where(solvable[:, None], reflection_points, probe.sphere_center),
+                                      probe.intrinsics, probe.camera_rotation, probe.camera_center)
+    solvable &= in_front
+
+    # --- 3. visibility of the reflected segment x -> p (or ray x -> ∞) ------------------------
+    segment = targets - reflection_points
+    length = np.linalg.norm(segment, axis=1)
+    unit = segment / np.where(length > 0, length, 1.0)[:, None]
+    t_max = np.where(hits.hit, length * (1.0 - OCCLUSION_MARGIN), np.inf)
+    occluded = np.zeros(n, dtype=bool)
+    check = np.flatnonzero(solvable)
+    occluded[check] = caster.occluded(reflection_points[check], unit[check], t_max[check],
+                                      t_min=probe.sphere_radius * OCCLUSION_MARGIN)
+
+    # --- 4. resampling -------------------------------------------------------------------------
+    usable = solvable & ~occluded
+    values, sampled = bilinear_sample(probe.radiance, np.where(usable[:, None], pixels, np.nan), probe.valid)
+    valid = usable & sampled
+    values[~valid] = 0.0
+    probe_pixel = np.where(valid[:, None], pixels, np.nan)
+
+    # --- naive map and distortion image --------------------------------------------------------
+    naive_pixels, naive_ok = naive_directions_to_pixels(directions, probe.camera_rotation, probe.outline_center,
+                                                        probe.outline_radius)
+    naive_values, naive_sampled = bilinear_sample(probe.radiance, naive_pixels, probe.valid)
+    naive_valid = naive_ok & naive_sampled
+    distortion = _distortion(caster, probe, hits, pixels, valid)
+
+    shape2, shape3 = (height, width), (height, width, 3)
+    return LatlongMaps(
+        width=width, height=height, radiance=values.reshape(shape3), valid=valid.reshape(shape2),
+        hit=hits.hit.reshape(shape2), distant=distant.reshape(shape2), position=hits.points.reshape(shape3),
+        distance=hits.t.reshape(shape2), triangle=hits.triangle.reshape(shape2),
+        probe_pixel=probe_pixel.reshape(height, width, 2), occluded=occluded.reshape(shape2),
+        naive_radiance=naive_values.reshape(shape3), naive_valid=naive_valid.reshape(shape2),
+        distortion=distortion.reshape(shape2),
+        back_facing_fraction=float(back_facing.sum() / max(hits.hit.sum(), 1)),
+    )
+
+
+def _distortion(caster: RayCaster, probe: ProbeView, hits, pixels: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """|p - b| (section 4.5): b is where the naive reading of p's probe pixel sends its radiance."""
+    distortion = np.full(len(valid), np.nan)
+    local = np.flatnonzero(valid & hits.hit)
+    naive_directions, inside = naive_pixels_to_directions(pixels[local], probe.camera_rotation, probe.outline_center,
+                                                          probe.outline_radius)
+    local, naive_directions = local[inside], naive_directions[inside]
+    naive_hits = caster.intersect(np.broadcast_to(probe.sphere_center, naive_directions.shape), naive_directions,
+                                  t_min=probe.sphere_radius)
+    far = ~naive_hits.hit
+    gap = np.linalg.norm(naive_hits.points - hits.points[local], axis=1)
+    gap[far] = np.inf  # the naive reading sends p's radiance out of the scene
+    distortion[local] = gap
+    return distortion

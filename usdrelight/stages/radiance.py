@@ -1,0 +1,289 @@
+"""The ``radiance`` stage: finite-distance radiance registration and back-projection (paper §4.3–4.5).
+
+For every calibrated ``RelightLightProbe`` (geometry/probe_registration.py and
+geometry/backprojection.py do the work):
+
+* a lat-long map LL_i of the radiance seen from the sphere centre, corrected for the finite
+  distances (Alhazen per scene point), its position map, the naive map for comparison and the
+  distortion image, as EXRs + PNG previews referenced from the probe (``relight:radiance:*``);
+* the radiance back-projected onto the geometry as a per-triangle atlas, carried by proxy meshes
+  under ``/<defaultPrim>/RelightRadiance`` in a VariantSet ``relightRadiance`` (one variant per
+  probe, plus ``none``), each bound to a preview material that shows the radiance as emission, so
+  usdview shows what each probe saw on the set (and later stages use it as textured emitters).
+
+Lat-long resolution ("auto"): a probe whose outline has radius r pixels resolves about 2 / r rad
+(see backprojection.py); a lat-long map with that resolution at the equator has W = π r columns,
+rounded up to a power of two and clamped to [64, 4096]: finer maps would only interpolate.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+from usdrelight.errors import StageOrderError
+from usdrelight.geometry.backprojection import SOURCE_UNKNOWN, Backprojection, ViewImage, backproject
+from usdrelight.geometry.probe_registration import LatlongMaps, ProbeView, register_probe
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.images import preview
+from usdrelight.images.exr import write_exr
+from usdrelight.images.io import read_image
+from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.usd import tokens
+from usdrelight.usd.capture import CalibratedProbe, ProbeData, read_calibration
+
+NAME = "radiance"
+LAYER = "radiance.usdc"  # proxy meshes hold large arrays: crate, not text
+REQUIRES = ("calibrate",)
+DEFAULTS = {
+    "latlong_width": 0,  # 0 = auto from the probe's resolution (see module docstring)
+    "texel_scale": 1.0,  # atlas texel size relative to the probe's footprint
+    "raycast_backend": "auto",  # auto | embree | numpy
+    "preview": True,
+}
+MIN_LATLONG_WIDTH, MAX_LATLONG_WIDTH = 64, 4096
+#: Above this fraction of back-facing hits the sphere centre is inside geometry or outside the scene.
+MAX_BACK_FACING_FRACTION = 0.5
+UINT32_NONE = np.uint32(0xFFFFFFFF)  # "no triangle" in the position map's triangle channel
+
+
+def run(context: StageContext) -> StageReport:
+    report = StageReport()
+    capture = context.capture
+    scene = SceneMesh.from_capture(capture)
+    caster = RayCaster(scene, backend=context.parameters["raycast_backend"])
+    views = {view.path: view for view in capture.views}
+    context.progress(f"{scene.triangle_count} triangles, ray casting with {caster.backend}")
+    results = []
+    for index, probe in enumerate(capture.probes):
+        calibration = read_calibration(context.stage, probe)
+        if calibration is None:
+            raise StageOrderError("probe is not calibrated", where=probe.path,
+                                  fix="run 'usdrelight process --stages calibrate,radiance'")
+        context.progress(f"probe {index + 1}/{len(capture.probes)} {probe.path}")
+        probe_view, masked_fraction = _probe_view(probe, calibration)
+        width = _latlong_width(context.parameters["latlong_width"], probe_view.outline_radius)
+        maps = register_probe(caster, scene.face_normals, probe_view, width, width // 2, up_axis=capture.up_axis)
+        inside = _check_sphere_center(context, probe, scene, maps)
+        view = _view_image(views.get(probe.input_view)) if probe.input_view else None
+        projected = backproject(scene, caster, probe_view, view, texel_scale=float(context.parameters["texel_scale"]))
+        _author_maps(context, probe, maps, masked_fraction, inside)
+        _author_atlas(context, probe, projected)
+        results.append((probe, projected))
+        report.lines.append(
+            f"{probe.path}: {width}x{width // 2} lat-long, valid {maps.valid.mean():.1%} "
+            f"(distant {maps.distant.mean():.1%}, occluded {maps.occluded.mean():.1%}), "
+            f"median distortion {np.nanmedian(np.where(np.isfinite(maps.distortion), maps.distortion, np.nan)):.3g}, "
+            f"atlas {projected.atlas.width}x{projected.atlas.height} known {projected.known_fraction:.1%}")
+        report.figures[probe.path] = {
+            "latlong_size": [width, width // 2], "valid_fraction": float(maps.valid.mean()),
+            "distant_fraction": float(maps.distant.mean()), "masked_photo_fraction": masked_fraction,
+            "known_texel_fraction": projected.known_fraction,
+        }
+    _author_proxies(context, scene, results)
+    return report
+
+
+# ------------------------------------------------------------------------------------------------
+# inputs
+# ------------------------------------------------------------------------------------------------
+
+def _latlong_width(requested: int, outline_radius: float) -> int:
+    if requested:
+        return int(requested) // 2 * 2
+    width = 2 ** int(np.ceil(np.log2(max(np.pi * outline_radius, 1.0))))
+    return int(np.clip(width, MIN_LATLONG_WIDTH, MAX_LATLONG_WIDTH))
+
+
+def _probe_view(probe: ProbeData, calibration: CalibratedProbe) -> tuple[ProbeView, float]:
+    image = read_image(probe.image, probe.color_space)
+    radiance = image.rgb / probe.reflectance.astype(np.float32)
+    intrinsics = probe.intrinsics
+    center, radius = calibration.sphere_center_pixel, calibration.sphere_radius_pixels
+    if center is None or radius is None:  # calibrate always authors them; keep a sane fallback
+        from usdrelight.optics.camera import project_points
+
+        center = project_points(calibration.sphere_center[None], intrinsics, calibration.camera_rotation,
+                                calibration.camera_center)[0][0]
+        radius = intrinsics.pixel_focal[0] * probe.sphere_radius / np.sqrt(
+            calibration.camera_distance ** 2 - probe.sphere_radius ** 2)
+    ys, xs = np.mgrid[0:image.height, 0:image.width]
+    disc = (xs + 0.5 - center[0]) ** 2 + (ys + 0.5 - center[1]) ** 2 <= radius ** 2
+    masked = float((~image.valid & disc).sum() / max(disc.sum(), 1))
+    return ProbeView(radiance=radiance, valid=image.valid, intrinsics=intrinsics,
+                     camera_rotation=calibration.camera_rotation, camera_center=calibration.camera_center,
+                     sphere_center=calibration.sphere_center, sphere_radius=probe.sphere_radius,
+                     outline_center=np.asarray(center, dtype=np.float64), outline_radius=float(radius)), masked
+
+
+def _view_image(view) -> ViewImage | None:
+    if view is None:
+        return None
+    image = read_image(view.image, view.color_space)
+    radiance = image.rgb * np.float32(2.0 ** -view.exposure)
+    return ViewImage(radiance, image.valid, view.camera.intrinsics(*view.image_size), view.camera.camera_rotation,
+                     view.camera.camera_center)
+
+
+def _check_sphere_center(context: StageContext, probe: ProbeData, scene: SceneMesh, maps: LatlongMaps) -> bool:
+    """Warn (and invalidate the map) when S is inside geometry or outside the scene's bounds."""
+    low, high = scene.bounds
+    center = read_calibration(context.stage, probe).sphere_center
+    outside = bool(np.any(center < low) or np.any(center > high))
+    inside_geometry = maps.back_facing_fraction > MAX_BACK_FACING_FRACTION
+    if outside or inside_geometry:
+        why = "outside the scene's bounds" if outside else (
+            f"inside geometry ({maps.back_facing_fraction:.0%} of the rays from it hit back faces)")
+        context.logger.warning("%s: the calibrated sphere centre %s is %s: its radiance map is marked invalid; "
+                               "check the calibration (correspondences, sphere radius, units)", probe.path,
+                               np.round(center, 4).tolist(), why)
+        maps.valid[:] = False
+        maps.radiance[:] = 0.0
+        return False
+    return True
+
+
+# ------------------------------------------------------------------------------------------------
+# lat-long maps
+# ------------------------------------------------------------------------------------------------
+
+def _asset_stem(probe: ProbeData) -> str:
+    return probe.path.strip("/").replace("/", "_")
+
+
+def _author_maps(context: StageContext, probe: ProbeData, maps: LatlongMaps, masked_fraction: float, inside: bool):
+    stem = _asset_stem(probe)
+    prim = context.stage.GetPrimAtPath(probe.path)
+    valid = maps.valid.astype(np.float32)
+
+    def asset(name: str) -> tuple:
+        return context.asset(f"{stem}_{name}")
+
+    path, latlong_asset = asset("latlong.exr")
+    write_exr(path, np.dstack([maps.radiance, valid]))
+    path, naive_asset = asset("naive_latlong.exr")
+    write_exr(path, np.dstack([maps.naive_radiance, maps.naive_valid.astype(np.float32)]))
+    position = np.where(maps.hit[..., None], maps.position, 0.0).astype(np.float32)
+    triangle = np.where(maps.hit, maps.triangle, 0).astype(np.uint32)
+    triangle[~maps.hit] = UINT32_NONE
+    path, position_asset = asset("position_map.exr")
+    write_exr(path, {"R": position[..., 0], "G": position[..., 1], "B": position[..., 2],
+                     "A": maps.hit.astype(np.float32), "triangle": triangle,
+                     "probe_x": maps.probe_pixel[..., 0].astype(np.float32),
+                     "probe_y": maps.probe_pixel[..., 1].astype(np.float32),
+                     "distant": maps.distant.astype(np.float32)})
+    path, distortion_asset = asset("distortion.exr")
+    write_exr(path, {"Y": maps.distortion.astype(np.float32)})
+
+    names = Sdf.ValueTypeNames
+    for token, value in ((tokens.RADIANCE_LATLONG, latlong_asset), (tokens.RADIANCE_NAIVE_LATLONG, naive_asset),
+                         (tokens.RADIANCE_POSITION_MAP, position_asset), (tokens.RADIANCE_DISTORTION, distortion_asset)):
+        prim.CreateAttribute(token, names.Asset, custom=False).Set(Sdf.AssetPath(value))
+    prim.CreateAttribute(tokens.RADIANCE_VALID_FRACTION, names.Float, custom=False).Set(float(maps.valid.mean()))
+    prim.CreateAttribute(tokens.RADIANCE_DISTANT_FRACTION, names.Float, custom=False).Set(float(maps.distant.mean()))
+    prim.CreateAttribute(tokens.RADIANCE_MASKED_PHOTO_FRACTION, names.Float, custom=False).Set(masked_fraction)
+
+    if context.parameters["preview"]:
+        exposure = preview.auto_exposure(maps.radiance, maps.valid) if maps.valid.any() else 0.0
+        preview.write_preview_png(asset("latlong.png")[0], maps.radiance, exposure=exposure, mask=maps.valid)
+        preview.write_preview_png(asset("naive_latlong.png")[0], maps.naive_radiance, exposure=exposure,
+                                  mask=maps.naive_valid)
+        finite = np.isfinite(maps.distortion)
+        preview.write_false_color_png(asset("distortion.png")[0], np.where(finite, maps.distortion, 0.0), mask=finite)
+        preview.write_false_color_png(asset("distance.png")[0], np.where(maps.hit, maps.distance, 0.0), mask=maps.hit)
+
+
+def _author_atlas(context: StageContext, probe: ProbeData, projected: Backprojection) -> None:
+    stem = _asset_stem(probe)
+    known = (projected.source != SOURCE_UNKNOWN)
+    path, atlas_asset = context.asset(f"{stem}_atlas.exr")
+    write_exr(path, {"R": projected.radiance[..., 0], "G": projected.radiance[..., 1], "B": projected.radiance[..., 2],
+                     "A": known.astype(np.float32), "source": projected.source.astype(np.uint32)})
+    prim = context.stage.GetPrimAtPath(probe.path)
+    prim.CreateAttribute(tokens.RADIANCE_ATLAS, Sdf.ValueTypeNames.Asset, custom=False).Set(Sdf.AssetPath(atlas_asset))
+    prim.CreateAttribute(tokens.RADIANCE_KNOWN_TEXEL_FRACTION, Sdf.ValueTypeNames.Float, custom=False).Set(
+        projected.known_fraction)
+    if context.parameters["preview"]:
+        exposure = preview.auto_exposure(projected.radiance, known) if known.any() else 0.0
+        preview.write_preview_png(context.asset(f"{stem}_atlas.png")[0], projected.radiance, exposure=exposure,
+                                  mask=known)
+
+
+# ------------------------------------------------------------------------------------------------
+# proxy meshes: what usdview shows and what the renderer will use as textured emitters
+# ------------------------------------------------------------------------------------------------
+
+def _prim_name(path: str) -> str:
+    return Sdf.Path(path).name
+
+
+def _author_proxies(context: StageContext, scene: SceneMesh, results: list[tuple[ProbeData, Backprojection]]) -> None:
+    stage = context.stage
+    default_prim = stage.GetDefaultPrim()
+    root_path = (default_prim.GetPath() if default_prim else Sdf.Path.absoluteRootPath).AppendChild(tokens.RADIANCE_SCOPE)
+    root = UsdGeom.Xform.Define(stage, root_path)
+    root.SetResetXformStack(True)  # proxies are in world space
+    variant_set = root.GetPrim().GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
+    variant_set.AddVariant(tokens.RADIANCE_VARIANT_NONE)
+    for probe, projected in results:
+        name = _prim_name(probe.path)
+        variant_set.AddVariant(name)
+        variant_set.SetVariantSelection(name)
+        with variant_set.GetVariantEditContext():
+            _author_probe_proxies(context, scene, root_path.AppendChild(name), probe, projected)
+    # show the first probe by default (anything that varies is authored inside the variants only)
+    variant_set.SetVariantSelection(_prim_name(results[0][0].path) if results else tokens.RADIANCE_VARIANT_NONE)
+
+
+def _author_probe_proxies(context: StageContext, scene: SceneMesh, group_path: Sdf.Path, probe: ProbeData,
+                          projected: Backprojection) -> None:
+    stage = context.stage
+    UsdGeom.Scope.Define(stage, group_path)
+    material = _emission_material(stage, group_path.AppendChild("RadianceMaterial"),
+                                  stage.GetPrimAtPath(probe.path).GetAttribute(tokens.RADIANCE_ATLAS).Get().path)
+    corner_uvs = projected.atlas.corner_uvs()
+    for mesh_index, mesh_path in enumerate(scene.mesh_paths):
+        ids = np.arange(scene.mesh_offsets[mesh_index], scene.mesh_offsets[mesh_index + 1])
+        mesh = UsdGeom.Mesh.Define(stage, group_path.AppendChild(_prim_name(mesh_path)))
+        points = scene.triangle_vertices[ids].reshape(-1, 3).astype(np.float32)
+        mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(points))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(ids.size, 3, dtype=np.int32)))
+        mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.arange(points.shape[0], dtype=np.int32)))
+        mesh.CreateDoubleSidedAttr(True)
+        mesh.CreateExtentAttr(Vt.Vec3fArray([Gf.Vec3f(*points.min(axis=0).tolist()), Gf.Vec3f(*points.max(axis=0).tolist())]))
+        primvars = UsdGeom.PrimvarsAPI(mesh)
+        primvars.CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying).Set(
+            Vt.Vec2fArray.FromNumpy(corner_uvs[ids].reshape(-1, 2)))
+        primvars.CreatePrimvar("relight:radiance", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.uniform).Set(
+            Vt.Vec3fArray.FromNumpy(projected.triangle_radiance[ids]))
+        primvars.CreatePrimvar("relight:radianceSource", Sdf.ValueTypeNames.UCharArray, UsdGeom.Tokens.uniform).Set(
+            Vt.UCharArray.FromNumpy(projected.triangle_source[ids]))
+        prim = mesh.GetPrim()
+        prim.ApplyAPI(tokens.RADIANCE_PROXY_API)
+        prim.CreateRelationship(tokens.RADIANCE_SOURCE_MESH, custom=False).SetTargets([Sdf.Path(mesh_path)])
+        prim.CreateRelationship(tokens.RADIANCE_PROBE_REL, custom=False).SetTargets([Sdf.Path(probe.path)])
+        UsdShade.MaterialBindingAPI.Apply(prim).Bind(material)
+
+
+def _emission_material(stage: Usd.Stage, path: Sdf.Path, atlas_asset: str) -> UsdShade.Material:
+    """A UsdPreviewSurface showing the atlas as emission (black diffuse: a 'black emitter', §5.2.1)."""
+    material = UsdShade.Material.Define(stage, path)
+    surface = UsdShade.Shader.Define(stage, path.AppendChild("PreviewSurface"))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0, 0, 0))
+    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+    reader = UsdShade.Shader.Define(stage, path.AppendChild("StReader"))
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    texture = UsdShade.Shader.Define(stage, path.AppendChild("RadianceTexture"))
+    texture.CreateIdAttr("UsdUVTexture")
+    # From inside a variant of the radiance layer the asset path stays relative to that layer.
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(atlas_asset))
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    texture.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
+    texture.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    surface.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    return material
