@@ -105,3 +105,22 @@ def sample_copy(quick_sample, tmp_path) -> Path:
     target = tmp_path / "room"
     shutil.copytree(quick_sample.parent, target)
     return target / quick_sample.name
+
+
+SAMPLE_ROOM = Path(__file__).resolve().parents[1] / "samples" / "room"
+
+
+@pytest.fixture(scope="session")
+def processed_room(tmp_path_factory) -> Path:
+    """The committed sample, copied and processed through calibrate + radiance (once per session).
+
+    Returns the copy's folder; outputs are in ``<folder>/stage.usdrelight``. Read-only for tests.
+    """
+    import shutil
+
+    from usdrelight.pipeline import process
+
+    folder = tmp_path_factory.mktemp("processed") / "room"
+    shutil.copytree(SAMPLE_ROOM, folder)
+    process(folder / "stage.usda", stages=["calibrate", "radiance"])
+    return folder

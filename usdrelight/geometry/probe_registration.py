@@ -74,16 +74,29 @@ class LatlongMaps:
 
 
 def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView, width: int, height: int,
-                   up_axis: str = "Y") -> LatlongMaps:
-    """Build the corrected and naive lat-long maps, position map and distortion image of a probe."""
+                   up_axis: str = "Y", *, naive: bool = True, distortion: bool = True,
+                   timings: dict | None = None) -> LatlongMaps:
+    """Build the corrected and naive lat-long maps, position map and distortion image of a probe.
+
+    naive, distortion : compute the naive map / the distortion image (else they are left empty)
+    timings : if given, filled with the seconds spent per step (for the benchmark)
+    """
+    import time
+
+    clock = time.perf_counter
+    timings = {} if timings is None else timings
+    start = clock()
     directions = latlong.latlong_grid_directions(width, height, up_axis=up_axis).reshape(-1, 3)
     n = directions.shape[0]
     origins = np.broadcast_to(probe.sphere_center, directions.shape)
 
     # --- 1. position map: what the sphere centre sees -----------------------------------------
-    hits = caster.intersect(origins, directions, t_min=probe.sphere_radius)
+    # float32 hits are ample here: ~1e-7 x the distance (sub-micron), far below any probe pixel
+    hits = caster.intersect(origins, directions, t_min=probe.sphere_radius, refine=False)
     distant = ~hits.hit
     back_facing = hits.hit & (np.einsum("ij,ij->i", face_normals[np.maximum(hits.triangle, 0)], directions) > 0)
+    timings["position_map"] = clock() - start
+    start = clock()
 
     # --- 2. Alhazen: the reflection point of every p (distant: p at infinity along ω) ----------
     targets = np.where(hits.hit[:, None], hits.points,
@@ -93,6 +106,8 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     pixels, in_front = project_points(np.where(solvable[:, None], reflection_points, probe.sphere_center),
                                       probe.intrinsics, probe.camera_rotation, probe.camera_center)
     solvable &= in_front
+    timings["alhazen"] = clock() - start
+    start = clock()
 
     # --- 3. visibility of the reflected segment x -> p (or ray x -> ∞) ------------------------
     segment = targets - reflection_points
@@ -103,6 +118,8 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     check = np.flatnonzero(solvable)
     occluded[check] = caster.occluded(reflection_points[check], unit[check], t_max[check],
                                       t_min=probe.sphere_radius * OCCLUSION_MARGIN)
+    timings["occlusion"] = clock() - start
+    start = clock()
 
     # --- 4. resampling -------------------------------------------------------------------------
     usable = solvable & ~occluded
@@ -110,13 +127,18 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     valid = usable & sampled
     values[~valid] = 0.0
     probe_pixel = np.where(valid[:, None], pixels, np.nan)
+    timings["resampling"] = clock() - start
+    start = clock()
 
     # --- naive map and distortion image --------------------------------------------------------
-    naive_pixels, naive_ok = naive_directions_to_pixels(directions, probe.camera_rotation, probe.outline_center,
-                                                        probe.outline_radius)
-    naive_values, naive_sampled = bilinear_sample(probe.radiance, naive_pixels, probe.valid)
-    naive_valid = naive_ok & naive_sampled
-    distortion = _distortion(caster, probe, hits, pixels, valid)
+    if naive:
+        naive_values, naive_valid = naive_unwarp(probe, directions)
+    else:
+        naive_values, naive_valid = np.zeros((n, 3), np.float32), np.zeros(n, bool)
+    timings["naive"] = clock() - start
+    start = clock()
+    distortion_image = _distortion(caster, probe, hits, pixels, valid) if distortion else np.full(n, np.nan)
+    timings["distortion"] = clock() - start
 
     shape2, shape3 = (height, width), (height, width, 3)
     return LatlongMaps(
@@ -125,9 +147,17 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
         distance=hits.t.reshape(shape2), triangle=hits.triangle.reshape(shape2),
         probe_pixel=probe_pixel.reshape(height, width, 2), occluded=occluded.reshape(shape2),
         naive_radiance=naive_values.reshape(shape3), naive_valid=naive_valid.reshape(shape2),
-        distortion=distortion.reshape(shape2),
+        distortion=distortion_image.reshape(shape2),
         back_facing_fraction=float(back_facing.sum() / max(hits.hit.sum(), 1)),
     )
+
+
+def naive_unwarp(probe: ProbeView, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The naive lat-long map (HDRShop/skylibs): radiance (n, 3) and validity (n,) per direction."""
+    naive_pixels, naive_ok = naive_directions_to_pixels(directions, probe.camera_rotation, probe.outline_center,
+                                                        probe.outline_radius)
+    values, sampled = bilinear_sample(probe.radiance, naive_pixels, probe.valid)
+    return values, naive_ok & sampled
 
 
 def _distortion(caster: RayCaster, probe: ProbeView, hits, pixels: np.ndarray, valid: np.ndarray) -> np.ndarray:

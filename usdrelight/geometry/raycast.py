@@ -39,6 +39,8 @@ than :attr:`RayCaster.decision_resolution`.
 from __future__ import annotations
 
 import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -60,8 +62,11 @@ PARALLEL_COSINE = 1e-12
 FLOAT32_EPSILON = float(np.finfo(np.float32).eps)
 #: Largest finite float32, used for an infinite t_max.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
-#: Rays handed to Embree per call (bounds the float32 copies and result arrays: ~100 MB per chunk).
-EMBREE_RAY_CHUNK = 2**20
+#: Rays handed to Embree per call (bounds the float32 copies and result arrays: ~25 MB per chunk;
+#: small enough that the chunks keep every core busy).
+EMBREE_RAY_CHUNK = 2**18
+#: Threads tracing Embree chunks concurrently.
+_THREADS = max(1, min(os.cpu_count() or 1, 8))
 #: (ray, triangle) pairs evaluated per block by the numpy backend (~8 MB per (r, k) float64 array).
 NUMPY_PAIR_CHUNK = 2**20
 
@@ -190,7 +195,7 @@ class _NumpyBackend:
         self.v0, self.e1, self.e2, self.normal = _triangle_frames(scene.triangle_vertices - self.center)
         self.normal_length = np.linalg.norm(self.normal, axis=1)
 
-    def closest_hits(self, origins, directions, t_min, t_max):
+    def closest_hits(self, origins, directions, t_min, t_max, refine=True):  # always float64
         """(n,) t, triangle, u, v of the closest hits; origins in world coordinates."""
         origins = origins - self.center
         n, triangle_count = len(origins), len(self.v0)
@@ -254,21 +259,27 @@ class _EmbreeBackend:
         return (np.ascontiguousarray(start, dtype=np.float32), np.ascontiguousarray(directions, dtype=np.float32),
                 tfar.astype(np.float32))
 
-    def closest_hits(self, origins, directions, t_min, t_max):
-        """(n,) t, triangle, u, v of the closest hits, refined in float64."""
+    def closest_hits(self, origins, directions, t_min, t_max, refine=True):
+        """(n,) t, triangle, u, v of the closest hits, refined in float64 unless ``refine`` is False."""
         n = len(origins)
         best_t, best_triangle = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
         best_u, best_v = np.full(n, np.nan), np.full(n, np.nan)
-        for start in range(0, n, EMBREE_RAY_CHUNK):
-            rays = slice(start, start + EMBREE_RAY_CHUNK)
+
+        def chunk(rays: slice) -> None:
             result = self._scene.run(*self._embree_rays(origins[rays], directions[rays], t_min[rays], t_max[rays]),
                                      output=1)
             triangle = result["primID"].astype(np.int64)
             hit = triangle >= 0
-            index = np.flatnonzero(hit) + start
-            t, u, v = self._refine(origins[index], directions[index], triangle[hit],
-                                   t_min[index] + result["tfar"][hit], result["u"][hit], result["v"][hit])
+            index = np.flatnonzero(hit) + rays.start
+            t32 = t_min[index] + result["tfar"][hit]
+            if refine:
+                t, u, v = self._refine(origins[index], directions[index], triangle[hit], t32, result["u"][hit],
+                                       result["v"][hit])
+            else:
+                t, u, v = t32, result["u"][hit].astype(np.float64), result["v"][hit].astype(np.float64)
             best_t[index], best_triangle[index], best_u[index], best_v[index] = t, triangle[hit], u, v
+
+        _run_chunks(chunk, n)
         return best_t, best_triangle, best_u, best_v
 
     def _refine(self, origins, directions, triangle, t32, u32, v32):
@@ -280,12 +291,27 @@ class _EmbreeBackend:
     def any_hits(self, origins, directions, t_min, t_max):
         """(n,) bool: Embree's occlusion query within (t_min, t_max) (float32 decision)."""
         occluded = np.zeros(len(origins), dtype=bool)
-        for start in range(0, len(origins), EMBREE_RAY_CHUNK):
-            rays = slice(start, start + EMBREE_RAY_CHUNK)
+
+        def chunk(rays: slice) -> None:
             origins32, directions32, tfar = self._embree_rays(origins[rays], directions[rays], t_min[rays],
                                                               t_max[rays])
             occluded[rays] = self._scene.run(origins32, directions32, dists=tfar, query="OCCLUDED") != -1
+
+        _run_chunks(chunk, len(origins))
         return occluded
+
+
+def _run_chunks(work, n: int) -> None:
+    """Call ``work(slice)`` over [0, n) in chunks, on all cores: embreex releases the GIL while
+    Embree traces, and each chunk writes disjoint output rows (measured: 2 threads ~1.9x faster)."""
+    chunks = [slice(start, min(start + EMBREE_RAY_CHUNK, n)) for start in range(0, n, EMBREE_RAY_CHUNK)]
+    if len(chunks) <= 1 or _THREADS <= 1:
+        for rays in chunks:
+            work(rays)
+        return
+    with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+        for _ in pool.map(work, chunks):
+            pass
 
 
 # =============================================================================================
@@ -328,17 +354,19 @@ class RayCaster:
         epsilon = FLOAT32_EPSILON if self.backend == "embree" else float(np.finfo(np.float64).eps)
         return 8.0 * epsilon * max(self.scene_mesh.scale, 1.0)
 
-    def intersect(self, origins, directions, *, t_min=0.0, t_max=np.inf) -> RayHits:
+    def intersect(self, origins, directions, *, t_min=0.0, t_max=np.inf, refine: bool = True) -> RayHits:
         """Closest hit of each ray with t_min < t < t_max.
 
         origins, directions : (n, 3) world coordinates (directions need not be unit)
         t_min, t_max : scalar or (n,) ray-parameter bounds
+        refine : recompute t, u, v in float64 on the hit triangle (Embree). False keeps Embree's
+            float32 values: ~2x faster, points within ~1e-7 x the ray length (sub-micron in a room).
         """
         origins, directions, t_min, t_max, valid = _prepared_rays(origins, directions, t_min, t_max)
         n = len(origins)
         if self._engine is None or not valid.any():
             return RayHits.misses(n)
-        found = self._engine.closest_hits(*_castable(valid, origins, directions, t_min, t_max))
+        found = self._engine.closest_hits(*_castable(valid, origins, directions, t_min, t_max), refine=refine)
         t, triangle, u, v = (_scattered(values, valid, n, fill)
                              for values, fill in zip(found, (np.inf, -1, np.nan, np.nan)))
         hit = triangle >= 0

@@ -27,27 +27,34 @@ def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarra
     pixels : (n, 2) float, (x, y) in the +0.5-centre convention
     valid_mask : (H, W) bool or None; a sample is valid only if its four taps are valid
     returns : values (n, C) float32 (0 where invalid), valid (n,) bool
-    Samples outside [0.5, W-0.5] x [0.5, H-0.5] (half a pixel from the edges) clamp to the edge
-    texels; outside the image entirely they are invalid.
+    Samples within half a pixel of the border clamp to the edge texels; samples outside the image
+    are invalid.
     """
     height, width = image.shape[:2]
+    channels = image.shape[2] if image.ndim == 3 else 1
+    flat = np.ascontiguousarray(image, dtype=np.float32).reshape(height * width, channels)
     pixels = np.asarray(pixels, dtype=np.float64)
     x = pixels[:, 0] - 0.5
     y = pixels[:, 1] - 0.5
-    inside = np.isfinite(x) & np.isfinite(y) & (x >= -0.5) & (y >= -0.5) & (x <= width - 0.5) & (y <= height - 0.5)
+    with np.errstate(invalid="ignore"):
+        inside = (x >= -0.5) & (y >= -0.5) & (x <= width - 0.5) & (y <= height - 0.5)  # False for NaN
     x = np.clip(np.where(inside, x, 0.0), 0.0, width - 1.0)
     y = np.clip(np.where(inside, y, 0.0), 0.0, height - 1.0)
-    x0 = np.minimum(np.floor(x).astype(np.int64), width - 2 if width > 1 else 0)
-    y0 = np.minimum(np.floor(y).astype(np.int64), height - 2 if height > 1 else 0)
-    x1 = np.minimum(x0 + 1, width - 1)
-    y1 = np.minimum(y0 + 1, height - 1)
-    fx = (x - x0)[:, None].astype(np.float32)
-    fy = (y - y0)[:, None].astype(np.float32)
-    values = (image[y0, x0] * (1 - fx) * (1 - fy) + image[y0, x1] * fx * (1 - fy)
-              + image[y1, x0] * (1 - fx) * fy + image[y1, x1] * fx * fy).astype(np.float32)
-    valid = inside.copy()
+    x0 = np.minimum(x.astype(np.int64), max(width - 2, 0))  # x >= 0: truncation is floor
+    y0 = np.minimum(y.astype(np.int64), max(height - 2, 0))
+    fx = (x - x0).astype(np.float32)
+    fy = (y - y0).astype(np.float32)
+    step_x = 1 if width > 1 else 0
+    step_y = width if height > 1 else 0
+    index00 = y0 * width + x0
+    # Gathers on the flattened image (one index per tap) are several times faster than 2-D fancy indexing.
+    top = flat[index00] * (1 - fx)[:, None] + flat[index00 + step_x] * fx[:, None]
+    bottom = flat[index00 + step_y] * (1 - fx)[:, None] + flat[index00 + step_y + step_x] * fx[:, None]
+    values = top * (1 - fy)[:, None] + bottom * fy[:, None]
+    valid = inside
     if valid_mask is not None:
-        valid &= valid_mask[y0, x0] & valid_mask[y0, x1] & valid_mask[y1, x0] & valid_mask[y1, x1]
+        mask = valid_mask.reshape(-1)
+        valid &= mask[index00] & mask[index00 + step_x] & mask[index00 + step_y] & mask[index00 + step_y + step_x]
     values[~valid] = 0.0
     return values, valid
 

@@ -1,0 +1,108 @@
+"""Benchmark of radiance registration (a script, not a test).
+
+    python tests/bench/bench_radiance.py [--width 2048] [--probe-size 1024] [--repeats 3]
+
+Builds a 2048 x 1024 lat-long map from a 1024² probe photo of the committed sample room (its
+morning probe, resampled to 1024², with the TRUE calibration from truth.json so that no earlier
+stage is needed) and times, in the same run:
+
+* the baseline: the naive unwarp of the same probe (skylibs/HDRShop-style, vectorized numpy:
+  directions -> orthographic mirror-ball pixels -> bilinear resampling);
+* usdrelight's registration: position map (Embree), Alhazen per point, occlusion of the reflected
+  segments, resampling; and the naive map + distortion image that the stage also writes.
+
+Prints seconds per step, the ratio (registration core / naive unwarp), Alhazen solves/s, rays/s and
+the peak memory (ru_maxrss). Timings never gate tests: the machine is shared and noisy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from usdrelight.geometry.probe_registration import ProbeView, naive_unwarp, register_probe
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.images.io import read_image
+from usdrelight.optics import latlong
+from usdrelight.optics.camera import Intrinsics
+from usdrelight.optics.probe_sampling import bilinear_sample
+from usdrelight.samplegen.scoring import load_truth
+
+SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "room"
+
+
+def _probe(size: int) -> tuple[ProbeView, SceneMesh]:
+    from pxr import Usd
+
+    import usdrelight  # noqa: F401
+    from usdrelight.usd.capture import read_capture
+
+    truth = load_truth(SAMPLE)
+    entry = truth["probes"]["morning"]
+    photo = read_image(SAMPLE / entry["image"])
+    # resample the photo to size x size (same field of view): bilinear at the new pixel centres
+    scale = photo.width / size
+    ys, xs = np.mgrid[0:size, 0:size]
+    pixels = np.stack([(xs.ravel() + 0.5) * scale, (ys.ravel() + 0.5) * scale], axis=1)
+    rgb, _ = bilinear_sample(photo.rgb, pixels)
+    intrinsics_entry = entry["intrinsics"]
+    intrinsics = Intrinsics(intrinsics_entry["focal_length"], intrinsics_entry["horizontal_aperture"],
+                            intrinsics_entry["vertical_aperture"], size, size)
+    ellipse = entry["outline_ellipse"]
+    probe = ProbeView(
+        radiance=rgb.reshape(size, size, 3) / np.float32(entry["reflectance"][0]), valid=np.ones((size, size), bool),
+        intrinsics=intrinsics, camera_rotation=np.array(entry["camera"]["rotation"]),
+        camera_center=np.array(entry["camera"]["center"]), sphere_center=np.array(entry["sphere_center"]),
+        sphere_radius=entry["sphere_radius"], outline_center=np.array(ellipse["center"]) / scale,
+        outline_radius=float(np.sqrt(ellipse["axes"][0] * ellipse["axes"][1])) / scale)
+    scene = SceneMesh.from_capture(read_capture(Usd.Stage.Open(str(SAMPLE / "stage.usda"))))
+    return probe, scene
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--width", type=int, default=2048)
+    parser.add_argument("--probe-size", type=int, default=1024)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    width, height = args.width, args.width // 2
+    probe, scene = _probe(args.probe_size)
+    caster = RayCaster(scene)
+    print(f"{width}x{height} lat-long from a {args.probe_size}² probe; {scene.triangle_count} triangles; "
+          f"ray casting: {caster.backend}")
+
+    naive_times, core_times, steps = [], [], []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        directions = latlong.latlong_grid_directions(width, height).reshape(-1, 3)
+        naive_unwarp(probe, directions)
+        naive_times.append(time.perf_counter() - start)
+
+        timings: dict = {}
+        start = time.perf_counter()
+        register_probe(caster, scene.face_normals, probe, width, height, naive=False, distortion=False, timings=timings)
+        core_times.append(time.perf_counter() - start)
+        full: dict = {}
+        register_probe(caster, scene.face_normals, probe, width, height, timings=full)
+        steps.append({**timings, "naive": full["naive"], "distortion": full["distortion"]})
+
+    naive_s, core_s = min(naive_times), min(core_times)
+    best = {key: min(s[key] for s in steps) for key in steps[0]}
+    n = width * height
+    print(f"naive unwarp (baseline)           : {naive_s:7.3f} s")
+    print(f"registration core                 : {core_s:7.3f} s  = {core_s / naive_s:5.2f} x the naive unwarp")
+    for key in ("position_map", "alhazen", "occlusion", "resampling", "naive", "distortion"):
+        print(f"  {key:<32}: {best[key]:7.3f} s")
+    print(f"Alhazen solves/s                  : {n / best['alhazen'] / 1e6:7.2f} M/s")
+    print(f"rays/s (position map, closest hit): {n / best['position_map'] / 1e6:7.2f} M/s")
+    print(f"rays/s (occlusion, any hit)       : {n / best['occlusion'] / 1e6:7.2f} M/s")
+    print(f"peak memory (ru_maxrss)           : {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:7.0f} MiB")
+
+
+if __name__ == "__main__":
+    main()

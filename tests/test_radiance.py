@@ -1,0 +1,166 @@
+"""The radiance stage against ray-traced truth: registration, naive map, distortion, back-projection."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+from pxr import Sdf, Usd
+
+from usdrelight import cli
+from usdrelight.geometry.backprojection import SOURCE_PROBE, ViewImage, _from_view, backproject
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.images.exr import read_exr, write_exr
+from usdrelight.images.io import read_image
+from usdrelight.optics import latlong
+from usdrelight.optics.probe_sampling import naive_directions_to_pixels
+from usdrelight.samplegen import scoring
+from usdrelight.stages import radiance as radiance_stage
+from usdrelight.usd import tokens
+from usdrelight.usd.capture import read_calibration, read_capture
+from usdrelight.usd.validate import validate
+
+
+def _result(folder):
+    return Usd.Stage.Open(os.fspath(folder / "stage.usdrelight" / "result.usda"))
+
+
+def _asset(prim, token):
+    return read_exr(prim.GetAttribute(token).Get().resolvedPath)
+
+
+def _position_map(image):
+    position = np.dstack([image.channels[c] for c in "RGB"]).astype(np.float64)
+    pixels = np.dstack([image.channels["probe_x"], image.channels["probe_y"]]).astype(np.float64)
+    return position, pixels
+
+
+def test_outputs_are_authored_with_the_documented_names(processed_room):
+    stage = _result(processed_room)
+    capture = read_capture(stage)
+    for probe in capture.probes:
+        prim = stage.GetPrimAtPath(probe.path)
+        latlong_map = _asset(prim, tokens.RADIANCE_LATLONG)
+        assert {"R", "G", "B", "A"} <= set(latlong_map.channels)
+        assert latlong_map.width == 2 * latlong_map.height
+        position = _asset(prim, tokens.RADIANCE_POSITION_MAP)
+        assert {"R", "G", "B", "A", "triangle", "probe_x", "probe_y", "distant"} <= set(position.channels)
+        assert {"Y"} <= set(_asset(prim, tokens.RADIANCE_DISTORTION).channels)
+        assert {"R", "G", "B", "A"} <= set(_asset(prim, tokens.RADIANCE_NAIVE_LATLONG).channels)
+        atlas = _asset(prim, tokens.RADIANCE_ATLAS)
+        assert {"R", "G", "B", "A", "source"} <= set(atlas.channels)
+        # distant pixels (the window) are valid radiance but not hits
+        distant = position.channels["distant"] > 0.5
+        assert distant.any() and np.all(position.channels["A"][distant] == 0)
+        assert np.all(latlong_map.channels["A"][distant].mean() > 0.9)
+        assert prim.GetAttribute(tokens.RADIANCE_VALID_FRACTION).Get() > 0.95
+    layer = Sdf.Layer.FindOrOpen(os.fspath(processed_room / "stage.usdrelight" / "radiance.usdc"))
+    assert layer.customLayerData[tokens.WORKING_COLOR_SPACE_KEY] == "lin_rec709"
+    assert [f for f in validate(processed_room / "stage.usdrelight" / "result.usda") if f.severity == "error"] == []
+
+
+def test_proxies_show_each_probe_in_a_variant(processed_room):
+    stage = _result(processed_room)
+    root = stage.GetDefaultPrim().GetChild(tokens.RADIANCE_SCOPE)
+    variant_set = root.GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
+    names = variant_set.GetVariantNames()
+    assert tokens.RADIANCE_VARIANT_NONE in names and {"morning", "evening", "night", "relight"} <= set(names)
+    variant_set.SetVariantSelection("evening")
+    meshes = [p for p in Usd.PrimRange(root) if p.IsA("Mesh")]
+    assert meshes and all(p.HasAPI(tokens.RADIANCE_PROXY_API) for p in meshes)
+    assert all(str(p.GetPath()).startswith(str(root.GetPath().AppendChild("evening"))) for p in meshes)
+    variant_set.SetVariantSelection(tokens.RADIANCE_VARIANT_NONE)
+    assert not [p for p in Usd.PrimRange(root) if p.IsA("Mesh")]
+
+
+def test_registration_matches_ray_traced_truth_and_beats_the_naive_map(processed_room):
+    stage = _result(processed_room)
+    truth = scoring.load_truth(processed_room)
+    capture = read_capture(stage)
+    for probe in capture.probes:
+        name, entry = scoring.probe_truth(truth, probe.path)
+        prim = stage.GetPrimAtPath(probe.path)
+        image = _asset(prim, tokens.RADIANCE_POSITION_MAP)
+        position, pixels = _position_map(image)
+        valid = (image.channels["A"] > 0.5) & np.isfinite(pixels[..., 0])
+        corrected = scoring.score_registration(processed_room, entry, position, pixels, valid)
+        # the naive map reads, for the same direction, the orthographic mirror-ball pixel
+        calibration = read_calibration(stage, probe)
+        height, width = valid.shape
+        directions = latlong.latlong_grid_directions(width, height, up_axis=capture.up_axis).reshape(-1, 3)
+        naive_pixels, naive_ok = naive_directions_to_pixels(directions, calibration.camera_rotation,
+                                                           calibration.sphere_center_pixel,
+                                                           calibration.sphere_radius_pixels)
+        naive = scoring.score_registration(processed_room, entry, position,
+                                           naive_pixels.reshape(height, width, 2), valid & naive_ok.reshape(valid.shape))
+        print(f"{name}: corrected median {corrected.median_m * 1000:.2f} mm, p99 {corrected.p99_m * 1000:.2f} mm; "
+              f"naive median {naive.median_m * 1000:.1f} mm, p99 {naive.p99_m * 1000:.1f} mm")
+        assert corrected.median_m < 0.01 and corrected.p99_m < 0.01
+        assert naive.median_m > 5 * corrected.median_m and naive.p99_m > 5 * corrected.p99_m
+
+
+def test_backprojected_radiance_matches_the_input_view(processed_room):
+    """Diffuse surfaces: radiance is view-independent, so where the input view (same light) also
+    sees a texel that the probe resolved, the two must agree (median relative error < 5%)."""
+    stage = _result(processed_room)
+    capture = read_capture(stage)
+    scene = SceneMesh.from_capture(capture)
+    caster = RayCaster(scene)
+    views = {v.path: v for v in capture.views}
+    for probe in capture.probes:
+        calibration = read_calibration(stage, probe)
+        probe_view, _ = radiance_stage._probe_view(probe, calibration)
+        projected = backproject(scene, caster, probe_view, None)
+        atlas = projected.atlas
+        texels = np.flatnonzero(projected.source.ravel() == SOURCE_PROBE)
+        triangle = atlas.texel_triangle.ravel()[texels]
+        uv = atlas.texel_barycentric.reshape(-1, 2)[texels]
+        corners = scene.triangle_vertices[triangle]
+        points = corners[:, 0] * (1 - uv[:, :1] - uv[:, 1:]) + corners[:, 1] * uv[:, :1] + corners[:, 2] * uv[:, 1:]
+        view = radiance_stage._view_image(views[probe.input_view])
+        seen, view_values = _from_view(caster, view, points)
+        probe_values = projected.radiance.reshape(-1, 3)[texels][seen]
+        reference = view_values[seen]
+        bright = reference.sum(axis=1) > np.percentile(reference.sum(axis=1), 5)
+        relative = np.abs(probe_values[bright].sum(axis=1) - reference[bright].sum(axis=1)) / reference[bright].sum(axis=1)
+        print(f"{probe.path}: {seen.sum()} texels seen by both, median relative error {np.median(relative):.3f}")
+        assert seen.sum() > 1000
+        assert np.median(relative) < 0.05
+
+
+def test_radiance_needs_calibration(sample_copy, capsys):
+    assert cli.main(["process", os.fspath(sample_copy), "--stages", "radiance"]) == 2
+    assert "calibrate" in capsys.readouterr().err
+    assert not (sample_copy.parent / "stage.usdrelight" / "radiance.usdc").exists()
+
+
+def test_masked_probe_pixels_are_reported_and_a_misplaced_sphere_is_invalid_not_a_crash(sample_copy, caplog):
+    from usdrelight.pipeline import process
+
+    out = sample_copy.parent / "out"
+    process(sample_copy, out, stages=["calibrate"])
+    # NaN in a quarter of the first probe photo
+    stage = Usd.Stage.Open(os.fspath(out / "result.usda"))
+    probe = read_capture(stage).probes[0]
+    image = read_exr(probe.image)
+    rgb = image.rgb().copy()
+    rgb[: rgb.shape[0] // 2, : rgb.shape[1] // 2] = np.nan
+    write_exr(probe.image, rgb)
+    # move the second probe's sphere far outside the room (as a wrong calibration would)
+    second = read_capture(stage).probes[1]
+    layer = Sdf.Layer.FindOrOpen(os.fspath(out / "calibration.usda"))
+    edit = Usd.Stage.Open(layer)
+    attribute = edit.GetPrimAtPath(second.path).GetAttribute("xformOp:transform")
+    matrix = attribute.Get()
+    matrix.SetRow(3, matrix.GetRow(3) + (50.0, 0.0, 0.0, 0.0))
+    attribute.Set(matrix)
+    layer.Save()
+    # (the calibrate stage is not rerun: run only radiance on top of the edited calibration)
+    process(sample_copy, out, stages=["radiance"])
+    result = Usd.Stage.Open(os.fspath(out / "result.usda"))
+    assert result.GetPrimAtPath(probe.path).GetAttribute(tokens.RADIANCE_MASKED_PHOTO_FRACTION).Get() > 0.05
+    assert result.GetPrimAtPath(second.path).GetAttribute(tokens.RADIANCE_VALID_FRACTION).Get() == 0.0
+    assert "outside the scene's bounds" in caplog.text or "inside geometry" in caplog.text
