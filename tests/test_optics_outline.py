@@ -232,3 +232,28 @@ def test_bad_images_raise():
         detect_sphere_outline(np.full((100, 100), np.nan))
     with pytest.raises(CalibrationError):
         detect_sphere_outline(np.ones(100))
+
+
+# ---- detection on the committed Mitsuba sample (samples/room) -------------------------------------
+
+import json  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+SAMPLE_ROOT = Path(__file__).resolve().parents[1] / "samples" / "room"
+SAMPLE_PROBES = ("morning", "evening", "night", "relight")
+
+
+@pytest.mark.xfail(strict=False, reason="known gap (issue): on path-traced probes the rim step (log 0.9) is weaker "
+                   "than the reflected room's edges and the noise; the detector does not yet find it within 0.5 px")
+@pytest.mark.parametrize("probe", SAMPLE_PROBES)
+def test_detects_committed_sample_probe(probe):
+    from usdrelight.images.io import read_image
+
+    entry = json.loads((SAMPLE_ROOT / "truth" / "truth.json").read_text())["probes"][probe]
+    ellipse = entry["outline_ellipse"]
+    truth = (np.array(ellipse["center"]), np.array(ellipse["axes"]), float(ellipse["angle"]))
+    luminance = read_image(SAMPLE_ROOT / entry["image"]).rgb.astype(np.float64).mean(axis=-1)
+    outline = detect_sphere_outline(luminance)
+    distance = outline_distance_px(outline, truth)
+    print(f"{probe}: outline max distance {distance:.3f} px")
+    assert distance < 0.5

@@ -121,7 +121,7 @@ def test_exact_correspondences(seed):
     assert center_error < 2e-3
     assert camera_error < 1e-2
     assert result.inliers.all()
-    assert result.method == "linear+ransac+lm"
+    assert result.method == "outline-cone+linear+ransac+lm"
     rotation_error = np.linalg.norm(result.camera_rotation - probe["camera_rotation"])
     assert rotation_error < 1e-4
 
@@ -244,10 +244,28 @@ def test_bad_sphere_radius(radius):
                         outline=probe["outline"])
 
 
-def test_missing_outline():
-    probe = make_probe(0)
-    with pytest.raises(CalibrationError, match="sphereCenterPixel"):
-        calibrate_probe(probe["scene_points"], probe["image_points"], probe["intrinsics"], SPHERE_RADIUS)
+@pytest.mark.parametrize("seed", range(3))
+def test_without_an_outline_the_cone_comes_from_the_correspondences(seed):
+    """No outline (photo rim too weak, nothing authored): the cone of tangent rays is searched
+    from the correspondences and refined freely; on exact data the pose is exact."""
+    probe = make_probe(seed)
+    result = calibrate_probe(probe["scene_points"], probe["image_points"], probe["intrinsics"], SPHERE_RADIUS)
+    assert result.method == "correspondence-cone+linear+ransac+lm"
+    assert np.linalg.norm(result.sphere_center - probe["sphere_center"]) < 1e-6
+    assert np.linalg.norm(result.camera_center - probe["camera_center"]) < 1e-5
+    assert result.inliers.all()
+
+
+def test_without_an_outline_noise_and_outliers_are_still_handled():
+    probe = make_probe(1)
+    rng = np.random.default_rng(3)
+    noisy = probe["image_points"] + rng.normal(0, 1.0, probe["image_points"].shape)
+    noisy[[2, 9]] += 40.0
+    result = calibrate_probe(probe["scene_points"], noisy, probe["intrinsics"], SPHERE_RADIUS)
+    assert not result.inliers[2] and not result.inliers[9]
+    # Without the photo's outline, 1 px of click noise leaves D and the sphere's direction less
+    # constrained (measured 5-28 mm); the calibrate stage then locates the rim in the photo.
+    assert np.linalg.norm(result.sphere_center - probe["sphere_center"]) < 0.03
 
 
 def _exact_pixels(probe, scene_points):

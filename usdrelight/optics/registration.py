@@ -71,6 +71,8 @@ INVISIBLE_RESIDUAL_PX = 1e3
 #: Weight of the outline's prior on D and on the cone axis, as pixel residuals: the outline is
 #: measured over hundreds of rim points, about this many times more precisely than a clicked point.
 OUTLINE_PRIOR_WEIGHT = 5.0
+#: Prior weight tying the first LM to a cone searched from the correspondences (then released).
+SEARCHED_CONE_PRIOR_WEIGHT = 1.0
 #: Levenberg–Marquardt: relative central-difference step, damping, stopping tolerances.
 JACOBIAN_STEP = 1e-6
 LM_INITIAL_DAMPING = 1e-3
@@ -234,7 +236,7 @@ def _project_to_rotation(matrices: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: bool):
+def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: bool, *, normal_equations=False):
     """Linear pose for k problems of m correspondences each.
 
     scene_points (k, m, 3); ray_origins (k, m, 3) probe frame (ignored if homogeneous);
@@ -253,6 +255,20 @@ def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: 
         design[:, :, row, 9 + row] = 1.0
     design[:, np.arange(m), :, 12 + np.arange(m)] = -np.moveaxis(ray_directions, 1, 0)
     design = design.reshape(k, 3 * m, 12 + m)
+    if normal_equations:
+        # Fast path for scoring many hypotheses (the cone search), through the Gram matrix AᵀA:
+        # homogeneous: its eigenvector of the smallest eigenvalue; else (AᵀA) x = Aᵀ b. No rank report.
+        gram = np.swapaxes(design, 1, 2) @ design
+        if homogeneous:
+            _, vectors = np.linalg.eigh(gram)
+            solution = vectors[:, :, 0]
+        else:
+            gram += 1e-12 * np.trace(gram, axis1=1, axis2=2)[:, None, None] * np.eye(12 + m)
+            rhs = (np.swapaxes(design, 1, 2) @ (ray_origins / scale).reshape(k, 3 * m, 1))[..., 0]
+            solution = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        singular_values = np.full((k, 12 + m), np.nan)
+        return _finish_linear(solution, scene_points, ray_origins, ray_directions, center, scale, homogeneous) + (
+            singular_values,)
     u, singular_values, vt = np.linalg.svd(design, full_matrices=False)
     if homogeneous:
         solution = vt[:, -1, :]                                             # M p̃ − s r = 0, |x| = 1
@@ -260,15 +276,24 @@ def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: 
         rhs = (ray_origins / scale).reshape(k, 3 * m)
         with np.errstate(divide="ignore", invalid="ignore"):
             inverse = np.where(singular_values > RANK_TOLERANCE * singular_values[:, :1], 1.0 / singular_values, 0.0)
-        solution = np.einsum("kji,kj,klj,kl->ki", vt, inverse, u, rhs)
-    affine = solution[:, :9].reshape(k, 3, 3)
+        # x = V Σ⁺ Uᵀ b as batched matrix products (einsum over four operands was the hot spot)
+        projected = (np.swapaxes(u, 1, 2) @ rhs[..., None])[..., 0] * inverse
+        solution = (np.swapaxes(vt, 1, 2) @ projected[..., None])[..., 0]
+    return _finish_linear(solution, scene_points, ray_origins, ray_directions, center, scale, homogeneous) + (
+        singular_values,)
+
+
+def _finish_linear(solution, scene_points, ray_origins, ray_directions, center, scale, homogeneous):
+    """Rotation, translation and per-point scales from the stacked linear solution (k, 12 + m)."""
+    normalised = (scene_points - center) / scale
+    affine = solution[:, :9].reshape(-1, 3, 3)
     if homogeneous:
         flip = np.where(np.linalg.det(affine) < 0, -1.0, 1.0)                # sign: a proper rotation
         solution = solution * flip[:, None]
         affine = affine * flip[:, None, None]
         magnitude = np.linalg.svd(affine, compute_uv=False).mean(axis=1)    # scale: |A| = 1 per axis
         solution = solution / magnitude[:, None]
-    rotation = _project_to_rotation(solution[:, :9].reshape(k, 3, 3))
+    rotation = _project_to_rotation(solution[:, :9].reshape(-1, 3, 3))
     if homogeneous:
         translation_normalised = solution[:, 9:12]
     else:
@@ -282,7 +307,7 @@ def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: 
     probe_points = np.einsum("kij,kmj->kmi", rotation, scene_points) + translation[:, None, :]
     origins = 0.0 if homogeneous else ray_origins
     scales = np.einsum("kmi,kmi->km", probe_points - origins, ray_directions)
-    return rotation, translation, scales, singular_values
+    return rotation, translation, scales
 
 
 def _pose_from_transform(rotation_world_to_probe, translation, cone_axis, camera_distance):
@@ -493,7 +518,9 @@ class _PoseModel:
     """
 
     def __init__(self, scene_points, image_points, intrinsics, camera_rotation, sphere_center, cone_axis,
-                 camera_distance, sphere_radius, refine_distance, refine_axis, observed_half_angle, observed_axis):
+                 camera_distance, sphere_radius, refine_distance, refine_axis, observed_half_angle, observed_axis,
+                 prior_weight=OUTLINE_PRIOR_WEIGHT):
+        self.prior_weight = prior_weight
         self.scene_points, self.image_points, self.intrinsics = scene_points, image_points, intrinsics
         self.rotation0, self.center0 = camera_rotation, sphere_center
         self.axis0, self.distance0, self.radius = cone_axis, camera_distance, sphere_radius
@@ -534,7 +561,9 @@ class _PoseModel:
         if self.refine_axis:
             difference = axis - self.observed_axis
             columns += [self.focal_px * difference @ self.e1, self.focal_px * difference @ self.e2]
-        return OUTLINE_PRIOR_WEIGHT * np.stack(columns, axis=1) if columns else np.zeros((x.shape[0], 0))
+        if not columns or self.prior_weight == 0:
+            return np.zeros((x.shape[0], 0))
+        return self.prior_weight * np.stack(columns, axis=1)
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         """All residuals (k, 2n + p): points (x, y interleaved), then priors."""
@@ -587,6 +616,7 @@ def refine_registration(
     loss: str = "huber",
     loss_scale_px: float = ROBUST_LOSS_SCALE_PX,
     max_iterations: int = LM_MAX_ITERATIONS,
+    outline_prior_weight: float = OUTLINE_PRIOR_WEIGHT,
 ) -> RefinedRegistration:
     """Levenberg–Marquardt of the pose on the exact reprojection error (no distant-scene assumption).
 
@@ -604,7 +634,7 @@ def refine_registration(
     model = _PoseModel(
         scene_points[inliers], image_points[inliers], intrinsics, np.asarray(camera_rotation, dtype=np.float64),
         np.asarray(sphere_center, dtype=np.float64), cone_axis, float(camera_distance), float(sphere_radius),
-        refine_distance, refine_axis, observed_half_angle, cone_axis,
+        refine_distance, refine_axis, observed_half_angle, cone_axis, outline_prior_weight,
     )
     n_points = int(inliers.sum())
 
@@ -672,6 +702,117 @@ def refine_registration(
 
 
 # --------------------------------------------------------------------------------------------
+# The cone of tangent rays from the correspondences alone (no outline in the photo)
+# --------------------------------------------------------------------------------------------
+
+#: Coarse-to-fine search of the cone (S's pixel (u, v) and log D): grid points per axis, levels,
+#: and the half-width of the first level (fraction of the image points' spread, log D).
+CONE_SEARCH_GRID = 5
+CONE_SEARCH_LEVELS = 9
+CONE_SEARCH_SPAN = (0.45, 0.4)
+CONE_SEARCH_SHRINK = 0.45
+#: Smallest robust-cost cap (px): at the finest levels, clicked points are this noisy.
+CONE_SEARCH_MIN_TAU_PX = 3.0
+
+
+def _batched_probe_rays(image_points, intrinsics, sphere_centers_camera, sphere_radius):
+    """Reflected camera rays for k candidate sphere centres at once (camera space, origin C).
+
+    sphere_centers_camera : (k, 3); returns origins (k, n, 3) relative to each S, directions
+    (k, n, 3), hit (k,) (every ray of the candidate hits its sphere)
+    """
+    from usdrelight.optics.camera import pixels_to_camera_directions
+
+    rays = pixels_to_camera_directions(image_points, intrinsics)  # (n, 3) unit, from C at 0
+    along = np.einsum("kj,nj->kn", sphere_centers_camera, rays)  # d·s
+    discriminant = along**2 - np.sum(sphere_centers_camera**2, axis=1)[:, None] + sphere_radius**2
+    hit = np.all(discriminant >= 0.0, axis=1)
+    t = along - np.sqrt(np.maximum(discriminant, 0.0))
+    points = t[..., None] * rays[None]  # (k, n, 3)
+    normals = (points - sphere_centers_camera[:, None, :]) / sphere_radius
+    directions = rays[None] - 2.0 * np.einsum("knj,nj->kn", normals, rays)[..., None] * normals
+    return points - sphere_centers_camera[:, None, :], directions, hit
+
+
+def _cone_candidates_errors(scene_points, image_points, intrinsics, sphere_radius, pixels, distances, active):
+    """Exact reprojection errors (k, n) of the linear pose (solved on ``active`` points) per cone."""
+    from usdrelight.optics.camera import pixels_to_camera_directions
+
+    axes = pixels_to_camera_directions(pixels, intrinsics)
+    centers = distances[:, None] * axes
+    origins, directions, hit = _batched_probe_rays(image_points, intrinsics, centers, sphere_radius)
+    errors = np.full((len(pixels), len(image_points)), np.inf)
+    if not hit.any():
+        return errors
+    k = int(hit.sum())
+    stacked = np.broadcast_to(scene_points[active], (k, int(active.sum()), 3))
+    with np.errstate(all="ignore"):
+        try:
+            # The paper's homogeneous solve: biased by ~1 px (distant-scene assumption) but robust to
+            # click noise; the exact-line solve has an ill-conditioned 12-dof affine fit (1 px of noise
+            # moved S by decimetres in tests). The LM that follows removes the bias.
+            rotation, translation, _, _ = _solve_linear_batch(stacked, origins[hit][:, active], directions[hit][:, active],
+                                                              True, normal_equations=True)
+        except np.linalg.LinAlgError:
+            return errors
+        points_probe = np.einsum("kij,nj->kni", rotation, scene_points) + translation[:, None, :]
+        projected, valid = _probe_frame_pixels(points_probe, -centers[hit], intrinsics, sphere_radius)
+        errors[hit] = np.where(valid, np.linalg.norm(projected - image_points[None], axis=2), np.inf)
+    return errors
+
+
+def estimate_cone_from_correspondences(scene_points: np.ndarray, image_points: np.ndarray, intrinsics: Intrinsics,
+                                       sphere_radius: float) -> tuple[np.ndarray, float, float]:
+    """The sphere's direction and distance (the cone of tangent rays) from the correspondences.
+
+    When the photo gives no usable outline (a mirror sphere's rim is only a ~10% step in brightness
+    against what it reflects at grazing angles), the correspondences still fix it: for the right
+    cone the exact linear solve (reflected lines, ``ray_origin="reflection_point"``) reproduces every
+    clicked pixel through the exact mirror model; for a wrong one it cannot. A coarse-to-fine grid
+    over (S's pixel, log D), scored by the robust reprojection cost Σ min(e, τ)² (τ shrinking with
+    the grid), finds it; the LM of :func:`refine_registration` then polishes it jointly with the pose.
+    Starts from the image points' centroid and spread (they lie inside the outline).
+
+    returns : cone_axis (3,) unit camera space, camera_distance D, final cost (px²)
+    """
+    fx, fy = intrinsics.pixel_focal
+    centroid = image_points.mean(axis=0)
+    spread = 1.1 * float(np.max(np.linalg.norm(image_points - centroid, axis=1)))
+    # D from the spread: the outline subtends asin(R / D) ~ atan(spread / f)
+    distance = sphere_radius / np.sin(np.arctan(spread / np.sqrt(fx * fy)))
+    center, log_distance = centroid.copy(), np.log(distance)
+    span_px, span_log = CONE_SEARCH_SPAN[0] * spread, CONE_SEARCH_SPAN[1]
+    grid = np.linspace(-1.0, 1.0, CONE_SEARCH_GRID)
+    cost = np.inf
+    active = np.ones(len(image_points), dtype=bool)  # points the linear solves use (outliers drop out)
+    for level in range(CONE_SEARCH_LEVELS):
+        du, dv, dl = (axis.ravel() for axis in np.meshgrid(grid * span_px, grid * span_px, grid * span_log, indexing="ij"))
+        pixels = np.stack([center[0] + du, center[1] + dv], axis=1)
+        distances = np.exp(log_distance + dl)
+        tau = max(CONE_SEARCH_MIN_TAU_PX, 2.0 * span_px / CONE_SEARCH_GRID)
+        errors = _cone_candidates_errors(scene_points, image_points, intrinsics, sphere_radius, pixels, distances,
+                                         active)
+        costs = np.sum(np.minimum(errors, tau) ** 2, axis=1)
+        best = int(np.argmin(costs))
+        if np.isfinite(costs[best]):
+            center, log_distance, cost = pixels[best], float(np.log(distances[best])), float(costs[best])
+            # points far off the best hypothesis leave the linear solves (IRLS-like, keeps >= 6)
+            limit = max(3.0 * float(np.median(errors[best])), 3.0 * tau)
+            candidate = errors[best] < limit
+            if candidate.sum() >= MINIMAL_SAMPLE:
+                active = candidate
+        span_px *= CONE_SEARCH_SHRINK
+        span_log *= CONE_SEARCH_SHRINK
+    from usdrelight.optics.camera import pixels_to_camera_directions
+
+    if not np.isfinite(cost):
+        raise CalibrationError(
+            "the sphere's outline is not authored and could not be found from the correspondences",
+            fix="author relight:sphereCenterPixel and relight:sphereRadiusPixels (pixels)")
+    return pixels_to_camera_directions(center[None], intrinsics)[0], float(np.exp(log_distance)), cost
+
+
+# --------------------------------------------------------------------------------------------
 # Front end
 # --------------------------------------------------------------------------------------------
 
@@ -700,14 +841,18 @@ def calibrate_probe(
         cannot see in the sphere (the message names its index)
     """
     scene_points, image_points = _check_inputs(scene_points, image_points, sphere_radius)
-    if outline is None:
-        raise CalibrationError(
-            "calibrate_probe needs the sphere's outline (it gives the camera distance and the direction of the sphere)",
-            fix="pass detect_sphere_outline(image) or author relight:sphereCenterPixel / relight:sphereRadiusPixels",
-        )
     check_configuration(scene_points)
-    cone_axis, half_angle = outline_cone(outline, intrinsics)
-    distance = distance_from_half_angle(half_angle, sphere_radius)
+    if outline is None:
+        # No outline: the cone comes from the correspondences, and LM refines it freely (no prior).
+        cone_axis, distance, _ = estimate_cone_from_correspondences(scene_points, image_points, intrinsics,
+                                                                    sphere_radius)
+        refine_distance, refine_axis, prior_weight = True, True, 0.0
+        method = "correspondence-cone+linear+ransac+lm"
+    else:
+        cone_axis, half_angle = outline_cone(outline, intrinsics)
+        distance = distance_from_half_angle(half_angle, sphere_radius)
+        prior_weight = OUTLINE_PRIOR_WEIGHT
+        method = "outline-cone+linear+ransac+lm"
 
     ransac = ransac_registration(
         scene_points, image_points, intrinsics, cone_axis, distance, sphere_radius,
@@ -717,13 +862,24 @@ def calibrate_probe(
         scene_points, image_points, intrinsics, ransac.pose.camera_rotation, ransac.pose.sphere_center,
         cone_axis, distance, sphere_radius, inliers=ransac.inliers,
         refine_distance=refine_distance, refine_axis=refine_axis,
+        outline_prior_weight=prior_weight if prior_weight > 0 else SEARCHED_CONE_PRIOR_WEIGHT,
     )
-    inliers = refined.residuals_px < ransac_threshold_px
-    if inliers.sum() >= MINIMAL_SAMPLE and not np.array_equal(inliers, ransac.inliers):
+    if prior_weight == 0.0:
+        # The searched cone is only a starting point: a weak prior keeps the first LM in its basin
+        # (RANSAC's pose can be far off when the cone is slightly wrong), then the cone is freed.
         refined = refine_registration(
             scene_points, image_points, intrinsics, refined.camera_rotation, refined.sphere_center,
-            cone_axis, distance, sphere_radius, inliers=inliers,
-            refine_distance=refine_distance, refine_axis=refine_axis,
+            refined.cone_axis, refined.camera_distance, sphere_radius, inliers=ransac.inliers,
+            refine_distance=True, refine_axis=True, outline_prior_weight=0.0,
+        )
+    inliers = refined.residuals_px < ransac_threshold_px
+    if inliers.sum() >= MINIMAL_SAMPLE and not np.array_equal(inliers, ransac.inliers):
+        free = prior_weight == 0.0  # no outline to stay close to: restart from the refined cone
+        refined = refine_registration(
+            scene_points, image_points, intrinsics, refined.camera_rotation, refined.sphere_center,
+            refined.cone_axis if free else cone_axis, refined.camera_distance if free else distance,
+            sphere_radius, inliers=inliers,
+            refine_distance=refine_distance, refine_axis=refine_axis, outline_prior_weight=prior_weight,
         )
         inliers = refined.residuals_px < ransac_threshold_px
     invisible = np.flatnonzero(~np.isfinite(refined.residuals_px))
@@ -733,13 +889,15 @@ def calibrate_probe(
             "(inside the sphere or in the blind cone behind it)",
             fix="check those scene points' coordinates, or remove them",
         )
+    # The paper's linear estimate, for comparison, with the refined cone (the paper's D and sphere
+    # pixel centre come from the photo; ours are at least as good).
     linear = linear_registration(
-        scene_points[inliers], image_points[inliers], intrinsics, cone_axis, distance, sphere_radius,
-        ray_origin="sphere_center",
+        scene_points[inliers], image_points[inliers], intrinsics, refined.cone_axis, refined.camera_distance,
+        sphere_radius, ray_origin="sphere_center",
     )
     return ProbeCalibration(
         refined.camera_rotation, refined.camera_center, refined.sphere_center, refined.camera_distance,
         refined.cone_axis, refined.sphere_center_std, refined.residuals_px,
-        float(np.sqrt(np.mean(refined.residuals_px[inliers] ** 2))), inliers, "linear+ransac+lm",
+        float(np.sqrt(np.mean(refined.residuals_px[inliers] ** 2))), inliers, method,
         linear.sphere_center,
     )

@@ -34,68 +34,112 @@ DEFAULTS = {
     "seed": 0,  # RANSAC seed (runs are deterministic)
     "ransac_threshold_px": 3.0,  # inlier threshold on the exact reprojection error
     "refine_distance": True,  # refine the camera distance D together with the pose
+    "refine_axis": True,  # refine the direction of the sphere (its pixel centre) too
     "preview": False,  # write a PNG per probe (outline, clicked points, reprojections)
 }
-METHOD = "outline-cone+linear+ransac+lm"
-REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def run(context: StageContext) -> StageReport:
     report = StageReport()
-    parameters = context.parameters
     for index, probe in enumerate(context.capture.probes):
         context.progress(f"probe {index + 1}/{len(context.capture.probes)} {probe.path}")
         image = read_image(probe.image, probe.color_space)
-        outline, detected = _outline(probe, image)
         try:
-            result = registration.calibrate_probe(
-                probe.scene_points, probe.image_points, probe.intrinsics, probe.sphere_radius,
-                outline=outline, seed=int(parameters["seed"]),
-                ransac_threshold_px=float(parameters["ransac_threshold_px"]),
-                refine_distance=bool(parameters["refine_distance"]),
-            )
+            result, outline, found = _calibrate(probe, image, context.parameters)
         except CalibrationError as error:
+            if error.where:
+                raise
             raise CalibrationError(str(error), where=probe.path) from error
-        _author_probe(context, probe, result, outline if detected else None)
+        _check_all_visible(probe, result)
+        _author_probe(context, probe, result, outline if found else None)
         _author_camera(context, probe, result)
-        outliers = np.flatnonzero(~result.inliers)
-        report.lines.append(
-            f"{probe.path}: S = {_fmt(result.sphere_center)}, D = {result.camera_distance:.4g}, "
-            f"rms {result.rms_px:.3f} px, inliers {int(result.inliers.sum())}/{result.inliers.size}"
-            + (f" (outliers: {', '.join(map(str, outliers))})" if outliers.size else "")
-            + f", sigma(S) = {_fmt(result.sphere_center_std)}")
+        report.lines.append(_summary(probe, result))
         report.figures[probe.path] = {
             "sphere_center": result.sphere_center.tolist(), "camera_center": result.camera_center.tolist(),
             "camera_distance": float(result.camera_distance), "rms_px": float(result.rms_px),
             "inliers": result.inliers.tolist(), "sphere_center_std": result.sphere_center_std.tolist(),
-            "linear_sphere_center": np.asarray(result.linear_sphere_center).tolist(),
+            "linear_sphere_center": np.asarray(result.linear_sphere_center).tolist(), "method": result.method,
+            "outline": {"center": np.asarray(outline.center).tolist(), "semi_axes": np.asarray(outline.semi_axes).tolist(),
+                        "angle": float(outline.angle)},
         }
-        if parameters["preview"]:
+        if context.parameters["preview"]:
             report.previews.append(_write_preview(context, probe, image.rgb, outline, result))
     return report
 
 
-def _fmt(vector) -> str:
-    return "(" + ", ".join(f"{v:.4g}" for v in np.asarray(vector).ravel()) + ")"
+def _summary(probe: ProbeData, result) -> str:
+    outliers = np.flatnonzero(~result.inliers)
+    return (f"{probe.path}: S = {_fmt(result.sphere_center)}, D = {result.camera_distance:.4g}, "
+            f"rms {result.rms_px:.3f} px, inliers {int(result.inliers.sum())}/{result.inliers.size}"
+            + (f" (outliers: {', '.join(map(str, outliers))})" if outliers.size else "")
+            + f", sigma(S) = {_fmt(result.sphere_center_std)} [{result.method}]")
 
 
 # ------------------------------------------------------------------------------------------------
-# outline: authored or detected (section 4.1)
+# the outline (section 4.1) and the pose (section 4.2)
 # ------------------------------------------------------------------------------------------------
 
-def _outline(probe: ProbeData, image) -> tuple[object, bool]:
-    """(outline for calibrate_probe, True when it was detected here)."""
+def _calibrate(probe: ProbeData, image, parameters):
+    """(ProbeCalibration, the outline used, True when the outline was found here, not authored).
+
+    Authored outline: it fixes the cone of tangent rays (D, the sphere's direction), refined with a
+    prior. Not authored: a mirror sphere's rim is too faint to find from scratch reliably (a ~10%
+    step against what it reflects at grazing angles), so the cone is first searched from the
+    correspondences (registration.estimate_cone_from_correspondences); the rim is then located in
+    the photo near the outline that this pose predicts (outline.refine_sphere_outline) -- which also
+    checks that the sphere is where the clicks say -- and the pose is refined again with it.
+    """
+    common = dict(seed=int(parameters["seed"]), ransac_threshold_px=float(parameters["ransac_threshold_px"]),
+                  refine_distance=bool(parameters["refine_distance"]), refine_axis=bool(parameters["refine_axis"]))
+    arguments = (probe.scene_points, probe.image_points, probe.intrinsics, probe.sphere_radius)
     if probe.sphere_center_pixel is not None and probe.sphere_radius_pixels is not None:
-        return (probe.sphere_center_pixel, probe.sphere_radius_pixels), False
-    luminance = image.rgb @ REC709_LUMINANCE.astype(np.float32)
+        outline = (probe.sphere_center_pixel, probe.sphere_radius_pixels)
+        result = registration.calibrate_probe(*arguments, outline=outline, **common)
+        center, radius = outline
+        return result, outline_math.SphereOutline.circle(center, radius), False
+    first = registration.calibrate_probe(*arguments, outline=None, **common)
+    predicted = _predicted_outline(probe, first)
     try:
-        detected = outline_math.detect_sphere_outline(
-            luminance, initial_center=probe.sphere_center_pixel, initial_radius=probe.sphere_radius_pixels)
+        found = outline_math.refine_sphere_outline(
+            image.rgb, predicted.center, predicted.semi_axes, predicted.angle,
+            reflectance=float(np.mean(probe.reflectance)))
     except CalibrationError as error:
         raise CalibrationError(
-            f"the mirror sphere was not found in {probe.image.name}: {error}", where=probe.path,
-            fix=f"author {tokens.SPHERE_CENTER_PIXEL} and {tokens.SPHERE_RADIUS_PIXELS} (pixels)") from error
-    return detected, True
+            f"the mirror sphere was not found in {probe.image.name} where the correspondences place it "
+            f"(outline centre {_fmt(predicted.center)}, radius {np.sqrt(np.prod(predicted.semi_axes)):.1f} px): {error}",
+            where=probe.path,
+            fix=f"check the photo and the correspondences, or author {tokens.SPHERE_CENTER_PIXEL} and "
+                f"{tokens.SPHERE_RADIUS_PIXELS} (pixels)") from error
+    result = registration.calibrate_probe(*arguments, outline=found, **common)
+    return result, found, True
+
+
+def _predicted_outline(probe: ProbeData, result) -> "outline_math.SphereOutline":
+    sphere_camera = (result.sphere_center - result.camera_center) @ result.camera_rotation
+    center, semi_axes, angle = outline_math.project_sphere_outline(sphere_camera, probe.sphere_radius, probe.intrinsics)
+    return outline_math.SphereOutline(np.asarray(center), np.asarray(semi_axes), float(angle), np.zeros((0, 2)), 0.0, 1.0)
+
+
+def _check_all_visible(probe: ProbeData, result) -> None:
+    """Every scene point must be visible in the sphere from the calibrated camera.
+
+    A point in the blind cone behind the sphere (or inside it) cannot have been clicked in the
+    photo: it is a data error (wrong point or wrong units), not a mis-click for RANSAC to absorb.
+    """
+    from usdrelight.optics.alhazen import scene_points_to_pixels
+
+    _, visible = scene_points_to_pixels(probe.scene_points, probe.intrinsics, result.camera_rotation,
+                                        result.camera_center, result.sphere_center, probe.sphere_radius)
+    if not visible.all():
+        hidden = np.flatnonzero(~visible).tolist()
+        raise CalibrationError(
+            f"scene points {hidden} of {tokens.SCENE_POINTS} cannot be seen in the sphere from any camera position "
+            "consistent with the other correspondences (they lie behind the sphere or inside it)",
+            where=probe.path, fix="check those points' coordinates (and the scene's units), or remove them")
+
+
+def _fmt(vector) -> str:
+    return "(" + ", ".join(f"{v:.4g}" for v in np.asarray(vector).ravel()) + ")"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -133,7 +177,7 @@ def _author_probe(context: StageContext, probe: ProbeData, result, detected_outl
     _create(prim, tokens.RMS_ERROR, names.Float, float(result.rms_px))
     _create(prim, tokens.RESIDUALS, names.FloatArray, Vt.FloatArray.FromNumpy(np.asarray(result.residuals_px, np.float32)))
     _create(prim, tokens.INLIERS, names.BoolArray, Vt.BoolArray(list(map(bool, result.inliers))))
-    _create(prim, tokens.CALIBRATION_METHOD, names.Token, result.method or METHOD)
+    _create(prim, tokens.CALIBRATION_METHOD, names.Token, result.method)
     if detected_outline is not None:
         center = np.asarray(detected_outline.center, dtype=np.float64)
         semi_axes = np.asarray(detected_outline.semi_axes, dtype=np.float64)
@@ -159,11 +203,7 @@ def _write_preview(context: StageContext, probe: ProbeData, rgb: np.ndarray, out
 
     encoded = preview.display_encode(rgb, exposure=preview.auto_exposure(rgb))
     canvas = np.ascontiguousarray((np.clip(encoded, 0, 1) * 255 + 0.5).astype(np.uint8))
-    if hasattr(outline, "semi_axes"):
-        ring = draw.ellipse_points(outline.center, outline.semi_axes, outline.angle)
-    else:
-        center, radius = outline
-        ring = draw.ellipse_points(center, (radius, radius), 0.0)
+    ring = draw.ellipse_points(outline.center, outline.semi_axes, outline.angle)
     draw.draw_polyline(canvas, ring, draw.COLORS["outline"], closed=True)
     projected, valid = scene_points_to_pixels(probe.scene_points, probe.intrinsics, result.camera_rotation,
                                               result.camera_center, result.sphere_center, probe.sphere_radius)
