@@ -122,12 +122,19 @@ def test_backprojected_radiance_matches_the_input_view(processed_room):
         points = corners[:, 0] * (1 - uv[:, :1] - uv[:, 1:]) + corners[:, 1] * uv[:, :1] + corners[:, 2] * uv[:, 1:]
         view = radiance_stage._view_image(views[probe.input_view])
         seen, view_values = _from_view(caster, view, points)
-        probe_values = projected.radiance.reshape(-1, 3)[texels][seen]
-        reference = view_values[seen]
-        bright = reference.sum(axis=1) > np.percentile(reference.sum(axis=1), 5)
-        relative = np.abs(probe_values[bright].sum(axis=1) - reference[bright].sum(axis=1)) / reference[bright].sum(axis=1)
-        print(f"{probe.path}: {seen.sum()} texels seen by both, median relative error {np.median(relative):.3f}")
-        assert seen.sum() > 1000
+        # per triangle (both photos are path-traced, ~10-20% noise per pixel): mean luminance of the
+        # texels that both the probe and the view see
+        probe_sum = projected.radiance.reshape(-1, 3)[texels][seen].sum(axis=1)
+        view_sum = view_values[seen].sum(axis=1)
+        triangles = triangle[seen]
+        counts = np.bincount(triangles, minlength=scene.triangle_count)
+        probe_mean = np.bincount(triangles, probe_sum, scene.triangle_count) / np.maximum(counts, 1)
+        view_mean = np.bincount(triangles, view_sum, scene.triangle_count) / np.maximum(counts, 1)
+        resolved = (counts >= 20) & (view_mean > 1e-3)
+        relative = np.abs(probe_mean[resolved] - view_mean[resolved]) / view_mean[resolved]
+        print(f"{probe.path}: {resolved.sum()} triangles seen by both, median relative error {np.median(relative):.3f}, "
+              f"90th percentile {np.percentile(relative, 90):.3f}")
+        assert resolved.sum() > 20
         assert np.median(relative) < 0.05
 
 
@@ -161,6 +168,49 @@ def test_masked_probe_pixels_are_reported_and_a_misplaced_sphere_is_invalid_not_
     # (the calibrate stage is not rerun: run only radiance on top of the edited calibration)
     process(sample_copy, out, stages=["radiance"])
     result = Usd.Stage.Open(os.fspath(out / "result.usda"))
+    result.Reload()  # this process still holds the result.usda it read before the radiance stage
     assert result.GetPrimAtPath(probe.path).GetAttribute(tokens.RADIANCE_MASKED_PHOTO_FRACTION).Get() > 0.05
     assert result.GetPrimAtPath(second.path).GetAttribute(tokens.RADIANCE_VALID_FRACTION).Get() == 0.0
     assert "outside the scene's bounds" in caplog.text or "inside geometry" in caplog.text
+
+
+def test_latlong_map_as_an_environment_reproduces_the_view_from_the_sphere_centre(processed_room):
+    """Render the corrected lat-long map as an environment (Mitsuba ``envmap``, identity transform)
+    seen by a camera at the sphere centre, and the true room (no sphere) from the same camera: they
+    must agree -- which also checks the orientation convention: UsdLuxDomeLight's ``latlong``
+    (OpenEXR: longitude atan2(x, z), +Z at the centre column, +X at u = 0.25) is Mitsuba's
+    envmap mapping (u = atan2(x, -z) / 2π), measured by the sample generator. The naive map does
+    clearly worse."""
+    from usdrelight.optics.camera import Intrinsics, look_at_rotation
+    from usdrelight.samplegen import raytrace, room_scene
+
+    mi = raytrace.mitsuba()
+    stage = _result(processed_room)
+    truth = scoring.load_truth(processed_room)
+    probe = read_capture(stage).probes[1]  # evening: the ceiling light is on
+    name, entry = scoring.probe_truth(truth, probe.path)
+    condition = next(c for c in room_scene.CONDITIONS if c.name == name)
+    center = np.asarray(entry["sphere_center"])
+    intrinsics = Intrinsics(18.0, 36.0, 24.0, 96, 64)
+    errors = {}
+    for target in ((0.0, 1.5, -1.75), (-2.0, 1.5, 0.0), (2.0, 1.0, 0.5)):  # walls seen from S
+        rotation = look_at_rotation(center, np.asarray(target))
+        sensor = raytrace.sensor_dict(intrinsics, rotation, center)
+        reference = room_scene.render(room_scene.mitsuba_scene_dict(room_scene.build_room_surfaces(), condition,
+                                                                    room_scene.hdri_directory(), sensor), 256, 1)
+        for token in (tokens.RADIANCE_LATLONG, tokens.RADIANCE_NAIVE_LATLONG):
+            image = _asset(stage.GetPrimAtPath(probe.path), token)
+            path = processed_room / f"_env_{name}_{token.split(':')[-1]}.exr"
+            write_exr(path, np.ascontiguousarray(image.rgb()))
+            scene = mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 2},
+                                  "environment": {"type": "envmap", "filename": os.fspath(path), "scale": 1.0},
+                                  "sensor": sensor})
+            render = np.array(mi.render(scene, spp=16, seed=0), dtype=np.float32)[..., :3]
+            # 4x4-pixel block means: both sides are path-traced (noise), the orientation is global
+            blocks = lambda image: image.sum(-1).reshape(16, 4, 24, 4).mean(axis=(1, 3))  # noqa: E731
+            relative = np.abs(blocks(render) - blocks(reference[..., :3])) / np.maximum(blocks(reference[..., :3]), 1e-3)
+            errors.setdefault(token, []).append(float(np.median(relative)))
+    corrected, naive = np.mean(errors[tokens.RADIANCE_LATLONG]), np.mean(errors[tokens.RADIANCE_NAIVE_LATLONG])
+    print(f"median relative error of the environment render: corrected {corrected:.3f}, naive {naive:.3f}")
+    assert corrected < 0.06
+    assert naive > 1.3 * corrected

@@ -76,7 +76,16 @@ def open_user_stage(stage_path: Path) -> Usd.Stage:
     stage = Usd.Stage.Open(os.fspath(stage_path))
     if stage is None:
         raise InputError("USD cannot open the stage", where=str(stage_path), fix="check the file with 'usdrelight validate'")
+    _reload_changed(stage)
     return stage
+
+
+def _reload_changed(stage: Usd.Stage) -> None:
+    """Re-read file layers changed on disk since USD cached them (a long-running process that calls
+    ``process`` repeatedly -- a farm worker, a DCC session -- must not see stale layers)."""
+    for layer in stage.GetUsedLayers():
+        if not layer.anonymous and not layer.dirty:
+            layer.Reload()
 
 
 def _compose(user_stage_path: Path, earlier_layers: list[Path], output_layer: Sdf.Layer | None) -> Usd.Stage:
@@ -88,6 +97,7 @@ def _compose(user_stage_path: Path, earlier_layers: list[Path], output_layer: Sd
     sublayers += [os.fspath(path.resolve()) for path in earlier_layers] + [os.fspath(Path(user_stage_path).resolve())]
     root.subLayerPaths = sublayers
     stage = Usd.Stage.Open(root)
+    _reload_changed(stage)
     if output_layer is not None:
         stage.SetEditTarget(Usd.EditTarget(output_layer))
     return stage

@@ -74,7 +74,7 @@ def run(context: StageContext) -> StageReport:
         report.lines.append(
             f"{probe.path}: {width}x{width // 2} lat-long, valid {maps.valid.mean():.1%} "
             f"(distant {maps.distant.mean():.1%}, occluded {maps.occluded.mean():.1%}), "
-            f"median distortion {np.nanmedian(np.where(np.isfinite(maps.distortion), maps.distortion, np.nan)):.3g}, "
+            f"median distortion {_finite_median(maps.distortion):.3g}, "
             f"atlas {projected.atlas.width}x{projected.atlas.height} known {projected.known_fraction:.1%}")
         report.figures[probe.path] = {
             "latlong_size": [width, width // 2], "valid_fraction": float(maps.valid.mean()),
@@ -83,6 +83,11 @@ def run(context: StageContext) -> StageReport:
         }
     _author_proxies(context, scene, results)
     return report
+
+
+def _finite_median(values: np.ndarray) -> float:
+    finite = values[np.isfinite(values)]
+    return float(np.median(finite)) if finite.size else float("nan")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -275,7 +280,7 @@ def _emission_material(stage: Usd.Stage, path: Sdf.Path, atlas_asset: str) -> Us
     surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
     reader = UsdShade.Shader.Define(stage, path.AppendChild("StReader"))
     reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.Token).Set("st")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
     texture = UsdShade.Shader.Define(stage, path.AppendChild("RadianceTexture"))
     texture.CreateIdAttr("UsdUVTexture")
     # From inside a variant of the radiance layer the asset path stays relative to that layer.
