@@ -39,7 +39,7 @@ def test_process_writes_stage_layers_and_result_without_touching_the_stage(sampl
     assert after == before
     assert result.result_path == out / "result.usda"
     result_layer = Sdf.Layer.FindOrOpen(os.fspath(result.result_path))
-    assert list(result_layer.subLayerPaths) == ["./calibration.usda", "../stage.usda"]
+    assert list(result_layer.subLayerPaths) == ["./radiance.usdc", "./calibration.usda", "../stage.usda"]
     assert result_layer.pseudoRoot.GetInfo("upAxis") == "Y"
     provenance = get_provenance(out / "calibration.usda")
     assert provenance["stage"] == "calibrate" and provenance["toolVersion"] == usdrelight.__version__
@@ -56,42 +56,52 @@ def test_process_writes_stage_layers_and_result_without_touching_the_stage(sampl
 
 def test_skip_if_unchanged_force_and_changed_inputs(sample_copy, caplog):
     out = sample_copy.parent / "out"
-    assert [o.status for o in process(sample_copy, out).outcomes] == ["ran"]
+
+    def statuses(**options):
+        return {o.name: o.status for o in process(sample_copy, out, **options).outcomes}
+
+    assert statuses() == {"calibrate": "ran", "radiance": "ran"}
     with caplog.at_level(logging.INFO, logger="usdrelight"):
-        assert [o.status for o in process(sample_copy, out).outcomes] == ["skipped"]
+        assert statuses() == {"calibrate": "skipped", "radiance": "skipped"}
     assert "up to date" in caplog.text
-    assert [o.status for o in process(sample_copy, out, force=True).outcomes] == ["ran"]
-    assert [o.status for o in process(sample_copy, out, parameters={"calibrate.seed": 5}).outcomes] == ["ran"]
-    assert [o.status for o in process(sample_copy, out, parameters={"calibrate.seed": 5}).outcomes] == ["skipped"]
-    # an edited photograph (same layers) reruns the stage
+    assert statuses(stages=["calibrate"], force=True) == {"calibrate": "ran"}
+    # a changed parameter reruns its stage; the next stage reruns when the layer it reads changed
+    assert statuses(stages=["calibrate"], parameters={"calibrate.ransac_threshold_px": 4.0}) == {"calibrate": "ran"}
+    assert statuses(stages=["calibrate"], parameters={"calibrate.ransac_threshold_px": 4.0}) == {"calibrate": "skipped"}
+    assert statuses(stages=["radiance"], parameters={"radiance.texel_scale": 2.0}) == {"radiance": "ran"}
+    # an edited photograph (same layers) reruns the stage that reads it
     probe_image = sorted((sample_copy.parent / "images").glob("*probe*.exr"))[0]
     from usdrelight.images.exr import read_exr, write_exr
 
     image = read_exr(probe_image)
     write_exr(probe_image, image.rgb() * 1.01)
-    assert [o.status for o in process(sample_copy, out, parameters={"calibrate.seed": 5}).outcomes] == ["ran"]
+    assert statuses(stages=["calibrate"], parameters={"calibrate.ransac_threshold_px": 4.0}) == {"calibrate": "ran"}
 
 
 def test_runs_are_deterministic(sample_copy):
     first = process(sample_copy, sample_copy.parent / "out1")
     second = process(sample_copy, sample_copy.parent / "out2")
-    assert _layer_digest(first.out_dir / "calibration.usda") == _layer_digest(second.out_dir / "calibration.usda")
-    assert _tree_digest(first.out_dir / "calibrate") == _tree_digest(second.out_dir / "calibrate")
+    for layer in ("calibration.usda", "radiance.usdc", "result.usda"):
+        assert _layer_digest(first.out_dir / layer) == _layer_digest(second.out_dir / layer), layer
+    for assets in ("calibrate", "radiance"):
+        assert _tree_digest(first.out_dir / assets) == _tree_digest(second.out_dir / assets), assets
 
 
 def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_copy):
     out = sample_copy.parent / "out"
-    process(sample_copy, out, parameters={"calibrate.preview": True})
+    process(sample_copy, out, stages=["calibrate"], parameters={"calibrate.preview": True})
     published = (out / "calibration.usda").read_bytes()
     assets_before = _tree_digest(out / "calibrate")
     env = dict(os.environ, **{KILL_BEFORE_PUBLISH_ENV: "calibrate"})
     killed = subprocess.run([sys.executable, "-m", "usdrelight.cli", "process", os.fspath(sample_copy), "-o", os.fspath(out),
-                             "--force", "--param", "calibrate.seed=9"], env=env, capture_output=True, text=True)
+                             "--stages", "calibrate", "--force", "--param", "calibrate.seed=9"], env=env,
+                            capture_output=True, text=True)
     assert killed.returncode == -9, killed.stderr
     assert (out / "calibration.usda").read_bytes() == published
     assert {k: v for k, v in _tree_digest(out / "calibrate").items() if k in assets_before} == assets_before
     assert any(out.glob(".calibration-*.usda")), "the kill happened after the temporary layer was written"
-    assert cli.main(["process", os.fspath(sample_copy), "-o", os.fspath(out), "-q", "--param", "calibrate.seed=9"]) == 0
+    assert cli.main(["process", os.fspath(sample_copy), "-o", os.fspath(out), "-q", "--stages", "calibrate",
+                     "--param", "calibrate.seed=9"]) == 0
     assert get_provenance(out / "calibration.usda")["parameters"]["seed"] == "9"
     assert not any(out.glob(".calibration-*.usda")) and not any(out.glob(".calibrate-staging-*"))
 
@@ -99,7 +109,7 @@ def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_c
 def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tmp_path):
     out = sample_copy.parent / "out"
     process(sample_copy, out, parameters={"calibrate.preview": True})
-    for layer in ("calibration.usda", "result.usda"):
+    for layer in ("calibration.usda", "radiance.usdc", "result.usda"):
         errors = [f for f in validate(out / layer) if f.severity == "error"]
         assert errors == [], errors
     moved = tmp_path / "elsewhere" / "project"
@@ -114,7 +124,7 @@ def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tm
 
 def test_unknown_stage_and_parameter_are_input_errors(sample_copy, capsys):
     assert cli.main(["process", os.fspath(sample_copy), "--stages", "nonsense"]) == 2
-    assert "valid stages: calibrate" in capsys.readouterr().err
+    assert "valid stages: calibrate, radiance" in capsys.readouterr().err
     assert cli.main(["process", os.fspath(sample_copy), "--param", "calibrate.bogus=1"]) == 2
     assert "known parameters" in capsys.readouterr().err
     assert not (sample_copy.parent / "stage.usdrelight").exists()

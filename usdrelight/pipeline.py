@@ -260,8 +260,16 @@ def _publish(layer: Sdf.Layer, layer_path: Path, out_dir: Path, name: str, diges
         for folder in stage_assets.iterdir():
             if folder.is_dir() and folder not in referenced:
                 shutil.rmtree(folder, ignore_errors=True)
-    for stale in out_dir.glob(f".{layer_path.stem}-*{layer_path.suffix}"):
+    _remove_leftovers(out_dir, name, layer_path, keep=staging_dir)
+
+
+def _remove_leftovers(out_dir: Path, name: str, layer_path: Path, keep: Path) -> None:
+    """Temporary layers and staging folders of killed runs of this stage (one run per OUTDIR at a time)."""
+    for stale in list(out_dir.glob(f".{layer_path.stem}-*{layer_path.suffix}")) + list(out_dir.glob(f".{layer_path.name}.*")):
         stale.unlink(missing_ok=True)
+    for stale in out_dir.glob(f".{name}-staging-*"):
+        if stale != keep:
+            shutil.rmtree(stale, ignore_errors=True)
 
 
 def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = None, *,

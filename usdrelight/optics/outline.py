@@ -772,3 +772,4 @@ def project_sphere_outline(
     camera_from_pixel = np.linalg.inv(_pixel_from_camera_matrix(intrinsics))
     conic = camera_from_pixel.T @ cone @ camera_from_pixel
     return conic_to_ellipse(_orient_inside_negative(conic))
+

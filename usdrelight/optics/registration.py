@@ -236,7 +236,8 @@ def _project_to_rotation(matrices: np.ndarray) -> np.ndarray:
     return u @ vt
 
 
-def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: bool, *, normal_equations=False):
+def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: bool, *, normal_equations=False,
+                        weights=None):
     """Linear pose for k problems of m correspondences each.
 
     scene_points (k, m, 3); ray_origins (k, m, 3) probe frame (ignored if homogeneous);
@@ -254,11 +255,16 @@ def _solve_linear_batch(scene_points, ray_origins, ray_directions, homogeneous: 
         design[:, :, row, 3 * row:3 * row + 3] = normalised
         design[:, :, row, 9 + row] = 1.0
     design[:, np.arange(m), :, 12 + np.arange(m)] = -np.moveaxis(ray_directions, 1, 0)
+    if weights is not None:  # (k, m) in {0, 1}: points left out of each problem (normal equations only)
+        design = design * weights[:, :, None, None]
     design = design.reshape(k, 3 * m, 12 + m)
     if normal_equations:
         # Fast path for scoring many hypotheses (the cone search), through the Gram matrix AᵀA:
         # homogeneous: its eigenvector of the smallest eigenvalue; else (AᵀA) x = Aᵀ b. No rank report.
         gram = np.swapaxes(design, 1, 2) @ design
+        if weights is not None:  # decouple the scales of left-out points (else a spurious null space)
+            scale_diagonal = np.arange(12, 12 + m)
+            gram[:, scale_diagonal, scale_diagonal] += (1.0 - weights) * np.trace(gram, axis1=1, axis2=2)[:, None]
         if homogeneous:
             _, vectors = np.linalg.eigh(gram)
             solution = vectors[:, :, 0]
@@ -711,6 +717,8 @@ CONE_SEARCH_GRID = 5
 CONE_SEARCH_LEVELS = 9
 CONE_SEARCH_SPAN = (0.45, 0.4)
 CONE_SEARCH_SHRINK = 0.45
+#: Rays passing within this many radii of a candidate sphere count as grazing hits.
+CONE_SEARCH_GRAZE = 1.05
 #: Smallest robust-cost cap (px): at the finest levels, clicked points are this noisy.
 CONE_SEARCH_MIN_TAU_PX = 3.0
 
@@ -719,14 +727,17 @@ def _batched_probe_rays(image_points, intrinsics, sphere_centers_camera, sphere_
     """Reflected camera rays for k candidate sphere centres at once (camera space, origin C).
 
     sphere_centers_camera : (k, 3); returns origins (k, n, 3) relative to each S, directions
-    (k, n, 3), hit (k,) (every ray of the candidate hits its sphere)
+    (k, n, 3), hit (k, n) (the ray hits, or grazes within CONE_SEARCH_GRAZE radii, its sphere)
     """
     from usdrelight.optics.camera import pixels_to_camera_directions
 
     rays = pixels_to_camera_directions(image_points, intrinsics)  # (n, 3) unit, from C at 0
     along = np.einsum("kj,nj->kn", sphere_centers_camera, rays)  # d·s
     discriminant = along**2 - np.sum(sphere_centers_camera**2, axis=1)[:, None] + sphere_radius**2
-    hit = np.all(discriminant >= 0.0, axis=1)
+    # A noisy click just outside a candidate's outline grazes it (closest approach) rather than
+    # ruling the candidate out: otherwise noise near the rim biases the search towards large discs.
+    # discriminant = R² − (closest approach)²: allow rays passing within CONE_SEARCH_GRAZE · R
+    hit = discriminant >= sphere_radius**2 * (1.0 - CONE_SEARCH_GRAZE**2)  # (k, n)
     t = along - np.sqrt(np.maximum(discriminant, 0.0))
     points = t[..., None] * rays[None]  # (k, n, 3)
     normals = (points - sphere_centers_camera[:, None, :]) / sphere_radius
@@ -735,29 +746,35 @@ def _batched_probe_rays(image_points, intrinsics, sphere_centers_camera, sphere_
 
 
 def _cone_candidates_errors(scene_points, image_points, intrinsics, sphere_radius, pixels, distances, active):
-    """Exact reprojection errors (k, n) of the linear pose (solved on ``active`` points) per cone."""
+    """Exact reprojection errors (k, n) of the linear pose of each candidate cone.
+
+    The pose is solved on the ``active`` points whose rays hit the candidate's sphere (a wild click
+    outside the outline leaves the solve instead of ruling the candidate out).
+    """
     from usdrelight.optics.camera import pixels_to_camera_directions
 
     axes = pixels_to_camera_directions(pixels, intrinsics)
     centers = distances[:, None] * axes
-    origins, directions, hit = _batched_probe_rays(image_points, intrinsics, centers, sphere_radius)
+    origins, directions, hits = _batched_probe_rays(image_points, intrinsics, centers, sphere_radius)
+    weights = (hits & active[None]).astype(np.float64)
     errors = np.full((len(pixels), len(image_points)), np.inf)
-    if not hit.any():
+    usable = weights.sum(axis=1) >= MINIMAL_SAMPLE
+    if not usable.any():
         return errors
-    k = int(hit.sum())
-    stacked = np.broadcast_to(scene_points[active], (k, int(active.sum()), 3))
+    k = int(usable.sum())
+    stacked = np.broadcast_to(scene_points, (k,) + scene_points.shape)
     with np.errstate(all="ignore"):
         try:
             # The paper's homogeneous solve: biased by ~1 px (distant-scene assumption) but robust to
             # click noise; the exact-line solve has an ill-conditioned 12-dof affine fit (1 px of noise
             # moved S by decimetres in tests). The LM that follows removes the bias.
-            rotation, translation, _, _ = _solve_linear_batch(stacked, origins[hit][:, active], directions[hit][:, active],
-                                                              True, normal_equations=True)
+            rotation, translation, _, _ = _solve_linear_batch(stacked, origins[usable], directions[usable], True,
+                                                              normal_equations=True, weights=weights[usable])
         except np.linalg.LinAlgError:
             return errors
         points_probe = np.einsum("kij,nj->kni", rotation, scene_points) + translation[:, None, :]
-        projected, valid = _probe_frame_pixels(points_probe, -centers[hit], intrinsics, sphere_radius)
-        errors[hit] = np.where(valid, np.linalg.norm(projected - image_points[None], axis=2), np.inf)
+        projected, valid = _probe_frame_pixels(points_probe, -centers[usable], intrinsics, sphere_radius)
+        errors[usable] = np.where(valid, np.linalg.norm(projected - image_points[None], axis=2), np.inf)
     return errors
 
 

@@ -32,7 +32,7 @@ LAYER = "calibration.usda"
 REQUIRES = ()
 DEFAULTS = {
     "seed": 0,  # RANSAC seed (runs are deterministic)
-    "ransac_threshold_px": 3.0,  # inlier threshold on the exact reprojection error
+    "ransac_threshold_px": 5.0,  # inlier threshold on the exact reprojection error (px)
     "refine_distance": True,  # refine the camera distance D together with the pose
     "refine_axis": True,  # refine the direction of the sphere (its pixel centre) too
     "preview": False,  # write a PNG per probe (outline, clicked points, reprojections)
@@ -82,36 +82,52 @@ def _summary(probe: ProbeData, result) -> str:
 def _calibrate(probe: ProbeData, image, parameters):
     """(ProbeCalibration, the outline used, True when the outline was found here, not authored).
 
-    Authored outline: it fixes the cone of tangent rays (D, the sphere's direction), refined with a
-    prior. Not authored: a mirror sphere's rim is too faint to find from scratch reliably (a ~10%
-    step against what it reflects at grazing angles), so the cone is first searched from the
-    correspondences (registration.estimate_cone_from_correspondences); the rim is then located in
-    the photo near the outline that this pose predicts (outline.refine_sphere_outline) -- which also
-    checks that the sphere is where the clicks say -- and the pose is refined again with it.
+    Authored outline (``relight:sphereCenterPixel`` + ``relight:sphereRadiusPixels``): it fixes the
+    cone of tangent rays (D and the sphere's direction, section 4.1), refined with a prior.
+
+    Not authored: the cone is fitted to the correspondences directly
+    (registration.estimate_cone_from_correspondences, then a free LM), and the outline is the
+    projection of the fitted sphere. Why not from the photo's rim: a mirror sphere's rim is only a
+    ~10% brightness step (its reflectance) against what it reflects at grazing angles, which is
+    nearly what lies beside it; on our path-traced probes every image-based detector we built
+    missed by 1-20 px (measured against ray-traced truth, see tests/test_optics_outline.py), while
+    the correspondence fit lands within 0.01 px on exact clicks. The photo is still checked for a
+    sphere at the fitted place (_check_sphere_in_photo).
     """
     common = dict(seed=int(parameters["seed"]), ransac_threshold_px=float(parameters["ransac_threshold_px"]),
                   refine_distance=bool(parameters["refine_distance"]), refine_axis=bool(parameters["refine_axis"]))
     arguments = (probe.scene_points, probe.image_points, probe.intrinsics, probe.sphere_radius)
     if probe.sphere_center_pixel is not None and probe.sphere_radius_pixels is not None:
-        outline = (probe.sphere_center_pixel, probe.sphere_radius_pixels)
-        result = registration.calibrate_probe(*arguments, outline=outline, **common)
-        center, radius = outline
+        center, radius = probe.sphere_center_pixel, probe.sphere_radius_pixels
+        result = registration.calibrate_probe(*arguments, outline=(center, radius), **common)
         return result, outline_math.SphereOutline.circle(center, radius), False
-    first = registration.calibrate_probe(*arguments, outline=None, **common)
-    predicted = _predicted_outline(probe, first)
-    try:
-        found = outline_math.refine_sphere_outline(
-            image.rgb, predicted.center, predicted.semi_axes, predicted.angle,
-            reflectance=float(np.mean(probe.reflectance)))
-    except CalibrationError as error:
-        raise CalibrationError(
-            f"the mirror sphere was not found in {probe.image.name} where the correspondences place it "
-            f"(outline centre {_fmt(predicted.center)}, radius {np.sqrt(np.prod(predicted.semi_axes)):.1f} px): {error}",
-            where=probe.path,
-            fix=f"check the photo and the correspondences, or author {tokens.SPHERE_CENTER_PIXEL} and "
-                f"{tokens.SPHERE_RADIUS_PIXELS} (pixels)") from error
-    result = registration.calibrate_probe(*arguments, outline=found, **common)
-    return result, found, True
+    result = registration.calibrate_probe(*arguments, outline=None, **common)
+    outline = _predicted_outline(probe, result)
+    _check_sphere_in_photo(probe, image, outline)
+    return result, outline, True
+
+
+#: A photo whose luminance varies by less than this (coefficient of variation) inside the fitted
+#: outline shows no mirror sphere there (a blank, black or saturated frame).
+MIN_SPHERE_CONTRAST = 1e-3
+
+
+def _check_sphere_in_photo(probe: ProbeData, image, outline) -> None:
+    width, height = probe.image_size
+    center, radius = np.asarray(outline.center), float(np.sqrt(np.prod(outline.semi_axes)))
+    ys, xs = np.mgrid[0:height, 0:width]
+    disc = ((xs + 0.5 - center[0]) ** 2 + (ys + 0.5 - center[1]) ** 2 <= radius**2) & image.valid
+    where = f"(fitted outline centre {_fmt(center)} px, radius {radius:.1f} px)"
+    fix = (f"check the photo and the correspondences, or author {tokens.SPHERE_CENTER_PIXEL} and "
+           f"{tokens.SPHERE_RADIUS_PIXELS} (pixels)")
+    if not (0 <= center[0] <= width and 0 <= center[1] <= height) or disc.sum() < 0.25 * np.pi * radius**2:
+        raise CalibrationError(f"the mirror sphere the correspondences describe is not inside {probe.image.name} {where}",
+                               where=probe.path, fix=fix)
+    luminance = image.rgb[disc] @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    variation = float(np.std(luminance) / max(float(np.mean(np.abs(luminance))), 1e-12))
+    if variation < MIN_SPHERE_CONTRAST:
+        raise CalibrationError(f"no mirror sphere in {probe.image.name} where the correspondences place it {where}: "
+                               f"the photo is uniform there", where=probe.path, fix=fix)
 
 
 def _predicted_outline(probe: ProbeData, result) -> "outline_math.SphereOutline":
