@@ -219,3 +219,24 @@ def test_a_point_that_no_camera_can_see_in_the_sphere_is_reported(sample_copy, c
     error = capsys.readouterr().err
     assert code == 2 and probe.path in error and "[0]" in error
     assert not (sample_copy.parent / "out" / "calibration.usda").exists()
+
+
+def test_outline_found_on_the_committed_sample_is_within_half_a_pixel(processed_room):
+    """The authored (found) outline of every probe of the committed sample against the analytic
+    outline of the true sphere and camera (truth.json): max distance around the ellipse < 0.5 px."""
+    from usdrelight.images.draw import ellipse_points
+
+    stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))
+    truth = scoring.load_truth(processed_room)
+    for probe in read_capture(stage).probes:
+        prim = stage.GetPrimAtPath(probe.path)
+        center = np.asarray(prim.GetAttribute(tokens.ELLIPSE_CENTER).Get(), dtype=np.float64)
+        axes = np.asarray(prim.GetAttribute(tokens.ELLIPSE_AXES).Get(), dtype=np.float64)
+        angle = float(prim.GetAttribute(tokens.ELLIPSE_ANGLE).Get())
+        _, entry = scoring.probe_truth(truth, probe.path)
+        true = entry["outline_ellipse"]
+        found_points = ellipse_points(center, axes, angle, 20000)  # 0.04 px spacing
+        true_points = ellipse_points(true["center"], true["axes"], true["angle"], 360)
+        distance = np.min(np.linalg.norm(true_points[:, None] - found_points[None], axis=2), axis=1).max()
+        print(f"{probe.path}: outline within {distance:.3f} px of the truth")
+        assert distance < 0.5
