@@ -91,10 +91,13 @@ def _cmd_process(args: argparse.Namespace) -> int:
                 parameters.setdefault(f"{module.NAME}.preview", True)
     stages = args.stages.split(",") if args.stages else None
     result = process(args.stage, args.out, stages=stages, force=args.force, parameters=parameters)
+    schemas = Path(__file__).resolve().parents[1] / "schemas"
     print(f"result: {result.result_path}")
+    print(f"  look at it: PXR_PLUGINPATH_NAME={schemas} usdview {result.result_path}")
+    print(f"  check it:   usdrelight validate {result.result_path}")
     for outcome in result.outcomes:
         for preview in outcome.report.previews:
-            print(f"preview: {preview}")
+            print(f"  preview ({outcome.name}): {preview}")
     return EXIT_OK
 
 

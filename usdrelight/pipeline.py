@@ -301,5 +301,4 @@ def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = N
         outcomes.append(_run_stage(module, stage_path, out_dir, earlier, by_stage[module.NAME], force))
     published = [out_dir / m.LAYER for m in modules if (out_dir / m.LAYER).is_file()]
     result_path = write_result_layer(out_dir, stage_path, published)
-    logger.info("result: %s", result_path)
     return ProcessResult(out_dir, result_path, outcomes)

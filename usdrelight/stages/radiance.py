@@ -68,8 +68,8 @@ def run(context: StageContext) -> StageReport:
         inside = _check_sphere_center(context, probe, scene, maps)
         view = _view_image(views.get(probe.input_view)) if probe.input_view else None
         projected = backproject(scene, caster, probe_view, view, texel_scale=float(context.parameters["texel_scale"]))
-        _author_maps(context, probe, maps, masked_fraction, inside)
-        _author_atlas(context, probe, projected)
+        report.previews += _author_maps(context, probe, maps, masked_fraction, inside)
+        report.previews += _author_atlas(context, probe, projected)
         results.append((probe, projected))
         report.lines.append(
             f"{probe.path}: {width}x{width // 2} lat-long, valid {maps.valid.mean():.1%} "
@@ -189,14 +189,16 @@ def _author_maps(context: StageContext, probe: ProbeData, maps: LatlongMaps, mas
     prim.CreateAttribute(tokens.RADIANCE_DISTANT_FRACTION, names.Float, custom=False).Set(float(maps.distant.mean()))
     prim.CreateAttribute(tokens.RADIANCE_MASKED_PHOTO_FRACTION, names.Float, custom=False).Set(masked_fraction)
 
-    if context.parameters["preview"]:
-        exposure = preview.auto_exposure(maps.radiance, maps.valid) if maps.valid.any() else 0.0
-        preview.write_preview_png(asset("latlong.png")[0], maps.radiance, exposure=exposure, mask=maps.valid)
-        preview.write_preview_png(asset("naive_latlong.png")[0], maps.naive_radiance, exposure=exposure,
-                                  mask=maps.naive_valid)
-        finite = np.isfinite(maps.distortion)
-        preview.write_false_color_png(asset("distortion.png")[0], np.where(finite, maps.distortion, 0.0), mask=finite)
-        preview.write_false_color_png(asset("distance.png")[0], np.where(maps.hit, maps.distance, 0.0), mask=maps.hit)
+    if not context.parameters["preview"]:
+        return []
+    exposure = preview.auto_exposure(maps.radiance, maps.valid) if maps.valid.any() else 0.0
+    preview.write_preview_png(asset("latlong.png")[0], maps.radiance, exposure=exposure, mask=maps.valid)
+    preview.write_preview_png(asset("naive_latlong.png")[0], maps.naive_radiance, exposure=exposure,
+                              mask=maps.naive_valid)
+    finite = np.isfinite(maps.distortion)
+    preview.write_false_color_png(asset("distortion.png")[0], np.where(finite, maps.distortion, 0.0), mask=finite)
+    preview.write_false_color_png(asset("distance.png")[0], np.where(maps.hit, maps.distance, 0.0), mask=maps.hit)
+    return [context.asset_dir / f"{stem}_{name}.png" for name in ("latlong", "naive_latlong", "distortion", "distance")]
 
 
 def _author_atlas(context: StageContext, probe: ProbeData, projected: Backprojection) -> None:
@@ -209,10 +211,11 @@ def _author_atlas(context: StageContext, probe: ProbeData, projected: Backprojec
     prim.CreateAttribute(tokens.RADIANCE_ATLAS, Sdf.ValueTypeNames.Asset, custom=False).Set(Sdf.AssetPath(atlas_asset))
     prim.CreateAttribute(tokens.RADIANCE_KNOWN_TEXEL_FRACTION, Sdf.ValueTypeNames.Float, custom=False).Set(
         projected.known_fraction)
-    if context.parameters["preview"]:
-        exposure = preview.auto_exposure(projected.radiance, known) if known.any() else 0.0
-        preview.write_preview_png(context.asset(f"{stem}_atlas.png")[0], projected.radiance, exposure=exposure,
-                                  mask=known)
+    if not context.parameters["preview"]:
+        return []
+    exposure = preview.auto_exposure(projected.radiance, known) if known.any() else 0.0
+    preview.write_preview_png(context.asset(f"{stem}_atlas.png")[0], projected.radiance, exposure=exposure, mask=known)
+    return [context.asset_dir / f"{stem}_atlas.png"]
 
 
 # ------------------------------------------------------------------------------------------------
