@@ -11,6 +11,8 @@ unchanged is skipped.
 from __future__ import annotations
 
 import filecmp
+import functools
+import hashlib
 import importlib
 import logging
 import os
@@ -78,6 +80,17 @@ def open_user_stage(stage_path: Path) -> Usd.Stage:
         raise InputError("USD cannot open the stage", where=str(stage_path), fix="check the file with 'usdrelight validate'")
     _reload_changed(stage)
     return stage
+
+
+@functools.lru_cache(maxsize=1)
+def _code_digest() -> str:
+    """SHA-256 of usdrelight's own source: a changed implementation reruns the stages it may affect."""
+    digest = hashlib.sha256()
+    package = Path(usdrelight.__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        digest.update(os.fspath(path.relative_to(package)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 def _reload_changed(stage: Usd.Stage) -> None:
@@ -197,7 +210,7 @@ def _run_stage(module: ModuleType, user_stage_path: Path, out_dir: Path, earlier
                               fix=f"run 'usdrelight process --stages {','.join(missing)},{name}' first")
 
     reading = _compose(user_stage_path, earlier, None)
-    digest = layers.inputs_digest(reading, parameters, extra=(name, usdrelight.__version__))
+    digest = layers.inputs_digest(reading, parameters, extra=(name, usdrelight.__version__, _code_digest()))
     provenance = layers.get_provenance(layer_path)
     if not force and provenance is not None and provenance.get("inputHash") == digest:
         logger.info("%s: up to date (inputs and parameters unchanged), skipped; --force reruns it", name)

@@ -24,11 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from usdrelight.geometry.probe_registration import ProbeView, naive_unwarp, register_probe
+from usdrelight.geometry.probe_registration import ProbeView, grid_directions, naive_unwarp, register_probe
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.io import read_image
-from usdrelight.optics import latlong
 from usdrelight.optics.camera import Intrinsics
 from usdrelight.optics.probe_sampling import bilinear_sample
 from usdrelight.samplegen.scoring import load_truth
@@ -79,7 +78,9 @@ def main() -> None:
     naive_times, core_times, steps = [], [], []
     for _ in range(args.repeats):
         start = time.perf_counter()
-        directions = latlong.latlong_grid_directions(width, height).reshape(-1, 3)
+        # a competent vectorized baseline: separable direction grid (sines/cosines per row and column),
+        # threaded cache-sized bilinear chunks -- the same building blocks the registration uses
+        directions = grid_directions(width, height)
         naive_unwarp(probe, directions)
         naive_times.append(time.perf_counter() - start)
 

@@ -86,7 +86,7 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     clock = time.perf_counter
     timings = {} if timings is None else timings
     start = clock()
-    directions = latlong.latlong_grid_directions(width, height, up_axis=up_axis).reshape(-1, 3)
+    directions = grid_directions(width, height, up_axis=up_axis)
     n = directions.shape[0]
     origins = np.broadcast_to(probe.sphere_center, directions.shape)
 
@@ -94,13 +94,18 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     # float32 hits are ample here: ~1e-7 x the distance (sub-micron), far below any probe pixel
     hits = caster.intersect(origins, directions, t_min=probe.sphere_radius, refine=False)
     distant = ~hits.hit
-    back_facing = hits.hit & (np.einsum("ij,ij->i", face_normals[np.maximum(hits.triangle, 0)], directions) > 0)
+    hit_rows = np.flatnonzero(hits.hit)
+    back_facing_count = int(np.count_nonzero(
+        np.einsum("ij,ij->i", face_normals[hits.triangle[hit_rows]], directions[hit_rows]) > 0))
     timings["position_map"] = clock() - start
     start = clock()
 
     # --- 2. Alhazen: the reflection point of every p (distant: p at infinity along ω) ----------
-    targets = np.where(hits.hit[:, None], hits.points,
-                       probe.sphere_center + directions * (DISTANT_POINT_RADII * probe.sphere_radius))
+    targets = hits.points  # read only below; distant rows get their far point (on a copy)
+    far_rows = np.flatnonzero(distant)
+    if len(far_rows):
+        targets = targets.copy()
+        targets[far_rows] = probe.sphere_center + directions[far_rows] * (DISTANT_POINT_RADII * probe.sphere_radius)
     reflection_points, solvable = solve_reflection_points(targets, probe.camera_center, probe.sphere_center,
                                                           probe.sphere_radius)
     pixels, in_front = project_points(np.where(solvable[:, None], reflection_points, probe.sphere_center),
@@ -114,10 +119,8 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     length = np.linalg.norm(segment, axis=1)
     unit = segment / np.where(length > 0, length, 1.0)[:, None]
     t_max = np.where(hits.hit, length * (1.0 - OCCLUSION_MARGIN), np.inf)
-    occluded = np.zeros(n, dtype=bool)
-    check = np.flatnonzero(solvable)
-    occluded[check] = caster.occluded(reflection_points[check], unit[check], t_max[check],
-                                      t_min=probe.sphere_radius * OCCLUSION_MARGIN)
+    t_max[~solvable] = -np.inf  # not cast (t_max <= t_min): unoccluded, without gathering the rest
+    occluded = caster.occluded(reflection_points, unit, t_max, t_min=probe.sphere_radius * OCCLUSION_MARGIN)
     timings["occlusion"] = clock() - start
     start = clock()
 
@@ -148,8 +151,25 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
         probe_pixel=probe_pixel.reshape(height, width, 2), occluded=occluded.reshape(shape2),
         naive_radiance=naive_values.reshape(shape3), naive_valid=naive_valid.reshape(shape2),
         distortion=distortion_image.reshape(shape2),
-        back_facing_fraction=float(back_facing.sum() / max(hits.hit.sum(), 1)),
+        back_facing_fraction=float(back_facing_count / max(len(hit_rows), 1)),
     )
+
+
+def grid_directions(width: int, height: int, up_axis: str = "Y") -> np.ndarray:
+    """(height * width, 3) float64 unit directions through the lat-long pixel centres, row-major.
+
+    Bit-identical to ``latlong.latlong_grid_directions(width, height).reshape(-1, 3)``, but the sines
+    and cosines are taken once per column and per row (separable grid) instead of once per pixel.
+    """
+    latlong._check_up_axis(up_axis)
+    longitude = (0.5 - (np.arange(width) + 0.5) / width) * 2.0 * np.pi
+    latitude = (0.5 - (np.arange(height) + 0.5) / height) * np.pi
+    cos_latitude = np.cos(latitude)[:, None]
+    local = np.empty((height, width, 3))
+    np.multiply(np.sin(longitude)[None, :], cos_latitude, out=local[..., 0])
+    local[..., 1] = np.sin(latitude)[:, None]
+    np.multiply(np.cos(longitude)[None, :], cos_latitude, out=local[..., 2])
+    return latlong._y_up_to_world(local, up_axis).reshape(-1, 3)
 
 
 def naive_unwarp(probe: ProbeView, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -300,6 +300,127 @@ class _EmbreeBackend:
         _run_chunks(chunk, len(origins))
         return occluded
 
+    # --- lean path: no (n,) float64 copies of the inputs, per-chunk validity and float32 rays --------
+
+    def _lean_chunk_rays(self, rays: _LeanRays, chunk: slice):
+        """float32 Embree rays of one chunk's castable rays and the chunk-local indices of those rays
+        (None when all are castable). The same float64 arithmetic as :meth:`_embree_rays`, so that
+        Embree sees bit-identical rays."""
+        directions = rays.directions[chunk]
+        t_min = rays.t_min if np.ndim(rays.t_min) == 0 else rays.t_min[chunk]
+        t_max = rays.t_max if np.ndim(rays.t_max) == 0 else rays.t_max[chunk]
+        shifted = rays.origin - self.center if rays.origin is not None else rays.origins[chunk] - self.center
+        valid = _castable_rows(rays, chunk, directions, t_min, t_max)
+        castable = None
+        if valid is not None:
+            castable = np.flatnonzero(valid)
+            directions = directions[castable]
+            if rays.origin is None:
+                shifted = shifted[castable]
+            t_min = t_min if np.ndim(t_min) == 0 else t_min[castable]
+            t_max = t_max if np.ndim(t_max) == 0 else t_max[castable]
+        start = directions * (t_min if np.ndim(t_min) == 0 else t_min[:, None])
+        start += shifted
+        m = len(directions)
+        tfar = np.minimum(np.subtract(t_max, t_min), FLOAT32_MAX)
+        tfar = (np.full(m, tfar, dtype=np.float32) if np.ndim(tfar) == 0 else tfar.astype(np.float32))
+        return (start.astype(np.float32), np.ascontiguousarray(directions, dtype=np.float32), tfar), castable
+
+    def lean_closest_hits(self, rays: _LeanRays, refine: bool) -> RayHits:
+        """:class:`RayHits` of all rays, written chunk by chunk (threads) straight into the outputs."""
+        n = len(rays.directions)
+        hits = RayHits(np.zeros(n, dtype=bool), np.full(n, np.inf), np.full(n, -1, dtype=np.int64),
+                       np.full((n, 2), np.nan), np.full((n, 3), np.nan))
+
+        def chunk(part: slice) -> None:
+            embree_rays, castable = self._lean_chunk_rays(rays, part)
+            if len(embree_rays[0]) == 0:
+                return
+            result = self._scene.run(*embree_rays, output=1)
+            triangle = result["primID"]
+            hit = triangle >= 0
+            if castable is None and hit.all():  # the usual case in a closed room: plain slices, no gathers
+                index, hit = part, slice(None)
+            else:
+                local = np.flatnonzero(hit)
+                if castable is not None:
+                    local = castable[local]
+                index = local + part.start
+            triangle = triangle[hit].astype(np.int64)
+            t_min = rays.t_min if np.ndim(rays.t_min) == 0 else rays.t_min[index]
+            t = t_min + result["tfar"][hit]
+            directions = np.asarray(rays.directions[index], dtype=np.float64)
+            origins = rays.origin if rays.origin is not None else rays.origins[index]
+            if refine:
+                shifted = np.broadcast_to(origins - self.center, directions.shape)
+                t, u, v = self._refine_shifted(shifted, directions, triangle, t, result["u"][hit], result["v"][hit])
+            else:
+                u, v = result["u"][hit], result["v"][hit]
+            hits.hit[index] = True
+            hits.t[index] = t
+            hits.triangle[index] = triangle
+            hits.barycentric[index, 0] = u
+            hits.barycentric[index, 1] = v
+            points = directions * t[:, None]
+            hits.points[index] = np.add(origins, points, out=points)
+
+        _run_chunks(chunk, n)
+        return hits
+
+    def _refine_shifted(self, shifted, directions, triangle, t32, u32, v32):
+        """:meth:`_refine` with origins already recentred."""
+        t, u, v, valid = self.planes.intersect(shifted, directions, triangle)
+        return (np.where(valid, t, t32), np.where(valid, u, u32.astype(np.float64)),
+                np.where(valid, v, v32.astype(np.float64)))
+
+    def lean_any_hits(self, rays: _LeanRays) -> np.ndarray:
+        """(n,) bool occlusion of all rays (uncastable rays: False)."""
+        n = len(rays.directions)
+        occluded = np.zeros(n, dtype=bool)
+
+        def chunk(part: slice) -> None:
+            embree_rays, castable = self._lean_chunk_rays(rays, part)
+            if len(embree_rays[0]) == 0:
+                return
+            blocked = self._scene.run(*embree_rays[:2], dists=embree_rays[2], query="OCCLUDED") != -1
+            if castable is None:
+                occluded[part] = blocked
+            else:
+                occluded[castable + part.start] = blocked
+
+        _run_chunks(chunk, n)
+        return occluded
+
+
+@dataclass
+class _LeanRays:
+    """Rays as given (no copies): one ``origin`` (3,) or per-ray ``origins`` (n, 3); directions (n, 3);
+    t_min, t_max float scalars or (n,) arrays; scalar conditions already checked."""
+
+    origin: np.ndarray | None
+    origins: np.ndarray | None
+    directions: np.ndarray
+    t_min: float | np.ndarray
+    t_max: float | np.ndarray
+    check_origins: bool
+
+
+def _castable_rows(rays: _LeanRays, chunk: slice, directions, t_min, t_max) -> np.ndarray | None:
+    """(m,) castable mask of a chunk (the :func:`_prepared_rays` conditions), None when all castable."""
+    finite = np.isfinite(directions)
+    valid = finite.all(axis=1)
+    valid &= (directions != 0.0).any(axis=1)
+    if rays.check_origins:
+        valid &= np.isfinite(rays.origins[chunk]).all(axis=1)
+    if np.ndim(t_min):
+        valid &= np.isfinite(t_min)
+    if np.ndim(t_max):
+        valid &= ~np.isnan(t_max)
+    if np.ndim(t_min) or np.ndim(t_max):
+        with np.errstate(invalid="ignore"):
+            valid &= t_max > t_min
+    return None if valid.all() else valid
+
 
 def _run_chunks(work, n: int) -> None:
     """Call ``work(slice)`` over [0, n) in chunks, on all cores: embreex releases the GIL while
@@ -362,6 +483,11 @@ class RayCaster:
         refine : recompute t, u, v in float64 on the hit triangle (Embree). False keeps Embree's
             float32 values: ~2x faster, points within ~1e-7 x the ray length (sub-micron in a room).
         """
+        if self.backend == "embree" and self._engine is not None:
+            rays = _lean_rays(origins, directions, t_min, t_max)
+            if rays is None:
+                return RayHits.misses(len(np.asarray(directions).reshape(-1, 3)))
+            return self._engine.lean_closest_hits(rays, refine)
         origins, directions, t_min, t_max, valid = _prepared_rays(origins, directions, t_min, t_max)
         n = len(origins)
         if self._engine is None or not valid.any():
@@ -380,6 +506,11 @@ class RayCaster:
         For the segment from a to b: ``occluded(a, b - a, 1 - margin, t_min=margin)`` with a margin
         (fraction of |b - a|) above :attr:`decision_resolution` / |b - a| to ignore a and b's own surfaces.
         """
+        if self.backend == "embree" and self._engine is not None:
+            rays = _lean_rays(origins, directions, t_min, t_max)
+            if rays is None:
+                return np.zeros(len(np.asarray(directions).reshape(-1, 3)), dtype=bool)
+            return self._engine.lean_any_hits(rays)
         origins, directions, t_min, t_max, valid = _prepared_rays(origins, directions, t_min, t_max)
         if self._engine is None or not valid.any():
             return np.zeros(len(origins), dtype=bool)
@@ -413,3 +544,38 @@ def _prepared_rays(origins, directions, t_min, t_max):
     valid = (np.all(np.isfinite(origins), axis=1) & np.all(np.isfinite(directions), axis=1)
              & np.any(directions != 0.0, axis=1) & np.isfinite(t_min) & ~np.isnan(t_max) & (t_max > t_min))
     return origins, directions, t_min, t_max, valid
+
+
+def _lean_rays(origins, directions, t_min, t_max) -> _LeanRays | None:
+    """The rays as views (no (n,) copies): a single origin when ``origins`` is one point or a
+    broadcast of one (zero row stride), scalar bounds kept scalar; None when no ray is castable
+    for a reason common to all (non-finite single origin or scalar bounds, t_max <= t_min)."""
+    directions = np.asarray(directions, dtype=np.float64).reshape(-1, 3)
+    n = len(directions)
+    origins = np.asarray(origins, dtype=np.float64)
+    origin = None
+    if origins.shape == (3,) or (origins.ndim == 2 and origins.shape[1] == 3 and origins.strides[0] == 0
+                                 and len(origins) > 0):
+        origin = origins.reshape(-1, 3)[0]
+        if origins.ndim == 2 and len(origins) != n:
+            raise ValueError(f"{len(origins)} origins but {n} directions")
+        origins = None
+    else:
+        origins = origins.reshape(-1, 3)
+        if len(origins) != n:
+            raise ValueError(f"{len(origins)} origins but {n} directions")
+    t_min = np.asarray(t_min, dtype=np.float64)
+    t_max = np.asarray(t_max, dtype=np.float64)
+    t_min = t_min[()] if t_min.ndim == 0 else np.broadcast_to(t_min, (n,))
+    t_max = t_max[()] if t_max.ndim == 0 else np.broadcast_to(t_max, (n,))
+    if n == 0:
+        return None
+    if origin is not None and not np.all(np.isfinite(origin)):
+        return None
+    if np.ndim(t_min) == 0 and not np.isfinite(t_min):
+        return None
+    if np.ndim(t_max) == 0 and np.isnan(t_max):
+        return None
+    if np.ndim(t_min) == 0 and np.ndim(t_max) == 0 and not t_max > t_min:
+        return None
+    return _LeanRays(origin, origins, directions, t_min, t_max, check_origins=origins is not None)

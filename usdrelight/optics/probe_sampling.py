@@ -13,10 +13,19 @@ and the finite scene distance; usdrelight uses it only to show (and measure) wha
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 #: Directions closer than this (|ω + v|) to the view axis' antipode are the naive model's blind pole.
 NAIVE_POLE_EPSILON = 1e-9
+
+
+#: Samples per chunk of :func:`bilinear_sample` (cache-sized temporaries; chunks run on threads,
+#: numpy releasing the GIL in its gathers and arithmetic).
+SAMPLE_CHUNK = 2**16
+_THREADS = max(1, min(os.cpu_count() or 1, 8))
 
 
 def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarray | None = None
@@ -33,29 +42,74 @@ def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarra
     height, width = image.shape[:2]
     channels = image.shape[2] if image.ndim == 3 else 1
     flat = np.ascontiguousarray(image, dtype=np.float32).reshape(height * width, channels)
-    pixels = np.asarray(pixels, dtype=np.float64)
-    x = pixels[:, 0] - 0.5
-    y = pixels[:, 1] - 0.5
-    with np.errstate(invalid="ignore"):
-        inside = (x >= -0.5) & (y >= -0.5) & (x <= width - 0.5) & (y <= height - 0.5)  # False for NaN
-    x = np.clip(np.where(inside, x, 0.0), 0.0, width - 1.0)
-    y = np.clip(np.where(inside, y, 0.0), 0.0, height - 1.0)
-    x0 = np.minimum(x.astype(np.int64), max(width - 2, 0))  # x >= 0: truncation is floor
-    y0 = np.minimum(y.astype(np.int64), max(height - 2, 0))
-    fx = (x - x0).astype(np.float32)
-    fy = (y - y0).astype(np.float32)
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    n = len(pixels)
     step_x = 1 if width > 1 else 0
     step_y = width if height > 1 else 0
-    index00 = y0 * width + x0
-    # Gathers on the flattened image (one index per tap) are several times faster than 2-D fancy indexing.
-    top = flat[index00] * (1 - fx)[:, None] + flat[index00 + step_x] * fx[:, None]
-    bottom = flat[index00 + step_y] * (1 - fx)[:, None] + flat[index00 + step_y + step_x] * fx[:, None]
-    values = top * (1 - fy)[:, None] + bottom * fy[:, None]
-    valid = inside
+    # one (H, W) mask of "all four taps valid" per top-left tap: one gather per sample instead of four
+    quad = None
     if valid_mask is not None:
-        mask = valid_mask.reshape(-1)
-        valid &= mask[index00] & mask[index00 + step_x] & mask[index00 + step_y] & mask[index00 + step_y + step_x]
-    values[~valid] = 0.0
+        mask = np.asarray(valid_mask, dtype=bool).reshape(-1)
+        if not mask.all():
+            quad = mask.copy()
+            quad[: mask.size - step_x] &= mask[step_x:]
+            quad[: mask.size - step_y] &= mask[step_y:]
+            quad[: mask.size - step_x - step_y] &= mask[step_x + step_y:]
+    values = np.empty((n, channels), dtype=np.float32)
+    valid = np.empty(n, dtype=bool)
+
+    def chunk(rows: slice) -> None:
+        x = pixels[rows, 0] - 0.5
+        y = pixels[rows, 1] - 0.5
+        with np.errstate(invalid="ignore"):
+            inside = (x >= -0.5) & (y >= -0.5) & (x <= width - 0.5) & (y <= height - 0.5)  # False for NaN
+        all_inside = inside.all()
+        if not all_inside:
+            x[~inside] = 0.0
+            y[~inside] = 0.0
+        np.clip(x, 0.0, width - 1.0, out=x)
+        np.clip(y, 0.0, height - 1.0, out=y)
+        x0 = np.minimum(x.astype(np.int64), max(width - 2, 0))  # x >= 0: truncation is floor
+        y0 = np.minimum(y.astype(np.int64), max(height - 2, 0))
+        fx = (x - x0).astype(np.float32)
+        fy = (y - y0).astype(np.float32)
+        index = y0 * width
+        index += x0
+        # Gathers on the flattened image (one index per tap) are several times faster than 2-D
+        # fancy indexing; the arithmetic is in place but in the same order (bit-identical values).
+        fx1 = (1 - fx)[:, None]
+        fx = fx[:, None]
+        top = flat[index]
+        top *= fx1
+        tap = np.take(flat, index + step_x, axis=0)
+        tap *= fx
+        top += tap
+        index += step_y
+        bottom = np.take(flat, index, axis=0)
+        bottom *= fx1
+        np.take(flat, index + step_x, axis=0, out=tap)
+        tap *= fx
+        bottom += tap
+        top *= (1 - fy)[:, None]
+        bottom *= fy[:, None]
+        out = values[rows]
+        np.add(top, bottom, out=out)
+        ok = inside
+        if quad is not None:
+            index -= step_y
+            ok &= quad[index]
+        if not ok.all():
+            out[~ok] = 0.0
+        valid[rows] = ok
+
+    chunks = [slice(first, min(first + SAMPLE_CHUNK, n)) for first in range(0, n, SAMPLE_CHUNK)]
+    if len(chunks) <= 1 or _THREADS <= 1:
+        for rows in chunks:
+            chunk(rows)
+    else:
+        with ThreadPoolExecutor(max_workers=_THREADS) as pool:
+            for _ in pool.map(chunk, chunks):
+                pass
     return values, valid
 
 

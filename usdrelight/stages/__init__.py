@@ -10,4 +10,5 @@ through the USD attributes named in ``usdrelight/usd/tokens.py``.
 STAGE_MODULES = (
     "usdrelight.stages.calibrate",
     "usdrelight.stages.radiance",
+    "usdrelight.stages.materials",
 )

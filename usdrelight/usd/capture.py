@@ -366,6 +366,8 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
         problems.append(Problem(stage.GetRootLayer().identifier, "metersPerUnit is not authored (USD assumes 0.01)",
                                 "author metersPerUnit in the root layer", severity="warning"))
     for prim in Usd.PrimRange(root):
+        if prim.HasAPI(tokens.RADIANCE_PROXY_API):
+            continue  # the radiance stage's proxies carry radiance; they are not scene geometry
         if prim.IsA(UsdGeom.Mesh):
             mesh = _read_mesh(prim, problems)
             if mesh is not None:

@@ -70,6 +70,11 @@ ROLE = "relight:role"
 ROLE_ESTIMATE = "estimate"
 ROLE_NEUTRAL = "neutral"
 
+# --- authored by materials --------------------------------------------------------------------
+MATERIAL_ESTIMATE_API = "RelightMaterialEstimateAPI"
+ESTIMATE_HISTORY = "relight:estimate:history"
+ALBEDO_PRIMVAR = "primvars:relight:albedo"
+
 # --- layer metadata (customLayerData keys) -----------------------------------------------------
 WORKING_COLOR_SPACE_KEY = "relight:workingColorSpace"
 PROVENANCE_KEY = "relight:provenance"

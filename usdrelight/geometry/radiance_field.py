@@ -1,0 +1,274 @@
+"""The captured radiance of the scene under one lighting condition i, queried at scene points.
+
+Paper section 5.2.1: the radiance of a scene point comes "from either I_i (when visible in I_i) or
+LL_i (when not visible in I_i)". Here LL_i is used in its back-projected form (the per-triangle
+atlas of the radiance stage, carried by the proxy meshes' st), and rays that leave the scene read
+the probe's distant radiance (its lat-long map where the position map says *distant*).
+
+Also: cosine-weighted hemisphere gathering of irradiance at points (Embree), for the initial
+estimate ρ_d = L_r / ∫ L_i cos θ dω (eq. 2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from usdrelight.geometry.backprojection import ViewImage
+from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.optics import latlong
+from usdrelight.optics.camera import project_points
+from usdrelight.optics.probe_sampling import bilinear_sample
+
+#: Hemisphere samples per point for the initial estimate (stratified, cosine-weighted).
+DEFAULT_HEMISPHERE_SAMPLES = 1024
+
+
+@dataclass
+class Atlas:
+    """A back-projected radiance atlas and where each triangle's corners lie in it."""
+
+    radiance: np.ndarray  # (h, w, 3) float32
+    known: np.ndarray  # (h, w) bool
+    corner_st: np.ndarray  # (T, 3, 2) USD st (origin bottom-left) of each global triangle's corners
+
+    def lookup(self, triangle: np.ndarray, barycentric: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Radiance (n, 3) and known (n,) at points given by triangle ids and barycentrics (u, v)."""
+        corners = self.corner_st[triangle]  # (n, 3, 2)
+        u, v = barycentric[:, :1], barycentric[:, 1:]
+        st = corners[:, 0] * (1 - u - v) + corners[:, 1] * u + corners[:, 2] * v
+        height, width = self.known.shape
+        pixels = np.stack([st[:, 0] * width, (1.0 - st[:, 1]) * height], axis=1)
+        return bilinear_sample(self.radiance, pixels, self.known)
+
+
+@dataclass
+class DistantRadiance:
+    """The probe's lat-long map restricted to the directions it saw as distant (world axes)."""
+
+    radiance: np.ndarray  # (H, W, 3) float32
+    valid: np.ndarray  # (H, W) bool (distant and valid)
+    up_axis: str = "Y"
+
+    def lookup(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        height, width = self.valid.shape
+        pixels = latlong.directions_to_latlong_pixels(directions, width, height, up_axis=self.up_axis)
+        # nearest texel: the mask must not bleed into geometry directions
+        x = np.clip(pixels[:, 0].astype(np.int64), 0, width - 1)
+        y = np.clip(pixels[:, 1].astype(np.int64), 0, height - 1)
+        return self.radiance[y, x], self.valid[y, x]
+
+
+@dataclass
+class RadianceField:
+    """Radiance of scene points under one lighting condition (view first, then atlas, then distant)."""
+
+    scene: SceneMesh
+    caster: RayCaster
+    view: ViewImage | None
+    atlas: Atlas | None
+    distant: DistantRadiance | None
+
+    def surface_radiance(self, points: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(n, 3) radiance, (n,) known, (n,) source (1 view, 2 atlas, 0 unknown) at surface points."""
+        n = len(points)
+        values = np.zeros((n, 3), dtype=np.float32)
+        source = np.zeros(n, dtype=np.uint8)
+        if self.view is not None and n:
+            seen, view_values = self.view_radiance(points)
+            values[seen], source[seen] = view_values[seen], 1
+        remaining = np.flatnonzero(source == 0)
+        if self.atlas is not None and remaining.size:
+            atlas_values, known = self.atlas.lookup(triangle[remaining], barycentric[remaining])
+            values[remaining[known]], source[remaining[known]] = atlas_values[known], 2
+        return values, source > 0, source
+
+    def view_radiance(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,) seen by the input view (in frame, unoccluded) and its radiance (n, 3) there."""
+        view = self.view
+        pixels, in_front = project_points(points, view.intrinsics, view.camera_rotation, view.camera_center)
+        segment = points - view.camera_center
+        length = np.linalg.norm(segment, axis=1)
+        check = np.flatnonzero(in_front & (length > 0))
+        blocked = self.caster.occluded(np.broadcast_to(view.camera_center, (check.size, 3)),
+                                       segment[check] / length[check, None], length[check] * (1.0 - OCCLUSION_MARGIN))
+        visible = np.zeros(len(points), dtype=bool)
+        visible[check[~blocked]] = True
+        values, sampled = bilinear_sample(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid)
+        return visible & sampled, values
+
+    def incoming(self, origins: np.ndarray, directions: np.ndarray, t_min: float
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Radiance (n, 3) arriving at ``origins`` from ``directions`` and whether it is known (n,)."""
+        hits = self.caster.intersect(origins, directions, t_min=t_min)
+        values = np.zeros((len(origins), 3), dtype=np.float32)
+        known = np.zeros(len(origins), dtype=bool)
+        index = np.flatnonzero(hits.hit)
+        if index.size:
+            surface, surface_known, _ = self.surface_radiance(hits.points[index], hits.triangle[index],
+                                                              hits.barycentric[index])
+            values[index], known[index] = surface, surface_known
+        escaped = np.flatnonzero(~hits.hit)
+        if escaped.size and self.distant is not None:
+            far, far_known = self.distant.lookup(directions[escaped])
+            values[escaped], known[escaped] = far, far_known
+        return values, known
+
+
+def cosine_hemisphere(normals: np.ndarray, samples: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, samples, 3) cosine-distributed unit directions about each normal (stratified per point)."""
+    side = int(np.ceil(np.sqrt(samples)))
+    i, j = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+    u1 = ((i.ravel()[:samples] + rng.random((len(normals), samples))) / side)
+    u2 = ((j.ravel()[:samples] + rng.random((len(normals), samples))) / side)
+    radius = np.sqrt(u1)
+    phi = 2.0 * np.pi * u2
+    local = np.stack([radius * np.cos(phi), radius * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u1))], axis=-1)
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    tangent = np.cross(normals, helper)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    bitangent = np.cross(normals, tangent)
+    return (local[..., :1] * tangent[:, None] + local[..., 1:2] * bitangent[:, None] + local[..., 2:] * normals[:, None])
+
+
+def irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray, *,
+               samples: int = DEFAULT_HEMISPHERE_SAMPLES, seed: int = 0, t_min: float = 1e-4
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """E(p) = ∫_Ω L_i(p, ω) cos θ dω ≈ π · mean of L_i over cosine-distributed ω (eq. 2's denominator).
+
+    Unknown incoming radiance is left out and the estimate renormalised over the known samples
+    (reported as the known fraction): treating it as zero would bias albedos up.
+    returns : irradiance (n, 3), known fraction (n,)
+    """
+    rng = np.random.default_rng(seed)
+    directions = cosine_hemisphere(normals, samples, rng).reshape(-1, 3)
+    origins = np.repeat(points, samples, axis=0)
+    values, known = field.incoming(origins, directions, t_min)
+    values = values.reshape(len(points), samples, 3)
+    known = known.reshape(len(points), samples)
+    count = known.sum(axis=1)
+    mean = np.where(count[:, None] > 0, (values * known[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None], np.nan)
+    return np.pi * mean, count / samples
+
+
+def _sample_triangle_points(corners: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform points on triangles (n, 3, 3): points (n, 3) and their barycentrics (n, 2)."""
+    r1, r2 = rng.random(len(corners)), rng.random(len(corners))
+    s = np.sqrt(r1)
+    u, v = s * (1.0 - r2), s * r2  # weights of corners 1 and 2
+    points = corners[:, 0] * (1 - u - v)[:, None] + corners[:, 1] * u[:, None] + corners[:, 2] * v[:, None]
+    return points, np.stack([u, v], axis=1)
+
+
+def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.ndarray, triangle_power: np.ndarray,
+                          *, samples: int = 2048, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """E(p) = ∫ L cos θ dω, split into the scene's surfaces and the distant radiance.
+
+    Surfaces (area form, next-event estimation): E_s = Σ_k L(x_k) cos θ_p cos θ_x V / (d² p(x_k)) /
+    K with points x_k drawn on triangles in proportion to their power L̄_t A_t (``triangle_power``),
+    uniformly within a triangle (p = L̄_t / Σ L̄A). A small bright emitter -- the ceiling light --
+    then gets most samples instead of <1% of a cosine hemisphere's (the same reason the paper
+    importance-samples its textured area lights, section 5.2.3).
+    Distant: an explicit sum over the probe's distant lat-long pixels, E_d = Σ_j L_j cos θ_j Ω_j V_j.
+    Both are deterministic for a fixed seed. returns : E (n, 3), fraction of power-weighted
+    surface samples whose radiance was known (n,)
+    """
+    rng = np.random.default_rng(seed)
+    scene, caster = field.scene, field.caster
+    power = np.where(np.isfinite(triangle_power), triangle_power, 0.0)
+    probability = power / power.sum()
+    total = np.zeros((len(points), 3))
+    known_fraction = np.zeros(len(points))
+    corners = scene.triangle_vertices
+    for index, (point, normal) in enumerate(zip(points, normals)):
+        triangles = rng.choice(scene.triangle_count, size=samples, p=probability)
+        targets, barycentric = _sample_triangle_points(corners[triangles], rng)
+        offset = targets - point
+        distance = np.linalg.norm(offset, axis=1)
+        direction = offset / distance[:, None]
+        cos_p = direction @ normal
+        cos_x = np.abs(np.einsum("ij,ij->i", scene.face_normals[triangles], direction))
+        front = cos_p > 0
+        visible = np.zeros(samples, dtype=bool)
+        check = np.flatnonzero(front)
+        visible[check] = ~caster.occluded(np.broadcast_to(point, (check.size, 3)), direction[check],
+                                          distance[check] * (1.0 - OCCLUSION_MARGIN), t_min=1e-4)
+        radiance, known, _ = field.surface_radiance(targets, triangles, barycentric)
+        density = probability[triangles] / scene.areas[triangles]  # p(x) per unit area
+        weight = np.where(visible & known, cos_p * cos_x / np.maximum(distance**2, 1e-12) / density, 0.0)
+        total[index] = (weight[:, None] * radiance).sum(axis=0) / samples
+        known_fraction[index] = (known * probability[triangles]).sum() / max(probability[triangles].sum(), 1e-300)
+    if field.distant is not None:
+        total += _distant_irradiance(field, points, normals)
+    return total, known_fraction
+
+
+#: Resolution of the (filled) distant map integrated explicitly for irradiance.
+DISTANT_INTEGRATION_WIDTH = 128
+
+
+def filled_distant_map(distant: DistantRadiance, width: int = DISTANT_INTEGRATION_WIDTH) -> tuple[np.ndarray, np.ndarray]:
+    """The distant radiance everywhere on a width x width/2 lat-long grid, and where it was seen.
+
+    A point on a wall sees the sky through a window in directions the sphere did not (parallax):
+    the sphere's distant radiance is box-downsampled, then extrapolated into unseen directions from
+    the nearest seen ones (repeated neighbour averaging). Sky brightness varies smoothly; a sun the
+    sphere did not see cannot be recovered this way (see the materials stage's outlier rejection).
+    returns : radiance (h, w, 3), seen (h, w) bool
+    """
+    source_height, source_width = distant.valid.shape
+    factor = max(1, source_width // width)
+    height = source_height // factor
+    width = source_width // factor
+    valid = distant.valid[: height * factor, : width * factor].reshape(height, factor, width, factor)
+    radiance = distant.radiance[: height * factor, : width * factor].reshape(height, factor, width, factor, 3)
+    count = valid.sum(axis=(1, 3))
+    total = (radiance * valid[..., None]).sum(axis=(1, 3))
+    seen = count > 0
+    filled = np.where(seen[..., None], total / np.maximum(count, 1)[..., None], 0.0)
+    known = seen.copy()
+    if not known.any():
+        return filled, seen
+    for _ in range(width):  # grows by one pixel per pass (longitude wraps around)
+        if known.all():
+            break
+        neighbours = np.zeros_like(filled)
+        weights = np.zeros(known.shape)
+        for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            shifted_known = np.roll(known, dx, axis=1)
+            shifted_values = np.roll(filled, dx, axis=1)
+            if dy:
+                shifted_known = np.roll(shifted_known, dy, axis=0)
+                shifted_values = np.roll(shifted_values, dy, axis=0)
+                edge = 0 if dy > 0 else -1
+                shifted_known[edge] = False  # no wrap across the poles
+            neighbours += shifted_values * shifted_known[..., None]
+            weights += shifted_known
+        grow = ~known & (weights > 0)
+        filled[grow] = neighbours[grow] / weights[grow][:, None]
+        known = known | grow
+    return filled, seen
+
+
+def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    filled, _ = filled_distant_map(field.distant)
+    height, width = filled.shape[:2]
+    rows, columns = np.nonzero(np.any(filled > 0, axis=2))
+    if rows.size == 0:
+        return np.zeros((len(points), 3))
+    pixels = np.stack([columns + 0.5, rows + 0.5], axis=1)
+    directions = latlong.latlong_pixels_to_directions(pixels, width, height, up_axis=field.distant.up_axis)
+    solid_angle = latlong.latlong_pixel_solid_angles(width, height)[rows]
+    radiance = filled[rows, columns]
+    result = np.zeros((len(points), 3))
+    for index, (point, normal) in enumerate(zip(points, normals)):
+        cos_p = directions @ normal
+        front = np.flatnonzero(cos_p > 0)
+        open_sky = ~field.caster.occluded(np.broadcast_to(point, (front.size, 3)), directions[front], np.inf, t_min=1e-4)
+        lit = front[open_sky]
+        result[index] = (radiance[lit] * (cos_p[lit] * solid_angle[lit])[:, None]).sum(axis=0)
+    return result

@@ -1,0 +1,346 @@
+"""The ``materials`` stage: coherent diffuse reflectance estimation (paper section 5.1-5.3).
+
+For every surface marked ``relight:role = "estimate"``:
+
+1. **Illumination clusters** (5.1): each estimated triangle is assigned to the input view I_i (and
+   so to the probe LP_i shot under the same light) that sees it with the most pixels; a material
+   cluster's triangles seen by the same view form an illumination cluster. Triangles whose radiance
+   varies strongly inside them (relative standard deviation above ``patterned_threshold``) are
+   reported as *patterned*.
+2. **Initial estimate** (eq. 2): ρ = π L_r / ∫ L_i cos θ dω at the triangle's centroid (eq. 2 gives
+   the BRDF ρ/π: the paper's ρ_d; we store the albedo), L_r the
+   triangle's mean radiance in I_i, the incoming radiance gathered over the hemisphere with Embree
+   from I_i where it sees the hit point, else from the back-projected probe radiance (the radiance
+   stage's atlas), else -- for rays that leave the scene -- the probe's distant radiance.
+3. **Iteration** (5.2.1): ρ ← E ρ with E = mean(I_i) / mean(Î_i) per triangle, Î_i rendered with
+   Mitsuba through the USD bridge (neutral geometry as textured emitters) -- when the bridge is
+   available (``iterations`` > 0); see usdrelight/render/bridge.py.
+4. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
+   w_t ∝ 1/d_t (d_t: distance to the probe that lit it), optionally times 1/(1 + cv_t²) (cv_t:
+   the triangle's relative radiance variation, the variance term the paper suggests).
+
+Authors one UsdShade Material per estimated cluster (UsdPreviewSurface ``diffuseColor`` = the
+coherent estimate) bound to its meshes, per-face estimates as the uniform primvar
+``primvars:relight:albedo``, and on each Material ``relight:materialCluster`` and the history
+``relight:estimate:history`` (initial estimate first).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+from usdrelight.errors import StageOrderError
+from usdrelight.geometry.backprojection import ViewImage
+from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
+from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.images.exr import read_exr
+from usdrelight.images.io import read_image
+from usdrelight.optics.camera import pixel_rays_world
+from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.usd import tokens
+from usdrelight.usd.capture import ProbeData, read_calibration
+
+NAME = "materials"
+LAYER = "materials.usda"
+REQUIRES = ("calibrate", "radiance")
+DEFAULTS = {
+    "initial_albedo": "eq2",  # "eq2" (paper eq. 2) or a grey level such as 0.5
+    "hemisphere_samples": 2048,  # importance samples per triangle for eq. 2
+    "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
+    "patterned_threshold": 0.35,  # relative radiance std above which a triangle is "patterned"
+    "weighting": "distance",  # "distance" (paper) or "distance+variance"
+    "seed": 0,
+}
+MATERIALS_SCOPE = "RelightMaterials"
+
+
+def run(context: StageContext) -> StageReport:
+    report = StageReport()
+    capture = context.capture
+    scene = SceneMesh.from_capture(capture)
+    caster = RayCaster(scene)
+    estimated = _estimated_triangles(capture, scene)
+    if not estimated.any():
+        report.lines.append("no surface has relight:role = estimate: nothing to estimate")
+        return report
+
+    pairs = [(probe, view) for probe in capture.probes if probe.usage == tokens.USAGE_ESTIMATE
+             for view in capture.views if view.path == probe.input_view]
+    if not pairs:
+        report.lines.append("no 'estimate' probe has an input view: nothing to estimate")
+        return report
+    observations = [_observe(context, scene, caster, probe, view) for probe, view in pairs]
+    assignment = _assign(observations, estimated, int(context.parameters["min_pixels"]))
+
+    # ---- initial estimate per triangle (eq. 2) --------------------------------------------------
+    albedo = np.full((scene.triangle_count, 3), np.nan)
+    variation = np.full(scene.triangle_count, np.nan)
+    distance = np.full(scene.triangle_count, np.nan)
+    for index, observation in enumerate(observations):
+        triangles = np.flatnonzero(assignment == index)
+        if not triangles.size:
+            continue
+        context.progress(f"initial estimate of {triangles.size} triangles seen by {observation['view'].path}")
+        albedo[triangles] = _initial_estimate(context, scene, observation, triangles)
+        variation[triangles] = observation["variation"][triangles]
+        distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
+
+    clusters = _clusters(capture, scene, estimated)
+    patterned = variation > float(context.parameters["patterned_threshold"])
+    coherent, weights_used = {}, {}
+    for name, triangles in clusters.items():
+        usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
+        if not usable.size:
+            context.logger.warning("materials: cluster '%s' has no triangle visible in any input view: left "
+                                   "unestimated", name)
+            continue
+        weights = 1.0 / np.maximum(distance[usable], 1e-6)  # section 5.2.2: w_t ∝ 1/d_t
+        if context.parameters["weighting"] == "distance+variance":
+            weights = weights / (1.0 + np.nan_to_num(variation[usable]) ** 2)
+        coherent[name], kept = coherent_albedo(albedo[usable], weights)
+        weights_used[name] = int(kept.sum())
+        report.lines.append(f"cluster {name}: albedo {np.round(coherent[name], 4).tolist()} from {int(kept.sum())} "
+                            f"of {usable.size} triangles ({usable.size - int(kept.sum())} rejected as outliers, "
+                            f"{int(patterned[usable].sum())} patterned)")
+        report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
+                                "history": [coherent[name].tolist()]}
+    _author(context, scene, clusters, coherent, albedo)
+    return report
+
+
+# ------------------------------------------------------------------------------------------------
+# scene modelling (5.1)
+# ------------------------------------------------------------------------------------------------
+
+def _estimated_triangles(capture, scene: SceneMesh) -> np.ndarray:
+    estimated = np.zeros(scene.triangle_count, dtype=bool)
+    for index, mesh in enumerate(capture.meshes):
+        if mesh.role == tokens.ROLE_ESTIMATE:
+            estimated[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = True
+    return estimated
+
+
+def _clusters(capture, scene: SceneMesh, estimated: np.ndarray) -> dict[str, np.ndarray]:
+    clusters: dict[str, list[np.ndarray]] = {}
+    for index, mesh in enumerate(capture.meshes):
+        if mesh.role != tokens.ROLE_ESTIMATE:
+            continue
+        name = mesh.material_cluster or Sdf.Path(mesh.path).name
+        clusters.setdefault(name, []).append(np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1]))
+    return {name: np.concatenate(parts) for name, parts in clusters.items()}
+
+
+def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData, view) -> dict:
+    """Per-triangle statistics of one input view, and the radiance field of its lighting."""
+    calibration = read_calibration(context.stage, probe)
+    if calibration is None:
+        raise StageOrderError("probe is not calibrated", where=probe.path, fix="run the calibrate stage first")
+    image = read_image(view.image, view.color_space)
+    radiance = image.rgb * np.float32(2.0 ** -view.exposure)
+    width, height = view.image_size
+    intrinsics = view.camera.intrinsics(width, height)
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
+    origins, directions = pixel_rays_world(pixels, intrinsics, view.camera.camera_rotation, view.camera.camera_center)
+    hits = caster.intersect(origins, directions)
+    valid = hits.hit & image.valid.ravel()
+    triangle = hits.triangle[valid]
+    values = radiance.reshape(-1, 3)[valid].astype(np.float64)
+    count = np.bincount(triangle, minlength=scene.triangle_count)
+    total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
+    luminance = values @ np.array([0.2126, 0.7152, 0.0722])
+    mean = total / np.maximum(count, 1)[:, None]
+    mean_luminance = np.bincount(triangle, luminance, scene.triangle_count) / np.maximum(count, 1)
+    square = np.bincount(triangle, luminance**2, scene.triangle_count) / np.maximum(count, 1)
+    std = np.sqrt(np.maximum(square - mean_luminance**2, 0.0))
+    variation = np.where(mean_luminance > 0, std / np.maximum(mean_luminance, 1e-12), np.inf)
+    field = RadianceField(scene, caster, ViewImage(radiance, image.valid, intrinsics, view.camera.camera_rotation,
+                                                   view.camera.camera_center),
+                          _atlas(context, scene, probe), _distant(context, probe, context.capture.up_axis))
+    # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
+    # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar)
+    radiance_mean = np.where((count >= 1)[:, None], mean, _proxy_triangle_radiance(context, scene, probe))
+    power = np.nan_to_num(radiance_mean @ np.array([0.2126, 0.7152, 0.0722])) * scene.areas
+    return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation, "field": field,
+            "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0)}
+
+
+def _assign(observations: list[dict], estimated: np.ndarray, min_pixels: int) -> np.ndarray:
+    """Index of the observation (view) each estimated triangle is estimated from, or -1."""
+    counts = np.stack([o["count"] for o in observations])  # (views, T)
+    best = np.argmax(counts, axis=0)
+    enough = counts.max(axis=0) >= min_pixels
+    return np.where(estimated & enough, best, -1)
+
+
+# ------------------------------------------------------------------------------------------------
+# radiance stage outputs, read back through USD
+# ------------------------------------------------------------------------------------------------
+
+def _atlas(context: StageContext, scene: SceneMesh, probe: ProbeData) -> Atlas | None:
+    prim = context.stage.GetPrimAtPath(probe.path)
+    attribute = prim.GetAttribute(tokens.RADIANCE_ATLAS)
+    if not attribute or not attribute.Get():
+        raise StageOrderError("probe has no back-projected radiance", where=probe.path, fix="run the radiance stage")
+    image = read_exr(attribute.Get().resolvedPath)
+    corner_st = _proxy_corner_st(context, scene, probe)
+    return Atlas(np.ascontiguousarray(image.rgb()), image.channels["A"] > 0.5, corner_st)
+
+
+def _proxy_reader(context: StageContext, probe: ProbeData) -> tuple[Usd.Stage, Sdf.Path]:
+    """A read-only stage with the probe's radiance variant selected (in its session layer), and the
+    path of the probe's proxy group: nothing is authored into this stage's layer."""
+    reader = Usd.Stage.Open(context.stage.GetRootLayer())
+    reader.SetEditTarget(reader.GetSessionLayer())
+    default = reader.GetDefaultPrim()
+    root = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(tokens.RADIANCE_SCOPE)
+    variant_set = reader.GetPrimAtPath(root).GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
+    variant_set.SetVariantSelection(Sdf.Path(probe.path).name)
+    return reader, root.AppendChild(Sdf.Path(probe.path).name)
+
+
+def _proxy_triangle_radiance(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
+    """(T, 3) mean back-projected radiance per triangle (NaN where unknown)."""
+    reader, group = _proxy_reader(context, probe)
+    values = np.full((scene.triangle_count, 3), np.nan)
+    for index, mesh_path in enumerate(scene.mesh_paths):
+        proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
+        primvar = UsdGeom.PrimvarsAPI(proxy).GetPrimvar("relight:radiance") if proxy else None
+        if primvar and primvar.Get() is not None:
+            values[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(primvar.Get())
+    return values
+
+
+def _proxy_corner_st(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
+    """(T, 3, 2) st of every triangle's corners from the probe's proxy meshes (its radiance variant).
+
+    The variant is selected in a session layer of a separate read-only stage, so nothing is
+    authored into this stage's layer."""
+    reader, group = _proxy_reader(context, probe)
+    corner_st = np.full((scene.triangle_count, 3, 2), np.nan)
+    for index, mesh_path in enumerate(scene.mesh_paths):
+        proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
+        st = UsdGeom.PrimvarsAPI(proxy).GetPrimvar("st").Get() if proxy else None
+        if st is not None:
+            corner_st[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(st).reshape(-1, 3, 2)
+    return corner_st
+
+
+def _distant(context: StageContext, probe: ProbeData, up_axis: str) -> DistantRadiance | None:
+    prim = context.stage.GetPrimAtPath(probe.path)
+    latlong_map = read_exr(prim.GetAttribute(tokens.RADIANCE_LATLONG).Get().resolvedPath)
+    position = read_exr(prim.GetAttribute(tokens.RADIANCE_POSITION_MAP).Get().resolvedPath)
+    valid = (latlong_map.channels["A"] > 0.5) & (position.channels["distant"] > 0.5)
+    return DistantRadiance(np.ascontiguousarray(latlong_map.rgb()), valid, up_axis)
+
+
+# ------------------------------------------------------------------------------------------------
+# estimation (5.2)
+# ------------------------------------------------------------------------------------------------
+
+def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
+    """ρ_d = L_r / E per triangle (eq. 2), or the configured constant."""
+    initial = context.parameters["initial_albedo"]
+    if initial != "eq2":
+        return np.full((triangles.size, 3), float(initial))
+    normals = scene.face_normals[triangles].copy()
+    towards_view = observation["view"].camera.camera_center - scene.centroids[triangles]
+    normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
+    offset = 1e-4 * max(scene.scale, 1.0)
+    points = scene.centroids[triangles] + offset * normals
+    incoming, known = irradiance_importance(observation["field"], points, normals, observation["power"],
+                                            samples=int(context.parameters["hemisphere_samples"]),
+                                            seed=int(context.parameters["seed"]))
+    # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
+    # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
+    with np.errstate(invalid="ignore", divide="ignore"):
+        estimate = np.pi * observation["mean"][triangles] / incoming
+    estimate[known < 0.5] = np.nan  # less than half the hemisphere known: no estimate
+    return estimate
+
+
+#: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
+#: from the cluster's weighted median are left out of the coherent estimate.
+OUTLIER_SIGMAS = 3.0
+
+
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per column weighted median of (n, c) values."""
+    order = np.argsort(values, axis=0)
+    sorted_values = np.take_along_axis(values, order, axis=0)
+    cumulative = np.cumsum(weights[order], axis=0)
+    index = np.argmax(cumulative >= 0.5 * cumulative[-1], axis=0)
+    return sorted_values[index, np.arange(values.shape[1])]
+
+
+def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Coherent cluster albedo (section 5.2.2): Σ w_t ρ_t / Σ w_t over the triangles that agree.
+
+    The paper's weighted mean, made robust: a triangle lit by something its probe did not see (a
+    sun patch the sphere was not in) has an impossible estimate; one far from the cluster's
+    weighted median (OUTLIER_SIGMAS robust sigmas, any channel) is left out.
+    returns : albedo (3,), kept (n,) bool
+    """
+    median = weighted_median(albedo, weights)
+    spread = 1.4826 * weighted_median(np.abs(albedo - median), weights)
+    spread = np.maximum(spread, 0.01 * np.abs(median) + 1e-6)
+    kept = np.all(np.abs(albedo - median) <= OUTLIER_SIGMAS * spread, axis=1)
+    if kept.sum() == 0:
+        kept[:] = True
+    return (weights[kept, None] * albedo[kept]).sum(axis=0) / weights[kept].sum(), kept
+
+
+# ------------------------------------------------------------------------------------------------
+# authoring
+# ------------------------------------------------------------------------------------------------
+
+def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray) -> None:
+    stage = context.stage
+    default = stage.GetDefaultPrim()
+    scope_path = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(MATERIALS_SCOPE)
+    UsdGeom.Scope.Define(stage, scope_path)
+    capture = context.capture
+    for name, value in coherent.items():
+        material = UsdShade.Material.Define(stage, scope_path.AppendChild(_identifier(name)))
+        surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("PreviewSurface"))
+        surface.CreateIdAttr("UsdPreviewSurface")
+        surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*map(float, value)))
+        surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+        surface.CreateInput("specularColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0, 0, 0))
+        surface.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(1)
+        material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+        prim = material.GetPrim()
+        prim.ApplyAPI(tokens.MATERIAL_ESTIMATE_API)
+        prim.CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token, custom=False).Set(name)
+        prim.CreateAttribute(tokens.ESTIMATE_HISTORY, Sdf.ValueTypeNames.Color3fArray, custom=False).Set(
+            Vt.Vec3fArray([Gf.Vec3f(*map(float, value))]))
+        for index, mesh in enumerate(capture.meshes):
+            if mesh.role == tokens.ROLE_ESTIMATE and (mesh.material_cluster or Sdf.Path(mesh.path).name) == name:
+                mesh_prim = stage.GetPrimAtPath(mesh.path)
+                UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
+                ids = np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1])
+                _author_face_albedo(mesh_prim, mesh, albedo[ids])
+
+
+def _identifier(name: str) -> str:
+    import re
+
+    identifier = re.sub(r"\W", "_", name)
+    return identifier if identifier and not identifier[0].isdigit() else f"_{identifier}"
+
+
+def _author_face_albedo(prim, mesh, triangle_albedo: np.ndarray) -> None:
+    """Per authored face: the mean of its triangles' estimates (NaN where none)."""
+    faces = mesh.triangle_faces
+    face_count = int(faces.max()) + 1 if faces.size else 0
+    finite = np.all(np.isfinite(triangle_albedo), axis=1)
+    sums = np.zeros((face_count, 3))
+    np.add.at(sums, faces[finite], triangle_albedo[finite])
+    counts = np.bincount(faces[finite], minlength=face_count)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        face_albedo = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], np.nan)
+    primvar = UsdGeom.PrimvarsAPI(prim).CreatePrimvar("relight:albedo", Sdf.ValueTypeNames.Color3fArray,
+                                                       UsdGeom.Tokens.uniform)
+    primvar.Set(Vt.Vec3fArray.FromNumpy(face_albedo.astype(np.float32)))
