@@ -112,7 +112,7 @@ SAMPLE_ROOM = Path(__file__).resolve().parents[1] / "samples" / "room"
 
 @pytest.fixture(scope="session")
 def processed_room(tmp_path_factory) -> Path:
-    """The committed sample, copied and processed through calibrate + radiance (once per session).
+    """The committed sample, copied and processed through every stage (once per session).
 
     Returns the copy's folder; outputs are in ``<folder>/stage.usdrelight``. Read-only for tests.
     """
@@ -122,5 +122,5 @@ def processed_room(tmp_path_factory) -> Path:
 
     folder = tmp_path_factory.mktemp("processed") / "room"
     shutil.copytree(SAMPLE_ROOM, folder)
-    process(folder / "stage.usda", stages=["calibrate", "radiance"])
+    process(folder / "stage.usda")
     return folder

@@ -329,12 +329,21 @@ class _EmbreeBackend:
     def lean_closest_hits(self, rays: _LeanRays, refine: bool) -> RayHits:
         """:class:`RayHits` of all rays, written chunk by chunk (threads) straight into the outputs."""
         n = len(rays.directions)
-        hits = RayHits(np.zeros(n, dtype=bool), np.full(n, np.inf), np.full(n, -1, dtype=np.int64),
-                       np.full((n, 2), np.nan), np.full((n, 3), np.nan))
+        # np.empty: each chunk fills its own rows (misses) on its thread, page faults included
+        hits = RayHits(np.empty(n, dtype=bool), np.empty(n), np.empty(n, dtype=np.int64),
+                       np.empty((n, 2)), np.empty((n, 3)))
+
+        def fill_misses(part: slice) -> None:
+            hits.hit[part] = False
+            hits.t[part] = np.inf
+            hits.triangle[part] = -1
+            hits.barycentric[part] = np.nan
+            hits.points[part] = np.nan
 
         def chunk(part: slice) -> None:
             embree_rays, castable = self._lean_chunk_rays(rays, part)
             if len(embree_rays[0]) == 0:
+                fill_misses(part)
                 return
             result = self._scene.run(*embree_rays, output=1)
             triangle = result["primID"]
@@ -342,6 +351,7 @@ class _EmbreeBackend:
             if castable is None and hit.all():  # the usual case in a closed room: plain slices, no gathers
                 index, hit = part, slice(None)
             else:
+                fill_misses(part)
                 local = np.flatnonzero(hit)
                 if castable is not None:
                     local = castable[local]

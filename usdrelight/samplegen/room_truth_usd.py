@@ -45,7 +45,8 @@ def write_truth_stage(sample_dir, condition: str) -> Path:
     layer.defaultPrim = root.GetName()
     base = Sdf.Layer.FindOrOpen(os.fspath(sample_dir / "stage.usda"))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.GetStageUpAxis(stage) if base is None else base.pseudoRoot.GetInfo("upAxis"))
-    UsdGeom.SetStageMetersPerUnit(stage, UsdGeom.GetStageMetersPerUnit(stage))
+    if base is not None and base.pseudoRoot.HasInfo("metersPerUnit"):
+        UsdGeom.SetStageMetersPerUnit(stage, base.pseudoRoot.GetInfo("metersPerUnit"))
     mesh_prims = {m["name"]: m["prim"] for m in truth["meshes"]}
 
     # --- materials -------------------------------------------------------------------------

@@ -1,0 +1,67 @@
+"""The materials stage against the sample's true albedos."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from pxr import Sdf, Usd, UsdGeom, UsdShade
+
+from usdrelight.samplegen import scoring
+from usdrelight.stages.materials import coherent_albedo, weighted_median
+from usdrelight.usd import tokens
+from usdrelight.usd.validate import validate
+
+#: Initial-estimate accuracy measured on the committed sample (eq. 2, no Mitsuba iteration):
+#: within 0.03 absolute per channel (the issue's 0.015 target needs the rendered iterations).
+INITIAL_TOLERANCE = 0.03
+
+
+def _result(folder):
+    stage = Usd.Stage.Open(os.fspath(folder / "stage.usdrelight" / "result.usda"))
+    stage.Reload()
+    return stage
+
+
+def test_estimated_clusters_match_the_true_albedos(processed_room):
+    stage = _result(processed_room)
+    truth = scoring.load_truth(processed_room)
+    scope = stage.GetDefaultPrim().GetChild("RelightMaterials")
+    materials = {p.GetAttribute(tokens.MATERIAL_CLUSTER).Get(): p for p in scope.GetChildren() if p.IsA(UsdShade.Material)}
+    estimated = {name for name, entry in truth["materials"].items() if entry["role"] == "estimate"}
+    assert set(materials) == estimated
+    rows = []
+    for name in sorted(estimated):
+        material = UsdShade.Material(materials[name])
+        shader = UsdShade.Shader(stage.GetPrimAtPath(material.GetPath().AppendChild("PreviewSurface")))
+        value = np.asarray(shader.GetInput("diffuseColor").Get())
+        true = np.asarray(truth["materials"][name]["albedo"])
+        history = materials[name].GetAttribute(tokens.ESTIMATE_HISTORY).Get()
+        rows.append(f"{name}: true {true.tolist()} estimated {np.round(value, 4).tolist()} "
+                    f"(|error| max {np.abs(value - true).max():.4f}, {len(history)} history entries)")
+        assert np.abs(value - true).max() < INITIAL_TOLERANCE, rows[-1]
+        assert len(history) >= 1
+        for mesh_name in truth["materials"][name]["meshes"]:
+            mesh = stage.GetPrimAtPath(f"/Room/Geometry/{mesh_name}")
+            bound, _ = UsdShade.MaterialBindingAPI(mesh).ComputeBoundMaterial()
+            assert bound.GetPath() == material.GetPath()
+            albedo = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("relight:albedo")
+            assert albedo.GetInterpolation() == UsdGeom.Tokens.uniform
+            assert len(albedo.Get()) == len(UsdGeom.Mesh(mesh).GetFaceVertexCountsAttr().Get())
+    print("\n".join(rows))
+    layer = processed_room / "stage.usdrelight" / "materials.usda"
+    assert Sdf.Layer.FindOrOpen(os.fspath(layer)).customLayerData[tokens.WORKING_COLOR_SPACE_KEY] == "lin_rec709"
+    assert [f for f in validate(layer) if f.severity == "error"] == []
+    assert [f for f in validate(processed_room / "stage.usdrelight" / "result.usda") if f.severity == "error"] == []
+
+
+def test_coherent_estimate_is_the_weighted_mean_without_outliers():
+    rng = np.random.default_rng(0)
+    albedo = np.clip(rng.normal([0.6, 0.1, 0.08], 0.01, (40, 3)), 0, None)
+    albedo[:3] = [2.0, 1.5, 1.2]  # lit by a sun the probe did not see
+    weights = rng.uniform(0.5, 2.0, 40)
+    value, kept = coherent_albedo(albedo, weights)
+    assert not kept[:3].any() and kept[3:].all()
+    expected = (weights[3:, None] * albedo[3:]).sum(axis=0) / weights[3:].sum()
+    assert np.allclose(value, expected)
+    assert np.allclose(weighted_median(np.array([[1.0], [2.0], [10.0]]), np.array([1.0, 1.0, 5.0])), [10.0])
