@@ -39,8 +39,8 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
   EXR/HDR: the UsdUVTexture ``auto`` rule). Unbound meshes: ``diffuse`` 0.5 grey
   (:data:`DEFAULT_ALBEDO`).
 * **Back-projected radiance** (paper §5.2.1): the probe's proxy meshes become ONE merged ``area``
-  emitter (plus a back-facing copy for two-sided proxies: one mesh per side because a textured
-  emitter's uv parameterisation must not overlap) textured with the atlas (``raw``, no sRGB),
+  emitter (one-sided along the source winding; ``two_sided=True`` adds a reversed copy, see
+  :func:`radiance_emitters`) textured with the atlas (``raw``, no sRGB),
   with a black BSDF. In ``lights=<probe>`` mode the emitting triangles are *removed* from the
   ordinary geometry so that no surface is doubled.
 
@@ -107,8 +107,7 @@ class _Build:
 
     def add(self, key: str, value, global_ids: np.ndarray | None = None) -> None:
         key = _unique_key(self.scene, key)
-        if isinstance(value, dict) and value.get("type") == "envmap" or isinstance(value, dict) and value.get(
-                "type") == "constant":
+        if isinstance(value, dict) and value.get("type") in ("envmap", "constant"):
             if self.has_envmap:
                 logger.warning("%s: Mitsuba takes one environment emitter; this one is skipped", key)
                 return
@@ -699,12 +698,16 @@ class _ProxyMesh:
                    bool(mesh.GetDoubleSidedAttr().Get()))
 
 
-def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool | None = None,
+def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = False,
                       sampling_weight: float = 1.0) -> dict:
     """The probe's back-projected radiance as black textured area emitters (paper §5.2.1).
 
     triangles : optional (n,) global triangle ids to keep (e.g. the neutral ones); default all
-    two_sided : add a back-facing copy (None: when the proxies are ``doubleSided``)
+    two_sided : add a back-facing copy of the emitter mesh. Off by default although the proxies are
+        authored ``doubleSided`` (for display): in Mitsuba the coincident reversed copy, with its black
+        BSDF, occludes the front one about half of the time (measured: the evening view rendered from
+        the proxies came out ~5x too dark with the copy, 1.5 % block error without). Use it only for
+        open surfaces seen from both sides, where the wrong side is never seen.
     returns {shape key: mi.Mesh} (one merged mesh, two for two-sided proxies) and, under
     :data:`META_KEY`, {"shapes": {key: (t,) global ids}}
     """
@@ -713,7 +716,7 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool | No
     probe_path = str(probe_path)
     prim = _probe_prim(stage, probe_path)
     offsets = mesh_offsets(stage)
-    points, faces, st, ids, double = [], [], [], [], False
+    points, faces, st, ids = [], [], [], []
     base = 0
     for proxy in _proxies(stage, probe_path):
         if proxy.source not in offsets or proxy.st is None:
@@ -729,7 +732,6 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool | No
         st.append(proxy.st[keep])
         ids.append(global_ids[keep])
         base += len(tri_points)
-        double |= proxy.double_sided
     if not points:
         raise ValueError(f"{probe_path}: none of the requested triangles has a radiance proxy")
     points, faces, st, ids = (np.concatenate(a) for a in (points, faces, st, ids))
@@ -740,7 +742,7 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool | No
     name = f"radiance_{Sdf.Path(probe_path).name}"
     result = {name: make_mesh(name, points, faces, uv=st, bsdf=black, emitter=emitter)}
     shapes = {name: ids}
-    if two_sided if two_sided is not None else double:
+    if two_sided:
         back = f"{name}_back"
         result[back] = make_mesh(back, points, faces[:, [0, 2, 1]], uv=st[:, [0, 2, 1]], bsdf=black, emitter=emitter)
         shapes[back] = ids
@@ -847,10 +849,9 @@ def render_triangle_ids(stage_or_scene, camera=None, width: int | None = None, h
     """
     mi = _mi()
     if isinstance(stage_or_scene, dict):
-        scene_dict = dict(stage_or_scene)
         if camera is not None:
-            stage = None
-            raise ValueError("pass a camera with a stage, not with a scene dict")
+            raise ValueError("render_triangle_ids: pass a camera with a stage, not with a scene dict")
+        scene_dict = dict(stage_or_scene)
     else:
         scene_dict = build_scene(stage_or_scene, camera=camera, width=width, height=height, spp=1)
     scene_dict["integrator"] = {"type": "aov", "aovs": "pi:prim_index,si:shape_index"}

@@ -1,0 +1,324 @@
+"""USD stage -> Mitsuba bridge: analytic renders, sensor rays, the sample's truth, radiance emitters."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import usdrelight  # noqa: F401  (schemas)
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
+
+from usdrelight.geometry.atlas import pack
+from usdrelight.images.exr import read_exr, write_exr
+from usdrelight.optics.camera import look_at_rotation, pixel_rays_world
+from usdrelight.optics.latlong import directions_to_latlong_pixels
+from usdrelight.render import bridge
+from usdrelight.usd import tokens
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "samples" / "room"
+#: Relative tolerance of low-spp Monte Carlo means over many pixels.
+MC_TOLERANCE = 0.03
+
+
+# ---------------------------------------------------------------------------------------------
+# small stages
+# ---------------------------------------------------------------------------------------------
+
+def _stage(tmp_path: Path, name: str = "scene.usda") -> Usd.Stage:
+    stage = Usd.Stage.CreateNew(os.fspath(tmp_path / name))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetDefaultPrim(UsdGeom.Xform.Define(stage, "/World").GetPrim())
+    return stage
+
+
+def _quad(stage, path, half=5.0, y=0.0):
+    """A square in the plane y = ``y``, normal +Y (two triangles)."""
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr([(-half, y, -half), (-half, y, half), (half, y, half), (half, y, -half)])
+    mesh.CreateFaceVertexCountsAttr([4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    return mesh
+
+
+def _diffuse_material(stage, path, albedo):
+    material = UsdShade.Material.Define(stage, path)
+    shader = UsdShade.Shader.Define(stage, f"{path}/Surface")
+    shader.CreateIdAttr("UsdPreviewSurface")
+    shader.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*albedo))
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    return material
+
+
+def _camera(stage, path, center, target, *, focal=20.0, aperture=(36.0, 27.0), up=(0.0, 1.0, 0.0)):
+    camera = UsdGeom.Camera.Define(stage, path)
+    camera.CreateFocalLengthAttr(focal)
+    camera.CreateHorizontalApertureAttr(aperture[0])
+    camera.CreateVerticalApertureAttr(aperture[1])
+    camera.CreateClippingRangeAttr(Gf.Vec2f(0.01, 1000.0))
+    rotation = look_at_rotation(np.asarray(center, float), np.asarray(target, float), np.asarray(up, float))
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[3, :3] = rotation.T, center
+    camera.AddTransformOp().Set(Gf.Matrix4d(matrix.tolist()))
+    return camera
+
+
+# ---------------------------------------------------------------------------------------------
+# analytic renders
+# ---------------------------------------------------------------------------------------------
+
+def test_diffuse_plane_under_a_constant_dome_renders_albedo_times_radiance(tmp_path):
+    stage = _stage(tmp_path)
+    albedo, radiance = np.array([0.2, 0.5, 0.8]), 1.5
+    plane = _quad(stage, "/World/Plane", half=50.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", albedo))
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
+    _camera(stage, "/World/Cam", (0.0, 2.0, 0.0), (0.0, 0.0, -1.0))
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=24, height=18, spp=64,
+                               integrator={"type": "path", "max_depth": 3})
+    image = bridge.render(scene, 64, seed=1)
+    np.testing.assert_allclose(image[12:].reshape(-1, 3).mean(axis=0), albedo * radiance, rtol=MC_TOLERANCE)
+
+
+def _corner_form_factor(a: float, b: float, c: float) -> float:
+    """Form factor point -> parallel a x b rectangle at height c above one of its corners."""
+    x, y = a / c, b / c
+    return (x / math.hypot(1, x) * math.atan(y / math.hypot(1, x))
+            + y / math.hypot(1, y) * math.atan(x / math.hypot(1, y))) / (2 * math.pi)
+
+
+def test_rect_light_gives_the_irradiance_formula_on_a_plane(tmp_path):
+    stage = _stage(tmp_path)
+    albedo, L, width, height, distance = 0.6, 4.0, 1.0, 0.6, 0.8
+    plane = _quad(stage, "/World/Plane", half=5.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", (albedo,) * 3))
+    light = UsdLux.RectLight.Define(stage, "/World/Light")
+    light.CreateWidthAttr(width)
+    light.CreateHeightAttr(height)
+    light.CreateIntensityAttr(L)
+    light.AddTranslateOp().Set(Gf.Vec3d(0, distance, 0))
+    light.AddRotateXOp().Set(-90.0)  # local -Z (emission) -> world -Y
+    _camera(stage, "/World/Cam", (1.2, 0.6, 0.0), (0.0, 0.0, 0.0), focal=300.0)
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=32, height=24, spp=256,
+                               integrator={"type": "direct"})
+    image = bridge.render(scene, 256, seed=2)
+    irradiance = math.pi * L * 4 * _corner_form_factor(width / 2, height / 2, distance)
+    measured = image[10:14, 14:18].mean()
+    assert measured == pytest.approx(albedo / math.pi * irradiance, rel=MC_TOLERANCE)
+
+
+def test_dome_latlong_orientation_matches_the_openexr_convention(tmp_path):
+    """A lat-long texture encoding its own pixel position, seen in 6 directions."""
+    W, H = 64, 32
+    xs, ys = np.meshgrid((np.arange(W) + 0.5) / W, (np.arange(H) + 0.5) / H)
+    write_exr(tmp_path / "sky.exr", np.dstack([xs, ys, np.full_like(xs, 0.5)]).astype(np.float32))
+    stage = _stage(tmp_path)
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateTextureFileAttr(Sdf.AssetPath("sky.exr"))
+    dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
+    directions = np.array([[1, 0.2, 0], [0, 0.3, 1], [-1, -0.1, 0.1], [0.3, 0.4, -1], [0.5, 0.8, 0.2], [0.2, -0.7, 0.5]])
+    for k, d in enumerate(directions):
+        up = (0.0, 0.0, 1.0) if abs(d[1]) > 0.9 else (0.0, 1.0, 0.0)
+        _camera(stage, f"/World/Cam{k}", (0.0, 0.0, 0.0), d, focal=500.0, aperture=(2.0, 2.0), up=up)
+        image = bridge.render(bridge.build_scene(stage, camera=f"/World/Cam{k}", width=3, height=3, spp=4), 4)
+        expected = directions_to_latlong_pixels(d[None], W, H)[0] / (W, H)
+        np.testing.assert_allclose(image[1, 1, :2], expected, atol=1.5 / H)
+
+
+# ---------------------------------------------------------------------------------------------
+# cameras
+# ---------------------------------------------------------------------------------------------
+
+def test_sensor_rays_match_pixel_rays_world(tmp_path):
+    import mitsuba as mi
+
+    from usdrelight.usd.capture import CameraData, world_pose
+
+    stage = _stage(tmp_path)
+    camera = _camera(stage, "/World/Cam", (0.3, 1.2, 2.0), (-0.5, 0.8, -1.0), focal=24.0)
+    width, height = 40, 30
+    sensor = mi.load_dict(bridge.sensor_dict(camera.GetPrim(), width, height))
+    rotation, center = world_pose(camera.GetPrim())
+    data = CameraData("/World/Cam", 24.0, 36.0, 27.0, rotation, center)
+    pixels = np.array([[0.5, 0.5], [20.0, 15.0], [39.5, 0.5], [3.25, 28.75], [39.9, 29.9]])
+    position = mi.Point2f(mi.Float((pixels[:, 0] / width).astype(np.float32)),
+                          mi.Float((pixels[:, 1] / height).astype(np.float32)))
+    ray, _ = sensor.sample_ray(0.0, 0.5, position, mi.Point2f(0.5, 0.5))
+    origins, directions = np.array(ray.o, dtype=np.float64).T, np.array(ray.d, dtype=np.float64).T
+    _, expected = pixel_rays_world(pixels, data.intrinsics(width, height), rotation, center)
+    np.testing.assert_allclose(directions, expected, atol=1e-5)
+    # Mitsuba starts the ray on the near plane, on the same line through the centre
+    along = origins - center
+    np.testing.assert_allclose(along / np.linalg.norm(along, axis=1, keepdims=True), expected, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# the sample room's ground truth
+# ---------------------------------------------------------------------------------------------
+
+needs_sample = pytest.mark.skipif(not (SAMPLE / "truth" / "truth.json").is_file(), reason="no sample room")
+
+
+@pytest.fixture(scope="module")
+def evening_truth_stage(tmp_path_factory):
+    """The sample's true materials and lights (evening) written into a private copy of the sample."""
+    import shutil
+
+    from usdrelight.samplegen.room_truth_usd import write_truth_stage
+
+    copy = tmp_path_factory.mktemp("truth") / "room"
+    shutil.copytree(SAMPLE, copy, ignore=shutil.ignore_patterns("*.usdrelight", "results"))
+    return Usd.Stage.Open(os.fspath(write_truth_stage(copy, "evening")))
+
+
+def _blocks(image: np.ndarray, size: int) -> np.ndarray:
+    h, w = image.shape[0] // size, image.shape[1] // size
+    return image[:h * size, :w * size].reshape(h, size, w, size, -1).mean(axis=(1, 3))
+
+
+@needs_sample
+def test_truth_stage_render_matches_the_evening_input_image(evening_truth_stage):
+    stage = evening_truth_stage
+    reference = read_exr(SAMPLE / "images" / "evening_view.exr").rgb()  # 320 x 240
+    scale = 4
+    width, height = reference.shape[1] // scale, reference.shape[0] // scale
+    scene = bridge.build_scene(stage, camera="/Room/Capture/Views/evening", width=width, height=height, spp=32)
+    image = bridge.render(scene, 32, seed=3)
+    rendered, truth = _blocks(image, 10), _blocks(_blocks(reference, scale), 10)
+    relative = np.abs(rendered - truth) / np.maximum(truth, 1e-4)
+    # measured: 3.9 % mean over 8 x 6 blocks of 10 x 10 pixels (80 x 60, 32 spp)
+    assert relative.mean() < 0.07
+    np.testing.assert_allclose(image.mean(axis=(0, 1)), reference.mean(axis=(0, 1)), rtol=0.03)
+
+
+@needs_sample
+def test_triangle_ids_agree_with_embree(evening_truth_stage):
+    from usdrelight.geometry.raycast import RayCaster, embree_available
+    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.usd.capture import read_capture
+
+    stage = evening_truth_stage
+    width, height = 80, 60
+    ids = bridge.render_triangle_ids(stage, "/Room/Capture/Views/evening", width, height)
+    capture = read_capture(stage)
+    view = next(v for v in capture.views if v.path == "/Room/Capture/Views/evening")
+    xs, ys = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    origins, directions = pixel_rays_world(np.stack([xs.ravel(), ys.ravel()], 1), view.camera.intrinsics(width, height),
+                                           view.camera.camera_rotation, view.camera.camera_center)
+    caster = RayCaster(SceneMesh.from_capture(capture), backend="embree" if embree_available() else "numpy")
+    expected = caster.intersect(origins, directions).triangle.reshape(height, width)
+    assert (ids == expected).mean() > 0.99  # measured: 100 % of 80 x 60 pixels
+    assert len(np.unique(ids)) > 50
+
+
+# ---------------------------------------------------------------------------------------------
+# back-projected radiance emitters
+# ---------------------------------------------------------------------------------------------
+
+def _radiance_stage(tmp_path: Path) -> tuple[Usd.Stage, np.ndarray, np.ndarray]:
+    """A 2 x 2 grid of quads (8 triangles) with a proxy whose atlas gives each triangle a colour."""
+    stage = _stage(tmp_path)
+    points, faces = [], []
+    for i in range(3):
+        for j in range(3):
+            points.append((i - 1.0, 0.0, j - 1.0))
+    for i in range(2):
+        for j in range(2):
+            a, b, c, d = i * 3 + j, i * 3 + j + 1, (i + 1) * 3 + j + 1, (i + 1) * 3 + j
+            faces += [a, b, c, d]
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Floor")
+    mesh.CreatePointsAttr(points)
+    mesh.CreateFaceVertexCountsAttr([4] * 4)
+    mesh.CreateFaceVertexIndicesAttr(faces)
+    from usdrelight.usd.capture import _read_mesh
+
+    data = _read_mesh(mesh.GetPrim(), [])
+    triangles = data.points_world[data.triangles]  # (8, 3, 3)
+    atlas = pack(np.full(len(triangles), 8, dtype=np.int64))
+    colours = np.random.default_rng(3).uniform(0.5, 3.0, size=(len(triangles), 3)).astype(np.float32)
+    rgb = np.where(atlas.texel_triangle[..., None] >= 0, colours[np.maximum(atlas.texel_triangle, 0)], 0.0)
+    write_exr(tmp_path / "atlas.exr", {"R": rgb[..., 0].astype(np.float32), "G": rgb[..., 1].astype(np.float32),
+                                       "B": rgb[..., 2].astype(np.float32),
+                                       "A": (atlas.texel_triangle >= 0).astype(np.float32)})
+    probe = stage.DefinePrim("/World/Probe", tokens.LIGHT_PROBE)
+    probe.CreateAttribute(tokens.RADIANCE_ATLAS, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("atlas.exr"))
+    scope = UsdGeom.Xform.Define(stage, f"/World/{tokens.RADIANCE_SCOPE}")
+    variants = scope.GetPrim().GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
+    variants.AddVariant(tokens.RADIANCE_VARIANT_NONE)
+    variants.AddVariant("Probe")
+    variants.SetVariantSelection("Probe")
+    with variants.GetVariantEditContext():
+        proxy = UsdGeom.Mesh.Define(stage, f"/World/{tokens.RADIANCE_SCOPE}/Probe/Floor")
+        proxy.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(triangles.reshape(-1, 3).astype(np.float32)))
+        proxy.CreateFaceVertexCountsAttr([3] * len(triangles))
+        proxy.CreateFaceVertexIndicesAttr(list(range(3 * len(triangles))))
+        UsdGeom.PrimvarsAPI(proxy).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray,
+                                                  UsdGeom.Tokens.faceVarying).Set(
+            Vt.Vec2fArray.FromNumpy(atlas.corner_uvs().reshape(-1, 2)))
+        proxy.GetPrim().ApplyAPI(tokens.RADIANCE_PROXY_API)
+        proxy.GetPrim().CreateRelationship(tokens.RADIANCE_SOURCE_MESH).SetTargets([Sdf.Path("/World/Floor")])
+        proxy.GetPrim().CreateRelationship(tokens.RADIANCE_PROBE_REL).SetTargets([Sdf.Path("/World/Probe")])
+    variants.SetVariantSelection(tokens.RADIANCE_VARIANT_NONE)
+    stage.GetRootLayer().Save()
+    return stage, colours, triangles
+
+
+
+def test_radiance_emitter_texels_land_on_their_triangles(tmp_path):
+    import mitsuba as mi
+
+    stage, colours, triangles = _radiance_stage(tmp_path)
+    emitters = bridge.radiance_emitters(stage, "/World/Probe")
+    shapes = emitters.pop(bridge.META_KEY)["shapes"]
+    assert list(shapes) == ["radiance_Probe"]  # one merged emitter, one-sided proxy
+    np.testing.assert_array_equal(shapes["radiance_Probe"], np.arange(8))
+    # look straight down at each triangle's centroid through a narrow camera
+    centroids = triangles.mean(axis=1)
+    sensor = {"type": "perspective", "fov": 1.0, "film": {"type": "hdrfilm", "width": 3, "height": 3,
+                                                          "rfilter": {"type": "box"}},
+              "sampler": {"type": "independent", "sample_count": 4}}
+    for k, c in enumerate(centroids):
+        scene = dict(type="scene", integrator={"type": "path", "max_depth": 1}, **{
+            key: value for key, value in emitters.items()})
+        scene["sensor"] = dict(sensor, to_world=mi.ScalarTransform4f().look_at(
+            origin=[float(c[0]), 2.0, float(c[2])], target=[float(c[0]), 0.0, float(c[2])], up=[0, 0, 1]))
+        image = bridge.render(scene, 4)
+        np.testing.assert_allclose(image[1, 1], colours[k], rtol=1e-3)
+    # the variant selection of the stage is left as it was
+    scope = stage.GetPrimAtPath(f"/World/{tokens.RADIANCE_SCOPE}")
+    assert scope.GetVariantSets().GetVariantSelection(tokens.RADIANCE_VARIANT_SET) == tokens.RADIANCE_VARIANT_NONE
+
+
+def test_probe_lights_replace_the_emitting_triangles_and_keep_global_ids(tmp_path):
+    stage, colours, triangles = _radiance_stage(tmp_path)
+    # without a position map / latlong the environment cannot be built: author a black one
+    write_exr(tmp_path / "latlong.exr", np.ones((8, 16, 4), dtype=np.float32))
+    write_exr(tmp_path / "position.exr", {"distant": np.zeros((8, 16), dtype=np.float32)})
+    probe = stage.GetPrimAtPath("/World/Probe")
+    probe.CreateAttribute(tokens.RADIANCE_LATLONG, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("latlong.exr"))
+    probe.CreateAttribute(tokens.RADIANCE_POSITION_MAP, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("position.exr"))
+    _camera(stage, "/World/Cam", (0.0, 3.0, 0.01), (0.0, 0.0, 0.0), focal=20.0, aperture=(36.0, 36.0))
+    keep = np.array([0, 1, 2, 3])
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=16, height=16, spp=1, lights="/World/Probe",
+                               emitter_triangles=keep)
+    shapes = scene[bridge.META_KEY]["shapes"]
+    np.testing.assert_array_equal(shapes["radiance_Probe"], keep)
+    np.testing.assert_array_equal(shapes["World_Floor"], [4, 5, 6, 7])
+    ids = bridge.render_triangle_ids(scene)
+    assert set(np.unique(ids)) - {-1} == set(range(8))  # emitters and the remaining floor both map back
+
+
+def test_sample_proxies_seen_from_the_input_view_reproduce_it(processed_room):
+    """All triangles as back-projected emitters: the evening view sees its own radiance again."""
+    stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))
+    reference = _blocks(read_exr(SAMPLE / "images" / "evening_view.exr").rgb(), 4)
+    scene = bridge.build_scene(stage, camera="/Room/Capture/Views/evening", width=80, height=60, spp=8,
+                               lights="/Room/Capture/Probes/evening")
+    image = bridge.render(scene, 8, seed=4)
+    relative = np.abs(_blocks(image, 10) - _blocks(reference, 10)) / np.maximum(_blocks(reference, 10), 1e-4)
+    assert relative.mean() < 0.05  # measured: 1.5 %
