@@ -763,8 +763,13 @@ def _atlas_bitmap(path: Path):
     return _mi().Bitmap(np.ascontiguousarray(rgb, dtype=np.float32))
 
 
-def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0) -> dict:
-    """The probe's lat-long radiance where its position map says ``distant`` (else 0) as an envmap dict."""
+def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill_unseen: bool = False) -> dict:
+    """The probe's lat-long radiance where its position map says ``distant`` (else 0) as an envmap dict.
+
+    fill_unseen : extrapolate the distant radiance into the directions the sphere did not see as
+        distant (geometry_field.filled_distant_map): a surface sees the sky through a window in
+        other directions than the sphere does (parallax); scene geometry still occludes them.
+    """
     from usdrelight.images.exr import read_exr
 
     stage = _open(stage)
@@ -776,6 +781,11 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0) -> d
     if latlong.has("A"):
         mask &= latlong.channels["A"] > 0.5
     rgb = np.where(mask[..., None], rgb, 0.0).astype(np.float32)
+    if fill_unseen and mask.any():
+        from usdrelight.geometry.radiance_field import DistantRadiance, filled_distant_map
+
+        up_axis = str(UsdGeom.GetStageUpAxis(stage))
+        rgb = filled_distant_map(DistantRadiance(rgb, mask, up_axis), width=rgb.shape[1])[0].astype(np.float32)
     to_world = Y_POLE_TO_Z_UP if str(UsdGeom.GetStageUpAxis(stage)) == "Z" else np.eye(4)
     return {"type": "envmap", "bitmap": _mi().Bitmap(np.ascontiguousarray(rgb)), "to_world": _transform(to_world),
             "sampling_weight": float(sampling_weight)}
@@ -787,7 +797,7 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0) -> d
 
 def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights: str = "usdlux",
                 albedo: dict | None = None, integrator: dict | None = None, emitter_triangles=None,
-                rfilter: str = "box", sampler: dict | None = None) -> dict:
+                rfilter: str = "box", sampler: dict | None = None, fill_unseen_sky: bool = False) -> dict:
     """The Mitsuba scene dict of a composed stage seen from ``camera``.
 
     lights : "usdlux" (the stage's UsdLux lights and emissive meshes) or a probe path (its
@@ -810,7 +820,7 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
         for key, shape in emitters.items():
             build.scene[key] = shape
             build.shapes[key] = meta["shapes"][key]
-        build.add("distant_environment", distant_environment(stage, build.lights))
+        build.add("distant_environment", distant_environment(stage, build.lights, fill_unseen=fill_unseen_sky))
     for prim in Usd.PrimRange(stage.GetPseudoRoot()):
         if prim.IsA(UsdGeom.Imageable) and prim.HasAttribute("visibility") and \
                 UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:

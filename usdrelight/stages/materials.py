@@ -51,6 +51,11 @@ DEFAULTS = {
     "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
     "patterned_threshold": 0.35,  # relative radiance std above which a triangle is "patterned"
     "weighting": "distance",  # "distance" (paper) or "distance+variance"
+    "iterations": 3,  # rendered refinement passes (section 5.2.1); 0 = initial estimate only
+    "tolerance": 0.005,  # stop when max over clusters of |E - 1| is below this
+    "render_spp": 64,  # Mitsuba samples per pixel of the re-rendered input views
+    "render_scale": 1.0,  # re-render resolution relative to the input views
+    "preview": True,  # convergence plots and error images (PNG)
     "seed": 0,
 }
 MATERIALS_SCOPE = "RelightMaterials"
@@ -106,8 +111,169 @@ def run(context: StageContext) -> StageReport:
                             f"{int(patterned[usable].sum())} patterned)")
         report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
                                 "history": [coherent[name].tolist()]}
-    _author(context, scene, clusters, coherent, albedo)
+    weights_of = {name: 1.0 / np.maximum(distance[triangles], 1e-6) for name, triangles in clusters.items()}
+    history = {name: [value] for name, value in coherent.items()}
+    iterations = int(context.parameters["iterations"])
+    if iterations > 0 and coherent:
+        albedo, history, converged, errors = _iterate(context, scene, observations, assignment, albedo, clusters,
+                                                      weights_of, history)
+        coherent = {name: values[-1] for name, values in history.items()}
+        report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s), "
+                            + ("converged" if converged else "stopped at the iteration limit")
+                            + "; median relative error per estimated triangle of the re-rendered views: "
+                            + ", ".join(f"{Sdf.Path(path).name} {value:.3f}" for path, value in errors.items()))
+        report.figures["rerender_error"] = errors
+    for name, values in history.items():
+        report.figures.setdefault(name, {})["history"] = [np.asarray(v).tolist() for v in values]
+        report.figures[name]["albedo"] = np.asarray(values[-1]).tolist()
+        report.lines.append(f"cluster {name}: " + " -> ".join(str(np.round(v, 4).tolist()) for v in values))
+    _author(context, scene, clusters, coherent, albedo, history)
+    if context.parameters["preview"]:
+        report.previews += _convergence_plots(context, history)
     return report
+
+
+# ------------------------------------------------------------------------------------------------
+# iteration (5.2.1): render, compare, rescale
+# ------------------------------------------------------------------------------------------------
+
+def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history):
+    """ρ ← E ρ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba.
+
+    Estimated triangles render as diffuse surfaces with their current albedo; every other triangle
+    is a 'black emitter' with its back-projected radiance (section 5.2.1), and the probe's distant
+    radiance is the environment. Stops when the clusters' E are all within ``tolerance`` of 1, at
+    the iteration limit, or when the error grows (the best iterate is kept: an oscillating E).
+    """
+    from usdrelight.render import bridge
+
+    parameters = context.parameters
+    estimated = assignment >= 0
+    neutral = np.flatnonzero(~_estimated_triangles(context.capture, scene))
+    best_albedo, best_score, converged = albedo.copy(), np.inf, False
+    errors: dict = {}
+    for iteration in range(int(parameters["iterations"])):
+        ratio = np.full((scene.triangle_count, 3), np.nan)
+        errors = {}
+        for index, observation in enumerate(observations):
+            triangles = np.flatnonzero(assignment == index)
+            if not triangles.size:
+                continue
+            context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
+            rendered, ids, photo = _render_view(context, scene, observation, albedo, neutral, bridge)
+            ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count)
+            ratio[triangles] = ratio_view[triangles]
+            errors[observation["view"].path] = error
+        cluster_e = {name: _weighted(ratio[t], weights_of[name][: len(t)]) for name, t in clusters.items()
+                     if name in history}
+        score = max((float(np.nanmax(np.abs(e - 1.0))) for e in cluster_e.values()), default=0.0)
+        if score > best_score * 1.5:  # diverging (E oscillates): keep the best iterate
+            context.logger.warning("materials: iteration %d diverged (max |E - 1| = %.3f > %.3f): keeping the "
+                                   "best iterate", iteration + 1, score, best_score)
+            albedo = best_albedo
+            break
+        if score < best_score:
+            best_albedo, best_score = albedo.copy(), score
+        update = np.where(np.isfinite(ratio) & estimated[:, None], ratio, 1.0)
+        albedo = np.clip(albedo * update, 0.0, 1.0)
+        for name, triangles in clusters.items():
+            if name in history:
+                usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
+                value, _ = coherent_albedo(albedo[usable], weights_of[name][np.isin(triangles, usable)])
+                history[name].append(value)
+        context.progress(f"iteration {iteration + 1}: max |E - 1| over clusters = {score:.4f}")
+        if score < float(parameters["tolerance"]):
+            converged = True
+            break
+    return albedo, history, converged, errors
+
+
+def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    finite = np.all(np.isfinite(values), axis=1)
+    if not finite.any():
+        return np.full(3, np.nan)
+    return (weights[finite, None] * values[finite]).sum(axis=0) / weights[finite].sum()
+
+
+def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, neutral, bridge):
+    """(rendered (h, w, 3), triangle ids (h, w), photo at the same resolution (h, w, 3), valid)."""
+    view = observation["view"]
+    width, height = view.image_size
+    scale = float(context.parameters["render_scale"])
+    render_width, render_height = max(8, int(round(width * scale))), max(8, int(round(height * scale)))
+    per_mesh = {}
+    for mesh_index, mesh_path in enumerate(scene.mesh_paths):
+        ids = np.arange(scene.mesh_offsets[mesh_index], scene.mesh_offsets[mesh_index + 1])
+        if np.isin(ids, neutral).all():
+            continue  # neutral meshes render as emitters
+        per_mesh[mesh_path] = np.where(np.isfinite(albedo[ids]), albedo[ids], 0.5)  # unestimated: grey
+    spp = int(context.parameters["render_spp"])
+    scene_dict = bridge.build_scene(context.stage, camera=view.path, width=render_width, height=render_height,
+                                    spp=spp, lights=observation["probe"].path, albedo=per_mesh,
+                                    emitter_triangles=neutral, fill_unseen_sky=True)
+    rendered = bridge.render(scene_dict, spp, int(context.parameters["seed"]))
+    ids = bridge.render_triangle_ids(scene_dict)
+    photo = observation["field"].view.radiance
+    if (render_width, render_height) != (width, height):
+        photo = _resample(photo, render_width, render_height)
+    return rendered, ids, photo
+
+
+def _resample(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    from usdrelight.optics.probe_sampling import bilinear_sample
+
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = np.stack([(xs.ravel() + 0.5) * image.shape[1] / width, (ys.ravel() + 0.5) * image.shape[0] / height], 1)
+    values, _ = bilinear_sample(image, pixels)
+    return values.reshape(height, width, 3)
+
+
+def _compare(photo, rendered, ids, triangles, triangle_count):
+    """E per triangle (T, 3) = mean photo / mean render over its pixels; and the mean relative error."""
+    flat_ids = ids.ravel()
+    mask = np.isin(flat_ids, triangles)
+    pixel_ids = flat_ids[mask]
+    count = np.bincount(pixel_ids, minlength=triangle_count)
+    ratio = np.full((triangle_count, 3), np.nan)
+    photo_flat, render_flat = photo.reshape(-1, 3)[mask], rendered.reshape(-1, 3)[mask]
+    for channel in range(3):
+        photo_sum = np.bincount(pixel_ids, photo_flat[:, channel], triangle_count)
+        render_sum = np.bincount(pixel_ids, render_flat[:, channel], triangle_count)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio[:, channel] = np.where((count > 0) & (render_sum > 0), photo_sum / render_sum, np.nan)
+    # per triangle (path-tracing noise averages out over its pixels): |ΣI - ΣÎ| / ΣI, median
+    photo_total = np.bincount(pixel_ids, photo_flat.sum(axis=1), triangle_count)
+    render_total = np.bincount(pixel_ids, render_flat.sum(axis=1), triangle_count)
+    seen = (count >= 8) & (photo_total > 0)
+    error = float(np.median(np.abs(render_total[seen] - photo_total[seen]) / photo_total[seen])) if seen.any() else float("nan")
+    return ratio, error
+
+
+def _convergence_plots(context: StageContext, history: dict) -> list:
+    """One PNG per cluster: R, G, B of the coherent estimate against the iteration (paper Fig. 9b/c)."""
+    from usdrelight.images import draw, ldr
+
+    paths = []
+    for name, values in history.items():
+        values = np.asarray(values, dtype=np.float64)
+        width, height, margin = 320, 200, 20
+        canvas = np.full((height, width, 3), 255, dtype=np.uint8)
+        draw.draw_polyline(canvas, np.array([[margin, margin], [margin, height - margin], [width - margin, height - margin]]),
+                           (0, 0, 0))
+        steps = max(len(values) - 1, 1)
+        for level in (0.25, 0.5, 0.75, 1.0):
+            y = height - margin - level * (height - 2 * margin)
+            draw.draw_polyline(canvas, np.array([[margin, y], [width - margin, y]]), (220, 220, 220))
+        for channel, color in enumerate(((220, 30, 30), (30, 160, 30), (30, 60, 220))):
+            xs = margin + np.arange(len(values)) / steps * (width - 2 * margin)
+            ys = height - margin - np.clip(values[:, channel], 0, 1) * (height - 2 * margin)
+            points = np.stack([xs, ys], axis=1)
+            draw.draw_polyline(canvas, points, color)
+            draw.draw_markers(canvas, points, color, size=3, shape="square")
+        path, _ = context.asset(f"convergence_{_identifier(name)}.png")
+        ldr.write_png(path, canvas)
+        paths.append(context.asset_dir / path.name)
+    return paths
 
 
 # ------------------------------------------------------------------------------------------------
@@ -296,7 +462,8 @@ def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
 # authoring
 # ------------------------------------------------------------------------------------------------
 
-def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray) -> None:
+def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray,
+            history: dict) -> None:
     stage = context.stage
     default = stage.GetDefaultPrim()
     scope_path = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(MATERIALS_SCOPE)
@@ -315,7 +482,7 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
         prim.ApplyAPI(tokens.MATERIAL_ESTIMATE_API)
         prim.CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token, custom=False).Set(name)
         prim.CreateAttribute(tokens.ESTIMATE_HISTORY, Sdf.ValueTypeNames.Color3fArray, custom=False).Set(
-            Vt.Vec3fArray([Gf.Vec3f(*map(float, value))]))
+            Vt.Vec3fArray([Gf.Vec3f(*map(float, step)) for step in history.get(name, [value])]))
         for index, mesh in enumerate(capture.meshes):
             if mesh.role == tokens.ROLE_ESTIMATE and (mesh.material_cluster or Sdf.Path(mesh.path).name) == name:
                 mesh_prim = stage.GetPrimAtPath(mesh.path)
