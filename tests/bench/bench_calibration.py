@@ -34,6 +34,7 @@ def _best_time(function, repeats: int) -> float:
 def main(repeats: int = 5) -> None:
     probes = [noisy_probe(seed) for seed in range(5)]
     full, linear, errors_full, errors_linear = [], [], [], []
+    no_outline, errors_no_outline = [], []
     for probe in probes:
         args = (probe["scene_points"], probe["image_points"], probe["intrinsics"])
         axis, half_angle = outline_cone(probe["outline"], probe["intrinsics"])
@@ -47,6 +48,10 @@ def main(repeats: int = 5) -> None:
         result = calibrate_probe(*args, SPHERE_RADIUS, outline=probe["outline"])
         errors_full.append(np.linalg.norm(result.sphere_center - probe["sphere_center"]))
         errors_linear.append(np.linalg.norm(result.linear_sphere_center - probe["sphere_center"]))
+        # no outline authored: the cone of tangent rays is searched from the correspondences first
+        no_outline.append(_best_time(lambda: calibrate_probe(*args, SPHERE_RADIUS), max(1, repeats // 2)))
+        free = calibrate_probe(*args, SPHERE_RADIUS)
+        errors_no_outline.append(np.linalg.norm(free.sphere_center - probe["sphere_center"]))
     print(f"probes: {len(probes)}, 20 correspondences each (1 px noise, 2 outliers), best of {repeats}")
     print(f"calibrate_probe (linear + RANSAC + LM): median {np.median(full) * 1e3:.1f} ms per probe "
           f"(max {np.max(full) * 1e3:.1f} ms; target < 200 ms)")
@@ -54,6 +59,9 @@ def main(repeats: int = 5) -> None:
     print(f"ratio full / linear: {np.median(full) / np.median(linear):.0f}x")
     print(f"sphere-centre error: refined median {np.median(errors_full) * 1e3:.2f} mm, "
           f"paper linear median {np.median(errors_linear) * 1e3:.2f} mm")
+    print(f"without an outline (cone searched from the correspondences): median {np.median(no_outline) * 1e3:.0f} ms "
+          f"per probe = {np.median(no_outline) / np.median(full):.1f}x the outline case; sphere-centre error "
+          f"median {np.median(errors_no_outline) * 1e3:.2f} mm")
 
 
 if __name__ == "__main__":
