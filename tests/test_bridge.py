@@ -247,8 +247,9 @@ def _radiance_stage(tmp_path: Path) -> tuple[Usd.Stage, np.ndarray, np.ndarray]:
                                        "A": (atlas.texel_triangle >= 0).astype(np.float32)})
     probe = stage.DefinePrim("/World/Probe", tokens.LIGHT_PROBE)
     probe.CreateAttribute(tokens.RADIANCE_ATLAS, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("atlas.exr"))
-    scope = UsdGeom.Xform.Define(stage, f"/World/{tokens.RADIANCE_SCOPE}")
-    variants = scope.GetPrim().GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
+    UsdGeom.Xform.Define(stage, f"/World/{tokens.RADIANCE_SCOPE}")
+    stage.SetDefaultPrim(stage.GetPrimAtPath("/World"))
+    variants = stage.GetPrimAtPath("/World").GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
     variants.AddVariant(tokens.RADIANCE_VARIANT_NONE)
     variants.AddVariant("Probe")
     variants.SetVariantSelection("Probe")
@@ -290,8 +291,8 @@ def test_radiance_emitter_texels_land_on_their_triangles(tmp_path):
         image = bridge.render(scene, 4)
         np.testing.assert_allclose(image[1, 1], colours[k], rtol=1e-3)
     # the variant selection of the stage is left as it was
-    scope = stage.GetPrimAtPath(f"/World/{tokens.RADIANCE_SCOPE}")
-    assert scope.GetVariantSets().GetVariantSelection(tokens.RADIANCE_VARIANT_SET) == tokens.RADIANCE_VARIANT_NONE
+    holder = stage.GetPrimAtPath("/World")
+    assert holder.GetVariantSets().GetVariantSelection(tokens.RADIANCE_VARIANT_SET) == tokens.RADIANCE_VARIANT_NONE
 
 
 def test_probe_lights_replace_the_emitting_triangles_and_keep_global_ids(tmp_path):

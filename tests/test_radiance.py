@@ -7,7 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd
+from pxr import Sdf, Usd, UsdGeom
 
 from usdrelight import cli
 from usdrelight.geometry.backprojection import SOURCE_PROBE, ViewImage, _from_view, backproject
@@ -64,16 +64,20 @@ def test_outputs_are_authored_with_the_documented_names(processed_room):
 
 def test_proxies_show_each_probe_in_a_variant(processed_room):
     stage = _result(processed_room)
-    root = stage.GetDefaultPrim().GetChild(tokens.RADIANCE_SCOPE)
-    variant_set = root.GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
+    holder = stage.GetDefaultPrim()
+    root = holder.GetChild(tokens.RADIANCE_SCOPE)
+    variant_set = holder.GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
     names = variant_set.GetVariantNames()
     assert tokens.RADIANCE_VARIANT_NONE in names and {"morning", "evening", "night", "relight"} <= set(names)
+    assert variant_set.GetVariantSelection() == tokens.RADIANCE_VARIANT_NONE  # the set as modelled
+    floor = stage.GetPrimAtPath("/Room/Geometry/Floor")
+    assert UsdGeom.Imageable(floor).ComputeVisibility() == UsdGeom.Tokens.inherited
+    assert not [p for p in Usd.PrimRange(root) if p.IsA("Mesh")]
     variant_set.SetVariantSelection("evening")
     meshes = [p for p in Usd.PrimRange(root) if p.IsA("Mesh")]
     assert meshes and all(p.HasAPI(tokens.RADIANCE_PROXY_API) for p in meshes)
     assert all(str(p.GetPath()).startswith(str(root.GetPath().AppendChild("evening"))) for p in meshes)
-    variant_set.SetVariantSelection(tokens.RADIANCE_VARIANT_NONE)
-    assert not [p for p in Usd.PrimRange(root) if p.IsA("Mesh")]
+    assert UsdGeom.Imageable(floor).ComputeVisibility() == UsdGeom.Tokens.invisible  # replaced by its proxy
 
 
 def test_registration_matches_ray_traced_truth_and_beats_the_naive_map(processed_room):

@@ -651,29 +651,18 @@ def _asset(prim: Usd.Prim, name: str) -> Path:
     return Path(value.resolvedPath or value.path)
 
 
-def _proxies(stage: Usd.Stage, probe_path: str) -> list[Usd.Prim]:
+def _proxies(stage: Usd.Stage, probe_path: str) -> list:
     """The proxy meshes of a probe (its ``relightRadiance`` variant selected in the session layer)."""
-    name = Sdf.Path(probe_path).name
+    from usdrelight.usd import radiance_variants
+
     found = []
-    for scope in (p for p in stage.Traverse() if p.GetName() == tokens.RADIANCE_SCOPE):
-        variant_set = scope.GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
-        if not variant_set or name not in variant_set.GetVariantNames():
-            continue
-        with Usd.EditContext(stage, stage.GetSessionLayer()):
-            previous = stage.GetSessionLayer().GetPrimAtPath(scope.GetPath())
-            previous = previous.variantSelections.get(tokens.RADIANCE_VARIANT_SET) if previous else None
-            variant_set.SetVariantSelection(name)
-            try:
-                for prim in Usd.PrimRange(scope):
-                    targets = prim.GetRelationship(tokens.RADIANCE_PROBE_REL).GetTargets() if prim.GetRelationship(
-                        tokens.RADIANCE_PROBE_REL) else []
-                    if prim.IsA(UsdGeom.Mesh) and Sdf.Path(probe_path) in targets:
-                        found.append(_ProxyMesh.read(prim))
-            finally:
-                if previous:
-                    variant_set.SetVariantSelection(previous)
-                else:
-                    variant_set.ClearVariantSelection()
+    with radiance_variants.probe_selected(stage, probe_path) as selected:
+        if selected:
+            group = stage.GetPrimAtPath(radiance_variants.proxy_group(stage, probe_path))
+            for prim in Usd.PrimRange(group) if group else ():
+                relationship = prim.GetRelationship(tokens.RADIANCE_PROBE_REL)
+                if prim.IsA(UsdGeom.Mesh) and relationship and Sdf.Path(probe_path) in relationship.GetTargets():
+                    found.append(_ProxyMesh.read(prim))
     if not found:
         raise ValueError(f"{probe_path} has no radiance proxy meshes on the stage: open the result stage "
                          "(stage.usdrelight/result.usda) after the radiance stage")

@@ -39,7 +39,7 @@ from usdrelight.images.exr import read_exr
 from usdrelight.images.io import read_image
 from usdrelight.optics.camera import pixel_rays_world
 from usdrelight.stages.context import StageContext, StageReport
-from usdrelight.usd import tokens
+from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import ProbeData, read_calibration
 
 NAME = "materials"
@@ -355,43 +355,52 @@ def _atlas(context: StageContext, scene: SceneMesh, probe: ProbeData) -> Atlas |
     return Atlas(np.ascontiguousarray(image.rgb()), image.channels["A"] > 0.5, corner_st)
 
 
-def _proxy_reader(context: StageContext, probe: ProbeData) -> tuple[Usd.Stage, Sdf.Path]:
-    """A read-only stage with the probe's radiance variant selected (in its session layer), and the
-    path of the probe's proxy group: nothing is authored into this stage's layer."""
-    reader = Usd.Stage.Open(context.stage.GetRootLayer())
-    reader.SetEditTarget(reader.GetSessionLayer())
-    default = reader.GetDefaultPrim()
-    root = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(tokens.RADIANCE_SCOPE)
-    variant_set = reader.GetPrimAtPath(root).GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
-    variant_set.SetVariantSelection(Sdf.Path(probe.path).name)
-    return reader, root.AppendChild(Sdf.Path(probe.path).name)
-
-
 def _proxy_triangle_radiance(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
     """(T, 3) mean back-projected radiance per triangle (NaN where unknown)."""
-    reader, group = _proxy_reader(context, probe)
     values = np.full((scene.triangle_count, 3), np.nan)
-    for index, mesh_path in enumerate(scene.mesh_paths):
-        proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
-        primvar = UsdGeom.PrimvarsAPI(proxy).GetPrimvar("relight:radiance") if proxy else None
-        if primvar and primvar.Get() is not None:
-            values[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(primvar.Get())
+    for index, proxy in _proxies(context, scene, probe):
+        radiance = proxy.primvar("relight:radiance")
+        if radiance is not None:
+            values[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(radiance)
     return values
 
 
 def _proxy_corner_st(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
-    """(T, 3, 2) st of every triangle's corners from the probe's proxy meshes (its radiance variant).
-
-    The variant is selected in a session layer of a separate read-only stage, so nothing is
-    authored into this stage's layer."""
-    reader, group = _proxy_reader(context, probe)
+    """(T, 3, 2) st of every triangle's corners from the probe's proxy meshes."""
     corner_st = np.full((scene.triangle_count, 3, 2), np.nan)
-    for index, mesh_path in enumerate(scene.mesh_paths):
-        proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
-        st = UsdGeom.PrimvarsAPI(proxy).GetPrimvar("st").Get() if proxy else None
+    for index, proxy in _proxies(context, scene, probe):
+        st = proxy.primvar("st")
         if st is not None:
             corner_st[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(st).reshape(-1, 3, 2)
     return corner_st
+
+
+def _proxies(context: StageContext, scene: SceneMesh, probe: ProbeData) -> list:
+    """(mesh index, proxy prim) of the probe's radiance variant, read on a separate stage whose
+    session layer selects the variant (nothing is authored into this stage's layer)."""
+    reader = Usd.Stage.Open(context.stage.GetRootLayer())
+    found = []
+    with radiance_variants.probe_selected(reader, probe.path):
+        group = radiance_variants.proxy_group(reader, probe.path)
+        for index, mesh_path in enumerate(scene.mesh_paths):
+            proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
+            if proxy:
+                found.append((index, proxy))
+        # primvar values are read while the variant is selected
+        found = [(index, _Snapshot(proxy)) for index, proxy in found]
+    return found
+
+
+class _Snapshot:
+    """The primvars of a proxy read while its variant was selected (usable after deselection)."""
+
+    def __init__(self, prim):
+        api = UsdGeom.PrimvarsAPI(prim)
+        self._values = {name: api.GetPrimvar(name).Get() for name in ("st", "relight:radiance")
+                        if api.GetPrimvar(name)}
+
+    def primvar(self, name):
+        return self._values.get(name)
 
 
 def _distant(context: StageContext, probe: ProbeData, up_axis: str) -> DistantRadiance | None:

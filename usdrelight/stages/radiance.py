@@ -7,9 +7,10 @@ geometry/backprojection.py do the work):
   distances (Alhazen per scene point), its position map, the naive map for comparison and the
   distortion image, as EXRs + PNG previews referenced from the probe (``relight:radiance:*``);
 * the radiance back-projected onto the geometry as a per-triangle atlas, carried by proxy meshes
-  under ``/<defaultPrim>/RelightRadiance`` in a VariantSet ``relightRadiance`` (one variant per
-  probe, plus ``none``), each bound to a preview material that shows the radiance as emission, so
-  usdview shows what each probe saw on the set (and later stages use it as textured emitters).
+  under ``/<defaultPrim>/RelightRadiance`` in the default prim's VariantSet ``relightRadiance``
+  (``none``, the default, and one variant per probe, which also hides the meshes its proxies
+  replace), each bound to a preview material that shows the radiance as emission, so usdview shows
+  what each probe saw on the set (and later stages use it as textured emitters).
 
 Lat-long resolution ("auto"): a probe whose outline has radius r pixels resolves about 2 / r rad
 (see backprojection.py); a lat-long map with that resolution at the equator has W = π r columns,
@@ -30,7 +31,7 @@ from usdrelight.images import preview
 from usdrelight.images.exr import write_exr
 from usdrelight.images.io import read_image
 from usdrelight.stages.context import StageContext, StageReport
-from usdrelight.usd import tokens
+from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import CalibratedProbe, ProbeData, read_calibration
 
 NAME = "radiance"
@@ -227,12 +228,13 @@ def _prim_name(path: str) -> str:
 
 
 def _author_proxies(context: StageContext, scene: SceneMesh, results: list[tuple[ProbeData, Backprojection]]) -> None:
+    """The VariantSet ``relightRadiance`` on the default prim (see usd/radiance_variants.py)."""
     stage = context.stage
-    default_prim = stage.GetDefaultPrim()
-    root_path = (default_prim.GetPath() if default_prim else Sdf.Path.absoluteRootPath).AppendChild(tokens.RADIANCE_SCOPE)
+    holder = radiance_variants.variant_prim(stage)
+    root_path = radiance_variants.proxy_root(stage)
     root = UsdGeom.Xform.Define(stage, root_path)
     root.SetResetXformStack(True)  # proxies are in world space
-    variant_set = root.GetPrim().GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
+    variant_set = holder.GetVariantSets().AddVariantSet(tokens.RADIANCE_VARIANT_SET)
     variant_set.AddVariant(tokens.RADIANCE_VARIANT_NONE)
     for probe, projected in results:
         name = _prim_name(probe.path)
@@ -240,8 +242,10 @@ def _author_proxies(context: StageContext, scene: SceneMesh, results: list[tuple
         variant_set.SetVariantSelection(name)
         with variant_set.GetVariantEditContext():
             _author_probe_proxies(context, scene, root_path.AppendChild(name), probe, projected)
-    # show the first probe by default (anything that varies is authored inside the variants only)
-    variant_set.SetVariantSelection(_prim_name(results[0][0].path) if results else tokens.RADIANCE_VARIANT_NONE)
+            for mesh_path in scene.mesh_paths:  # the proxies coincide with them
+                UsdGeom.Imageable(stage.GetPrimAtPath(mesh_path)).CreateVisibilityAttr().Set(UsdGeom.Tokens.invisible)
+    # The set as modelled by default: select a probe in usdview to see what it saw on the set.
+    variant_set.SetVariantSelection(tokens.RADIANCE_VARIANT_NONE)
 
 
 def _author_probe_proxies(context: StageContext, scene: SceneMesh, group_path: Sdf.Path, probe: ProbeData,
