@@ -267,7 +267,7 @@ def _publish(layer: Sdf.Layer, layer_path: Path, out_dir: Path, name: str, diges
         os.kill(os.getpid(), signal.SIGKILL)
     layers.atomic_export(layer, layer_path)
     # Asset folders the new layer does not reference belong to the replaced layer or to killed runs.
-    referenced = _referenced_asset_folders(layer_path, name)
+    referenced = _referenced_asset_folders(layer_path, name) | {Path(p).parent for p in report.previews}
     stage_assets = out_dir / name
     if stage_assets.exists():
         for folder in stage_assets.iterdir():

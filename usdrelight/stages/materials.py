@@ -115,8 +115,9 @@ def run(context: StageContext) -> StageReport:
     history = {name: [value] for name, value in coherent.items()}
     iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
-        albedo, history, converged, errors = _iterate(context, scene, observations, assignment, albedo, clusters,
-                                                      weights_of, history)
+        albedo, history, converged, errors, error_previews = _iterate(
+            context, scene, observations, assignment, albedo, clusters, weights_of, history)
+        report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
         report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s), "
                             + ("converged" if converged else "stopped at the iteration limit")
@@ -152,6 +153,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
     neutral = np.flatnonzero(~_estimated_triangles(context.capture, scene))
     best_albedo, best_score, converged = albedo.copy(), np.inf, False
     errors: dict = {}
+    last_renders: dict = {}
     for iteration in range(int(parameters["iterations"])):
         ratio = np.full((scene.triangle_count, 3), np.nan)
         errors = {}
@@ -162,6 +164,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
             rendered, ids, photo = _render_view(context, scene, observation, albedo, neutral, bridge)
             ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count)
+            last_renders[observation["view"].path] = (rendered, ids, photo, triangles)
             ratio[triangles] = ratio_view[triangles]
             errors[observation["view"].path] = error
         cluster_e = {name: _weighted(ratio[t], weights_of[name][: len(t)]) for name, t in clusters.items()
@@ -185,7 +188,30 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
         if score < float(parameters["tolerance"]):
             converged = True
             break
-    return albedo, history, converged, errors
+    previews = _error_images(context, last_renders) if parameters["preview"] else []
+    return albedo, history, converged, errors, previews
+
+
+def _error_images(context: StageContext, renders: dict) -> list:
+    """|I_i − Î_i| / I_i per view on the estimated surfaces (false colour, 0-10 %), per triangle:
+    per pixel both images are path-traced noise (the photo too), which would hide the estimate's error."""
+    from usdrelight.images import preview
+
+    paths = []
+    for view_path, (rendered, ids, photo, triangles) in renders.items():
+        mask = np.isin(ids, triangles)
+        count = max(int(ids.max()) + 1, 1)
+        flat = np.where(mask, ids, 0).ravel()
+        photo_sum = np.bincount(flat, (photo.sum(axis=-1) * mask).ravel(), count)
+        render_sum = np.bincount(flat, (rendered.sum(axis=-1) * mask).ravel(), count)
+        per_triangle = np.abs(render_sum - photo_sum) / np.maximum(photo_sum, 1e-6)
+        relative = per_triangle[flat].reshape(ids.shape)
+        path, asset_path = context.asset(f"error_{Sdf.Path(view_path).name}.png")
+        preview.write_false_color_png(path, np.where(mask, relative, 0.0), vmin=0.0, vmax=0.1, mask=mask)
+        context.stage.GetPrimAtPath(view_path).CreateAttribute(
+            tokens.ESTIMATE_ERROR_IMAGE, Sdf.ValueTypeNames.Asset, custom=False).Set(Sdf.AssetPath(asset_path))
+        paths.append(context.asset_dir / path.name)
+    return paths
 
 
 def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -270,8 +296,13 @@ def _convergence_plots(context: StageContext, history: dict) -> list:
             points = np.stack([xs, ys], axis=1)
             draw.draw_polyline(canvas, points, color)
             draw.draw_markers(canvas, points, color, size=3, shape="square")
-        path, _ = context.asset(f"convergence_{_identifier(name)}.png")
+        path, asset_path = context.asset(f"convergence_{_identifier(name)}.png")
         ldr.write_png(path, canvas)
+        material = context.stage.GetPrimAtPath(
+            radiance_variants.variant_prim(context.stage).GetPath().AppendChild(MATERIALS_SCOPE).AppendChild(_identifier(name)))
+        if material:
+            material.CreateAttribute(tokens.ESTIMATE_CONVERGENCE_PLOT, Sdf.ValueTypeNames.Asset, custom=False).Set(
+                Sdf.AssetPath(asset_path))
         paths.append(context.asset_dir / path.name)
     return paths
 
@@ -490,6 +521,8 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
         prim = material.GetPrim()
         prim.ApplyAPI(tokens.MATERIAL_ESTIMATE_API)
         prim.CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token, custom=False).Set(name)
+        prim.CreateAttribute(tokens.ESTIMATE_TRIANGLES, Sdf.ValueTypeNames.Int, custom=False).Set(
+            int(np.sum(np.all(np.isfinite(albedo[clusters[name]]), axis=1))))
         prim.CreateAttribute(tokens.ESTIMATE_HISTORY, Sdf.ValueTypeNames.Color3fArray, custom=False).Set(
             Vt.Vec3fArray([Gf.Vec3f(*map(float, step)) for step in history.get(name, [value])]))
         for index, mesh in enumerate(capture.meshes):

@@ -73,6 +73,9 @@ ROLE_NEUTRAL = "neutral"
 # --- authored by materials --------------------------------------------------------------------
 MATERIAL_ESTIMATE_API = "RelightMaterialEstimateAPI"
 ESTIMATE_HISTORY = "relight:estimate:history"
+ESTIMATE_TRIANGLES = "relight:estimate:triangles"
+ESTIMATE_CONVERGENCE_PLOT = "relight:estimate:convergencePlot"
+ESTIMATE_ERROR_IMAGE = "relight:estimate:errorImage"
 ALBEDO_PRIMVAR = "primvars:relight:albedo"
 
 # --- layer metadata (customLayerData keys) -----------------------------------------------------
