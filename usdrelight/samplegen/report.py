@@ -31,6 +31,10 @@ def _montage(paths: list[Path], target: Path) -> None:
     write_png(target, np.concatenate(padded, axis=0))
 
 
+def _triple(values) -> str:
+    return "(" + ", ".join(f"{float(v):.3f}" for v in np.asarray(values).ravel()) + ")"
+
+
 def measure(sample_dir: Path, results_dir: Path) -> str:
     """Run the pipeline on a copy of ``sample_dir`` and return the README section (markdown)."""
     from pxr import Usd
@@ -77,6 +81,18 @@ def measure(sample_dir: Path, results_dir: Path) -> str:
             registration_rows.append(
                 f"| {name} | {corrected.median_m * 1000:.2f} | {corrected.p99_m * 1000:.1f} | "
                 f"{naive.median_m * 1000:.1f} | {naive.p99_m * 1000:.1f} |")
+        albedo_rows = []
+        from pxr import UsdShade
+
+        scope = stage.GetDefaultPrim().GetChild("RelightMaterials")
+        for material_prim in (scope.GetChildren() if scope else []):
+            name = material_prim.GetAttribute(tokens.MATERIAL_CLUSTER).Get()
+            shader = UsdShade.Shader(stage.GetPrimAtPath(material_prim.GetPath().AppendChild("PreviewSurface")))
+            value = np.asarray(shader.GetInput("diffuseColor").Get())
+            history = material_prim.GetAttribute(tokens.ESTIMATE_HISTORY).Get()
+            true = np.asarray(truth["materials"][name]["albedo"])
+            albedo_rows.append(f"| {name} | {_triple(true)} | {_triple(history[0])} | {_triple(value)} "
+                               f"| {len(history) - 1} | {np.abs(value - true).max():.3f} |")
         first = capture.probes[0].path.strip("/").replace("/", "_")
         calibrate_assets = next((result.out_dir / "calibrate").iterdir())
         radiance_assets = next((result.out_dir / "radiance").iterdir())
@@ -111,6 +127,12 @@ def measure(sample_dir: Path, results_dir: Path) -> str:
         f"![corrected lat-long, naive lat-long, distortion image]({relative}/latlong_naive_distortion.png)",
         "",
         "Top to bottom: the corrected lat-long map LL_i, the naive map, the distortion image |p − b| (paper §4.5).",
+        "",
+        "**Reflectance** (eq. 2 initial estimate, then rendered iterations with Mitsuba; coherent per cluster):",
+        "",
+        "| cluster | true albedo | initial (eq. 2) | estimated | iterations | max abs. error |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *albedo_rows,
         END,
     ])
 
