@@ -13,10 +13,10 @@ from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
 #: Accuracy measured on the committed sample after the rendered iterations (default parameters):
-#: red wall 0.011, blue wall 0.007, white box 0.047 (max absolute error per channel). The issue's
+#: red wall 0.011, blue wall 0.014, white box 0.026 (max absolute error per channel). The issue's
 #: target is 0.015: the box is not there yet (it is lit by a sun patch the morning probe did not
 #: see, and its few triangles per view make E noisy). This bound is the measured figure + margin.
-INITIAL_TOLERANCE = 0.06
+INITIAL_TOLERANCE = 0.04
 
 
 def _result(folder):

@@ -175,7 +175,8 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
     importance-samples its textured area lights, section 5.2.3).
     Distant: an explicit sum over the probe's distant lat-long pixels, E_d = Σ_j L_j cos θ_j Ω_j V_j.
     Both are deterministic for a fixed seed. returns : E (n, 3), fraction of power-weighted
-    surface samples whose radiance was known (n,)
+    surface samples whose radiance was known (n,), fraction of E (luminance) that comes from sky
+    directions the sphere did not see (extrapolated) (n,)
     """
     rng = np.random.default_rng(seed)
     scene, caster = field.scene, field.caster
@@ -203,8 +204,14 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
         total[index] = (weight[:, None] * radiance).sum(axis=0) / samples
         known_fraction[index] = (known * probability[triangles]).sum() / max(probability[triangles].sum(), 1e-300)
     if field.distant is not None:
-        total += _distant_irradiance(field, points, normals)
-    return total, known_fraction
+        distant, extrapolated = _distant_irradiance(field, points, normals)
+        total += distant
+    else:
+        extrapolated = np.zeros((len(points), 3))
+    luminance = np.array([0.2126, 0.7152, 0.0722])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        extrapolated_fraction = np.nan_to_num((extrapolated @ luminance) / (total @ luminance))
+    return total, known_fraction, extrapolated_fraction
 
 
 #: Resolution of the (filled) distant map integrated explicitly for irradiance.
@@ -255,20 +262,24 @@ def filled_distant_map(distant: DistantRadiance, width: int = DISTANT_INTEGRATIO
 
 
 def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    filled, _ = filled_distant_map(field.distant)
+    filled, seen = filled_distant_map(field.distant)
     height, width = filled.shape[:2]
     rows, columns = np.nonzero(np.any(filled > 0, axis=2))
     if rows.size == 0:
-        return np.zeros((len(points), 3))
+        return np.zeros((len(points), 3)), np.zeros((len(points), 3))
+    unseen = ~seen[rows, columns]
     pixels = np.stack([columns + 0.5, rows + 0.5], axis=1)
     directions = latlong.latlong_pixels_to_directions(pixels, width, height, up_axis=field.distant.up_axis)
     solid_angle = latlong.latlong_pixel_solid_angles(width, height)[rows]
     radiance = filled[rows, columns]
     result = np.zeros((len(points), 3))
+    extrapolated = np.zeros((len(points), 3))
     for index, (point, normal) in enumerate(zip(points, normals)):
         cos_p = directions @ normal
         front = np.flatnonzero(cos_p > 0)
         open_sky = ~field.caster.occluded(np.broadcast_to(point, (front.size, 3)), directions[front], np.inf, t_min=1e-4)
         lit = front[open_sky]
-        result[index] = (radiance[lit] * (cos_p[lit] * solid_angle[lit])[:, None]).sum(axis=0)
-    return result
+        contribution = radiance[lit] * (cos_p[lit] * solid_angle[lit])[:, None]
+        result[index] = contribution.sum(axis=0)
+        extrapolated[index] = contribution[unseen[lit]].sum(axis=0)
+    return result, extrapolated

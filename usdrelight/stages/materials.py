@@ -83,12 +83,14 @@ def run(context: StageContext) -> StageReport:
     albedo = np.full((scene.triangle_count, 3), np.nan)
     variation = np.full(scene.triangle_count, np.nan)
     distance = np.full(scene.triangle_count, np.nan)
+    extrapolated = np.zeros(scene.triangle_count)
     for index, observation in enumerate(observations):
         triangles = np.flatnonzero(assignment == index)
         if not triangles.size:
             continue
         context.progress(f"initial estimate of {triangles.size} triangles seen by {observation['view'].path}")
         albedo[triangles] = _initial_estimate(context, scene, observation, triangles)
+        extrapolated[triangles] = observation["extrapolated"][triangles]
         variation[triangles] = observation["variation"][triangles]
         distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
 
@@ -101,7 +103,7 @@ def run(context: StageContext) -> StageReport:
             context.logger.warning("materials: cluster '%s' has no triangle visible in any input view: left "
                                    "unestimated", name)
             continue
-        weights = 1.0 / np.maximum(distance[usable], 1e-6)  # section 5.2.2: w_t ∝ 1/d_t
+        weights = _weights(distance[usable], extrapolated[usable])
         if context.parameters["weighting"] == "distance+variance":
             weights = weights / (1.0 + np.nan_to_num(variation[usable]) ** 2)
         coherent[name], kept = coherent_albedo(albedo[usable], weights)
@@ -111,7 +113,7 @@ def run(context: StageContext) -> StageReport:
                             f"{int(patterned[usable].sum())} patterned)")
         report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
                                 "history": [coherent[name].tolist()]}
-    weights_of = {name: 1.0 / np.maximum(distance[triangles], 1e-6) for name, triangles in clusters.items()}
+    weights_of = {name: _weights(distance[triangles], extrapolated[triangles]) for name, triangles in clusters.items()}
     history = {name: [value] for name, value in coherent.items()}
     iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
@@ -446,25 +448,43 @@ def _distant(context: StageContext, probe: ProbeData, up_axis: str) -> DistantRa
 # estimation (5.2)
 # ------------------------------------------------------------------------------------------------
 
+def _facing_normals(scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
+    normals = scene.face_normals[triangles].copy()
+    towards_view = observation["view"].camera.camera_center - scene.centroids[triangles]
+    normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
+    return normals
+
+
 def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
     """ρ_d = L_r / E per triangle (eq. 2), or the configured constant."""
     initial = context.parameters["initial_albedo"]
     if initial != "eq2":
+        # the extrapolated-sky share is still needed for the coherence weights
+        _, _, extrapolated = irradiance_importance(observation["field"], scene.centroids[triangles],
+                                                   _facing_normals(scene, observation, triangles), observation["power"],
+                                                   samples=64, seed=int(context.parameters["seed"]))
+        observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
         return np.full((triangles.size, 3), float(initial))
-    normals = scene.face_normals[triangles].copy()
-    towards_view = observation["view"].camera.camera_center - scene.centroids[triangles]
-    normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
+    normals = _facing_normals(scene, observation, triangles)
     offset = 1e-4 * max(scene.scale, 1.0)
     points = scene.centroids[triangles] + offset * normals
-    incoming, known = irradiance_importance(observation["field"], points, normals, observation["power"],
-                                            samples=int(context.parameters["hemisphere_samples"]),
-                                            seed=int(context.parameters["seed"]))
+    incoming, known, extrapolated = irradiance_importance(observation["field"], points, normals, observation["power"],
+                                                          samples=int(context.parameters["hemisphere_samples"]),
+                                                          seed=int(context.parameters["seed"]))
+    observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
     # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
     # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
     with np.errstate(invalid="ignore", divide="ignore"):
         estimate = np.pi * observation["mean"][triangles] / incoming
     estimate[known < 0.5] = np.nan  # less than half the hemisphere known: no estimate
     return estimate
+
+
+def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
+    """Coherence weights: the paper's w_t ∝ 1/d_t (section 5.2.2), times (1 − x_t)² where x_t is
+    the share of the triangle's irradiance that comes from sky directions its probe did not see
+    (extrapolated): the estimate is only as good as the light it was computed from."""
+    return (1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)) * (1.0 - np.clip(extrapolated, 0, 1)) ** 2 + 1e-12
 
 
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
