@@ -67,3 +67,30 @@ def test_coherent_estimate_is_the_weighted_mean_without_outliers():
     expected = (weights[3:, None] * albedo[3:]).sum(axis=0) / weights[3:].sum()
     assert np.allclose(value, expected)
     assert np.allclose(weighted_median(np.array([[1.0], [2.0], [10.0]]), np.array([1.0, 1.0, 5.0])), [10.0])
+
+
+def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_path):
+    """The paper's synthetic test: start every estimated triangle at 0.5 grey; the rendered
+    iterations must converge (within 4 iterations here; the paper reports < 3) to the estimates the
+    eq. 2 start reaches -- the remaining error is the capture's, not the initialisation's."""
+    import shutil
+
+    from usdrelight.pipeline import process
+
+    copy = tmp_path / "room"
+    shutil.copytree(processed_room, copy)
+    reference = _result(processed_room)
+    result = process(copy / "stage.usda", stages=["materials"],
+                     parameters={"materials.initial_albedo": 0.5, "materials.iterations": 4, "materials.preview": False})
+    figures = result.outcomes[0].report.figures
+    for name, entry in figures.items():
+        if name == "rerender_error":
+            continue
+        history = np.asarray(entry["history"])
+        assert np.allclose(history[0], 0.5)
+        material = reference.GetDefaultPrim().GetChild("RelightMaterials").GetChild(name)
+        expected = np.asarray(material.GetAttribute(tokens.ESTIMATE_HISTORY).Get()[-1])
+        print(f"{name}: from grey {np.round(history[-1], 4).tolist()} after {len(history) - 1} iterations; "
+              f"from eq. 2 {np.round(expected, 4).tolist()}")
+        assert len(history) - 1 <= 4
+        assert np.abs(history[-1] - expected).max() < 0.005
