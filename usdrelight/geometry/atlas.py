@@ -4,7 +4,8 @@ Each triangle t gets a square cell of k_t x k_t texels. Its corners map to the c
 v0 -> (0, 0), v1 -> (k, 0), v2 -> (0, k) (inset by half a texel so bilinear lookups stay inside);
 the texels whose centres fall in the lower-left half (u + v <= 1) sample the triangle, the others
 copy their mirror texel so that filtering at the diagonal never mixes in another cell. Cells are
-packed in shelves, largest first. The atlas's v axis points down the image (row 0 = v = 1 in USD's
+packed in shelves, one size per shelf, largest first. The atlas's v axis points down the image
+(row 0 = v = 1 in USD's
 st convention, which the UVs below account for).
 """
 
@@ -47,28 +48,28 @@ def cell_sizes(triangle_edge_lengths: np.ndarray, texel_world_size: np.ndarray) 
 
 
 def pack(cell_size: np.ndarray, *, max_width: int = 4096) -> Atlas:
-    """Shelf-pack square cells (largest first) and tabulate every texel's triangle and barycentrics."""
+    """Shelf-pack square cells and tabulate every texel's triangle and barycentrics.
+
+    Cells of one size k fill shelves of height k, ``width // k`` cells per shelf, largest sizes
+    first: positions follow arithmetically from a cell's rank within its size (no per-cell loop).
+    """
     count = cell_size.size
-    total_area = int(np.sum(cell_size.astype(np.int64) ** 2))
+    cell_size = np.asarray(cell_size, dtype=np.int64)
+    total_area = int(np.sum(cell_size ** 2))
     width = int(min(max_width, max(64, 2 ** int(np.ceil(np.log2(np.sqrt(total_area * 1.15) + 1))))))
     width = max(width, int(cell_size.max(initial=1)))
-    order = np.argsort(-cell_size, kind="stable")
-    sizes = cell_size[order]
-    # Shelves: a cell moves to the next shelf when the row is full. The running x position resets
-    # per shelf, so the assignment is sequential; it loops over triangles (not texels) in O(T).
     origin = np.zeros((count, 2), dtype=np.int64)
-    x = y = shelf_height = 0
-    for index, k in zip(order, sizes):
-        if x + k > width:
-            y += shelf_height
-            x = shelf_height = 0
-        origin[index] = (x, y)
-        x += k
-        shelf_height = max(shelf_height, k)
-    height = int(y + shelf_height)
-    height = max(8, int(np.ceil(height / 8) * 8))
+    y = 0
+    for k in np.unique(cell_size)[::-1]:  # <= MAX_CELL_TEXELS distinct sizes
+        members = np.flatnonzero(cell_size == k)
+        per_shelf = width // k
+        rank = np.arange(members.size)
+        origin[members, 0] = (rank % per_shelf) * k
+        origin[members, 1] = y + (rank // per_shelf) * k
+        y += int(np.ceil(members.size / per_shelf)) * k
+    height = max(8, int(np.ceil(y / 8) * 8))
     texel_triangle, barycentric, mirrored = _tabulate(origin, cell_size, width, height)
-    return Atlas(width, height, origin, cell_size.astype(np.int64), texel_triangle, barycentric, mirrored)
+    return Atlas(width, height, origin, cell_size, texel_triangle, barycentric, mirrored)
 
 
 def _tabulate(origin: np.ndarray, cell_size: np.ndarray, width: int, height: int):
