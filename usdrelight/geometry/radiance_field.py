@@ -182,27 +182,28 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
     scene, caster = field.scene, field.caster
     power = np.where(np.isfinite(triangle_power), triangle_power, 0.0)
     probability = power / power.sum()
-    total = np.zeros((len(points), 3))
-    known_fraction = np.zeros(len(points))
-    corners = scene.triangle_vertices
-    for index, (point, normal) in enumerate(zip(points, normals)):
-        triangles = rng.choice(scene.triangle_count, size=samples, p=probability)
-        targets, barycentric = _sample_triangle_points(corners[triangles], rng)
-        offset = targets - point
-        distance = np.linalg.norm(offset, axis=1)
-        direction = offset / distance[:, None]
-        cos_p = direction @ normal
-        cos_x = np.abs(np.einsum("ij,ij->i", scene.face_normals[triangles], direction))
-        front = cos_p > 0
-        visible = np.zeros(samples, dtype=bool)
-        check = np.flatnonzero(front)
-        visible[check] = ~caster.occluded(np.broadcast_to(point, (check.size, 3)), direction[check],
-                                          distance[check] * (1.0 - OCCLUSION_MARGIN), t_min=1e-4)
-        radiance, known, _ = field.surface_radiance(targets, triangles, barycentric)
-        density = probability[triangles] / scene.areas[triangles]  # p(x) per unit area
-        weight = np.where(visible & known, cos_p * cos_x / np.maximum(distance**2, 1e-12) / density, 0.0)
-        total[index] = (weight[:, None] * radiance).sum(axis=0) / samples
-        known_fraction[index] = (known * probability[triangles]).sum() / max(probability[triangles].sum(), 1e-300)
+    count = len(points)
+    # all points' samples at once (k points x samples rays per Embree call, in blocks of points)
+    triangles = rng.choice(scene.triangle_count, size=(count, samples), p=probability)
+    targets, barycentric = _sample_triangle_points(scene.triangle_vertices[triangles.ravel()], rng)
+    targets = targets.reshape(count, samples, 3)
+    offset = targets - points[:, None, :]
+    distance = np.linalg.norm(offset, axis=2)
+    direction = offset / distance[..., None]
+    cos_p = np.einsum("nsj,nj->ns", direction, normals)
+    cos_x = np.abs(np.einsum("nsj,nsj->ns", scene.face_normals[triangles], direction))
+    origins = np.broadcast_to(points[:, None, :], offset.shape).reshape(-1, 3)
+    front = (cos_p > 0).ravel()
+    visible = np.zeros(count * samples, dtype=bool)
+    check = np.flatnonzero(front)
+    visible[check] = ~caster.occluded(origins[check], direction.reshape(-1, 3)[check],
+                                      distance.ravel()[check] * (1.0 - OCCLUSION_MARGIN), t_min=1e-4)
+    radiance, known, _ = field.surface_radiance(targets.reshape(-1, 3), triangles.ravel(), barycentric)
+    density = (probability[triangles] / scene.areas[triangles]).ravel()  # p(x) per unit area
+    weight = np.where(visible & known, (cos_p * cos_x / np.maximum(distance**2, 1e-12)).ravel() / density, 0.0)
+    total = (weight[:, None] * radiance).reshape(count, samples, 3).sum(axis=1) / samples
+    chosen = probability[triangles]
+    known_fraction = (known.reshape(count, samples) * chosen).sum(axis=1) / np.maximum(chosen.sum(axis=1), 1e-300)
     if field.distant is not None:
         distant, extrapolated = _distant_irradiance(field, points, normals)
         total += distant
@@ -272,14 +273,15 @@ def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.nd
     directions = latlong.latlong_pixels_to_directions(pixels, width, height, up_axis=field.distant.up_axis)
     solid_angle = latlong.latlong_pixel_solid_angles(width, height)[rows]
     radiance = filled[rows, columns]
+    # every (point, sky direction) pair in one occlusion query
+    cos_p = normals @ directions.T  # (n, m)
+    point_index, direction_index = np.nonzero(cos_p > 0)
+    open_sky = ~field.caster.occluded(points[point_index], directions[direction_index], np.inf, t_min=1e-4)
+    point_index, direction_index = point_index[open_sky], direction_index[open_sky]
+    contribution = radiance[direction_index] * (cos_p[point_index, direction_index] * solid_angle[direction_index])[:, None]
     result = np.zeros((len(points), 3))
     extrapolated = np.zeros((len(points), 3))
-    for index, (point, normal) in enumerate(zip(points, normals)):
-        cos_p = directions @ normal
-        front = np.flatnonzero(cos_p > 0)
-        open_sky = ~field.caster.occluded(np.broadcast_to(point, (front.size, 3)), directions[front], np.inf, t_min=1e-4)
-        lit = front[open_sky]
-        contribution = radiance[lit] * (cos_p[lit] * solid_angle[lit])[:, None]
-        result[index] = contribution.sum(axis=0)
-        extrapolated[index] = contribution[unseen[lit]].sum(axis=0)
+    np.add.at(result, point_index, contribution)
+    unseen_rows = unseen[direction_index]
+    np.add.at(extrapolated, point_index[unseen_rows], contribution[unseen_rows])
     return result, extrapolated
