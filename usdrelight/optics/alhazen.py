@@ -336,6 +336,25 @@ def _solve_plane_angles_quartic(c, rho, delta, newton_steps, method):
 _HALF_ANGLE_ROWS = 18
 
 
+def _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope) -> None:
+    """G(t) = a4 t⁴ + a3 t³ + a2 t² + a1 t + a0 and G'(t) = d3 t³ + d2 t² + d1 t + a1 (Horner,
+    in place into ``value`` and ``slope``: no temporaries)."""
+    np.multiply(a4, t, out=value)
+    value += a3
+    value *= t
+    value += a2
+    value *= t
+    value += a1
+    value *= t
+    value += a0
+    np.multiply(d3, t, out=slope)
+    slope += d2
+    slope *= t
+    slope += d1
+    slope *= t
+    slope += a1
+
+
 def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     """Root t = tan(θ/2) of G in [t_lo, t_hi], then cos θ, sin θ and the verification.
 
@@ -399,20 +418,7 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     np.minimum(t, high, out=t)
     # ---- Halley steps t −= 2GG' / (2G'² − GG''), clamped to the bracket
     for _ in range(HALLEY_ITERATIONS):
-        np.multiply(a4, t, out=value)
-        value += a3
-        value *= t
-        value += a2
-        value *= t
-        value += a1
-        value *= t
-        value += a0                                                      # G
-        np.multiply(d3, t, out=slope)
-        slope += d2
-        slope *= t
-        slope += d1
-        slope *= t
-        slope += a1                                                      # G'
+        _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)  # G, G'
         np.multiply(h2, t, out=curve)
         curve += d2
         curve += d2
@@ -429,20 +435,7 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
         np.maximum(t, low, out=t)
         np.minimum(t, high, out=t)
     # ---- a last Newton step: its size certifies convergence (the error after it is ~ step²)
-    np.multiply(a4, t, out=value)
-    value += a3
-    value *= t
-    value += a2
-    value *= t
-    value += a1
-    value *= t
-    value += a0
-    np.multiply(d3, t, out=slope)
-    slope += d2
-    slope *= t
-    slope += d1
-    slope *= t
-    slope += a1
+    _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)
     value /= slope
     t -= value
     np.abs(value, out=value)
