@@ -72,12 +72,7 @@ def default_out_dir(stage_path: Path) -> Path:
 
 
 def open_user_stage(stage_path: Path) -> Usd.Stage:
-    stage_path = Path(stage_path)
-    if not stage_path.is_file():
-        raise InputError("stage file not found", where=str(stage_path), fix="give the path of the capture's root .usda")
-    stage = Usd.Stage.Open(os.fspath(stage_path))
-    if stage is None:
-        raise InputError("USD cannot open the stage", where=str(stage_path), fix="check the file with 'usdrelight validate'")
+    stage = layers.open_stage(stage_path, what="capture stage")
     _reload_changed(stage)
     return stage
 

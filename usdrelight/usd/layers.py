@@ -29,6 +29,19 @@ STAGE_METADATA_KEYS = ("upAxis", "metersPerUnit", "defaultPrim")
 CREATED_AT_KEY = "createdAt"
 
 
+def open_stage(path: Path, *, what: str = "USD file") -> Usd.Stage:
+    """Open a stage from a file, or raise InputError naming the file (missing, or not USD)."""
+    from usdrelight.errors import InputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{what} not found", where=str(path), fix="give the path of a .usda/.usdc/.usd file")
+    stage = Usd.Stage.Open(os.fspath(path))
+    if stage is None:
+        raise InputError(f"USD cannot open the {what}", where=str(path), fix="check its syntax with 'usdrelight validate'")
+    return stage
+
+
 def new_layer(tag: str = "usdrelight") -> Sdf.Layer:
     """An anonymous layer to author a stage's opinions into before it is saved."""
     return Sdf.Layer.CreateAnonymous(f"{tag}.usda")

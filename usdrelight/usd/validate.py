@@ -12,8 +12,8 @@ from pathlib import Path
 
 from pxr import Usd, UsdValidation
 
-from usdrelight.errors import InputError
 from usdrelight.usd import capture
+from usdrelight.usd.layers import open_stage
 
 
 @dataclass(frozen=True)
@@ -70,10 +70,4 @@ def validate_stage(stage: Usd.Stage) -> list[Finding]:
 
 def validate(path: str | os.PathLike) -> list[Finding]:
     """Validate a USD file; raises InputError when it cannot be opened at all."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError("file not found", where=str(path), fix="give the path of a .usda/.usdc/.usd file")
-    stage = Usd.Stage.Open(os.fspath(path))
-    if stage is None:
-        raise InputError("USD cannot open the file", where=str(path), fix="check its syntax")
-    return validate_stage(stage)
+    return validate_stage(open_stage(Path(path)))
