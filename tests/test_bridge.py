@@ -323,3 +323,52 @@ def test_sample_proxies_seen_from_the_input_view_reproduce_it(processed_room):
     image = bridge.render(scene, 8, seed=4)
     relative = np.abs(_blocks(image, 10) - _blocks(reference, 10)) / np.maximum(_blocks(reference, 10), 1e-4)
     assert relative.mean() < 0.05  # measured: 1.5 %
+
+
+def test_an_unsupported_texture_node_falls_back_to_the_documented_default(tmp_path, caplog):
+    """A UsdPreviewSurface whose diffuseColor comes from a node the bridge cannot translate renders
+    with the default diffuse albedo and says so (a warning naming the material and the node)."""
+    import logging
+
+    stage = Usd.Stage.CreateInMemory()
+    material = UsdShade.Material.Define(stage, "/Looks/Odd")
+    surface = UsdShade.Shader.Define(stage, "/Looks/Odd/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    node = UsdShade.Shader.Define(stage, "/Looks/Odd/Noise")
+    node.CreateIdAttr("ND_noise3d_color3")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(node.ConnectableAPI(), "out")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    with caplog.at_level(logging.WARNING):
+        bsdf, emission, _ = bridge.material_bsdf(material)
+    assert "/Looks/Odd" in caplog.text and "Noise" in caplog.text
+    assert emission is None
+    assert bsdf["type"] == "diffuse"
+    np.testing.assert_allclose(bsdf["reflectance"]["value"], bridge.DEFAULT_ALBEDO)
+
+
+def test_per_triangle_albedo_override_renders_each_triangle_with_its_value(tmp_path):
+    """Two triangles of one plane with different albedos under a constant dome L: each renders ρ_t·L."""
+    stage = Usd.Stage.CreateNew(os.fspath(tmp_path / "plane.usda"))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Plane")
+    mesh.CreatePointsAttr([(-1, 0, -1), (1, 0, -1), (1, 0, 1), (-1, 0, 1)])
+    mesh.CreateFaceVertexCountsAttr([3, 3])
+    mesh.CreateFaceVertexIndicesAttr([0, 2, 1, 0, 3, 2])  # normals +Y
+    dome = UsdLux.DomeLight.Define(stage, "/World/Sky")
+    dome.CreateIntensityAttr(1.0)
+    camera = UsdGeom.Camera.Define(stage, "/World/Camera")
+    camera.CreateFocalLengthAttr(10.0)
+    camera.CreateHorizontalApertureAttr(20.0)
+    camera.CreateVerticalApertureAttr(20.0)
+    camera.AddTranslateOp().Set((0.0, 1.2, 0.0))
+    camera.AddRotateXOp().Set(-90.0)  # look down -Y
+    stage.GetRootLayer().Save()
+    albedo = {"/World/Plane": np.array([[0.2, 0.2, 0.2], [0.7, 0.7, 0.7]])}
+    scene = bridge.build_scene(stage, camera="/World/Camera", width=32, height=32, spp=64, albedo=albedo)
+    image = bridge.render(scene, 64, seed=0)
+    ids = bridge.render_triangle_ids(scene)
+    for triangle, value in enumerate((0.2, 0.7)):
+        inside = ids == triangle
+        assert inside.sum() > 50
+        assert np.mean(image[inside]) == pytest.approx(value, rel=0.05)

@@ -51,3 +51,7 @@ class StageOrderError(InputError):
 
 class EnvironmentProblem(UsdRelightError):
     """The environment cannot do what was asked (e.g. no usable LLVM for Mitsuba)."""
+
+
+class UnsupportedShading(UsdRelightError):
+    """A shading network the renderer cannot translate; callers fall back to a documented default."""

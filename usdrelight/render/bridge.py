@@ -1,9 +1,8 @@
 """A composed USD stage -> a Mitsuba 3 scene dict (the stage is the model; Mitsuba is a view of it).
 
 One converter per kind of prim (``functools.singledispatch`` on the UsdGeom / UsdLux schema
-class): meshes, cameras, lights. Prims of other kinds are skipped with a logged warning (the
-documented fallback of Kubric's ``NotImplementedError``: a stage with a prim we cannot show still
-renders). Materials dispatch on the shader id (``UsdPreviewSurface``).
+class): meshes, cameras, lights. Prims of other kinds are skipped with a logged warning, so a
+stage with one prim we cannot show still renders. Materials dispatch on the shader id (``UsdPreviewSurface``).
 
 Conventions (each one is checked by ``tests/test_bridge.py``):
 
@@ -60,6 +59,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
+from usdrelight.errors import UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import Problem, _read_mesh, _triangulate, world_pose
@@ -180,8 +180,8 @@ def _typed(prim: Usd.Prim):
 def convert(prim, build: _Build) -> None:
     """Add the Mitsuba view of one prim to ``build.scene``.
 
-    Fallback for kinds without a converter: a logged warning and the prim is skipped (Kubric raises
-    ``NotImplementedError(f"Cannot add {obj!r}")``; a stage with one unsupported prim still renders).
+    Fallback for kinds without a converter: a logged warning and the prim is skipped (a stage with
+    one unsupported prim still renders).
     Prims with nothing to render (Xform, Scope, Material, ...) are skipped silently.
     """
     base = prim.GetPrim() if not isinstance(prim, Usd.Prim) else prim
@@ -492,7 +492,7 @@ def _input_value(shader: UsdShade.Shader, name: str):
 def _texture(shader: UsdShade.Shader, output: str, *, scalar: bool = False) -> dict:
     """A Mitsuba ``bitmap`` for a UsdUVTexture output (rgb, or one channel r/g/b/a)."""
     if shader.GetIdAttr().Get() != "UsdUVTexture":
-        raise NotImplementedError(f"Cannot convert texture node {shader.GetPath()} ({shader.GetIdAttr().Get()})")
+        raise UnsupportedShading(f"cannot convert texture node {shader.GetPath()} ({shader.GetIdAttr().Get()})")
     asset = shader.GetInput("file").Get()
     path = os.fspath(asset.resolvedPath or asset.path)
     space = shader.GetInput("sourceColorSpace").Get() if shader.GetInput("sourceColorSpace") else "auto"
@@ -580,7 +580,7 @@ def material_bsdf(material: UsdShade.Material | None, *, double_sided: bool = Fa
         else:
             try:
                 bsdf, emission, uses_uv = converter(shader, face_albedo)
-            except NotImplementedError as err:
+            except UnsupportedShading as err:
                 logger.warning("%s: %s: default diffuse", material.GetPath(), err)
     if double_sided:
         bsdf = {"type": "twosided", "bsdf": bsdf}
