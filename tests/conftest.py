@@ -122,5 +122,6 @@ def processed_room(tmp_path_factory) -> Path:
 
     folder = tmp_path_factory.mktemp("processed") / "room"
     shutil.copytree(SAMPLE_ROOM, folder)
-    process(folder / "stage.usda")
+    # relight: the scored views at the default 256 spp, the others at 16 (they are only looked at)
+    process(folder / "stage.usda", parameters={"relight.spp": 16})
     return folder

@@ -372,3 +372,92 @@ def test_per_triangle_albedo_override_renders_each_triangle_with_its_value(tmp_p
         inside = ids == triangle
         assert inside.sum() > 50
         assert np.mean(image[inside]) == pytest.approx(value, rel=0.05)
+
+
+# ---------------------------------------------------------------------------------------------
+# relighting additions: Lambertian estimates, virtual objects, rigs
+# ---------------------------------------------------------------------------------------------
+
+def _estimate_like_material(stage, path, albedo):
+    """What the materials stage authors: specular workflow with a black specular colour."""
+    material = _diffuse_material(stage, path, albedo)
+    shader = UsdShade.Shader(stage.GetPrimAtPath(f"{path}/Surface"))
+    shader.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+    shader.CreateInput("specularColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0, 0, 0))
+    shader.CreateInput("useSpecularWorkflow", Sdf.ValueTypeNames.Int).Set(1)
+    return material
+
+
+def test_a_preview_surface_without_specular_renders_lambertian(tmp_path):
+    """ρ L under a constant dome at grazing view angles: Mitsuba's principled BSDF (Disney diffuse)
+    would not give it (measured: 37 % off here), so the estimates must become ``diffuse``."""
+    stage = _stage(tmp_path)
+    albedo, radiance = np.array([0.6, 0.1, 0.08]), 2.0
+    plane = _quad(stage, "/World/Plane", half=50.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_estimate_like_material(stage, "/World/Mat", albedo))
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
+    _camera(stage, "/World/Cam", (0.0, 0.5, 0.0), (0.0, 0.0, -6.0))  # grazing: ~5° above the plane
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=24, height=18, spp=64,
+                               integrator={"type": "path", "max_depth": 3})
+    image = bridge.render(scene, 64, seed=4)
+    np.testing.assert_allclose(image[12:].reshape(-1, 3).mean(axis=0), albedo * radiance, rtol=MC_TOLERANCE)
+
+
+def test_a_virtual_sphere_renders_at_its_pose_with_its_material(tmp_path):
+    """A diffuse sphere under a constant dome (no other geometry) has radiance ρ L everywhere it is
+    seen, and covers the analytic solid angle of a sphere of radius r at distance d."""
+    stage = _stage(tmp_path)
+    albedo, radiance, radius, distance = 0.7, 1.0, 0.5, 4.0
+    sphere = UsdGeom.Sphere.Define(stage, "/World/Ball")
+    sphere.CreateRadiusAttr(radius / 2.0)
+    sphere.AddTranslateOp().Set(Gf.Vec3d(1.0, 2.0, -distance))
+    sphere.AddScaleOp().Set(Gf.Vec3f(2.0, 2.0, 2.0))  # the radius is scaled by the xform
+    UsdShade.MaterialBindingAPI.Apply(sphere.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", (albedo,) * 3))
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
+    focal, aperture, width = 50.0, 36.0, 96
+    _camera(stage, "/World/Cam", (1.0, 2.0, 0.0), (1.0, 2.0, -1.0), focal=focal, aperture=(aperture, aperture))
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=width, height=width, spp=16)
+    ids = bridge.render_triangle_ids(scene)
+    pixel = aperture / width / focal  # pixel size at unit depth (radians, small angles)
+    expected_pixels = math.pi * (radius / math.sqrt(distance**2 - radius**2)) ** 2 / pixel**2
+    assert np.sum(ids == bridge.VIRTUAL_ID) == pytest.approx(expected_pixels, rel=0.05)
+    image = bridge.render(scene, 16, seed=5)
+    inside = ids == bridge.VIRTUAL_ID
+    assert image[inside].mean() == pytest.approx(albedo * radiance, rel=MC_TOLERANCE)
+
+
+def test_virtual_meshes_keep_the_capture_numbering(tmp_path):
+    """A mesh marked relight:role = virtual (even before the set in stage order) gets no capture ids."""
+    stage = _stage(tmp_path)
+    virtual = _quad(stage, "/World/AVirtual", half=0.5, y=0.5)
+    virtual.GetPrim().ApplyAPI(tokens.MATERIAL_API)
+    virtual.GetPrim().CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token).Set(tokens.ROLE_VIRTUAL)
+    _quad(stage, "/World/Set", half=5.0)
+    assert bridge.mesh_offsets(stage) == {"/World/Set": 0, "": 2}
+    _camera(stage, "/World/Cam", (0.0, 3.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))
+    ids = bridge.render_triangle_ids(stage, "/World/Cam", 32, 24)
+    assert set(np.unique(ids)) == {bridge.VIRTUAL_ID, 0, 1}
+    assert ids[12, 16] == bridge.VIRTUAL_ID
+
+
+def test_light_roots_keep_only_the_rig_lights(tmp_path):
+    """Two rigs: with light_roots = [rig A], the plane receives rig A's irradiance formula only."""
+    stage = _stage(tmp_path)
+    albedo, L, width, height, distance = 0.6, 4.0, 1.0, 0.6, 0.8
+    plane = _quad(stage, "/World/Plane", half=5.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", (albedo,) * 3))
+    for rig, intensity in (("A", L), ("B", 10 * L)):
+        UsdGeom.Xform.Define(stage, f"/World/{rig}").GetPrim().ApplyAPI(tokens.LIGHTING_RIG_API)
+        light = UsdLux.RectLight.Define(stage, f"/World/{rig}/Light")
+        light.CreateWidthAttr(width)
+        light.CreateHeightAttr(height)
+        light.CreateIntensityAttr(intensity)
+        light.AddTranslateOp().Set(Gf.Vec3d(0, distance, 0))
+        light.AddRotateXOp().Set(-90.0)
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(100.0)  # in no rig: off too
+    _camera(stage, "/World/Cam", (1.2, 0.6, 0.0), (0.0, 0.0, 0.0), focal=300.0)
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=32, height=24, spp=256,
+                               integrator={"type": "direct"}, light_roots=["/World/A"])
+    image = bridge.render(scene, 256, seed=2)
+    irradiance = math.pi * L * 4 * _corner_form_factor(width / 2, height / 2, distance)
+    assert image[10:14, 14:18].mean() == pytest.approx(albedo / math.pi * irradiance, rel=MC_TOLERANCE)

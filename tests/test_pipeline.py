@@ -39,8 +39,8 @@ def test_process_writes_stage_layers_and_result_without_touching_the_stage(sampl
     assert after == before
     assert result.result_path == out / "result.usda"
     result_layer = Sdf.Layer.FindOrOpen(os.fspath(result.result_path))
-    assert list(result_layer.subLayerPaths) == ["./materials.usda", "./radiance.usdc", "./calibration.usda",
-                                                 "../stage.usda"]
+    assert list(result_layer.subLayerPaths) == ["./relight.usda", "./materials.usda", "./radiance.usdc",
+                                                 "./calibration.usda", "../stage.usda"]
     assert result_layer.pseudoRoot.GetInfo("upAxis") == "Y"
     provenance = get_provenance(out / "calibration.usda")
     assert provenance["stage"] == "calibrate" and provenance["toolVersion"] == usdrelight.__version__
@@ -61,9 +61,10 @@ def test_skip_if_unchanged_force_and_changed_inputs(sample_copy, caplog):
     def statuses(**options):
         return {o.name: o.status for o in process(sample_copy, out, **options).outcomes}
 
-    assert statuses() == {"calibrate": "ran", "radiance": "ran", "materials": "ran"}
+    assert statuses() == {"calibrate": "ran", "radiance": "ran", "materials": "ran", "relight": "ran"}
     with caplog.at_level(logging.INFO, logger="usdrelight"):
-        assert statuses() == {"calibrate": "skipped", "radiance": "skipped", "materials": "skipped"}
+        assert statuses() == {"calibrate": "skipped", "radiance": "skipped", "materials": "skipped",
+                              "relight": "skipped"}
     assert "up to date" in caplog.text
     assert statuses(stages=["calibrate"], force=True) == {"calibrate": "ran"}
     # a changed parameter reruns its stage; the next stage reruns when the layer it reads changed
@@ -82,9 +83,9 @@ def test_skip_if_unchanged_force_and_changed_inputs(sample_copy, caplog):
 def test_runs_are_deterministic(sample_copy):
     first = process(sample_copy, sample_copy.parent / "out1")
     second = process(sample_copy, sample_copy.parent / "out2")
-    for layer in ("calibration.usda", "radiance.usdc", "materials.usda", "result.usda"):
+    for layer in ("calibration.usda", "radiance.usdc", "materials.usda", "relight.usda", "result.usda"):
         assert _layer_digest(first.out_dir / layer) == _layer_digest(second.out_dir / layer), layer
-    for assets in ("calibrate", "radiance"):
+    for assets in ("calibrate", "radiance", "relight"):
         assert _tree_digest(first.out_dir / assets) == _tree_digest(second.out_dir / assets), assets
 
 
@@ -110,7 +111,7 @@ def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_c
 def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tmp_path):
     out = sample_copy.parent / "out"
     process(sample_copy, out, parameters={"calibrate.preview": True})
-    for layer in ("calibration.usda", "radiance.usdc", "materials.usda", "result.usda"):
+    for layer in ("calibration.usda", "radiance.usdc", "materials.usda", "relight.usda", "result.usda"):
         errors = [f for f in validate(out / layer) if f.severity == "error"]
         assert errors == [], errors
     moved = tmp_path / "elsewhere" / "project"
@@ -125,7 +126,7 @@ def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tm
 
 def test_unknown_stage_and_parameter_are_input_errors(sample_copy, capsys):
     assert cli.main(["process", os.fspath(sample_copy), "--stages", "nonsense"]) == 2
-    assert "valid stages: calibrate, radiance, materials" in capsys.readouterr().err
+    assert "valid stages: calibrate, radiance, materials, relight" in capsys.readouterr().err
     assert cli.main(["process", os.fspath(sample_copy), "--param", "calibrate.bogus=1"]) == 2
     assert "known parameters" in capsys.readouterr().err
     assert not (sample_copy.parent / "stage.usdrelight").exists()

@@ -80,7 +80,7 @@ def test_stage_layers_and_metadata(sample, stage):
     assert stage.GetDefaultPrim().GetPath() == Sdf.Path("/Room")
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
     assert UsdGeom.GetStageMetersPerUnit(stage) == 1.0
-    assert list(stage.GetRootLayer().subLayerPaths) == ["capture.usda", "geometry.usda"]
+    assert list(stage.GetRootLayer().subLayerPaths) == ["lighting.usda", "capture.usda", "geometry.usda"]
     assert stage.GetPrimAtPath("/Room").GetTypeName() == "Xform"
     capture_layer = Sdf.Layer.FindOrOpen(str(sample / "capture.usda"))
     for layer in (stage.GetRootLayer(), capture_layer):  # plain readers see probes as Xforms
@@ -335,7 +335,7 @@ def test_same_seed_same_layers_other_seed_other_placements(sample, tmp_path):
     other = tmp_path / "other"
     generate_room(again, seed=0, quick=True, spp=2)
     generate_room(other, seed=1, quick=True, spp=2)
-    for layer in ("stage.usda", "geometry.usda", "capture.usda"):
+    for layer in ("stage.usda", "geometry.usda", "capture.usda", "lighting.usda", "virtual_objects.usda"):
         assert (again / layer).read_bytes() == (sample / layer).read_bytes(), layer
     assert (other / "geometry.usda").read_bytes() == (sample / "geometry.usda").read_bytes()
     assert (other / "capture.usda").read_bytes() != (sample / "capture.usda").read_bytes()

@@ -49,6 +49,18 @@ def _build_parser() -> argparse.ArgumentParser:
     validate = commands.add_parser("validate", parents=[common], help="validate a USD file (USD validators + the capture contract)")
     validate.add_argument("file", type=Path)
 
+    render = commands.add_parser("render", parents=[common],
+                                 help="render any camera of a processed stage under one of its lighting variants")
+    render.add_argument("stage", type=Path, help="OUTDIR/result.usda, or a layer over it (virtual objects, edits)")
+    render.add_argument("--camera", required=True, metavar="PRIM", help="path of a UsdGeomCamera prim")
+    render.add_argument("--lighting", required=True, metavar="NAME", help="a variant of the 'lighting' VariantSet")
+    render.add_argument("-o", "--out", type=Path, required=True, metavar="OUT.exr", help="the render (linear EXR)")
+    render.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
+    render.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"), default=None,
+                        help="default: the input view's photo size, else 640 wide at the aperture's aspect")
+    render.add_argument("--preview", type=Path, default=None, metavar="OUT.png", help="also write a PNG preview")
+    render.add_argument("--seed", type=int, default=0, help="sampler seed (renders are deterministic per seed)")
+
     sample = commands.add_parser("sample", parents=[common], help="generate a synthetic capture with ground truth")
     sample.add_argument("name", help="sample name (e.g. room)")
     sample.add_argument("out", type=Path, help="output folder")
@@ -114,6 +126,20 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return EXIT_INPUT if errors else EXIT_OK
 
 
+def _cmd_render(args: argparse.Namespace) -> int:
+    from usdrelight.render.relight import render_view
+
+    log = logging.getLogger("usdrelight.render")
+    result = render_view(args.stage, args.camera, args.lighting, args.out, spp=args.spp,
+                         resolution=tuple(args.resolution) if args.resolution else None, preview_path=args.preview,
+                         seed=args.seed, progress=log.info)
+    print(f"render: {args.out} ({result['width']}x{result['height']}, {result['spp']} spp, lighting "
+          f"'{result['lighting']}', {result['seconds']:.1f} s, {result['samples_per_second'] / 1e6:.2f} M samples/s)")
+    if args.preview:
+        print(f"  preview: {args.preview}")
+    return EXIT_OK
+
+
 def _cmd_sample(args: argparse.Namespace) -> int:
     from usdrelight.errors import InputError
     from usdrelight.samplegen import SAMPLES
@@ -126,7 +152,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-_COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "sample": _cmd_sample}
+_COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "render": _cmd_render, "sample": _cmd_sample}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -62,7 +62,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 from usdrelight.errors import UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
-from usdrelight.usd.capture import Problem, _read_mesh, _triangulate, world_pose
+from usdrelight.usd.capture import Problem, _read_mesh, _triangulate, is_virtual, world_pose
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +70,9 @@ logger = logging.getLogger(__name__)
 META_KEY = "usdrelight"
 #: Albedo of meshes without a bound material.
 DEFAULT_ALBEDO = (0.5, 0.5, 0.5)
+#: Triangle id of virtual objects (``relight:role = "virtual"`` meshes, UsdGeomSphere) in
+#: :func:`render_triangle_ids`: they are not part of the captured set (-1 is the background).
+VIRTUAL_ID = -2
 #: Mitsuba's principled BSDF: F0 = 0.08 · specular.
 PRINCIPLED_F0_PER_SPECULAR = 0.08
 DEFAULT_INTEGRATOR = {"type": "path", "max_depth": 8}
@@ -94,6 +97,7 @@ def _mi():
 class _Build:
     stage: Usd.Stage
     lights: str  # "usdlux" or a probe path
+    light_roots: tuple[str, ...] | None = None  # "usdlux": only UsdLux lights under these prims
     albedo: dict = field(default_factory=dict)
     removed_triangles: np.ndarray | None = None  # global ids left out of the ordinary geometry
     scene: dict = field(default_factory=dict)
@@ -143,8 +147,26 @@ def _is_radiance_proxy(prim: Usd.Prim) -> bool:
 
 
 def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
-    """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies)."""
-    return [p for p in Usd.PrimRange(stage.GetPseudoRoot()) if p.IsA(UsdGeom.Mesh) and not _is_radiance_proxy(p)]
+    """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies, no
+    virtual objects: the numbering is the capture's, :class:`~usdrelight.geometry.scene_mesh.SceneMesh`)."""
+    return [p for p in Usd.PrimRange(stage.GetPseudoRoot())
+            if p.IsA(UsdGeom.Mesh) and not _is_radiance_proxy(p) and not is_virtual(p)]
+
+
+def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
+    """(n,) bool per global triangle id: its mesh has ``relight:role = "estimate"``.
+
+    The others are *neutral*: under a probe's lighting they are black emitters (section 5.2.1).
+    """
+    offsets = mesh_offsets(stage)
+    estimated = np.zeros(offsets[""], dtype=bool)
+    meshes = scene_meshes(stage)
+    ends = [offsets[str(p.GetPath())] for p in meshes[1:]] + [offsets[""]]
+    for prim, end in zip(meshes, ends):
+        role = prim.GetAttribute(tokens.ROLE)
+        if prim.HasAPI(tokens.MATERIAL_API) and role and role.Get() == tokens.ROLE_ESTIMATE:
+            estimated[offsets[str(prim.GetPath())]:end] = True
+    return estimated
 
 
 def mesh_offsets(stage: Usd.Stage) -> dict[str, int]:
@@ -163,7 +185,7 @@ def mesh_offsets(stage: Usd.Stage) -> dict[str, int]:
 # =============================================================================================
 
 #: Schema classes tried in order (the most derived first).
-_SCHEMAS = (UsdGeom.Mesh, UsdGeom.Camera, UsdLux.RectLight, UsdLux.DiskLight, UsdLux.SphereLight,
+_SCHEMAS = (UsdGeom.Mesh, UsdGeom.Sphere, UsdGeom.Camera, UsdLux.RectLight, UsdLux.DiskLight, UsdLux.SphereLight,
             UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DomeLight_1, UsdLux.CylinderLight)
 #: Prim types that carry no renderable content of their own (no warning).
 _STRUCTURAL = {"", "Xform", "Scope", "Material", "Shader", "NodeGraph", "GeomSubset", "Camera"}
@@ -201,8 +223,10 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
     if data is None:
         logger.warning("%s: %s: skipped", path, "; ".join(p.message for p in problems) or "empty mesh")
         return
-    offset = build.mesh_offsets[path]
-    global_ids = offset + np.arange(len(data.triangles), dtype=np.int64)
+    if path in build.mesh_offsets:
+        global_ids = build.mesh_offsets[path] + np.arange(len(data.triangles), dtype=np.int64)
+    else:  # a virtual object: no capture triangle ids
+        global_ids = np.full(len(data.triangles), VIRTUAL_ID, dtype=np.int64)
     keep = np.ones(len(global_ids), dtype=bool)
     if build.removed_triangles is not None:
         keep &= ~np.isin(global_ids, build.removed_triangles)
@@ -236,7 +260,8 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
         if build.lights != "usdlux":
             emission = None  # the probe's radiance replaces every emitter of the stage
         elif prim.HasAPI(UsdLux.MeshLightAPI):
-            emission = _mesh_light_radiance(prim, data.points_world, data.triangles)
+            in_rig = build.light_roots is None or any(prim.GetPath().HasPrefix(Sdf.Path(r)) for r in build.light_roots)
+            emission = _mesh_light_radiance(prim, data.points_world, data.triangles) if in_rig else None
         attributes = {"face_albedo": albedo[local]} if albedo is not None else {}
         uv = st[local] if (st is not None and uses_uv) else None
         shape = make_mesh(f"{path}_{suffix}" if suffix else path, data.points_world, data.triangles[local],
@@ -244,6 +269,24 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
                           emitter=None if emission is None else {"type": "area", "radiance": _rgb(emission)},
                           attributes=attributes)
         build.add(f"{path}_{suffix}" if suffix else path, shape, global_ids[local])
+
+
+@convert.register
+def _(sphere: UsdGeom.Sphere, build: _Build) -> None:
+    """A UsdGeomSphere (e.g. a virtual chrome ball) -> Mitsuba ``sphere`` (id :data:`VIRTUAL_ID`)."""
+    prim = sphere.GetPrim()
+    matrix = _world_matrix(prim)
+    scales = np.linalg.norm(matrix[:3, :3], axis=0)
+    if not np.allclose(scales, scales[0], rtol=1e-4):
+        logger.warning("%s: non-uniform scale %s: rendered as a sphere of the largest scale", prim.GetPath(),
+                       np.round(scales, 4).tolist())
+    radius = float(sphere.GetRadiusAttr().Get()) * float(scales.max())
+    material = UsdShade.MaterialBindingAPI(prim).ComputeBoundMaterial()[0]
+    bsdf, emission, _ = material_bsdf(material)
+    shape = {"type": "sphere", "center": matrix[:3, 3].tolist(), "radius": radius, "bsdf": bsdf}
+    if emission is not None and build.lights == "usdlux":
+        shape["emitter"] = {"type": "area", "radiance": _rgb(emission)}
+    build.add(str(prim.GetPath()), shape, np.array([VIRTUAL_ID]))
 
 
 def _triangle_corners(mesh: UsdGeom.Mesh) -> np.ndarray:
@@ -348,8 +391,13 @@ def _rgb(value) -> dict:
     return {"type": "rgb", "value": [float(v) for v in np.asarray(value, dtype=np.float64).reshape(3)]}
 
 
-def _skip_in_probe_mode(light, build: _Build) -> bool:
+def _skip_light(light, build: _Build) -> bool:
+    """Lights are skipped under a probe's lighting (its radiance replaces them) and, with
+    ``light_roots``, outside the selected rigs."""
     if build.lights != "usdlux":
+        return True
+    if build.light_roots is not None and not any(
+            light.GetPath().HasPrefix(Sdf.Path(root)) for root in build.light_roots):
         return True
     if light.GetPrim().HasAttribute("inputs:texture:file") and not light.GetPrim().IsA(UsdLux.DomeLight) \
             and light.GetPrim().GetAttribute("inputs:texture:file").Get():
@@ -372,7 +420,7 @@ def _planar_light(light, build: _Build, shape: str, half_x: float, half_y: float
 
 @convert.register
 def _(light: UsdLux.RectLight, build: _Build) -> None:
-    if _skip_in_probe_mode(light, build):
+    if _skip_light(light, build):
         return
     w, h = float(light.GetWidthAttr().Get()), float(light.GetHeightAttr().Get())
     _planar_light(light, build, "rectangle", w / 2, h / 2, w * h)
@@ -380,7 +428,7 @@ def _(light: UsdLux.RectLight, build: _Build) -> None:
 
 @convert.register
 def _(light: UsdLux.DiskLight, build: _Build) -> None:
-    if _skip_in_probe_mode(light, build):
+    if _skip_light(light, build):
         return
     r = float(light.GetRadiusAttr().Get())
     _planar_light(light, build, "disk", r, r, math.pi * r * r)
@@ -388,7 +436,7 @@ def _(light: UsdLux.DiskLight, build: _Build) -> None:
 
 @convert.register
 def _(light: UsdLux.SphereLight, build: _Build) -> None:
-    if _skip_in_probe_mode(light, build):
+    if _skip_light(light, build):
         return
     matrix = _world_matrix(light.GetPrim())
     r = float(light.GetRadiusAttr().Get()) * float(np.max(np.linalg.norm(matrix[:3, :3], axis=0)))
@@ -408,7 +456,7 @@ def _(light: UsdLux.SphereLight, build: _Build) -> None:
 
 @convert.register
 def _(light: UsdLux.DistantLight, build: _Build) -> None:
-    if _skip_in_probe_mode(light, build):
+    if _skip_light(light, build):
         return
     matrix = _world_matrix(light.GetPrim())
     direction = matrix[:3, :3] @ np.array([0.0, 0.0, -1.0])
@@ -420,7 +468,7 @@ def _(light: UsdLux.DistantLight, build: _Build) -> None:
 
 
 def _dome(light, build: _Build, pole: str) -> None:
-    if _skip_in_probe_mode(light, build):
+    if _skip_light(light, build):
         return
     rotation, _ = world_pose(light.GetPrim())
     to_world = np.eye(4)
@@ -534,14 +582,13 @@ def _preview_surface(shader: UsdShade.Shader, face_albedo: bool) -> tuple[dict, 
     diffuse = {"type": "mesh_attribute", "name": "face_albedo"} if face_albedo else _color_input(
         shader, "diffuseColor", (0.18, 0.18, 0.18))
     uses_uv = any(_input_value(shader, n)[1] is not None for n in authored)
-    specular_inputs = {"metallic", "roughness", "specularColor", "useSpecularWorkflow", "ior", "clearcoat"}
-    if authored & specular_inputs:
+    if authored & SPECULAR_INPUTS and not _no_specular_lobe(shader):
         ior = float(_input_value(shader, "ior")[0] or 1.5)
         f0 = ((ior - 1) / (ior + 1)) ** 2
         bsdf = {"type": "principled", "base_color": diffuse, "roughness": _float_input(shader, "roughness", 0.5),
                 "metallic": _float_input(shader, "metallic", 0.0),
                 "specular": min(f0 / PRINCIPLED_F0_PER_SPECULAR, 1.0)}
-        if _input_value(shader, "useSpecularWorkflow")[0]:
+        if _input_value(shader, "useSpecularWorkflow")[0] and _input_value(shader, "specularColor")[1] is None:
             logger.warning("%s: specular workflow approximated by principled (specularColor ignored)",
                            shader.GetPath())
         clearcoat = _input_value(shader, "clearcoat")[0]
@@ -558,6 +605,28 @@ def _preview_surface(shader: UsdShade.Shader, face_albedo: bool) -> tuple[dict, 
         logger.warning("%s: textured emissiveColor is not converted", shader.GetPath())
     emitted = np.asarray(emission, dtype=np.float64) if emission is not None and np.any(emission) else None
     return bsdf, emitted, uses_uv
+
+
+#: UsdPreviewSurface inputs that make it more than a Lambertian surface.
+SPECULAR_INPUTS = {"metallic", "roughness", "specularColor", "useSpecularWorkflow", "ior", "clearcoat"}
+
+
+def _no_specular_lobe(shader: UsdShade.Shader) -> bool:
+    """True for a UsdPreviewSurface whose specular lobe is zero (the materials stage's estimates:
+    ``useSpecularWorkflow = 1``, ``specularColor = 0``, no metal, no clearcoat). It is exactly
+    Lambertian, and must render as ``diffuse``: Mitsuba's ``principled`` with specular 0 still has
+    the Disney diffuse lobe (retro-reflection at grazing angles), which is not the estimated BRDF."""
+    def value(name, default):
+        found, source, _ = _input_value(shader, name)
+        return "connected" if source is not None else (default if found is None else found)
+
+    specular_workflow = value("useSpecularWorkflow", 0)
+    specular_color = value("specularColor", (0.0, 0.0, 0.0) if specular_workflow else None)
+    if specular_workflow == "connected" or specular_color == "connected":
+        return False
+    no_specular = bool(specular_workflow) and not np.any(np.asarray(specular_color, dtype=float))
+    return no_specular and value("clearcoat", 0.0) == 0.0 and (
+        bool(specular_workflow) or value("metallic", 0.0) == 0.0)
 
 
 #: shader id -> converter(shader, face_albedo) -> (bsdf, emission, uses_uv)
@@ -786,16 +855,20 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
 
 def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights: str = "usdlux",
                 albedo: dict | None = None, integrator: dict | None = None, emitter_triangles=None,
-                rfilter: str = "box", sampler: dict | None = None, fill_unseen_sky: bool = False) -> dict:
+                rfilter: str = "box", sampler: dict | None = None, fill_unseen_sky: bool = False,
+                light_roots=None) -> dict:
     """The Mitsuba scene dict of a composed stage seen from ``camera``.
 
     lights : "usdlux" (the stage's UsdLux lights and emissive meshes) or a probe path (its
         back-projected radiance, restricted to ``emitter_triangles`` global ids if given, plus its
         distant environment; those triangles leave the ordinary geometry)
     albedo : {mesh path: (t, 3) float} per-triangle diffuse albedo overrides
+    light_roots : with "usdlux", only the UsdLux lights (and MeshLightAPI meshes) under these prim
+        paths shine (a lighting rig); None: all of them
     """
     stage = _open(stage)
-    build = _Build(stage, "usdlux" if lights == "usdlux" else str(lights), albedo=dict(albedo or {}))
+    build = _Build(stage, "usdlux" if lights == "usdlux" else str(lights), albedo=dict(albedo or {}),
+                   light_roots=None if light_roots is None else tuple(str(r) for r in light_roots))
     build.mesh_offsets = mesh_offsets(stage)
     build.scene = {"type": "scene", "integrator": dict(integrator or DEFAULT_INTEGRATOR)}
     if camera is not None:

@@ -2,7 +2,7 @@
 
     python -m usdrelight.samplegen.report [SAMPLE_DIR] [--readme README.md]
 
-Processes a copy of the sample (calibrate, radiance), scores every stage against the sample's
+Processes a copy of the sample (every stage), scores every stage against the sample's
 ray-traced truth, writes pictures to ``SAMPLE_DIR/results/`` and rewrites the README section
 between ``<!-- results:begin -->`` and ``<!-- results:end -->``.
 """
@@ -93,6 +93,28 @@ def measure(sample_dir: Path, results_dir: Path) -> str:
             true = np.asarray(truth["materials"][name]["albedo"])
             albedo_rows.append(f"| {name} | {_triple(true)} | {_triple(history[0])} | {_triple(value)} "
                                f"| {len(history) - 1} | {np.abs(value - true).max():.3f} |")
+        relight_rows = []
+        relight_figures = next(o.report.figures for o in result.outcomes if o.name == "relight")
+        for lighting_name, lighting_figures in relight_figures.items():
+            for render in lighting_figures["renders"]:
+                if "scores" not in render:
+                    continue
+                cells = []
+                for surfaces in ("estimated", "neutral"):
+                    score = render["scores"][surfaces]
+                    cells += [f"{score['meanRelativeError']:.1%}", f"{score['p95RelativeError']:.1%}",
+                              f"{score['psnr']:.1f}", f"{score['triangleRelativeError']:.1%}"]
+                kind = "relighting probe" if lighting_name == "relight" else "capture condition"
+                relight_rows.append(f"| {lighting_name} ({kind}) | {render['spp']} | " + " | ".join(cells) + " |")
+        relight_assets = next((result.out_dir / "relight").iterdir())
+        shutil.copyfile(relight_assets / "relight_relight_comparison.png", results_dir / "relight_comparison.png")
+        from usdrelight.render.relight import render_view
+
+        fig13 = render_view(copy / "virtual_objects.usda", "/Room/Capture/Views/relight", "relight",
+                            Path(scratch) / "fig13.exr", spp=256, preview_path=results_dir / "fig13.png")
+        rig = render_view(copy / "virtual_objects.usda", "/Room/Capture/Views/relight", "StudioRig",
+                          Path(scratch) / "fig13_rig.exr", spp=256, preview_path=Path(scratch) / "fig13_rig.png")
+        _montage([results_dir / "fig13.png", Path(scratch) / "fig13_rig.png"], results_dir / "fig13.png")
         first = capture.probes[0].path.strip("/").replace("/", "_")
         calibrate_assets = next((result.out_dir / "calibrate").iterdir())
         radiance_assets = next((result.out_dir / "radiance").iterdir())
@@ -133,6 +155,26 @@ def measure(sample_dir: Path, results_dir: Path) -> str:
         "| cluster | true albedo | initial (eq. 2) | estimated | iterations | max abs. error |",
         "| --- | --- | --- | --- | --- | --- |",
         *albedo_rows,
+        "",
+        "**Relighting** (paper §5.4): each scored lighting rendered in the view photographed under it and "
+        "compared with that photo (`relight:score:*`; per pixel: relative error Σ|Î − I| / ΣI, which includes "
+        "the Monte Carlo noise of the render and of the path-traced photo; per triangle: the median over "
+        "triangles of |ΣÎ − ΣI| / ΣI, noise averaged out). The relighting probe's photo I_r is used by no stage.",
+        "",
+        "| lighting | spp | estimated: mean | p95 | PSNR (dB) | per triangle | neutral: mean | p95 | PSNR (dB) | per triangle |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        *relight_rows,
+        "",
+        f"![relit comparison view: photo I_r, render under the relighting probe, relative error 0-20 %]"
+        f"({relative}/relight_comparison.png)",
+        "",
+        "Photo I_r | render under the relighting probe | relative error (0–20 %).",
+        "",
+        f"![Fig. 13: virtual chrome ball and clay blob, box edited to clay]({relative}/fig13.png)",
+        "",
+        f"Paper Fig. 13 (`samples/room/virtual_objects.usda`): a virtual chrome ball and clay blob, and the box "
+        f"re-bound to clay, under the relighting probe (top, {fig13['seconds']:.1f} s at {fig13['width']}x"
+        f"{fig13['height']}, {fig13['spp']} spp) and under the `StudioRig` UsdLux rig (bottom, {rig['seconds']:.1f} s).",
         END,
     ])
 

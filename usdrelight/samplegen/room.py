@@ -41,7 +41,10 @@ from usdrelight.samplegen.room_scene import (
     CONDITIONS, HDRI_DIR_ENV, Quality, build_room_surfaces, hdri_directory, mitsuba_scene_dict, place_all, render,
 )
 from usdrelight.samplegen.room_truth import pick_correspondences, probe_reflections, truth_document, view_triangles
-from usdrelight.samplegen.room_usd import write_capture_layer, write_geometry_layer, write_root_layer
+from usdrelight.samplegen.room_usd import (
+    VIRTUAL_OBJECTS_LAYER, write_capture_layer, write_geometry_layer, write_lighting_layer, write_root_layer,
+    write_virtual_objects_layer,
+)
 
 
 def write_contact_sheet(path: Path, photos: list[tuple[np.ndarray, np.ndarray]]) -> None:
@@ -143,7 +146,9 @@ def generate_room(
     write_contact_sheet(out_dir / "preview.png", [(photos[c.name]) for c in CONDITIONS])
     write_geometry_layer(out_dir / "geometry.usda", surfaces)
     write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed)
+    write_lighting_layer(out_dir / "lighting.usda", hdri_dir)
     write_root_layer(out_dir / "stage.usda")
+    write_virtual_objects_layer(out_dir / VIRTUAL_OBJECTS_LAYER, placements["relight"].view_pose)
     truth = truth_document(surfaces, placements, hdri_dir, quality, seed,
                            {name: len(pairs[0]) for name, pairs in correspondences.items()})
     (out_dir / "truth" / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")

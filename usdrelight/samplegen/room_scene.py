@@ -232,7 +232,11 @@ CONDITIONS = (
     Condition("morning", "estimate", "sunrise.exr", 0.5, 52.0, (0.0, 0.0, 0.0), (-0.2, 0.42, -0.7)),
     Condition("evening", "estimate", "sunset.exr", 1.0, 40.0, (3.0, 2.5, 1.8), (0.6, 1.1, -1.3)),
     Condition("night", "estimate", "night.exr", 1.0, -78.0, (9.0, 8.0, 6.5), (-1.55, 1.0, 0.3)),
-    Condition("relight", "relight", "forest.exr", 1.0, 35.0, (4.0, 5.0, 7.0), (0.4, 0.5, 0.2)),
+    # The relighting probe hangs above the box, at about the height of the window's lower edge: from
+    # there it sees the sky through the window at the elevations the estimated walls and box see it
+    # (-8 to +34 degrees). A sphere near the floor saw only 20-45 degrees, and the extrapolated sky
+    # made the relit walls ~100 % too bright (measured): a single probe cannot know sky it never saw.
+    Condition("relight", "relight", "forest.exr", 1.0, 35.0, (4.0, 5.0, 7.0), (-0.8, 1.05, -0.6)),
 )
 
 

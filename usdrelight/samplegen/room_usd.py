@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
 from usdrelight.optics.camera import Intrinsics
-from usdrelight.samplegen.room_scene import CLIPPING_RANGE, CONDITIONS, SPHERE_RADIUS, SPHERE_REFLECTANCE, Placement, Pose, Surface
+from usdrelight.samplegen.room_scene import (
+    BOX_MAX, BOX_MIN, CLIPPING_RANGE, CONDITIONS, ROOM_MAX, ROOM_MIN, SPHERE_RADIUS, SPHERE_REFLECTANCE, Placement, Pose,
+    Surface,
+)
 
 
 def write_geometry_layer(path: Path, surfaces: list[Surface]) -> None:
@@ -107,13 +111,134 @@ def write_capture_layer(path: Path, placements: dict[str, Placement], correspond
     layer.Save()
 
 
+#: The sample's lighting rig (RelightLightingRigAPI; paper section 5.4: a novel UsdLux illumination):
+#: a soft box under the ceiling and a sky through the window.
+RIG_NAME = "StudioRig"
+RIG_HDRI = "courtyard.exr"
+RIG_SOFTBOX = {"intensity": 12.0, "color": (1.0, 0.9, 0.8), "size": 0.8, "center": (0.0, 2.9, 0.0)}
+
+
+def write_lighting_layer(path: Path, hdri_dir: Path) -> None:
+    """lighting.usda: /Room/Lighting/StudioRig (RelightLightingRigAPI) with a RectLight and a DomeLight.
+
+    The DomeLight's HDRI is copied to ``images/`` beside the layer and referenced relatively.
+    """
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
+
+    from usdrelight.usd import tokens
+
+    stage = Usd.Stage.CreateNew(os.fspath(path))
+    _stage_metadata(stage)
+    UsdGeom.Xform.Define(stage, "/Room/Lighting")
+    rig = UsdGeom.Xform.Define(stage, f"/Room/Lighting/{RIG_NAME}").GetPrim()
+    rig.ApplyAPI(tokens.LIGHTING_RIG_API)
+    softbox = UsdLux.RectLight.Define(stage, rig.GetPath().AppendChild("Softbox"))
+    softbox.CreateIntensityAttr(RIG_SOFTBOX["intensity"])
+    softbox.CreateColorAttr(Gf.Vec3f(*RIG_SOFTBOX["color"]))
+    softbox.CreateWidthAttr(RIG_SOFTBOX["size"])
+    softbox.CreateHeightAttr(RIG_SOFTBOX["size"])
+    softbox.AddTranslateOp().Set(Gf.Vec3d(*RIG_SOFTBOX["center"]))
+    softbox.AddRotateXOp().Set(-90.0)  # RectLight emits along its local -Z: turned to face the floor
+    dome = UsdLux.DomeLight.Define(stage, rig.GetPath().AppendChild("Sky"))
+    # A copy beside the layer keeps the sample self-contained (the HDRIs are CC0, samples/hdri).
+    images = Path(path).parent / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(Path(hdri_dir) / RIG_HDRI, images / RIG_HDRI)
+    dome.CreateTextureFileAttr(Sdf.AssetPath(f"./images/{RIG_HDRI}"))
+    dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
+    stage.GetRootLayer().GetPrimAtPath("/Room").specifier = Sdf.SpecifierOver  # defined by geometry.usda
+    stage.GetRootLayer().Save()
+
+
 def write_root_layer(path: Path) -> None:
-    """stage.usda: metadata and subLayers = [capture.usda, geometry.usda] (relative paths)."""
+    """stage.usda: metadata and subLayers = [lighting.usda, capture.usda, geometry.usda] (relative)."""
     from pxr import Usd
 
     stage = Usd.Stage.CreateNew(os.fspath(path))
     _stage_metadata(stage)
-    stage.GetRootLayer().subLayerPaths = ["capture.usda", "geometry.usda"]
+    stage.GetRootLayer().subLayerPaths = ["lighting.usda", "capture.usda", "geometry.usda"]
     stage.SetDefaultPrim(stage.GetPrimAtPath("/Room"))
     stage.WriteFallbackPrimTypes()
+    stage.GetRootLayer().Save()
+
+
+#: The Fig. 13 example (paper section 5.4): virtual objects and a material edit over the result.
+VIRTUAL_OBJECTS_LAYER = "virtual_objects.usda"
+CHROME_BALL_RADIUS = 0.2
+CLAY_BLOB_RADIUS = 0.16
+CHROME = {"diffuseColor": (0.95, 0.95, 0.95), "metallic": 1.0, "roughness": 0.05}
+CLAY = {"diffuseColor": (0.72, 0.55, 0.45), "roughness": 1.0, "specularColor": (0.0, 0.0, 0.0), "useSpecularWorkflow": 1}
+
+
+def floor_spots(view: Pose, radii: tuple[float, ...], margin: float = 0.08) -> list[np.ndarray]:
+    """Centres on the floor for objects of the given radii, side by side between the box and the
+    ``view`` (the relight view looks at the sphere above the box), clear of the box and the walls:
+    moved out from the box towards the camera until every object fits."""
+    box_center = 0.5 * (BOX_MIN + BOX_MAX)
+    towards_camera = np.array([view.center[0] - box_center[0], 0.0, view.center[2] - box_center[2]])
+    towards_camera /= np.linalg.norm(towards_camera)
+    side = np.cross(towards_camera, [0.0, 1.0, 0.0])
+    spacing = 2.6 * max(radii)
+    for distance in np.arange(0.3, 2.5, 0.05):
+        base = box_center + distance * towards_camera
+        spots = [base + (index - (len(radii) - 1) / 2) * spacing * side for index in range(len(radii))]
+        spots = [np.array([p[0], r, p[2]]) for p, r in zip(spots, radii)]
+        if all(_clear(p, r + margin) for p, r in zip(spots, radii)):
+            return spots
+    raise RuntimeError("no free floor spot in front of the box")  # pragma: no cover - constants
+
+
+def _clear(center: np.ndarray, radius: float) -> bool:
+    inside = np.all(center[[0, 2]] - radius > ROOM_MIN[[0, 2]]) and np.all(center[[0, 2]] + radius < ROOM_MAX[[0, 2]])
+    nearest = np.clip(center, BOX_MIN, BOX_MAX)
+    return bool(inside and np.linalg.norm((center - nearest)[[0, 2]]) > radius)
+
+
+def write_virtual_objects_layer(path: Path, view: Pose) -> None:
+    """virtual_objects.usda over ``stage.usdrelight/result.usda``: a chrome ball (UsdGeomSphere) and
+    a clay blob (a Mesh with ``relight:role = "virtual"``) on the floor in front of the relight
+    view, and the estimated box re-bound to clay (a material edit in a stronger layer)."""
+    import trimesh
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+
+    from usdrelight.usd import tokens
+
+    stage = Usd.Stage.CreateNew(os.fspath(path))
+    _stage_metadata(stage)
+    stage.GetRootLayer().subLayerPaths = ["stage.usdrelight/result.usda"]
+    stage.GetRootLayer().documentation = (
+        "Paper Fig. 13: virtual objects (a chrome ball, a clay blob) and an edited material (the box as clay) "
+        "over the processed sample. Process samples/room/stage.usda first, then e.g. "
+        "usdrelight render virtual_objects.usda --camera /Room/Capture/Views/relight --lighting relight -o fig13.exr")
+    UsdGeom.Scope.Define(stage, "/Room/VirtualMaterials")
+    materials = {}
+    for name, inputs in (("Chrome", CHROME), ("Clay", CLAY)):
+        material = UsdShade.Material.Define(stage, f"/Room/VirtualMaterials/{name}")
+        shader = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("PreviewSurface"))
+        shader.CreateIdAttr("UsdPreviewSurface")
+        for key, value in inputs.items():
+            kind = {tuple: Sdf.ValueTypeNames.Color3f, int: Sdf.ValueTypeNames.Int}.get(type(value), Sdf.ValueTypeNames.Float)
+            shader.CreateInput(key, kind).Set(Gf.Vec3f(*value) if isinstance(value, tuple) else value)
+        material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+        materials[name] = material
+    ball_center, blob_center = floor_spots(view, (CHROME_BALL_RADIUS, CLAY_BLOB_RADIUS))
+    UsdGeom.Xform.Define(stage, "/Room/Virtual")
+    ball = UsdGeom.Sphere.Define(stage, "/Room/Virtual/ChromeBall")
+    ball.CreateRadiusAttr(CHROME_BALL_RADIUS)
+    ball.AddTranslateOp().Set(Gf.Vec3d(*map(float, ball_center)))
+    UsdShade.MaterialBindingAPI.Apply(ball.GetPrim()).Bind(materials["Chrome"])
+    blob = trimesh.creation.icosphere(subdivisions=2, radius=CLAY_BLOB_RADIUS)
+    mesh = UsdGeom.Mesh.Define(stage, "/Room/Virtual/ClayBlob")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(np.asarray(blob.vertices, dtype=np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(blob.faces), 3, dtype=np.int32)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(blob.faces, dtype=np.int32).ravel()))
+    mesh.AddTranslateOp().Set(Gf.Vec3d(*map(float, blob_center)))
+    mesh.GetPrim().ApplyAPI(tokens.MATERIAL_API)
+    mesh.GetPrim().CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token, custom=False,
+                                   variability=Sdf.VariabilityUniform).Set(tokens.ROLE_VIRTUAL)
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(materials["Clay"])
+    box = stage.OverridePrim("/Room/Geometry/Box")
+    UsdShade.MaterialBindingAPI.Apply(box).Bind(materials["Clay"])
+    for over in ("/Room", "/Room/Geometry"):  # defined by geometry.usda
+        stage.GetRootLayer().GetPrimAtPath(over).specifier = Sdf.SpecifierOver
     stage.GetRootLayer().Save()

@@ -11,4 +11,5 @@ STAGE_MODULES = (
     "usdrelight.stages.calibrate",
     "usdrelight.stages.radiance",
     "usdrelight.stages.materials",
+    "usdrelight.stages.relight",
 )

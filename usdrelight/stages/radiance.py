@@ -67,7 +67,12 @@ def run(context: StageContext) -> StageReport:
         width = _latlong_width(context.parameters["latlong_width"], probe_view.outline_radius)
         maps = register_probe(caster, scene.face_normals, probe_view, width, width // 2, up_axis=capture.up_axis)
         inside = _check_sphere_center(context, probe, scene, maps)
-        view = _view_image(views.get(probe.input_view)) if probe.input_view else None
+        # Section 5.2.1 fills what the sphere did not see from the paired input view I_i. A relighting
+        # probe's input view is the comparison photograph I_r (section 5.4): using it here would
+        # leak the truth into the relit render that is scored against it, so relighting probes
+        # back-project their own radiance only.
+        fill_from_view = probe.input_view and probe.usage != tokens.USAGE_RELIGHT
+        view = _view_image(views.get(probe.input_view)) if fill_from_view else None
         projected = backproject(scene, caster, probe_view, view, texel_scale=float(context.parameters["texel_scale"]))
         report.previews += _author_maps(context, probe, maps, masked_fraction, inside)
         report.previews += _author_atlas(context, probe, projected)

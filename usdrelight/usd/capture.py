@@ -358,6 +358,12 @@ def _read_mesh(prim: Usd.Prim, problems: list[Problem]) -> MeshData | None:
     return MeshData(where, points_world, triangles, faces, cluster, role)
 
 
+def is_virtual(prim: Usd.Prim) -> bool:
+    """``relight:role = "virtual"``: an object added for relighting, absent from the photographs."""
+    role = prim.GetAttribute(tokens.ROLE)
+    return bool(prim.HasAPI(tokens.MATERIAL_API) and role and role.Get() == tokens.ROLE_VIRTUAL)
+
+
 def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     problems: list[Problem] = []
     capture = Capture(stage, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
@@ -368,6 +374,8 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     for prim in Usd.PrimRange(root):
         if prim.HasAPI(tokens.RADIANCE_PROXY_API):
             continue  # the radiance stage's proxies carry radiance; they are not scene geometry
+        if prim.IsA(UsdGeom.Mesh) and is_virtual(prim):
+            continue  # not in the photographs: only relight and render see it
         if prim.IsA(UsdGeom.Mesh):
             mesh = _read_mesh(prim, problems)
             if mesh is not None:

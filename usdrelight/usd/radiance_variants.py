@@ -46,16 +46,25 @@ def probe_selected(stage: Usd.Stage, probe_path: str) -> Iterator[bool]:
 
     Yields False (and changes nothing) when the stage has no such variant.
     """
-    variant_set = variant_prim(stage).GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
-    name = Sdf.Path(probe_path).name
-    if not variant_set or name not in variant_set.GetVariantNames():
+    with variant_selected(stage, tokens.RADIANCE_VARIANT_SET, Sdf.Path(probe_path).name) as selected:
+        yield selected
+
+
+@contextlib.contextmanager
+def variant_selected(stage: Usd.Stage, variant_set_name: str, variant_name: str) -> Iterator[bool]:
+    """Select ``variant_name`` of the default prim's ``variant_set_name`` in the session layer for
+    the duration of the block, then restore the previous session selection: nothing is authored
+    into any layer on disk. Yields False (and changes nothing) when there is no such variant."""
+    holder = variant_prim(stage)
+    variant_set = holder.GetVariantSets().GetVariantSet(variant_set_name)
+    if not variant_set or variant_name not in variant_set.GetVariantNames():
         yield False
         return
     session = stage.GetSessionLayer()
-    spec = session.GetPrimAtPath(variant_prim(stage).GetPath())
-    previous = spec.variantSelections.get(tokens.RADIANCE_VARIANT_SET) if spec else None
+    spec = session.GetPrimAtPath(holder.GetPath())
+    previous = spec.variantSelections.get(variant_set_name) if spec else None
     with Usd.EditContext(stage, session):
-        variant_set.SetVariantSelection(name)
+        variant_set.SetVariantSelection(variant_name)
     try:
         yield True
     finally:

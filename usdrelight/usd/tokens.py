@@ -69,6 +69,7 @@ MATERIAL_CLUSTER = "relight:materialCluster"
 ROLE = "relight:role"
 ROLE_ESTIMATE = "estimate"
 ROLE_NEUTRAL = "neutral"
+ROLE_VIRTUAL = "virtual"
 
 # --- authored by materials --------------------------------------------------------------------
 MATERIAL_ESTIMATE_API = "RelightMaterialEstimateAPI"
@@ -77,6 +78,28 @@ ESTIMATE_TRIANGLES = "relight:estimate:triangles"
 ESTIMATE_CONVERGENCE_PLOT = "relight:estimate:convergencePlot"
 ESTIMATE_ERROR_IMAGE = "relight:estimate:errorImage"
 ALBEDO_PRIMVAR = "primvars:relight:albedo"
+
+# --- relighting (RelightLightingRigAPI by the user; the rest authored by relight) ----------------
+LIGHTING_RIG_API = "RelightLightingRigAPI"
+LIGHTING_API = "RelightLightingAPI"
+RENDER_API = "RelightRenderAPI"
+LIGHTING_VARIANT_SET = "lighting"
+LIGHTING_SCOPE = "RelightLighting"
+LIGHTING_RENDERS_SCOPE = "Renders"
+LIGHTING_KIND = "relight:lighting:kind"
+LIGHTING_KIND_PROBE = "probe"
+LIGHTING_KIND_RIG = "rig"
+LIGHTING_SOURCE = "relight:lighting:source"
+RENDER_CAMERA = "relight:render:camera"
+RENDER_IMAGE = "relight:render:image"
+RENDER_PREVIEW = "relight:render:preview"
+RENDER_SPP = "relight:render:spp"
+RENDER_RESOLUTION = "relight:render:resolution"
+SCORE_ERROR_IMAGE = "relight:score:errorImage"
+SCORE_ERROR_PREVIEW = "relight:score:errorPreview"
+#: relight:score:<surfaces>:<figure> for surfaces in ("estimated", "neutral").
+SCORE_FIGURE = "relight:score:{surfaces}:{figure}"
+SCORE_FIGURES = ("meanRelativeError", "p95RelativeError", "psnr")
 
 # --- layer metadata (customLayerData keys) -----------------------------------------------------
 WORKING_COLOR_SPACE_KEY = "relight:workingColorSpace"

@@ -1,0 +1,217 @@
+"""The relight stage, the lighting variants, the render command and the Fig. 13 example."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import usdrelight  # noqa: F401  (schemas)
+from pxr import Sdf, Usd, UsdGeom
+
+from usdrelight.cli import main
+from usdrelight.errors import InputError
+from usdrelight.images import compare
+from usdrelight.images.exr import read_exr
+from usdrelight.render import bridge
+from usdrelight.usd import lighting as lighting_usd
+from usdrelight.usd import tokens
+
+VIEWS = ("morning", "evening", "night", "relight")
+LIGHTINGS = {"morning", "evening", "night", "relight", "StudioRig"}
+
+
+def _result(processed_room: Path) -> Path:
+    return processed_room / "stage.usdrelight" / "result.usda"
+
+
+# ---------------------------------------------------------------------------------------------
+# scoring (pure numpy)
+# ---------------------------------------------------------------------------------------------
+
+def test_scores_of_a_known_error():
+    rng = np.random.default_rng(0)
+    photo = rng.uniform(0.2, 1.0, size=(20, 30, 3))
+    rendered = photo * 1.1
+    mask = np.ones(photo.shape[:2], dtype=bool)
+    mask[:5] = False
+    score = compare.score(rendered, photo, mask, np.arange(600).reshape(20, 30))
+    assert score.pixels == 450
+    assert score.mean_relative_error == pytest.approx(0.1, rel=1e-6)  # the error image is float32
+    assert score.p95_relative_error == pytest.approx(0.1, rel=1e-6)
+    assert score.triangle_relative_error == pytest.approx(0.1, rel=1e-9)
+    peak = np.percentile(photo[mask].mean(axis=-1), compare.PSNR_PEAK_PERCENTILE)
+    mse = np.mean((0.1 * photo[mask]) ** 2)
+    assert score.psnr == pytest.approx(10 * np.log10(peak**2 / mse), rel=1e-9)
+    error = compare.relative_error_image(rendered, photo, mask)
+    assert np.isnan(error[:5]).all() and np.allclose(error[5:], 0.1)
+
+
+def test_dark_pixels_are_measured_against_a_floor():
+    photo = np.full((4, 4, 3), 1.0)
+    photo[0, 0] = 0.0  # a black pixel: an absolute error of 0.01 must not become infinite
+    rendered = photo + 0.01
+    error = compare.relative_error_image(rendered, photo, np.ones((4, 4), bool))
+    assert error[0, 0] == pytest.approx(0.03 / (compare.DARK_FLOOR_FRACTION * 3.0))
+    assert error[1, 1] == pytest.approx(0.01)
+
+
+# ---------------------------------------------------------------------------------------------
+# the lighting variants on the processed sample
+# ---------------------------------------------------------------------------------------------
+
+def test_lighting_variants_cover_every_probe_and_rig(processed_room):
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    assert set(lighting_usd.authored_lightings(stage)) == LIGHTINGS
+    variant_set = stage.GetDefaultPrim().GetVariantSets().GetVariantSet(tokens.LIGHTING_VARIANT_SET)
+    assert variant_set.GetVariantSelection() == "relight"  # the relighting probe
+    for name in LIGHTINGS:
+        with lighting_usd.lighting_selected(stage, name) as lighting:
+            expected_kind = tokens.LIGHTING_KIND_RIG if name == "StudioRig" else tokens.LIGHTING_KIND_PROBE
+            assert (lighting.kind, Sdf.Path(lighting.source).name) == (expected_kind, name)
+            for view in VIEWS:
+                render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(view))
+                assert render.HasAPI(tokens.RENDER_API)
+                image = render.GetAttribute(tokens.RENDER_IMAGE).Get()
+                assert read_exr(image.resolvedPath).rgb().shape == (240, 320, 3)
+                assert Path(render.GetAttribute(tokens.RENDER_PREVIEW).Get().resolvedPath).is_file()
+            rig = UsdGeom.Imageable(stage.GetPrimAtPath("/Room/Lighting/StudioRig"))
+            assert rig.ComputeVisibility() == (UsdGeom.Tokens.inherited if name == "StudioRig"
+                                               else UsdGeom.Tokens.invisible)
+
+
+def test_per_lighting_opinions_are_authored_only_inside_the_variants(processed_room):
+    layer = Sdf.Layer.FindOrOpen(os.fspath(processed_room / "stage.usdrelight" / "relight.usda"))
+    outside = []
+
+    def visit(path):
+        if not path.ContainsPrimVariantSelection():
+            outside.append(path)
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    # Outside the variants there is only the default prim's over (variant set + selection).
+    assert [p for p in outside if p != Sdf.Path.absoluteRootPath] == [Sdf.Path("/Room")]
+
+
+def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(processed_room):
+    """Paper section 5.4: the relighting probe's radiance lights the estimated scene; the render of the
+    comparison view is scored against its photograph I_r (never used by any stage)."""
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    with lighting_usd.lighting_selected(stage, "relight"):
+        render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild("relight"))
+        figure = {f"{s}:{f}": render.GetAttribute(tokens.SCORE_FIGURE.format(surfaces=s, figure=f)).Get()
+                  for s in ("estimated", "neutral") for f in tokens.SCORE_FIGURES}
+        image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
+        error = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath)
+    photo = read_exr(processed_room / "images" / "relight_view.exr").rgb()
+    ids = error.channels["triangle"].astype(np.int64)
+    estimated = bridge.estimated_triangles(stage)
+    on_estimated = (ids >= 0) & estimated[np.clip(ids, 0, None)]
+    score = compare.score(image, photo, on_estimated, ids)
+    assert score.mean_relative_error == pytest.approx(figure["estimated:meanRelativeError"], rel=1e-5)
+    # Per triangle (Monte Carlo noise of the render and of the path-traced photo averaged out).
+    # measured: see the README results section
+    assert score.triangle_relative_error < 0.10
+    assert figure["estimated:meanRelativeError"] < 0.5  # per pixel: includes the noise of both images
+    assert figure["neutral:meanRelativeError"] < 0.5
+
+
+# ---------------------------------------------------------------------------------------------
+# the render command
+# ---------------------------------------------------------------------------------------------
+
+def _render(stage_path, out, *extra):
+    return main(["render", os.fspath(stage_path), "--camera", "/Room/Capture/Views/relight", "-o", os.fspath(out),
+                 "--resolution", "48", "36", "--spp", "4", "-q", *extra])
+
+
+def test_render_command_is_deterministic_per_seed(processed_room, tmp_path):
+    result = _result(processed_room)
+    assert _render(result, tmp_path / "a.exr", "--lighting", "relight", "--preview", os.fspath(tmp_path / "a.png")) == 0
+    assert _render(result, tmp_path / "b.exr", "--lighting", "relight") == 0
+    assert _render(result, tmp_path / "c.exr", "--lighting", "relight", "--seed", "1") == 0
+    a, b, c = (read_exr(tmp_path / f"{n}.exr").rgb() for n in "abc")
+    assert a.shape == (36, 48, 3) and (tmp_path / "a.png").is_file()
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+@pytest.mark.parametrize("arguments, message", [
+    (["--lighting", "sunday"], "choose one of: StudioRig, evening, morning, night, relight"),
+    (["--lighting", "relight", "--camera", "/Room/Geometry/Box"], "not a UsdGeomCamera"),
+    (["--lighting", "relight", "--camera", "/Room/Nothing"], "no prim at /Room/Nothing"),
+])
+def test_render_command_bad_input_exits_2_and_writes_nothing(processed_room, tmp_path, capsys, arguments, message):
+    out = tmp_path / "out.exr"
+    assert _render(_result(processed_room), out, *arguments) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_render_command_wants_an_exr(processed_room, tmp_path, capsys):
+    assert _render(_result(processed_room), tmp_path / "out.png", "--lighting", "relight") == 2
+    assert ".exr" in capsys.readouterr().err
+
+
+def test_a_relighting_probe_that_is_not_calibrated_is_reported(processed_room, tmp_path, capsys):
+    layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "uncalibrated.usda"))
+    layer.subLayerPaths = [os.fspath(_result(processed_room))]
+    layer.Save()
+    stage = Usd.Stage.Open(layer)
+    stage.GetPrimAtPath("/Room/Capture/Probes/relight").GetAttribute(tokens.CAMERA_DISTANCE).Block()
+    stage.Save()
+    assert _render(tmp_path / "uncalibrated.usda", tmp_path / "out.exr", "--lighting", "relight") == 2
+    err = capsys.readouterr().err
+    assert "/Room/Capture/Probes/relight" in err and "not calibrated" in err
+
+
+def test_lightings_need_unique_names(tmp_path):
+    stage = Usd.Stage.CreateInMemory()
+    stage.DefinePrim("/World/Probes/key", tokens.LIGHT_PROBE)
+    stage.DefinePrim("/World/Rigs/key", "Xform").ApplyAPI(tokens.LIGHTING_RIG_API)
+    with pytest.raises(InputError, match="two lightings are named 'key'"):
+        lighting_usd.find_lightings(stage)
+
+
+# ---------------------------------------------------------------------------------------------
+# Fig. 13: virtual objects and a material edit over the result
+# ---------------------------------------------------------------------------------------------
+
+def _ids_and_image(stage_path, lighting):
+    stage = Usd.Stage.Open(os.fspath(stage_path))
+    from usdrelight.render import relight
+
+    with lighting_usd.lighting_selected(stage, lighting) as selected:
+        image, ids, _ = relight.render_lighting(stage, selected, "/Room/Capture/Views/relight", 160, 120, 32, seed=2)
+    return image, ids
+
+
+def test_virtual_objects_shadow_the_floor_and_the_edited_box_turns_to_clay(processed_room):
+    edited = processed_room / "virtual_objects.usda"
+    base_image, base_ids = _ids_and_image(_result(processed_room), "StudioRig")
+    image, ids = _ids_and_image(edited, "StudioRig")
+    virtual = ids == bridge.VIRTUAL_ID
+    assert virtual.sum() > 200  # both objects stand in the view
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    offsets = bridge.mesh_offsets(stage)
+    floor = (base_ids >= offsets["/Room/Geometry/Floor"]) & (base_ids < offsets["/Room/Geometry/Ceiling"]) & \
+        (ids == base_ids)
+    # The floor within 3 px of the objects is darker with them: their contact shadows under the
+    # soft box (measured: 0.82-0.86 of the floor without them).
+    near = np.zeros_like(virtual)
+    for dy in range(-3, 4):
+        for dx in range(-3, 4):
+            near |= np.roll(np.roll(virtual, dy, axis=0), dx, axis=1)
+    shadowed = near & floor
+    assert shadowed.sum() > 100
+    assert image[shadowed].mean() < 0.9 * base_image[shadowed].mean()
+    box = (base_ids >= offsets["/Room/Geometry/Box"]) & (base_ids < offsets["/Room/Geometry/CeilingLight"]) & \
+        (ids == base_ids)
+    assert box.sum() > 50
+    base_ratio = base_image[box].mean(axis=0)
+    edited_ratio = image[box].mean(axis=0)
+    # estimated white box ~ (0.82, 0.81, 0.82); clay (0.72, 0.55, 0.45): blue / red drops to ~0.6
+    assert base_ratio[2] / base_ratio[0] > 0.85
+    assert edited_ratio[2] / edited_ratio[0] < 0.75

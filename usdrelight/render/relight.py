@@ -1,0 +1,182 @@
+"""Relit renders (paper section 5.4): a composed stage under one lighting, seen from any camera.
+
+Shared by the relight stage (which renders every input view under every lighting) and the
+``usdrelight render`` command (any camera, any lighting variant of a result stage).
+
+* Probe lighting: ``bridge.build_scene(lights=<probe>)`` with the *neutral* triangles (every
+  triangle not marked ``estimate``) as black emitters textured with the probe's back-projected
+  radiance, and the probe's distant radiance (extrapolated into the directions the sphere did not
+  see as distant) as the environment. Estimated surfaces render with the Material the materials
+  stage bound (the coherent albedo of their cluster, section 5.2.2); virtual objects and material
+  edits in stronger layers render with their own materials.
+* Rig lighting: ``bridge.build_scene(lights="usdlux", light_roots=[<rig>])``: the rig's UsdLux
+  lights only; neutral surfaces reflect with their authored material or the bridge's default.
+
+Renders accumulate ``passes`` independent Mitsuba renders (seed = seed · passes + pass): the
+average of independent box-filtered renders is a render with their summed spp, and each pass
+reports progress. The result is deterministic for a fixed (seed, spp).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+from pxr import Usd, UsdGeom
+
+from usdrelight.errors import InputError, StageOrderError
+from usdrelight.render import bridge
+from usdrelight.usd import tokens
+from usdrelight.usd.lighting import Lighting
+
+#: Samples per pixel of one progressive pass.
+PASS_SPP = 16
+
+
+def check_camera(stage: Usd.Stage, camera: str) -> Usd.Prim:
+    prim = stage.GetPrimAtPath(str(camera)) if str(camera).startswith("/") else Usd.Prim()
+    if not prim:
+        raise InputError(f"no prim at {camera}", where=str(camera), fix="pass the path of a UsdGeomCamera prim")
+    if not prim.IsA(UsdGeom.Camera):
+        raise InputError(f"{camera} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeomCamera",
+                         where=str(camera), fix="pass the path of a UsdGeomCamera prim")
+    camera_schema = UsdGeom.Camera(prim)
+    if not camera_schema.GetFocalLengthAttr().Get() or not camera_schema.GetHorizontalApertureAttr().Get():
+        raise InputError("the camera has no focal length or horizontal aperture", where=str(camera),
+                         fix="author focalLength and horizontalAperture")
+    return prim
+
+
+def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
+    """A probe lighting needs a calibrated, registered probe; a rig needs lights."""
+    prim = stage.GetPrimAtPath(lighting.source)
+    if lighting.kind == tokens.LIGHTING_KIND_PROBE:
+        calibrated = prim.GetAttribute(tokens.CAMERA_DISTANCE)
+        if not calibrated or calibrated.Get() is None:
+            raise StageOrderError(f"lighting '{lighting.name}': the probe is not calibrated", where=lighting.source,
+                                  fix="run 'usdrelight process' (calibrate and radiance) and render its result.usda")
+        atlas = prim.GetAttribute(tokens.RADIANCE_ATLAS)
+        if not atlas or atlas.Get() is None or not atlas.Get().path:
+            raise StageOrderError(f"lighting '{lighting.name}': the probe has no back-projected radiance",
+                                  where=lighting.source, fix="run 'usdrelight process' (radiance stage)")
+    else:
+        from pxr import UsdLux
+
+        lights = [p for p in Usd.PrimRange(prim) if p.HasAPI(UsdLux.LightAPI)]
+        if not lights:
+            raise InputError(f"lighting rig '{lighting.name}' has no UsdLux light under it", where=lighting.source,
+                             fix="add lights under the rig prim, or remove RelightLightingRigAPI")
+        for light in lights:
+            texture = light.GetAttribute("inputs:texture:file")
+            asset = texture.Get() if texture else None
+            if asset is not None and asset.path and not asset.resolvedPath:
+                raise InputError(f"the light's texture file {asset.path} was not found", where=str(light.GetPath()),
+                                 fix="fix inputs:texture:file (relative paths are relative to the layer authoring it)")
+
+
+def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int) -> dict:
+    """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``."""
+    check_camera(stage, camera)
+    check_lighting(stage, lighting)
+    if lighting.kind == tokens.LIGHTING_KIND_PROBE:
+        neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
+        return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
+                                  emitter_triangles=neutral, fill_unseen_sky=True)
+    return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux",
+                              light_roots=[lighting.source])
+
+
+def render_progressive(scene_dict: dict, spp: int, seed: int = 0,
+                       progress: Callable[[str], None] | None = None) -> tuple[np.ndarray, float]:
+    """(H, W, 3) float32 radiance averaged over passes of :data:`PASS_SPP`; and samples per second."""
+    spp = max(1, int(spp))
+    passes = max(1, -(-spp // PASS_SPP))
+    per_pass = [spp // passes + (1 if i < spp % passes else 0) for i in range(passes)]
+    scene = bridge.load_scene(scene_dict)
+    mi = bridge._mi()
+    total, started = None, time.perf_counter()
+    for index, pass_spp in enumerate(per_pass):
+        image = np.array(mi.render(scene, spp=pass_spp, seed=int(seed) * passes + index), dtype=np.float64)[..., :3]
+        total = image * pass_spp if total is None else total + image * pass_spp
+        if progress is not None and passes > 1:
+            progress(f"pass {index + 1}/{passes} ({sum(per_pass[: index + 1])}/{spp} spp)")
+    seconds = time.perf_counter() - started
+    height, width = total.shape[:2]
+    return (total / spp).astype(np.float32), width * height * spp / max(seconds, 1e-9)
+
+
+def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
+                    seed: int = 0, progress: Callable[[str], None] | None = None):
+    """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second).
+
+    Triangle ids: global capture ids, -1 background, :data:`bridge.VIRTUAL_ID` virtual objects.
+    """
+    scene_dict = lighting_scene(stage, lighting, camera, width, height, spp)
+    image, samples_per_second = render_progressive(scene_dict, spp, seed, progress)
+    ids = bridge.render_triangle_ids(scene_dict)
+    return image, ids, samples_per_second
+
+
+def camera_resolution(stage: Usd.Stage, camera: str, width: int | None = None) -> tuple[int, int]:
+    """Default resolution of a camera: its capture image's size if it is an input view, else 640
+    wide with the aperture's aspect."""
+    from usdrelight.images.io import image_size
+
+    prim = check_camera(stage, camera)
+    image = prim.GetAttribute(tokens.IMAGE)
+    if width is None and prim.HasAPI(tokens.CAPTURE_API) and image and image.Get() is not None:
+        asset = image.Get()
+        try:
+            return image_size(asset.resolvedPath or asset.path)
+        except InputError:  # an unreadable photo: fall back to the aperture
+            pass
+    schema = UsdGeom.Camera(prim)
+    aspect = float(schema.GetHorizontalApertureAttr().Get()) / float(schema.GetVerticalApertureAttr().Get() or 1.0)
+    width = int(width or 640)
+    return width, max(1, int(round(width / aspect)))
+
+
+def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: int = 64,
+                resolution: tuple[int, int] | None = None, preview_path=None, seed: int = 0,
+                progress: Callable[[str], None] | None = None) -> dict:
+    """``usdrelight render``: render ``camera`` of a processed stage under a ``lighting`` variant.
+
+    stage_path : ``OUTDIR/result.usda``, or any layer over it (virtual objects, material edits)
+    out_path : the EXR to write (atomically); preview_path : optional PNG (OCIO display view)
+    returns {"width", "height", "spp", "seconds", "samples_per_second", "lighting", "virtual_pixels"}
+    """
+    import os
+    from pathlib import Path
+
+    from usdrelight.images import preview
+    from usdrelight.images.exr import write_exr
+    from usdrelight.usd import layers
+    from usdrelight.usd.lighting import lighting_selected
+
+    out_path = Path(out_path)
+    if out_path.suffix.lower() != ".exr":
+        raise InputError(f"the output must be an .exr file, got '{out_path.name}'", where=os.fspath(out_path),
+                         fix="pass -o NAME.exr (and --preview NAME.png for an 8-bit preview)")
+    if spp < 1:
+        raise InputError(f"--spp must be >= 1, got {spp}", where="usdrelight render")
+    if resolution is not None and (resolution[0] < 1 or resolution[1] < 1):
+        raise InputError(f"--resolution must be positive, got {resolution[0]} {resolution[1]}", where="usdrelight render")
+    stage = layers.open_stage(stage_path, what="result stage")
+    check_camera(stage, camera)
+    width, height = resolution if resolution is not None else camera_resolution(stage, camera)
+    started = time.perf_counter()
+    with lighting_selected(stage, lighting_name) as lighting:
+        if progress is not None:
+            progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
+                     f"{width}x{height} @ {spp} spp")
+        image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height), int(spp),
+                                                         int(seed), progress)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    write_exr(out_path, image)
+    if preview_path is not None:
+        finite = np.all(np.isfinite(image), axis=-1)
+        preview.write_preview_png(preview_path, image, exposure=preview.auto_exposure(image, finite))
+    return {"width": int(width), "height": int(height), "spp": int(spp), "seconds": time.perf_counter() - started,
+            "samples_per_second": samples_per_second, "lighting": lighting.name,
+            "virtual_pixels": int(np.sum(ids == bridge.VIRTUAL_ID))}

@@ -1,0 +1,239 @@
+"""The ``relight`` stage: the estimated scene under every lighting, as USD variants (paper section 5.4).
+
+Lightings (usdrelight/usd/lighting.py): every probe -- the capture conditions (usage ``estimate``:
+the model re-renders its own inputs) and the relighting probes (usage ``relight``: the novel light)
+-- and every UsdLux rig marked with ``RelightLightingRigAPI``.
+
+For each lighting and each input view the stage path-traces the view with Mitsuba through the USD
+bridge (usdrelight/render/relight.py) and writes the render (EXR + PNG). Where the lighting has a
+photograph of that view (a probe's or rig's ``relight:inputView``: for a relighting probe the
+comparison photograph I_r of the paper) it renders at ``score_spp`` and scores the render against
+the photo: the relative error image (EXR + false-colour PNG), its mean and 95th percentile and the
+PSNR, separately over the estimated and the neutral surfaces (usdrelight/images/compare.py), and a
+side-by-side PNG photo | render | error.
+
+Authors, in ``relight.usda`` only: the VariantSet ``lighting`` on the default prim, one variant per
+lighting, each defining ``RelightLighting`` (what lights it) and ``RelightLighting/Renders/<view>``
+(the renders and scores), and hiding the other rigs; the selection (the first relighting probe, else
+the first lighting).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom
+
+from usdrelight.images import compare, ldr, preview
+from usdrelight.images.exr import write_exr
+from usdrelight.images.io import read_image
+from usdrelight.render import bridge, relight
+from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.usd import lighting as lighting_usd
+from usdrelight.usd import tokens
+from usdrelight.usd.radiance_variants import variant_prim
+
+NAME = "relight"
+LAYER = "relight.usda"
+REQUIRES = ("calibrate", "radiance", "materials")
+DEFAULTS = {
+    "spp": 64,  # samples per pixel of the renders of input views without a photograph
+    "score_spp": 256,  # samples per pixel of renders scored against a photograph (less noise)
+    "render_scale": 1.0,  # render resolution relative to each input view's photograph
+    "seed": 0,
+    "preview": True,  # side-by-side photo | render | error PNGs of the scored views
+}
+#: Relative error shown as the top of the false-colour scale.
+ERROR_PREVIEW_MAX = 0.2
+
+
+def run(context: StageContext) -> StageReport:
+    report = StageReport()
+    stage = context.stage
+    lightings = lighting_usd.find_lightings(stage)
+    if not lightings:
+        report.lines.append("no probe and no lighting rig: nothing to relight")
+        return report
+    for lighting in lightings:
+        relight.check_lighting(stage, lighting)
+    if not any(p.HasAPI(tokens.MATERIAL_ESTIMATE_API) for p in Usd.PrimRange(stage.GetPseudoRoot())):
+        context.logger.warning("relight: no estimated material on the stage (did the materials stage estimate "
+                               "anything?): estimated surfaces render with their authored or default material")
+    estimated = bridge.estimated_triangles(stage)
+    views = context.capture.views
+    renders: dict[str, list[dict]] = {}
+    for number, lighting in enumerate(lightings, 1):
+        renders[lighting.name] = []
+        for view in views:
+            scored = lighting.input_view == view.path
+            spp = int(context.parameters["score_spp" if scored else "spp"])
+            width, height = _resolution(view.image_size, float(context.parameters["render_scale"]))
+            context.progress(f"lighting {number}/{len(lightings)} '{lighting.name}': {view.path} "
+                             f"{width}x{height} @ {spp} spp")
+            image, ids, samples_per_second = relight.render_lighting(
+                stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
+                progress=context.progress)
+            entry = {"view": view.path, "spp": spp, "resolution": (width, height),
+                     "samples_per_second": samples_per_second}
+            photo = _photo(view, width, height) if scored else None
+            entry.update(_write_render(context, lighting, view.path, image, photo))
+            if scored:
+                entry.update(_score(context, lighting, view.path, image, photo, ids, estimated))
+                report.lines.append(_score_line(lighting, view.path, entry))
+                report.previews += [entry["comparison_png"]] if entry.get("comparison_png") else []
+            renders[lighting.name].append(entry)
+        report.figures[lighting.name] = {"kind": lighting.kind, "source": lighting.source,
+                                         "renders": [_figures(entry) for entry in renders[lighting.name]]}
+        rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
+        report.lines.append(f"lighting '{lighting.name}' ({lighting.kind} {lighting.source}): {len(views)} view(s), "
+                            f"{np.median(rates) / 1e6:.2f} M samples/s")
+    _author(context, lightings, renders)
+    return report
+
+
+# ------------------------------------------------------------------------------------------------
+# rendering and scoring
+# ------------------------------------------------------------------------------------------------
+
+def _resolution(image_size: tuple[int, int], scale: float) -> tuple[int, int]:
+    width, height = image_size
+    return max(8, int(round(width * scale))), max(8, int(round(height * scale)))
+
+
+def _photo(view, width: int, height: int) -> np.ndarray:
+    """The view's photograph in working-space radiance (exposure undone), at the render's size."""
+    image = read_image(view.image, view.color_space)
+    radiance = np.where(image.valid[..., None], image.rgb * np.float32(2.0 ** -view.exposure), np.nan)
+    if (image.width, image.height) != (width, height):
+        from usdrelight.optics.probe_sampling import bilinear_sample
+
+        ys, xs = np.mgrid[0:height, 0:width]
+        pixels = np.stack([(xs.ravel() + 0.5) * image.width / width, (ys.ravel() + 0.5) * image.height / height], 1)
+        radiance = bilinear_sample(radiance, pixels)[0].reshape(height, width, 3)
+    return radiance.astype(np.float32)
+
+
+def _stem(lighting, view_path: str) -> str:
+    return f"{lighting.name}_{Sdf.Path(view_path).name}"
+
+
+def _write_render(context: StageContext, lighting, view_path: str, image: np.ndarray, photo) -> dict:
+    stem = _stem(lighting, view_path)
+    exr_path, exr_asset = context.asset(f"{stem}.exr")
+    write_exr(exr_path, image)
+    png_path, png_asset = context.asset(f"{stem}.png")
+    # A scored render uses its photo's exposure, so that the two PNGs compare by eye.
+    reference = photo if photo is not None else image
+    exposure = preview.auto_exposure(np.nan_to_num(reference), np.all(np.isfinite(reference), axis=-1))
+    preview.write_preview_png(png_path, image, exposure=exposure)
+    return {"image": exr_asset, "preview": png_asset, "exposure": exposure,
+            "png": context.asset_dir / png_path.name}
+
+
+def _score(context: StageContext, lighting, view_path: str, image, photo, ids, estimated) -> dict:
+    """Relative error image and figures over the estimated and the neutral surfaces."""
+    stem = _stem(lighting, view_path)
+    capture_ids = np.where(ids >= 0, ids, 0)
+    on_scene = (ids >= 0) & (ids < len(estimated))
+    masks = {"estimated": on_scene & estimated[capture_ids], "neutral": on_scene & ~estimated[capture_ids]}
+    scores = {name: compare.score(image, photo, mask, ids) for name, mask in masks.items()}
+    error = compare.relative_error_image(image, photo, on_scene)
+    error_path, error_asset = context.asset(f"{stem}_error.exr")
+    write_exr(error_path, {"Y": error, "triangle": ids.astype(np.float32)})
+    error_png, error_png_asset = context.asset(f"{stem}_error.png")
+    preview.write_false_color_png(error_png, error, vmin=0.0, vmax=ERROR_PREVIEW_MAX, mask=on_scene)
+    entry = {"scores": scores, "error_image": error_asset, "error_preview": error_png_asset}
+    if context.parameters["preview"]:
+        entry["comparison_png"] = _comparison_png(context, stem, photo, image, error, on_scene)
+    return entry
+
+
+def _comparison_png(context: StageContext, stem: str, photo, image, error, mask):
+    """photo | render | relative error (0 - 20 %), one PNG."""
+    finite = np.all(np.isfinite(photo), axis=-1)
+    exposure = preview.auto_exposure(np.nan_to_num(photo), finite)
+    panels = [preview.display_encode(np.nan_to_num(photo), exposure=exposure),
+              preview.display_encode(image, exposure=exposure),
+              np.where(mask[..., None], preview.viridis(np.nan_to_num(error) / ERROR_PREVIEW_MAX), 0.15)]
+    gap = np.ones((photo.shape[0], 4, 3), dtype=np.float32)
+    strip = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
+    path, _ = context.asset(f"{stem}_comparison.png")
+    ldr.write_png(path, np.clip(np.rint(strip * 255.0), 0, 255).astype(np.uint8))
+    return context.asset_dir / path.name
+
+
+def _figures(entry: dict) -> dict:
+    figures = {"view": entry["view"], "spp": entry["spp"], "resolution": list(entry["resolution"]),
+               "samples_per_second": entry["samples_per_second"]}
+    if "scores" in entry:
+        figures["scores"] = {name: score.as_dict() for name, score in entry["scores"].items()}
+    return figures
+
+
+def _score_line(lighting, view_path: str, entry: dict) -> str:
+    parts = []
+    for name, score in entry["scores"].items():
+        parts.append(f"{name} mean {score.mean_relative_error:.1%}, p95 {score.p95_relative_error:.1%}, "
+                     f"PSNR {score.psnr:.1f} dB, per triangle {score.triangle_relative_error:.1%}")
+    return f"lighting '{lighting.name}' vs photo {view_path}: " + "; ".join(parts)
+
+
+# ------------------------------------------------------------------------------------------------
+# authoring: the lighting VariantSet
+# ------------------------------------------------------------------------------------------------
+
+def _author(context: StageContext, lightings, renders: dict) -> None:
+    stage = context.stage
+    holder = variant_prim(stage)
+    rigs = [l for l in lightings if l.kind == tokens.LIGHTING_KIND_RIG]
+    _warn_local_rig_visibility(context, rigs)
+    variant_set = holder.GetVariantSets().AddVariantSet(tokens.LIGHTING_VARIANT_SET)
+    for lighting in lightings:
+        variant_set.AddVariant(lighting.name)
+        variant_set.SetVariantSelection(lighting.name)
+        with variant_set.GetVariantEditContext():
+            scope = UsdGeom.Scope.Define(stage, lighting_usd.lighting_scope(stage)).GetPrim()
+            scope.ApplyAPI(tokens.LIGHTING_API)
+            scope.CreateAttribute(tokens.LIGHTING_KIND, Sdf.ValueTypeNames.Token, custom=False,
+                                  variability=Sdf.VariabilityUniform).Set(lighting.kind)
+            scope.CreateRelationship(tokens.LIGHTING_SOURCE, custom=False).SetTargets([Sdf.Path(lighting.source)])
+            UsdGeom.Scope.Define(stage, lighting_usd.renders_scope(stage))
+            for entry in renders[lighting.name]:
+                _author_render(stage, entry)
+            for rig in rigs:
+                if rig.source != lighting.source:
+                    UsdGeom.Imageable(stage.GetPrimAtPath(rig.source)).CreateVisibilityAttr().Set(
+                        UsdGeom.Tokens.invisible)
+    relighting = [l for l in lightings if l.usage == tokens.USAGE_RELIGHT]
+    variant_set.SetVariantSelection((relighting or lightings)[0].name)
+
+
+def _author_render(stage: Usd.Stage, entry: dict) -> None:
+    prim = UsdGeom.Scope.Define(stage, lighting_usd.renders_scope(stage).AppendChild(Sdf.Path(entry["view"]).name)).GetPrim()
+    prim.ApplyAPI(tokens.RENDER_API)
+    prim.CreateRelationship(tokens.RENDER_CAMERA, custom=False).SetTargets([Sdf.Path(entry["view"])])
+    asset = Sdf.ValueTypeNames.Asset
+    prim.CreateAttribute(tokens.RENDER_IMAGE, asset, custom=False).Set(Sdf.AssetPath(entry["image"]))
+    prim.CreateAttribute(tokens.RENDER_PREVIEW, asset, custom=False).Set(Sdf.AssetPath(entry["preview"]))
+    prim.CreateAttribute(tokens.RENDER_SPP, Sdf.ValueTypeNames.Int, custom=False).Set(int(entry["spp"]))
+    prim.CreateAttribute(tokens.RENDER_RESOLUTION, Sdf.ValueTypeNames.Int2, custom=False).Set(
+        Gf.Vec2i(*map(int, entry["resolution"])))
+    if "scores" not in entry:
+        return
+    prim.CreateAttribute(tokens.SCORE_ERROR_IMAGE, asset, custom=False).Set(Sdf.AssetPath(entry["error_image"]))
+    prim.CreateAttribute(tokens.SCORE_ERROR_PREVIEW, asset, custom=False).Set(Sdf.AssetPath(entry["error_preview"]))
+    for surfaces, score in entry["scores"].items():
+        values = {"meanRelativeError": score.mean_relative_error, "p95RelativeError": score.p95_relative_error,
+                  "psnr": score.psnr}
+        for figure in tokens.SCORE_FIGURES:
+            if np.isfinite(values[figure]):
+                prim.CreateAttribute(tokens.SCORE_FIGURE.format(surfaces=surfaces, figure=figure),
+                                     Sdf.ValueTypeNames.Float, custom=False).Set(float(values[figure]))
+
+
+def _warn_local_rig_visibility(context: StageContext, rigs) -> None:
+    """A rig whose visibility is authored outside the variants cannot be hidden by them."""
+    for rig in rigs:
+        attribute = UsdGeom.Imageable(context.stage.GetPrimAtPath(rig.source)).GetVisibilityAttr()
+        if attribute and attribute.HasAuthoredValue():
+            context.logger.warning("relight: %s authors visibility: the 'lighting' variants cannot hide this rig in "
+                                   "usdview (a local opinion beats a variant's); renders are not affected", rig.source)
