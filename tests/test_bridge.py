@@ -461,3 +461,26 @@ def test_light_roots_keep_only_the_rig_lights(tmp_path):
     image = bridge.render(scene, 256, seed=2)
     irradiance = math.pi * L * 4 * _corner_form_factor(width / 2, height / 2, distance)
     assert image[10:14, 14:18].mean() == pytest.approx(albedo / math.pi * irradiance, rel=MC_TOLERANCE)
+
+
+def test_a_virtual_object_with_an_unsupported_material_renders_the_default_and_warns(tmp_path, caplog):
+    """A MaterialX surface (not UsdPreviewSurface) on a virtual object: the documented fallback,
+    diffuse DEFAULT_ALBEDO, renders ρ L under a constant dome, with a warning naming the material."""
+    import logging
+
+    stage = _stage(tmp_path)
+    material = UsdShade.Material.Define(stage, "/World/Looks/Standard")
+    shader = UsdShade.Shader.Define(stage, "/World/Looks/Standard/Surface")
+    shader.CreateIdAttr("ND_standard_surface_surfaceshader")
+    material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
+    sphere = UsdGeom.Sphere.Define(stage, "/World/Ball")
+    sphere.AddTranslateOp().Set(Gf.Vec3d(0.0, 0.0, -4.0))
+    UsdShade.MaterialBindingAPI.Apply(sphere.GetPrim()).Bind(material)
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(2.0)
+    _camera(stage, "/World/Cam", (0.0, 0.0, 0.0), (0.0, 0.0, -1.0), focal=50.0, aperture=(36.0, 36.0))
+    with caplog.at_level(logging.WARNING):
+        scene = bridge.build_scene(stage, camera="/World/Cam", width=48, height=48, spp=16)
+    assert "/World/Looks/Standard" in caplog.text and "not supported" in caplog.text
+    ids = bridge.render_triangle_ids(scene)
+    image = bridge.render(scene, 16, seed=6)
+    assert image[ids == bridge.VIRTUAL_ID].mean() == pytest.approx(bridge.DEFAULT_ALBEDO[0] * 2.0, rel=MC_TOLERANCE)
