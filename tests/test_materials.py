@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
+import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from usdrelight.samplegen import scoring
@@ -85,8 +87,8 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
                      parameters={"materials.initial_albedo": 0.5, "materials.iterations": 4, "materials.preview": False})
     figures = result.outcomes[0].report.figures
     for name, entry in figures.items():
-        if name == "rerender_error":
-            continue
+        if not isinstance(entry, dict) or "history" not in entry:
+            continue  # not a cluster: rerender_error, iteration_stop, unusable_views
         history = np.asarray(entry["history"])
         assert np.allclose(history[0], 0.5)
         material = reference.GetDefaultPrim().GetChild("RelightMaterials").GetChild(name)
@@ -97,3 +99,185 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
         # both runs render at 64 spp: the small white box (few pixels per triangle) differs by up to
         # 0.006 between the two starts (measured); the walls by < 0.001
         assert np.abs(history[-1] - expected).max() < 0.01
+
+
+# ------------------------------------------------------------------------------------------------
+# bad input (section 7)
+# ------------------------------------------------------------------------------------------------
+
+def _cluster_pixels(sample_dir, view: str, mesh: str) -> np.ndarray:
+    """(H, W) bool: the pixels of ``view`` that see ``mesh`` (the sample's ray-traced truth)."""
+    from usdrelight.images.exr import read_exr
+
+    truth = scoring.load_truth(sample_dir)
+    entry = next(m for m in truth["meshes"] if m["name"] == mesh)
+    triangle = read_exr(sample_dir / "truth" / f"{view}_view_triangle.exr").channels["triangle"]
+    return (triangle >= entry["triangle_offset"]) & (triangle < entry["triangle_offset"] + entry["triangle_count"])
+
+
+def _as_8bit_png(sample_dir, view: str, saturate: np.ndarray) -> None:
+    """Replace the view's EXR with an 8-bit sRGB PNG (exposure compensated), ``saturate`` pixels at 255."""
+    from usdrelight.images import color, ldr
+    from usdrelight.images.io import read_image
+
+    radiance = read_image(sample_dir / "images" / f"{view}_view.exr").rgb
+    scale = 0.9 / float(radiance[~saturate].max())  # nothing else reaches the clipping code value
+    encoded = np.clip(color.from_working(np.ascontiguousarray(radiance * scale, dtype=np.float32), "srgb_tx"), 0, 1)
+    pixels = np.rint(encoded * 255).astype(np.uint8)
+    pixels[saturate] = 255
+    ldr.write_png(sample_dir / "images" / f"{view}_view.png", pixels)
+    layer = Sdf.Layer.FindOrOpen(os.fspath(sample_dir / "capture.usda"))
+    stage = Usd.Stage.Open(layer)
+    prim = stage.GetPrimAtPath(f"/Room/Capture/Views/{view}")
+    prim.GetAttribute(tokens.IMAGE).Set(Sdf.AssetPath(f"./images/{view}_view.png"))
+    prim.GetAttribute(tokens.EXPOSURE).Set(float(np.log2(scale)))  # radiance = pixel * 2^-exposure
+    layer.Save()
+
+
+def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, caplog):
+    """The red wall is black in the morning photo and the white box is saturated in the evening
+    photo (8-bit, clipped): both are named in a warning, those triangles are estimated from the
+    other views or not at all, and the estimates stay close to the truth instead of being dragged
+    to 0 (black) or to a clipped value."""
+    import logging
+
+    from usdrelight.images.exr import read_exr, write_exr
+    from usdrelight.pipeline import process
+
+    sample_dir = sample_copy.parent
+    morning = sample_dir / "images" / "morning_view.exr"
+    rgb = read_exr(morning).rgb().copy()
+    rgb[_cluster_pixels(sample_dir, "morning", "WallLeft")] = 0.0
+    write_exr(morning, np.ascontiguousarray(rgb))
+    _as_8bit_png(sample_dir, "evening", _cluster_pixels(sample_dir, "evening", "Box"))
+
+    with caplog.at_level(logging.WARNING, logger="usdrelight"):
+        result = process(sample_copy, stages=["calibrate", "radiance", "materials"],
+                         parameters={"materials.iterations": 0, "materials.preview": False})
+    report = next(o.report for o in result.outcomes if o.name == "materials")
+    unusable = {(entry["view"], entry["cluster"]): entry for entry in report.figures["unusable_views"]}
+    print(report.figures["unusable_views"])
+    black = unusable[("/Room/Capture/Views/morning", "red_wall")]
+    assert black["triangles"] >= 5 and black["black_pixels"] > 300 and black["saturated_pixels"] == 0
+    saturated = unusable[("/Room/Capture/Views/evening", "white_box")]
+    assert saturated["triangles"] >= 3 and saturated["saturated_pixels"] > 100
+    assert set(unusable) == {("/Room/Capture/Views/morning", "red_wall"), ("/Room/Capture/Views/evening", "white_box")}
+    # not estimated from that view: the night and morning views see most of them well enough
+    assert black["elsewhere"] >= black["triangles"] - 2 and saturated["elsewhere"] >= saturated["triangles"] - 2
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any("/Room/Capture/Views/morning" in w and "'red_wall'" in w and "black" in w for w in warnings), warnings
+    assert any("/Room/Capture/Views/evening" in w and "'white_box'" in w and "saturated" in w for w in warnings)
+
+    truth = scoring.load_truth(sample_dir)
+    for name in ("red_wall", "white_box"):  # (from the other views: within 0.01 and 0.025 here)
+        value = np.asarray(report.figures[name]["albedo"])
+        error = np.abs(value - truth["materials"][name]["albedo"]).max()
+        print(f"{name}: {np.round(value, 4).tolist()} (|error| max {error:.4f})")
+        assert error < 0.03, name
+
+
+def _add_mesh(stage_path: Path, path: str, *, cluster: str | None, role: str | None, api: bool = True) -> None:
+    layer = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / "geometry.usda"))
+    stage = Usd.Stage.Open(layer)
+    mesh = UsdGeom.Mesh.Define(stage, path)
+    mesh.CreatePointsAttr([(0, 0, 0), (0.5, 0, 0), (0, 0.5, 0)])
+    mesh.CreateFaceVertexCountsAttr([3])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2])
+    if api:
+        mesh.GetPrim().ApplyAPI(tokens.MATERIAL_API)
+    if cluster is not None:
+        mesh.GetPrim().CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token).Set(cluster)
+    if role is not None:
+        mesh.GetPrim().CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token, variability=Sdf.VariabilityUniform).Set(role)
+    layer.Save()
+
+
+def _estimate_subset(stage_path: Path) -> None:
+    layer = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / "geometry.usda"))
+    stage = Usd.Stage.Open(layer)
+    subset = UsdGeom.Subset.CreateGeomSubset(UsdGeom.Mesh(stage.GetPrimAtPath("/Set/Geometry/Room")), "Floor",
+                                             UsdGeom.Tokens.face, [0], familyName="relight")
+    subset.GetPrim().ApplyAPI(tokens.MATERIAL_API)
+    subset.GetPrim().CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token).Set(tokens.ROLE_ESTIMATE)
+    layer.Save()
+
+
+ROLE_CONFLICTS = {
+    # (edit, prim named in the message, text)
+    "unknown role token": (lambda p: _add_mesh(p, "/Set/Geometry/Patch", cluster="patch", role="estimated"),
+                           "/Set/Geometry/Patch.relight:role", "unknown role 'estimated'"),
+    "estimate and neutral in one cluster": (lambda p: _add_mesh(p, "/Set/Geometry/Patch", cluster="walls", role="estimate"),
+                                            "/Set/Geometry/Patch", "material cluster 'walls'"),
+    "subset role differs from its mesh": (_estimate_subset, "/Set/Geometry/Room/Floor", "roles and clusters are per mesh"),
+    "role without the schema": (lambda p: _add_mesh(p, "/Set/Geometry/Patch", cluster=None, role="estimate", api=False),
+                                "/Set/Geometry/Patch", "without RelightMaterialAPI"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ROLE_CONFLICTS))
+def test_conflicting_or_unknown_roles_exit_2_before_anything_is_written(case, minimal_capture, capsys):
+    from usdrelight import cli
+    from usdrelight.errors import CaptureError
+    from usdrelight.usd.capture import read_capture
+
+    edit, where, text = ROLE_CONFLICTS[case]
+    edit(minimal_capture)
+    with pytest.raises(CaptureError) as raised:
+        read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    assert where in str(raised.value) and text in str(raised.value)
+    out_dir = minimal_capture.parent / "out"
+    assert cli.main(["process", os.fspath(minimal_capture), "-o", os.fspath(out_dir)]) == 2
+    message = capsys.readouterr().err
+    assert where in message and text in message and " -- " in message  # what to do follows the problem
+    assert not out_dir.exists()
+
+
+def test_iteration_decision():
+    from usdrelight.stages.materials import DIVERGENCE_FACTOR, iteration_decision
+
+    # the scores of the diverging run below: 0.969 (white start), then 19.7
+    assert iteration_decision(0.969, np.inf, 0.005) == "continue"
+    assert iteration_decision(19.7, 0.969, 0.005) == "diverged"
+    assert iteration_decision(0.969 * DIVERGENCE_FACTOR * 0.99, 0.969, 0.005) == "continue"  # noise, not divergence
+    assert iteration_decision(0.004, 0.06, 0.005) == "converged"
+    assert iteration_decision(float("nan"), 0.06, 0.005) == "diverged"
+
+
+def test_a_diverging_iteration_stops_keeps_the_best_iterate_and_says_so(sample_copy, caplog):
+    """A real unstable configuration: every surface but the lamp estimated, all started at albedo 1.
+    The first render is far too bright (a white room inter-reflects), so ρ ← E ρ overshoots far
+    below the truth and the next render is ~20x too dark on the worst cluster (the ceiling, lit
+    only by the other surfaces): the error grows (max |E - 1| 0.97 -> 19.7, measured) and the
+    refinement stops with the best iterate (here the start). Without the guard this run recovers
+    in damped oscillations (0.40, 0.66, 0.57, 0.59 over iterations 3-6): the guard is conservative."""
+    import logging
+
+    from usdrelight.pipeline import process
+
+    layer = Sdf.Layer.FindOrOpen(os.fspath(sample_copy.parent / "geometry.usda"))
+    stage = Usd.Stage.Open(layer)
+    for name in ("Floor", "Ceiling", "WallRight", "WallFront"):
+        stage.GetPrimAtPath(f"/Room/Geometry/{name}").GetAttribute(tokens.ROLE).Set(tokens.ROLE_ESTIMATE)
+    layer.Save()
+    with caplog.at_level(logging.WARNING, logger="usdrelight"):
+        result = process(sample_copy, stages=["calibrate", "radiance", "materials"],
+                         parameters={"materials.initial_albedo": 1.0, "materials.iterations": 3, "materials.tolerance": 0.0,
+                                     "materials.render_spp": 16, "materials.preview": False})
+    report = next(o.report for o in result.outcomes if o.name == "materials")
+    stop = report.figures["iteration_stop"]
+    print(stop)
+    assert stop["status"] == "diverged" and stop["iteration"] == 2 and stop["best_iterate"] == 0
+    assert stop["score"] > 5 * stop["best_score"]
+    assert any("stopped because the error diverged at iteration 2" in line and "kept iterate 0" in line
+               for line in report.lines), report.lines
+    assert any("diverged" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+    # the kept iterate everywhere: history cut after it, the authored material is its value
+    result_stage = Usd.Stage.Open(os.fspath(result.result_path))
+    for name, entry in report.figures.items():
+        if not isinstance(entry, dict) or "history" not in entry:
+            continue
+        assert len(entry["history"]) == 1 and np.allclose(entry["albedo"], 1.0)
+        material = result_stage.GetDefaultPrim().GetChild("RelightMaterials").GetChild(name)
+        assert len(material.GetAttribute(tokens.ESTIMATE_HISTORY).Get()) == 1
+        shader = UsdShade.Shader(material.GetChild("PreviewSurface"))
+        assert np.allclose(shader.GetInput("diffuseColor").Get(), entry["albedo"])

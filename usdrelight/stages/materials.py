@@ -17,7 +17,15 @@ For every surface marked ``relight:role = "estimate"``:
    available (``iterations`` > 0); see usdrelight/render/bridge.py.
 4. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
    w_t ∝ 1/d_t (d_t: distance to the probe that lit it), optionally times 1/(1 + cv_t²) (cv_t:
-   the triangle's relative radiance variation, the variance term the paper suggests).
+   the triangle's relative radiance variation, the variance term the paper suggests); ``equal``
+   weights are the baseline (tests/bench/bench_weighting.py compares them).
+
+Bad input (section 7): pixels of an input view that are saturated, non-finite or black (below
+:data:`BLACK_RELATIVE` of the view's bright pixels) are not used -- a triangle a view shows only
+through such pixels is not estimated from that view, with a warning naming the view and the
+cluster; a rendered iteration that makes the error grow stops the refinement (the best iterate is
+kept and the report says so). Conflicting or unknown roles are rejected by the capture contract
+(usdrelight/usd/capture.py) before any stage runs.
 
 Authors one UsdShade Material per estimated cluster (UsdPreviewSurface ``diffuseColor`` = the
 coherent estimate) bound to its meshes, per-face estimates as the uniform primvar
@@ -30,7 +38,7 @@ from __future__ import annotations
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from usdrelight.errors import StageOrderError
+from usdrelight.errors import InputError, StageOrderError
 from usdrelight.geometry.backprojection import ViewImage
 from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
@@ -50,7 +58,7 @@ DEFAULTS = {
     "hemisphere_samples": 2048,  # importance samples per triangle for eq. 2
     "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
     "patterned_threshold": 0.35,  # relative radiance std above which a triangle is "patterned"
-    "weighting": "distance",  # "distance" (paper) or "distance+variance"
+    "weighting": "distance",  # "distance" (paper), "distance+variance" or "equal" (baseline)
     "iterations": 3,  # rendered refinement passes (section 5.2.1); 0 = initial estimate only
     "tolerance": 0.005,  # stop when max over clusters of |E - 1| is below this
     "render_spp": 64,  # Mitsuba samples per pixel of the re-rendered input views
@@ -59,10 +67,19 @@ DEFAULTS = {
     "seed": 0,
 }
 MATERIALS_SCOPE = "RelightMaterials"
+#: Coherence weightings (section 5.2.2): the paper's 1/d, 1/d with the variance term it suggests,
+#: and equal weights (the baseline of the comparison).
+WEIGHTINGS = ("distance", "distance+variance", "equal")
+#: A view pixel darker than this fraction of the view's 99th-percentile luminance is "black": at the
+#: noise floor of any camera (a 14-bit raw file spans ~1e4 over its noise), no radiance measurement.
+BLACK_RELATIVE = 1e-4
+#: Rec. 709 luminance weights (the working space is linear Rec. 709).
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 def run(context: StageContext) -> StageReport:
     report = StageReport()
+    _check_parameters(context.parameters)
     capture = context.capture
     scene = SceneMesh.from_capture(capture)
     caster = RayCaster(scene)
@@ -77,7 +94,20 @@ def run(context: StageContext) -> StageReport:
         report.lines.append("no 'estimate' probe has an input view: nothing to estimate")
         return report
     observations = [_observe(context, scene, caster, probe, view) for probe, view in pairs]
-    assignment = _assign(observations, estimated, int(context.parameters["min_pixels"]))
+    min_pixels = int(context.parameters["min_pixels"])
+    assignment = _assign(observations, estimated, min_pixels)
+    clusters = _clusters(capture, scene, estimated)
+    unusable = unusable_observations(observations, clusters, assignment, min_pixels)
+    for entry in unusable:
+        message = (f"input view {entry['view']} ({entry['image']}) shows {entry['triangles']} triangle(s) of "
+                   f"cluster '{entry['cluster']}' only through unusable pixels ({entry['saturated_pixels']} "
+                   f"saturated or invalid, {entry['black_pixels']} black): not estimated from this view "
+                   f"({entry['elsewhere']} estimated from another view, {entry['triangles'] - entry['elsewhere']} "
+                   f"left unestimated)")
+        context.logger.warning("materials: %s -- check the photograph's exposure (%s) or reshoot it",
+                               message, tokens.EXPOSURE)
+        report.lines.append(message)
+    report.figures["unusable_views"] = unusable
 
     # ---- initial estimate per triangle (eq. 2) --------------------------------------------------
     albedo = np.full((scene.triangle_count, 3), np.nan)
@@ -94,7 +124,6 @@ def run(context: StageContext) -> StageReport:
         variation[triangles] = observation["variation"][triangles]
         distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
 
-    clusters = _clusters(capture, scene, estimated)
     patterned = variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
     for name, triangles in clusters.items():
@@ -103,9 +132,8 @@ def run(context: StageContext) -> StageReport:
             context.logger.warning("materials: cluster '%s' has no triangle visible in any input view: left "
                                    "unestimated", name)
             continue
-        weights = _weights(distance[usable], extrapolated[usable])
-        if context.parameters["weighting"] == "distance+variance":
-            weights = weights / (1.0 + np.nan_to_num(variation[usable]) ** 2)
+        weights = coherence_weights(context.parameters["weighting"], distance[usable], extrapolated[usable],
+                                    variation[usable])
         coherent[name], kept = coherent_albedo(albedo[usable], weights)
         weights_used[name] = int(kept.sum())
         report.lines.append(f"cluster {name}: albedo {np.round(coherent[name], 4).tolist()} from {int(kept.sum())} "
@@ -113,19 +141,22 @@ def run(context: StageContext) -> StageReport:
                             f"{int(patterned[usable].sum())} patterned)")
         report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
                                 "history": [coherent[name].tolist()]}
-    weights_of = {name: _weights(distance[triangles], extrapolated[triangles]) for name, triangles in clusters.items()}
+    # the same weighting in the rendered iterations as in the initial coherent estimate
+    weights_of = {name: coherence_weights(context.parameters["weighting"], distance[triangles],
+                                          extrapolated[triangles], variation[triangles])
+                  for name, triangles in clusters.items()}
     history = {name: [value] for name, value in coherent.items()}
     iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
-        albedo, history, converged, errors, error_previews = _iterate(
+        albedo, history, stop, errors, error_previews = _iterate(
             context, scene, observations, assignment, albedo, clusters, weights_of, history)
         report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
-        report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s), "
-                            + ("converged" if converged else "stopped at the iteration limit")
+        report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s) kept, {stop['reason']}"
                             + "; median relative error per estimated triangle of the re-rendered views: "
                             + ", ".join(f"{Sdf.Path(path).name} {value:.3f}" for path, value in errors.items()))
         report.figures["rerender_error"] = errors
+        report.figures["iteration_stop"] = stop
     for name, values in history.items():
         report.figures.setdefault(name, {})["history"] = [np.asarray(v).tolist() for v in values]
         report.figures[name]["albedo"] = np.asarray(values[-1]).tolist()
@@ -140,45 +171,78 @@ def run(context: StageContext) -> StageReport:
 # iteration (5.2.1): render, compare, rescale
 # ------------------------------------------------------------------------------------------------
 
+#: A rendered iteration whose error (max over clusters of |E - 1|) exceeds the best one so far by
+#: this factor is diverging (E oscillates, or the renders are too noisy for the update).
+DIVERGENCE_FACTOR = 1.5
+
+
+def iteration_decision(score: float, best_score: float, tolerance: float) -> str:
+    """What the refinement does after measuring an iterate's error ``score`` (section 5.2.1):
+
+    ``"diverged"`` when it exceeds DIVERGENCE_FACTOR times the best error so far (stop, keep the
+    best iterate), ``"converged"`` when it is below ``tolerance`` (stop after this update), else
+    ``"continue"``. A NaN score (no triangle could be compared) counts as diverged.
+    """
+    if not np.isfinite(score) or score > best_score * DIVERGENCE_FACTOR:
+        return "diverged"
+    if score < tolerance:
+        return "converged"
+    return "continue"
+
+
 def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history):
     """ρ ← E ρ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba.
 
     Estimated triangles render as diffuse surfaces with their current albedo; every other triangle
     is a 'black emitter' with its back-projected radiance (section 5.2.1), and the probe's distant
     radiance is the environment. Stops when the clusters' E are all within ``tolerance`` of 1, at
-    the iteration limit, or when the error grows (the best iterate is kept: an oscillating E).
+    the iteration limit, or when the error grows (:func:`iteration_decision`): then the best
+    iterate is kept -- its per-triangle albedo, its coherent values (``history`` is cut after it),
+    its error figures -- and ``stop["reason"]`` says so.
+    returns albedo, history, stop {"reason", "status", ...}, errors {view: median error}, previews
     """
     from usdrelight.render import bridge
 
     parameters = context.parameters
     estimated = assignment >= 0
     neutral = np.flatnonzero(~_estimated_triangles(context.capture, scene))
-    best_albedo, best_score, converged = albedo.copy(), np.inf, False
+    iterations = int(parameters["iterations"])
+    best = {"albedo": albedo.copy(), "score": np.inf, "index": 0, "errors": {}, "renders": {}}
+    stop = {"status": "limit", "reason": f"stopped at the iteration limit ({iterations})"}
     errors: dict = {}
     last_renders: dict = {}
-    for iteration in range(int(parameters["iterations"])):
+    for iteration in range(iterations):
         ratio = np.full((scene.triangle_count, 3), np.nan)
-        errors = {}
+        errors, last_renders = {}, {}
         for index, observation in enumerate(observations):
             triangles = np.flatnonzero(assignment == index)
             if not triangles.size:
                 continue
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
-            rendered, ids, photo = _render_view(context, scene, observation, albedo, neutral, bridge)
-            ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count)
-            last_renders[observation["view"].path] = (rendered, ids, photo, triangles)
+            rendered, ids, photo, photo_usable = _render_view(context, scene, observation, albedo, neutral, bridge)
+            ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
+            last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
             errors[observation["view"].path] = error
         cluster_e = {name: _weighted(ratio[t], weights_of[name][: len(t)]) for name, t in clusters.items()
                      if name in history}
         score = max((float(np.nanmax(np.abs(e - 1.0))) for e in cluster_e.values()), default=0.0)
-        if score > best_score * 1.5:  # diverging (E oscillates): keep the best iterate
-            context.logger.warning("materials: iteration %d diverged (max |E - 1| = %.3f > %.3f): keeping the "
-                                   "best iterate", iteration + 1, score, best_score)
-            albedo = best_albedo
+        decision = iteration_decision(score, best["score"], float(parameters["tolerance"]))
+        if decision == "diverged":
+            context.logger.warning("materials: rendered iteration %d diverged (max |E - 1| = %.3f, best %.3f at "
+                                   "iterate %d): keeping the best iterate -- more render_spp or fewer iterations",
+                                   iteration + 1, score, best["score"], best["index"])
+            stop = {"status": "diverged", "iteration": iteration + 1, "score": score, "best_score": best["score"],
+                    "best_iterate": best["index"],
+                    "reason": f"stopped because the error diverged at iteration {iteration + 1} (max |E - 1| = "
+                              f"{score:.3f} > {DIVERGENCE_FACTOR} x {best['score']:.3f}), kept iterate {best['index']}"}
+            albedo, errors, last_renders = best["albedo"], best["errors"], best["renders"]
+            for name in history:
+                del history[name][best["index"] + 1:]
             break
-        if score < best_score:
-            best_albedo, best_score = albedo.copy(), score
+        if score < best["score"]:
+            best = {"albedo": albedo.copy(), "score": score, "index": iteration, "errors": errors,
+                    "renders": last_renders}
         update = np.where(np.isfinite(ratio) & estimated[:, None], ratio, 1.0)
         albedo = np.clip(albedo * update, 0.0, 1.0)
         for name, triangles in clusters.items():
@@ -187,11 +251,12 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
                 value, _ = coherent_albedo(albedo[usable], weights_of[name][np.isin(triangles, usable)])
                 history[name].append(value)
         context.progress(f"iteration {iteration + 1}: max |E - 1| over clusters = {score:.4f}")
-        if score < float(parameters["tolerance"]):
-            converged = True
+        if decision == "converged":
+            stop = {"status": "converged", "iteration": iteration + 1, "score": score,
+                    "reason": f"converged (max |E - 1| = {score:.4f} < tolerance {float(parameters['tolerance'])})"}
             break
     previews = _error_images(context, last_renders) if parameters["preview"] else []
-    return albedo, history, converged, errors, previews
+    return albedo, history, stop, errors, previews
 
 
 def _error_images(context: StageContext, renders: dict) -> list:
@@ -200,8 +265,8 @@ def _error_images(context: StageContext, renders: dict) -> list:
     from usdrelight.images import preview
 
     paths = []
-    for view_path, (rendered, ids, photo, triangles) in renders.items():
-        mask = np.isin(ids, triangles)
+    for view_path, (rendered, ids, photo, triangles, usable) in renders.items():
+        mask = np.isin(ids, triangles) & usable
         count = max(int(ids.max()) + 1, 1)
         flat = np.where(mask, ids, 0).ravel()
         photo_sum = np.bincount(flat, (photo.sum(axis=-1) * mask).ravel(), count)
@@ -224,7 +289,8 @@ def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, neutral, bridge):
-    """(rendered (h, w, 3), triangle ids (h, w), photo at the same resolution (h, w, 3), valid)."""
+    """(rendered (h, w, 3), triangle ids (h, w), photo at the same resolution (h, w, 3), usable (h, w) bool:
+    the photo's pixels that measure radiance -- not saturated, invalid or black)."""
     view = observation["view"]
     width, height = view.image_size
     scale = float(context.parameters["render_scale"])
@@ -242,9 +308,13 @@ def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, n
     rendered = bridge.render(scene_dict, spp, int(context.parameters["seed"]))
     ids = bridge.render_triangle_ids(scene_dict)
     photo = observation["field"].view.radiance
+    usable = observation["usable"]
     if (render_width, render_height) != (width, height):
         photo = _resample(photo, render_width, render_height)
-    return rendered, ids, photo
+        # a resampled pixel is usable only if every source pixel it blends is
+        usable = _resample(np.repeat(usable[..., None].astype(np.float32), 3, axis=2), render_width,
+                           render_height)[..., 0] > 0.999
+    return rendered, ids, photo, usable
 
 
 def _resample(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -256,10 +326,13 @@ def _resample(image: np.ndarray, width: int, height: int) -> np.ndarray:
     return values.reshape(height, width, 3)
 
 
-def _compare(photo, rendered, ids, triangles, triangle_count):
-    """E per triangle (T, 3) = mean photo / mean render over its pixels; and the mean relative error."""
+def _compare(photo, rendered, ids, triangles, triangle_count, usable=None):
+    """E per triangle (T, 3) = mean photo / mean render over its pixels (the ``usable`` ones: a
+    saturated or black photo pixel measures nothing); and the median relative error."""
     flat_ids = ids.ravel()
     mask = np.isin(flat_ids, triangles)
+    if usable is not None:
+        mask &= usable.ravel()
     pixel_ids = flat_ids[mask]
     count = np.bincount(pixel_ids, minlength=triangle_count)
     ratio = np.full((triangle_count, 3), np.nan)
@@ -344,26 +417,74 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
     origins, directions = pixel_rays_world(pixels, intrinsics, view.camera.camera_rotation, view.camera.camera_center)
     hits = caster.intersect(origins, directions)
-    valid = hits.hit & image.valid.ravel()
+    # pixels that measure radiance (section 7): the reader masks saturated (8-bit clipped),
+    # non-finite and transparent ones; a triangle whose remaining pixels are black on average
+    # (below BLACK_RELATIVE of the view's bright end: a lens cap, a wrong exposure setting, a
+    # blacked-out region) is masked here -- per triangle, not per pixel: single zero pixels are
+    # noise, and dropping them would bias the mean up. Masked pixels are used neither for the
+    # estimate, nor for the comparison with the renders, nor as light in eq. 2.
+    hit_valid = hits.hit & image.valid.ravel()
+    seen = np.bincount(hits.triangle[hits.hit], minlength=scene.triangle_count)
+    saturated = seen - np.bincount(hits.triangle[hit_valid], minlength=scene.triangle_count)
+    black_triangle = black_triangles(radiance.reshape(-1, 3)[hit_valid], hits.triangle[hit_valid],
+                                     scene.triangle_count, radiance[image.valid])
+    dark = np.where(black_triangle, seen - saturated, 0)
+    valid = hit_valid & ~black_triangle[np.where(hits.hit, hits.triangle, 0)]
+    usable = valid.reshape(image.valid.shape) | (image.valid & ~hits.hit.reshape(image.valid.shape))
     triangle = hits.triangle[valid]
     values = radiance.reshape(-1, 3)[valid].astype(np.float64)
     count = np.bincount(triangle, minlength=scene.triangle_count)
     total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
-    luminance = values @ np.array([0.2126, 0.7152, 0.0722])
+    luminance = values @ LUMINANCE
     mean = total / np.maximum(count, 1)[:, None]
     mean_luminance = np.bincount(triangle, luminance, scene.triangle_count) / np.maximum(count, 1)
     square = np.bincount(triangle, luminance**2, scene.triangle_count) / np.maximum(count, 1)
     std = np.sqrt(np.maximum(square - mean_luminance**2, 0.0))
     variation = np.where(mean_luminance > 0, std / np.maximum(mean_luminance, 1e-12), np.inf)
-    field = RadianceField(scene, caster, ViewImage(radiance, image.valid, intrinsics, view.camera.camera_rotation,
+    field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
                                                    view.camera.camera_center),
                           _atlas(context, scene, probe), _distant(context, probe, context.capture.up_axis))
     # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
     # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar)
     radiance_mean = np.where((count >= 1)[:, None], mean, _proxy_triangle_radiance(context, scene, probe))
-    power = np.nan_to_num(radiance_mean @ np.array([0.2126, 0.7152, 0.0722])) * scene.areas
+    power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
     return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation, "field": field,
-            "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0)}
+            "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
+            "seen": seen, "saturated": saturated, "black": dark}
+
+
+def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: int,
+                    view_values: np.ndarray) -> np.ndarray:
+    """(T,) bool: triangles whose mean luminance over their (valid) pixels ``values`` (n, 3) is at
+    most BLACK_RELATIVE of the 99th percentile of the view's valid pixels ``view_values`` (m, 3) --
+    in an all-black view, every triangle it sees."""
+    view_luminance = view_values @ LUMINANCE.astype(view_values.dtype)
+    bright = max(float(np.percentile(view_luminance, 99)), 0.0) if view_luminance.size else 0.0
+    count = np.bincount(triangle, minlength=triangle_count)
+    mean = np.bincount(triangle, values @ LUMINANCE, triangle_count) / np.maximum(count, 1)
+    return (count > 0) & (mean <= BLACK_RELATIVE * bright)
+
+
+def unusable_observations(observations: list[dict], clusters: dict, assignment: np.ndarray,
+                          min_pixels: int) -> list[dict]:
+    """Per (view, cluster): the estimated triangles the view shows with at least ``min_pixels``
+    pixels, but with fewer than ``min_pixels`` usable ones, mostly because the others are
+    saturated, invalid or black: the view cannot estimate them. ``elsewhere``: how many of them
+    another view estimates."""
+    found = []
+    for observation in observations:
+        seen, usable = observation["seen"], observation["count"]
+        unusable = observation["saturated"] + observation["black"]
+        for name, triangles in clusters.items():
+            lost = triangles[(seen[triangles] >= min_pixels) & (usable[triangles] < min_pixels)
+                             & (unusable[triangles] >= 0.5 * seen[triangles])]
+            if not lost.size:
+                continue
+            found.append({"view": observation["view"].path, "image": str(observation["view"].image), "cluster": name,
+                          "triangles": int(lost.size), "elsewhere": int(np.sum(assignment[lost] >= 0)),
+                          "saturated_pixels": int(observation["saturated"][lost].sum()),
+                          "black_pixels": int(observation["black"][lost].sum())})
+    return found
 
 
 def _assign(observations: list[dict], estimated: np.ndarray, min_pixels: int) -> np.ndarray:
@@ -478,6 +599,30 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
         estimate = np.pi * observation["mean"][triangles] / incoming
     estimate[known < 0.5] = np.nan  # less than half the hemisphere known: no estimate
     return estimate
+
+
+def _check_parameters(parameters: dict) -> None:
+    if parameters["weighting"] not in WEIGHTINGS:
+        raise InputError(f"unknown weighting {parameters['weighting']!r}", where="materials.weighting",
+                         fix="use one of " + ", ".join(repr(w) for w in WEIGHTINGS))
+
+
+def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.ndarray,
+                      variation: np.ndarray) -> np.ndarray:
+    """Per-triangle weights of the coherent estimate (section 5.2.2) for one of WEIGHTINGS.
+
+    ``distance``: the paper's w_t ∝ 1/d_t times the extrapolated-sky factor (:func:`_weights`);
+    ``distance+variance``: also 1/(1 + cv_t²), cv_t the triangle's relative radiance variation (the
+    paper: "the per triangle BRDF estimate is less accurate for triangles with a large texture
+    variance"); ``equal``: 1 (the plain mean, the baseline).
+    """
+    if weighting == "equal":
+        return np.ones(len(distance))
+    weights = _weights(distance, extrapolated)
+    if weighting == "distance+variance":
+        spread = np.clip(np.nan_to_num(variation, nan=0.0, posinf=1e3), 0.0, 1e3)
+        weights = weights / (1.0 + spread**2)
+    return weights
 
 
 def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:

@@ -364,6 +364,68 @@ def is_virtual(prim: Usd.Prim) -> bool:
     return bool(prim.HasAPI(tokens.MATERIAL_API) and role and role.Get() == tokens.ROLE_VIRTUAL)
 
 
+#: The values of ``relight:role`` (the schema's allowedTokens).
+ROLES = (tokens.ROLE_ESTIMATE, tokens.ROLE_NEUTRAL, tokens.ROLE_VIRTUAL)
+
+
+def _material_opinion(prim: Usd.Prim) -> tuple[str | None, str | None, bool]:
+    """(authored materialCluster or None, role or None, RelightMaterialAPI applied) of a Mesh or
+    GeomSubset; the role is the schema's fallback ('neutral') when the API is applied unauthored."""
+    applied = prim.HasAPI(tokens.MATERIAL_API)
+    cluster = _authored(prim, tokens.MATERIAL_CLUSTER)
+    role = _authored(prim, tokens.ROLE)
+    if applied and role is None:
+        role = tokens.ROLE_NEUTRAL
+    return cluster, role, applied
+
+
+def _check_roles(root: Usd.Prim, meshes: list[MeshData], problems: list[Problem]) -> None:
+    """Roles and material clusters (paper section 5.1) that cannot be honoured are errors, found
+    before any stage runs: an unknown role token (e.g. a typo, which would silently make a surface
+    neutral), a role or cluster authored without RelightMaterialAPI (ignored by USD readers of the
+    schema), a GeomSubset whose role or cluster differs from its mesh's (roles are per mesh), and a
+    material cluster with both 'estimate' and 'neutral' meshes (one material, two contradicting
+    instructions: estimate it, or treat it as known emitted radiance)."""
+    for prim in Usd.PrimRange(root):
+        is_subset = prim.IsA(UsdGeom.Subset)
+        if not (prim.IsA(UsdGeom.Mesh) or is_subset) or prim.HasAPI(tokens.RADIANCE_PROXY_API):
+            continue
+        where = str(prim.GetPath())
+        cluster, role, applied = _material_opinion(prim)
+        if not applied and (cluster is not None or role is not None):
+            problems.append(Problem(where, f"{tokens.ROLE} / {tokens.MATERIAL_CLUSTER} authored without "
+                                           f"{tokens.MATERIAL_API}: the opinion is ignored (the surface is neutral)",
+                                    f'apply the schema (prepend apiSchemas = ["{tokens.MATERIAL_API}"]) or remove the '
+                                    "attributes"))
+            continue
+        if role is not None and role not in ROLES:
+            problems.append(Problem(f"{where}.{tokens.ROLE}", f"unknown role '{role}'",
+                                    "use one of " + ", ".join(f"'{r}'" for r in ROLES)))
+            continue
+        if is_subset and applied:
+            mesh_prim = prim.GetParent()
+            mesh_cluster, mesh_role, _ = _material_opinion(mesh_prim)
+            mesh_role = mesh_role or tokens.ROLE_NEUTRAL
+            if role != mesh_role or (cluster is not None and cluster != mesh_cluster):
+                problems.append(Problem(
+                    where, f"GeomSubset has role '{role}' / cluster '{cluster}' but its mesh {mesh_prim.GetPath()} "
+                           f"has role '{mesh_role}' / cluster '{mesh_cluster}': roles and clusters are per mesh",
+                    "split the faces into their own Mesh with that role and cluster, or remove the subset's "
+                    f"{tokens.ROLE} / {tokens.MATERIAL_CLUSTER}"))
+    roles_of: dict[str, dict[str, str]] = {}
+    for mesh in meshes:
+        if mesh.material_cluster is not None and mesh.role in (tokens.ROLE_ESTIMATE, tokens.ROLE_NEUTRAL):
+            roles_of.setdefault(mesh.material_cluster, {}).setdefault(mesh.role, mesh.path)
+    for cluster, paths in roles_of.items():
+        if len(paths) > 1:
+            problems.append(Problem(
+                paths[tokens.ROLE_ESTIMATE],
+                f"material cluster '{cluster}' has role 'estimate' here but 'neutral' on "
+                f"{paths[tokens.ROLE_NEUTRAL]}: one material cannot be both estimated and known radiance",
+                f"give both meshes the same {tokens.ROLE}, or put the neutral one in another "
+                f"{tokens.MATERIAL_CLUSTER}"))
+
+
 def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     problems: list[Problem] = []
     capture = Capture(stage, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
@@ -388,6 +450,7 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
             view = _read_view(prim, problems)
             if view is not None:
                 capture.views.append(view)
+    _check_roles(root, capture.meshes, problems)
     if not capture.meshes:
         problems.append(Problem(str(stage.GetRootLayer().identifier), "the stage has no UsdGeomMesh with faces",
                                 "sublayer the scene geometry into the stage"))
