@@ -80,10 +80,13 @@ def _author_outline(stage_path, truth, rng, noise_px=0.3):
 @pytest.mark.parametrize("outline", ["authored", "fitted"])
 def test_noise_and_outliers_are_handled_and_refinement_beats_the_paper(placement_sample, tmp_path, outline):
     """1 px click noise + 2 gross outliers (32 clicks). With a hand-measured outline (the usual
-    workflow for noisy clicks) the centre error measured 1.5-13 mm (the issue's target is 1 cm; the
-    worst case is a probe near a corner whose clicks constrain D poorly); without one, the cone is
-    fitted to the noisy clicks and D is less constrained (measured 4-66 mm). The bounds are those
-    measured figures with a margin, not the target."""
+    workflow for noisy clicks) the centre error measured 4-15 mm; without one, the cone is fitted
+    to the noisy clicks and D is less constrained (measured 10-24 mm). These are at the Cramér–Rao
+    bound of these captures (registration.sphere_center_lower_bound, 30 good clicks on 384² probes,
+    sphere ~133 px in radius): √trace Cov(S) = 6-12 mm with an outline known to 0.3 px (4.6-8.7 mm
+    were it exact), 8-30 mm without; the pipeline's RMS over 20 noise draws per probe was within
+    ~10 % of it. So the issue's 1 cm target is not reachable on every probe at 1 px of noise. The
+    bounds below are the measured figures with a margin, not the target."""
     copy = tmp_path / "noisy"
     shutil.copytree(placement_sample.parent, copy)
     stage_path = copy / placement_sample.name

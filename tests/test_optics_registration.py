@@ -21,6 +21,7 @@ from usdrelight.optics.registration import (
     linear_registration,
     ransac_registration,
     refine_registration,
+    sphere_center_lower_bound,
 )
 
 SPHERE_RADIUS = 0.05                                    # m
@@ -80,9 +81,10 @@ def calibrate(probe, **kwargs):
                            outline=probe["outline"], **kwargs)
 
 
-def noisy_probe(seed: int, noise_px: float = 1.0, outliers=(3, 11)):
+def noisy_probe(seed: int, noise_px: float = 1.0, outliers=(3, 11), draw: int = 0):
+    """make_probe(seed) with Gaussian click noise and gross outliers; ``draw`` > 0: another noise draw."""
     probe = make_probe(seed)
-    rng = np.random.default_rng(seed + 1000)
+    rng = np.random.default_rng(seed + 1000 if draw == 0 else [seed, draw])
     image_points = probe["image_points"] + rng.normal(0.0, noise_px, probe["image_points"].shape)
     for index in outliers:                                  # gross outliers: another pixel on the sphere
         shift = rng.uniform(40, 80) * np.array([np.cos(index), np.sin(index)])
@@ -264,8 +266,118 @@ def test_without_an_outline_noise_and_outliers_are_still_handled():
     result = calibrate_probe(probe["scene_points"], noisy, probe["intrinsics"], SPHERE_RADIUS)
     assert not result.inliers[2] and not result.inliers[9]
     # Without the photo's outline, 1 px of click noise leaves D and the sphere's direction less
-    # constrained (measured 5-28 mm); the calibrate stage then locates the rim in the photo.
+    # constrained: the Cramér–Rao bound for these 18 clicks is ~16 mm RMS (see test_lower_bound_*).
     assert np.linalg.norm(result.sphere_center - probe["sphere_center"]) < 0.03
+
+
+# ---- the bound, and reaching it ---------------------------------------------------------------
+
+
+def _good_clicks(probe, outliers=(3, 11)):
+    return np.setdiff1d(np.arange(len(probe["scene_points"])), outliers)
+
+
+def _numeric_lower_bound(probe, points, outline_exact):
+    """Independent CRB: central differences of the Alhazen projection w.r.t. the world pose
+    (camera rotation, camera centre, sphere centre; with an exact outline the sphere's camera-space
+    position is fixed, C = S − R_c s_cam), 1 px noise."""
+    from usdrelight.optics.registration import _rotation_vectors_to_matrices
+
+    rotation0, camera0, center0 = probe["camera_rotation"], probe["camera_center"], probe["sphere_center"]
+    sphere_camera = rotation0.T @ (center0 - camera0)
+
+    def pixels(x):
+        rotation = rotation0 @ _rotation_vectors_to_matrices(x[None, :3])[0]
+        center = center0 + x[-3:]
+        camera = center - rotation @ sphere_camera if outline_exact else camera0 + x[3:6]
+        values, valid = scene_points_to_pixels(points, probe["intrinsics"], rotation, camera, center, SPHERE_RADIUS)
+        assert valid.all()
+        return values.ravel()
+
+    size = 6 if outline_exact else 9
+    step = 1e-7
+    jacobian = np.stack([(pixels(step * e) - pixels(-step * e)) / (2 * step) for e in np.eye(size)], axis=1)
+    return np.linalg.inv(jacobian.T @ jacobian)[-3:, -3:]
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_lower_bound_matches_an_independent_numeric_bound(seed):
+    probe = make_probe(seed)
+    points = probe["scene_points"][_good_clicks(probe)]
+    arguments = (points, probe["intrinsics"], probe["camera_rotation"], probe["camera_center"], probe["sphere_center"],
+                 SPHERE_RADIUS)
+    exact = sphere_center_lower_bound(*arguments, outline_std_px=0.0)
+    free = sphere_center_lower_bound(*arguments, outline_std_px=None)
+    np.testing.assert_allclose(exact, _numeric_lower_bound(probe, points, True), rtol=1e-4, atol=1e-12)
+    np.testing.assert_allclose(free, _numeric_lower_bound(probe, points, False), rtol=1e-4, atol=1e-12)
+    partial = sphere_center_lower_bound(*arguments, outline_std_px=0.2)
+    rms = [1e3 * np.sqrt(np.trace(c)) for c in (exact, partial, free)]
+    print(f"seed {seed}: CRB √trace, 18 clicks at 1 px: exact outline {rms[0]:.2f} mm, outline to 0.2 px "
+          f"{rms[1]:.2f} mm, no outline {rms[2]:.2f} mm")
+    assert rms[0] < rms[1] < rms[2]
+    # scales with the click noise
+    np.testing.assert_allclose(sphere_center_lower_bound(*arguments, noise_px=2.0, outline_std_px=None), 4 * free)
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    """The LM's analytic Jacobian (implicit differentiation of the reflection point) against
+    central differences of its own residuals, all 9 parameters and both priors."""
+    from usdrelight.optics.registration import _PoseModel, _PoseState
+    from usdrelight.optics.mirror_sphere import tangent_half_angle
+
+    probe = make_probe(2)
+    rotation = probe["camera_rotation"]
+    offset = rotation.T @ (probe["sphere_center"] - probe["camera_center"])
+    distance = float(np.linalg.norm(offset))
+    # a pose a little off the truth, and an observed outline a little off too: priors non-zero
+    state = _PoseState(rotation, probe["sphere_center"] + 0.003, distance * 1.01, offset / distance)
+    observed_axis = state.axis + np.array([0.002, -0.001, 0.0])
+    model = _PoseModel(probe["scene_points"], probe["image_points"], probe["intrinsics"], SPHERE_RADIUS, True, True,
+                       float(tangent_half_angle(distance, SPHERE_RADIUS)), observed_axis / np.linalg.norm(observed_axis),
+                       5.0)
+    residuals, valid, cache = model.evaluate(state)
+    assert valid.all()
+    analytic = model.jacobian(state, cache)
+    step = 1e-7
+    numeric = np.stack([(model.evaluate(model.step(state, step * e))[0] - model.evaluate(model.step(state, -step * e))[0])
+                        / (2 * step) for e in np.eye(model.size)], axis=1)
+    assert analytic.shape == numeric.shape == (2 * len(probe["scene_points"]) + 3, 9)
+    np.testing.assert_allclose(analytic, numeric, rtol=1e-5, atol=1e-5 * np.abs(numeric).max())
+
+
+def test_refined_estimate_reaches_the_bound():
+    """Monte Carlo over 40 noise draws (1 px, 2 gross outliers): the pipeline's RMS centre error is
+    the Cramér–Rao bound's (an efficient estimator), every outlier is flagged, and the reported
+    uncertainty agrees with the bound."""
+    probe = noisy_probe(1)
+    bound = sphere_center_lower_bound(probe["scene_points"][_good_clicks(probe)], probe["intrinsics"],
+                                      probe["camera_rotation"], probe["camera_center"], probe["sphere_center"],
+                                      SPHERE_RADIUS, outline_std_px=0.0)
+    errors, stds = [], []
+    for draw in range(1, 41):
+        probe = noisy_probe(1, draw=draw)
+        result = calibrate(probe)
+        assert not result.inliers[3] and not result.inliers[11] and result.inliers.sum() >= 17
+        errors.append(result.sphere_center - probe["sphere_center"])
+        stds.append(result.sphere_center_std)
+    rms = np.sqrt(np.mean(np.sum(np.square(errors), axis=1)))
+    print(f"RMS centre error {rms * 1e3:.2f} mm over 40 draws; Cramér–Rao bound {np.sqrt(np.trace(bound)) * 1e3:.2f} mm")
+    assert 0.75 < rms / np.sqrt(np.trace(bound)) < 1.3                   # 40 draws: ±11 % (1σ) on the RMS
+    np.testing.assert_allclose(np.median(stds, axis=0), np.sqrt(np.diag(bound)), rtol=0.35)
+
+
+@pytest.mark.parametrize("use_outline", [True, False])
+def test_harder_noise_and_more_outliers(use_outline):
+    """1.5 px noise and 4 gross outliers of 20 (inlier threshold 4σ = 6 px): every outlier flagged
+    and no good click lost, in every draw. The previous RANSAC (minimal 6-point exact-line samples,
+    its final re-fit unchecked) failed on 5 of 36 such draws with the outline and 12 without,
+    including those below."""
+    for seed, draw in [(2, 3), (3, 2), (5, 1), (7, 1), (10, 2)]:
+        probe = noisy_probe(seed, noise_px=1.5, outliers=(3, 5, 11, 17), draw=draw)
+        result = calibrate_probe(probe["scene_points"], probe["image_points"], probe["intrinsics"], SPHERE_RADIUS,
+                                 outline=probe["outline"] if use_outline else None, ransac_threshold_px=6.0)
+        assert np.array_equal(np.flatnonzero(~result.inliers), [3, 5, 11, 17]), (seed, draw)
+        assert np.linalg.norm(result.sphere_center - probe["sphere_center"]) < 0.06
 
 
 def _exact_pixels(probe, scene_points):
