@@ -9,7 +9,8 @@ less), in one run on the same machine:
   Aberth and the companion-eigenvalue quartic solvers;
 * solve_plane_angles for the same N (c, ρ, δ), Halley and Aberth;
 * the radiance-stage case: one camera and one sphere, the 2048 x 1024 directions of a lat-long
-  map at random distances (2.1 M points);
+  map at random distances (2.1 M points), by solve_reflection_points and by solve_plane_cosines
+  (the plane form that the registration pipeline calls: cos δ and sin δ per direction, no δ);
 * scene_points_to_pixels for N points (solve + facing test + projection);
 * the forward model reflect_pixels for N pixels (ray–sphere intersection and reflection);
 * a per-point baseline: np.roots on (Q), root selection and the same Newton polish, in a Python
@@ -23,7 +24,13 @@ import time
 
 import numpy as np
 
-from usdrelight.optics.alhazen import _newton_polish, scene_points_to_pixels, solve_plane_angles, solve_reflection_points
+from usdrelight.optics.alhazen import (
+    _newton_polish,
+    scene_points_to_pixels,
+    solve_plane_angles,
+    solve_plane_cosines,
+    solve_reflection_points,
+)
 from usdrelight.optics.camera import Intrinsics, look_at_rotation
 from usdrelight.optics.mirror_sphere import reflect_pixels
 
@@ -125,6 +132,18 @@ def main() -> None:
     figures["lat-long 2048x1024, one camera"] = seconds * n / latlong.shape[0]
     _report("lat-long 2048x1024, one camera [halley]", seconds, cpu, latlong.shape[0],
             f" visible {valid.mean():.3f}, fallbacks {info['fallbacks']}")
+    distance = np.linalg.norm(latlong, axis=1)
+    to_camera = probe_camera / np.linalg.norm(probe_camera)
+    cos_delta = latlong @ to_camera / distance
+    sin_delta = np.linalg.norm(np.cross(latlong, to_camera), axis=1) / distance
+    info = {}
+    seconds, cpu, (_, _, valid_plane) = _timed(
+        lambda: solve_plane_cosines(np.linalg.norm(probe_camera), distance, cos_delta, sin_delta, info=info), repeats=5
+    )
+    figures["lat-long 2048x1024, solve_plane_cosines"] = seconds * n / latlong.shape[0]
+    _report("lat-long 2048x1024, solve_plane_cosines", seconds, cpu, latlong.shape[0],
+            f" visible {valid_plane.mean():.3f}, fallbacks {info['fallbacks']}, "
+            f"same decisions: {np.array_equal(valid_plane, valid)}")
 
     # one probe camera for the projection and the forward model
     sphere, radius = np.zeros(3), 1.0

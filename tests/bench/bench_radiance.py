@@ -13,6 +13,13 @@ stage is needed) and times, in the same run:
 
 Prints seconds per step, the ratio (registration core / naive unwarp), Alhazen solves/s, rays/s and
 the peak memory (ru_maxrss). Timings never gate tests: the machine is shared and noisy.
+
+The registration runs all its steps chunk by chunk (a few lat-long rows at a time) on
+``--threads`` threads (default: all cores), so a step's line is its thread-seconds summed over the
+chunks divided by the number of threads -- its share of the wall time; the steps add up to about
+the core's wall time. Both the baseline and the core are also given in process CPU seconds, which a
+machine busy with other work disturbs less than the wall clock (the ratio of the wall times is the
+one the issue asks for). ``--threads 1`` gives each step's plain single-core cost.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from usdrelight.geometry import probe_registration
 from usdrelight.geometry.probe_registration import ProbeView, grid_directions, naive_unwarp, register_probe
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
@@ -68,26 +76,31 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=2048)
     parser.add_argument("--probe-size", type=int, default=1024)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="pipeline threads (default: all cores)")
     args = parser.parse_args()
+    if args.threads is not None:
+        probe_registration.PIPELINE_THREADS = max(1, args.threads)
     width, height = args.width, args.width // 2
     probe, scene = _probe(args.probe_size)
     caster = RayCaster(scene)
     print(f"{width}x{height} lat-long from a {args.probe_size}² probe; {scene.triangle_count} triangles; "
-          f"ray casting: {caster.backend}")
+          f"ray casting: {caster.backend}; {probe_registration.PIPELINE_THREADS} pipeline thread(s)")
 
-    naive_times, core_times, steps = [], [], []
+    naive_times, core_times, naive_cpu, core_cpu, steps = [], [], [], [], []
     for _ in range(args.repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         # a competent vectorized baseline: separable direction grid (sines/cosines per row and column),
         # threaded cache-sized bilinear chunks -- the same building blocks the registration uses
         directions = grid_directions(width, height)
         naive_unwarp(probe, directions)
         naive_times.append(time.perf_counter() - start)
+        naive_cpu.append(time.process_time() - start_cpu)
 
         timings: dict = {}
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         register_probe(caster, scene.face_normals, probe, width, height, naive=False, distortion=False, timings=timings)
         core_times.append(time.perf_counter() - start)
+        core_cpu.append(time.process_time() - start_cpu)
         full: dict = {}
         register_probe(caster, scene.face_normals, probe, width, height, timings=full)
         steps.append({**timings, "naive": full["naive"], "distortion": full["distortion"]})
@@ -95,8 +108,9 @@ def main() -> None:
     naive_s, core_s = min(naive_times), min(core_times)
     best = {key: min(s[key] for s in steps) for key in steps[0]}
     n = width * height
-    print(f"naive unwarp (baseline)           : {naive_s:7.3f} s")
-    print(f"registration core                 : {core_s:7.3f} s  = {core_s / naive_s:5.2f} x the naive unwarp")
+    print(f"naive unwarp (baseline)           : {naive_s:7.3f} s  (CPU {min(naive_cpu):6.3f} s)")
+    print(f"registration core                 : {core_s:7.3f} s  = {core_s / naive_s:5.2f} x the naive unwarp  "
+          f"(CPU {min(core_cpu):6.3f} s)")
     for key in ("position_map", "alhazen", "occlusion", "resampling", "naive", "distortion"):
         print(f"  {key:<32}: {best[key]:7.3f} s")
     print(f"Alhazen solves/s                  : {n / best['alhazen'] / 1e6:7.2f} M/s")

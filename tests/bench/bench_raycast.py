@@ -8,6 +8,9 @@ lets some rays out) and times, in one run on the same machine:
 
 * ``RayCaster(backend="embree").intersect`` (closest hit, float64 refinement included) and
   ``occluded`` (segments to 1 m) on all the rays;
+* the coordinate-row queries ``closest_hit_rows`` / ``occluded_rows`` (float32 distances, no
+  refinement) as the radiance pipeline calls them: chunks of 16384 rays, one call per chunk, on
+  all cores -- essentially Embree's own tracing time, the floor of the registration's ray casting;
 * the numpy backend on the first ``--baseline-rays`` rays, as the same-run baseline (rays/s);
 
 then prints absolute rays/s and the Embree / numpy ratio, and checks that both backends agree on
@@ -17,7 +20,9 @@ the baseline rays.
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -67,6 +72,19 @@ def main() -> None:
     build_seconds, embree = _timed(lambda: RayCaster(scene, backend="embree"), 1)
     intersect_seconds, hits = _timed(lambda: embree.intersect(origins, directions), arguments.repeats)
     occluded_seconds, _ = _timed(lambda: embree.occluded(origins, directions, 1.0), arguments.repeats)
+    direction_rows = np.ascontiguousarray(directions.T)
+    chunks = [slice(start, min(start + 16384, n)) for start in range(0, n, 16384)]
+    threads = max(1, min(os.cpu_count() or 1, 8))
+
+    def in_chunks(query):
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            return list(pool.map(query, chunks))
+
+    rows_seconds, _ = _timed(
+        lambda: in_chunks(lambda rows: embree.closest_hit_rows(VIEWPOINT, direction_rows[:, rows])), arguments.repeats)
+    rows_occluded_seconds, _ = _timed(
+        lambda: in_chunks(lambda rows: embree.occluded_rows(VIEWPOINT, direction_rows[:, rows], 1.0)),
+        arguments.repeats)
     numpy_caster = RayCaster(scene, backend="numpy")
     baseline_seconds, reference = _timed(
         lambda: numpy_caster.intersect(origins[:n_baseline], directions[:n_baseline]), 1)
@@ -77,6 +95,9 @@ def main() -> None:
     print(f"embree intersect:    {intersect_seconds:8.3f} s  {embree_rate / 1e6:8.2f} Mrays/s  "
           f"({hits.hit.mean():.1%} hit; best of {arguments.repeats})")
     print(f"embree occluded:     {occluded_seconds:8.3f} s  {occluded_rate / 1e6:8.2f} Mrays/s")
+    print(f"embree rows closest: {rows_seconds:8.3f} s  {n / rows_seconds / 1e6:8.2f} Mrays/s  "
+          f"(closest_hit_rows, 16384-ray chunks on {threads} threads)")
+    print(f"embree rows occluded:{rows_occluded_seconds:8.3f} s  {n / rows_occluded_seconds / 1e6:8.2f} Mrays/s")
     print(f"numpy intersect:     {baseline_seconds:8.3f} s  {numpy_rate / 1e6:8.4f} Mrays/s  "
           f"({n_baseline} rays; {n / numpy_rate:.1f} s extrapolated to {n})")
     print(f"ratio embree/numpy:  {embree_rate / numpy_rate:8.1f}x  (triangle ids equal on {agree:.4%} of the baseline)")

@@ -401,6 +401,44 @@ class _EmbreeBackend:
         _run_chunks(chunk, n)
         return occluded
 
+    # --- row path: rays as coordinate rows, one Embree call on the calling thread ----------------
+
+    def _row_rays(self, origins, directions, t_min, t_max):
+        """float32 Embree rays from (3,) or (3, m) origins and (3, m) directions (coordinate rows):
+        the recentred origins moved to t_min (in float64, as :meth:`_embree_rays`), written straight
+        into the (m, 3) float32 arrays that Embree reads (no (m, 3) float64 temporaries)."""
+        m = directions.shape[1]
+        start32 = np.empty((m, 3), dtype=np.float32)
+        directions32 = np.empty((m, 3), dtype=np.float32)
+        moved = np.empty(m)
+        scaled = np.empty(m) if origins.ndim == 2 else None
+        for axis in range(3):
+            # the last float64 operation writes its float32 rounding straight into Embree's array
+            if scaled is None:  # one origin: (o - centre) is a scalar
+                np.multiply(directions[axis], t_min, out=moved)
+                np.add(moved, origins[axis] - self.center[axis], out=start32[:, axis], casting="same_kind")
+            else:
+                np.subtract(origins[axis], self.center[axis], out=moved)
+                np.multiply(directions[axis], t_min, out=scaled)
+                np.add(moved, scaled, out=start32[:, axis], casting="same_kind")
+            directions32[:, axis] = directions[axis]
+        tfar = np.minimum(np.subtract(t_max, t_min), FLOAT32_MAX)
+        tfar = np.full(m, tfar, dtype=np.float32) if np.ndim(tfar) == 0 else tfar.astype(np.float32)
+        return start32, directions32, tfar
+
+    def row_closest_hits(self, origins, directions, t_min, t_max):
+        """Embree's float32 closest hits: t (m,) float64 (inf where none), triangle (m,) int64 (-1)."""
+        result = self._scene.run(*self._row_rays(origins, directions, t_min, t_max), output=1)
+        triangle = result["primID"].astype(np.int64)
+        t = np.add(result["tfar"], t_min, dtype=np.float64)
+        t[triangle < 0] = np.inf
+        return t, triangle
+
+    def row_any_hits(self, origins, directions, t_min, t_max):
+        """Embree's occlusion query (float32 decision): (m,) bool."""
+        start32, directions32, tfar = self._row_rays(origins, directions, t_min, t_max)
+        return self._scene.run(start32, directions32, dists=tfar, query="OCCLUDED") != -1
+
 
 @dataclass
 class _LeanRays:
@@ -526,6 +564,48 @@ class RayCaster:
             return np.zeros(len(origins), dtype=bool)
         blocked = self._engine.any_hits(*_castable(valid, origins, directions, t_min, t_max))
         return _scattered(blocked, valid, len(origins), False)
+
+    # --- coordinate-row queries, for callers that run their own cache-sized chunks on threads -----
+
+    def closest_hit_rows(self, origins, directions, *, t_min: float = 0.0, t_max=np.inf
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Closest hit distance and triangle of each ray, rays given as coordinate rows.
+
+        A lean variant of :meth:`intersect` (``refine=False``) for a pipeline that processes its
+        own chunks of a few 10⁴ rays, several chunks at once on threads: one backend call on the
+        calling thread (no thread pool, no chunking), no (m, 3) float64 copies, and only the
+        distance and triangle id (points are ``o + t d``, barycentrics are not computed).
+
+        origins : (3,) one origin, or (3, m) coordinate rows, world units
+        directions : (3, m) float64 coordinate rows
+        t_min : float; t_max : float or (m,)
+        Every ray must be castable (finite origin and direction, non-zero direction, t_max > t_min):
+        the caller guarantees it (the row path does not check).
+        returns : t (m,) float64 (Embree: its float32 distance, as ``refine=False``; inf where no
+                  hit), triangle (m,) int64 (-1 where no hit)
+        """
+        origins, directions = np.asarray(origins, dtype=np.float64), np.asarray(directions, dtype=np.float64)
+        m = directions.shape[1]
+        if self._engine is None or m == 0:
+            return np.full(m, np.inf), np.full(m, -1, dtype=np.int64)
+        if self.backend == "embree":
+            return self._engine.row_closest_hits(origins, directions, t_min, t_max)
+        hits = self.intersect(np.broadcast_to(origins.T, (m, 3)), directions.T, t_min=t_min, t_max=t_max, refine=False)
+        return hits.t, hits.triangle
+
+    def occluded_rows(self, origins, directions, t_max, *, t_min: float = 0.0) -> np.ndarray:
+        """:meth:`occluded` for rays given as coordinate rows (see :meth:`closest_hit_rows`).
+
+        origins : (3,) or (3, m); directions : (3, m); t_max : float or (m,) (inf allowed); t_min : float
+        returns : (m,) bool
+        """
+        origins, directions = np.asarray(origins, dtype=np.float64), np.asarray(directions, dtype=np.float64)
+        m = directions.shape[1]
+        if self._engine is None or m == 0:
+            return np.zeros(m, dtype=bool)
+        if self.backend == "embree":
+            return self._engine.row_any_hits(origins, directions, t_min, t_max)
+        return self.occluded(np.broadcast_to(origins.T, (m, 3)), directions.T, t_max, t_min=t_min)
 
 
 def _castable(valid: np.ndarray, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:

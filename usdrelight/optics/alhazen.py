@@ -61,7 +61,8 @@ Algorithm
    (derived in the section "The default solver" below), the bracket [θ_lo, θ_hi] maps to
    [t_lo, t_hi] ⊂ [0, 1) algebraically, and ``HALLEY_ITERATIONS`` Halley steps from the far-field
    guess θ = δ/2, clamped to the bracket, followed by one Newton step converge to machine
-   precision with no transcendental function per step. A point is accepted when that last Newton
+   precision with no transcendental function per step (the last steps only on the points that
+   ``HALLEY_CERTIFIED_ITERATIONS`` steps leave uncertified). A point is accepted when that last Newton
    step is below ``HALLEY_STEP_TOLERANCE`` and it verifies (step 5, with g in its trigonometric
    form); every other candidate (none in 10⁶ random configurations, see the benchmark) is solved
    again by the quartic path, steps 4-6.
@@ -117,12 +118,22 @@ START_ANGLE_OFFSETS = np.array([0.0, 0.02, -0.02, 0.01])
 BISECTION_STEPS = 60
 #: Points processed per block (bounds the temporaries: about 4 MB of workspace per block).
 CHUNK_SIZE = 1 << 14
+#: Block of solve_plane_cosines, which the radiance pipeline calls from several threads at once:
+#: larger blocks mean fewer numpy calls, hence fewer round trips through the GIL (measured on 2
+#: cores: 2048 x 1024 registration ~5-8 % faster than with CHUNK_SIZE; alone, both sizes are equal).
+PLANE_COSINES_CHUNK_SIZE = 1 << 15
 #: Default solver: bracketed Halley steps on the half-angle quartic G(t), then one Newton step
 #: whose size must be at most HALLEY_STEP_TOLERANCE (in t = tan(θ/2)) to accept the point
 #: without the fallback (Halley converges cubically: 3 steps reach machine precision from tan(δ/4)
 #: away from grazing, measured in tests/bench/bench_alhazen.py).
 HALLEY_ITERATIONS = 3
 HALLEY_STEP_TOLERANCE = 1e-12
+#: Of those HALLEY_ITERATIONS, the number run on every point of a block before a first Newton
+#: certification; only the points it does not certify run the remaining ones (on a gathered subset).
+#: Two suffice unless p or C is close to the sphere: 0 of the 2.1 M points of the sample room's
+#: lat-long map (ρ >= 7.7, c = 22) and ~10 % of random configurations with ρ down to 1.2 need a third
+#: (tests/bench/bench_alhazen.py); the results are those of HALLEY_ITERATIONS steps on every point.
+HALLEY_CERTIFIED_ITERATIONS = 2
 #: Points with |cos δ − cos(visibility limit)| below this get the exact visibility test on δ.
 VISIBILITY_MARGIN = 1e-9
 #: Methods of solve_reflection_points / solve_plane_angles.
@@ -332,8 +343,9 @@ def _solve_plane_angles_quartic(c, rho, delta, newton_steps, method):
 # about a hundred multiply-adds per point. Points whose last step is not below
 # HALLEY_STEP_TOLERANCE, or that do not verify, are handed to the quartic path above.
 
-#: Rows of the per-block workspace used by _half_angle_solve.
-_HALF_ANGLE_ROWS = 18
+#: Rows of the per-block workspace used by _half_angle_solve: its 18 scratch rows, then 1/ρ and
+#: sin acos(1/ρ) = sqrt(1 − 1/ρ²), which _candidates computes and the bracket reuses.
+_HALF_ANGLE_ROWS = 20
 
 
 def _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope) -> None:
@@ -355,31 +367,49 @@ def _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope) -> None:
     slope += a1
 
 
+def _halley_steps(count, t, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, value, slope, curve, tmp) -> None:
+    """``count`` Halley steps t −= 2GG' / (2G'² − GG'') = GG' / (G'² − G·G''/2), each clamped to
+    [low, high], in place (h2 = 6 a4, so that G''/2 = (h2 t + d2) t + a2 with d2 = 3 a3)."""
+    for _ in range(count):
+        _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)  # G, G'
+        np.multiply(h2, t, out=curve)
+        curve += d2
+        curve *= t
+        curve += a2                                                      # G''/2
+        curve *= value
+        np.multiply(slope, slope, out=tmp)
+        tmp -= curve                                                     # G'² − G·G''/2
+        slope *= value                                                   # GG'
+        slope /= tmp
+        t -= slope
+        np.maximum(t, low, out=t)
+        np.minimum(t, high, out=t)
+
+
 def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     """Root t = tan(θ/2) of G in [t_lo, t_hi], then cos θ, sin θ and the verification.
 
     c : (1,) or (m,) float64; rho, cos_delta, sin_delta : (m,) float64
     work : (_HALF_ANGLE_ROWS, m) float64 scratch (every temporary lives there; numpy is slow when
-           a block allocates dozens of fresh arrays)
+           a block allocates dozens of fresh arrays); its last two rows hold 1/ρ and
+           sqrt(1 − 1/ρ²) on entry (from :func:`_candidates`)
     returns : cos_theta, sin_theta (views into ``work``), ok (m,) bool: converged (last Newton
               step <= HALLEY_STEP_TOLERANCE, inside the bracket) and verified (the reflected ray
               passes within MISS_TOLERANCE·|p − S| of p, by the trigonometric residual g, which is
               independent of G; C and p on the outer side of the tangent, slack ANGLE_TOLERANCE).
               Meaningless (but harmless) where the inputs have no reflection: the caller masks.
     """
-    k, r, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, t, value, slope, curve, tmp = work
-    # ---- coefficients of G, G' = d3 t³ + d2 t² + d1 t + a1, G'' = h2 t² + 2 d2 t + d1
+    k, r, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, t, value, slope, curve, tmp, inverse_rho, point_sine = work
+    # Expressions of c alone are formed on c's shape: one value for the usual single camera, instead
+    # of a pass over the block each.
+    # ---- coefficients of G, G' = d3 t³ + d2 t² + d1 t + a1, G''/2 = h2 t² + d2 t + a2
     np.multiply(rho, sin_delta, out=k)                                   # Im P
     np.multiply(rho, cos_delta, out=r)                                   # Re P
-    np.add(c, 1.0, out=tmp)
-    np.multiply(k, tmp, out=a4)                                          # k(c + 1)
-    np.subtract(c, 1.0, out=tmp)
-    np.multiply(k, tmp, out=a0)                                          # k(c − 1)
-    np.multiply(c, k, out=a2)
-    a2 *= -6.0                                                           # −6ck
-    np.multiply(c, r, out=tmp)
-    tmp += tmp                                                           # 2cr
-    np.add(c, r, out=a1)
+    np.multiply(k, c + 1.0, out=a4)                                      # k(c + 1)
+    np.multiply(k, c - 1.0, out=a0)                                      # k(c − 1)
+    np.multiply(k, -6.0 * c, out=a2)                                     # −6ck
+    np.multiply(r, 2.0 * c, out=tmp)                                     # 2cr
+    np.add(r, c, out=a1)
     np.add(a1, tmp, out=a3)
     a3 += a3                                                             # 2(2cr + c + r)
     a1 -= tmp
@@ -387,7 +417,7 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     np.multiply(a4, 4.0, out=d3)
     np.multiply(a3, 3.0, out=d2)
     np.add(a2, a2, out=d1)
-    np.multiply(a4, 12.0, out=h2)
+    np.multiply(a4, 6.0, out=h2)                                          # G''/2 = (h2 t + d2) t + a2
     # ---- bracket and start: t_hi = min(tan(δ/2), tan(acos(1/c)/2)), t_lo = tan(max(0, δ − acos(1/ρ))/2)
     np.add(cos_delta, 1.0, out=tmp)
     np.divide(sin_delta, tmp, out=high)                                  # tan(δ/2)
@@ -396,50 +426,44 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     np.sqrt(t, out=t)
     t += 1.0
     np.divide(high, t, out=t)                                            # tan(δ/4): θ = δ/2
-    np.subtract(c, 1.0, out=tmp)
-    np.add(c, 1.0, out=value)
-    tmp /= value
-    np.sqrt(tmp, out=tmp)                                                # tan(acos(1/c)/2)
-    np.minimum(high, tmp, out=high)
-    np.divide(1.0, rho, out=value)                                       # cos acos(1/ρ)
-    np.multiply(value, value, out=slope)
-    np.subtract(1.0, slope, out=slope)
-    np.sqrt(slope, out=slope)                                            # sin acos(1/ρ)
-    np.multiply(sin_delta, value, out=curve)
-    np.multiply(cos_delta, slope, out=tmp)
+    np.minimum(high, np.sqrt((c - 1.0) / (c + 1.0)), out=high)           # tan(acos(1/c)/2)
+    np.multiply(sin_delta, inverse_rho, out=curve)
+    np.multiply(cos_delta, point_sine, out=tmp)
     curve -= tmp                                                         # sin(δ − acos(1/ρ))
-    np.multiply(cos_delta, value, out=tmp)
-    np.multiply(sin_delta, slope, out=low)
+    np.multiply(cos_delta, inverse_rho, out=tmp)
+    np.multiply(sin_delta, point_sine, out=low)
     tmp += low
     tmp += 1.0                                                           # 1 + cos(δ − acos(1/ρ))
     np.divide(curve, tmp, out=low)
     np.maximum(low, 0.0, out=low)
     np.maximum(t, low, out=t)
     np.minimum(t, high, out=t)
-    # ---- Halley steps t −= 2GG' / (2G'² − GG''), clamped to the bracket
-    for _ in range(HALLEY_ITERATIONS):
-        _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)  # G, G'
-        np.multiply(h2, t, out=curve)
-        curve += d2
-        curve += d2
-        curve *= t
-        curve += d1                                                      # G''
-        curve *= value
-        np.multiply(slope, slope, out=tmp)
-        tmp += tmp
-        tmp -= curve                                                     # 2G'² − GG''
-        slope *= value
-        slope += slope                                                   # 2GG'
-        slope /= tmp
-        t -= slope
-        np.maximum(t, low, out=t)
-        np.minimum(t, high, out=t)
-    # ---- a last Newton step: its size certifies convergence (the error after it is ~ step²)
+    # ---- Halley steps t −= 2GG' / (2G'² − GG''), clamped to the bracket; the first
+    # HALLEY_CERTIFIED_ITERATIONS on every point, the rest only where a Newton step does not yet
+    # certify convergence (numpy has no early exit per element: a full-array step costs the same for
+    # converged points)
+    coefficients = (a4, a3, a2, a1, a0, d3, d2, d1, h2)
+    first = min(HALLEY_CERTIFIED_ITERATIONS, HALLEY_ITERATIONS)
+    _halley_steps(first, t, *coefficients, low, high, value, slope, curve, tmp)
+    # ---- a Newton step: its size certifies convergence (the error after it is ~ step²)
     _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)
     value /= slope
+    np.abs(value, out=curve)
+    ok = curve <= HALLEY_STEP_TOLERANCE                                  # False for NaN
+    slow = np.flatnonzero(~ok) if HALLEY_ITERATIONS > first else np.empty(0, dtype=np.intp)
+    if slow.size:
+        # the remaining Halley steps and the certifying Newton step on the uncertified points,
+        # from their iterate before the Newton step (as if every point had run all the steps)
+        subset = work[2:18, slow]                                        # a gathered copy (a4 ... tmp)
+        *sub_coefficients, sub_low, sub_high, sub_t, sub_value, sub_slope, sub_curve, sub_tmp = subset
+        _halley_steps(HALLEY_ITERATIONS - first, sub_t, *sub_coefficients, sub_low, sub_high, sub_value, sub_slope,
+                      sub_curve, sub_tmp)
+        _quartic_and_slope(sub_t, *sub_coefficients[:8], sub_value, sub_slope)
+        sub_value /= sub_slope
+        t[slow] = sub_t
+        value[slow] = sub_value
+        ok[slow] = np.abs(sub_value) <= HALLEY_STEP_TOLERANCE
     t -= value
-    np.abs(value, out=value)
-    ok = value <= HALLEY_STEP_TOLERANCE                                  # False for NaN
     low -= HALLEY_STEP_TOLERANCE
     high += HALLEY_STEP_TOLERANCE
     ok &= t >= low
@@ -468,13 +492,11 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     np.multiply(rho, sin_1, out=tmp)
     value -= tmp                                                         # g(θ)
     np.abs(value, out=value)
-    np.multiply(cos_theta, -2.0, out=tmp)
-    tmp += c
-    tmp *= c
-    tmp += 1.0
-    np.sqrt(tmp, out=tmp)                                                # |c − z|
+    # (MISS_TOLERANCE |c − z|)² = MISS_TOLERANCE² (c² + 1 − 2c cos θ)
+    np.multiply(cos_theta, -2.0 * MISS_TOLERANCE**2 * c, out=tmp)
+    tmp += MISS_TOLERANCE**2 * (c * c + 1.0)
+    np.sqrt(tmp, out=tmp)                                                # MISS_TOLERANCE |c − z|
     tmp *= rho
-    tmp *= MISS_TOLERANCE
     ok &= value <= tmp                                                   # |g| / (|c − z||P|)
     np.multiply(c, cos_theta, out=tmp)
     ok &= tmp >= 1.0 - ANGLE_TOLERANCE                                   # Re A > 0: C outside
@@ -490,24 +512,35 @@ def _candidates(c, rho, cos_delta, delta_at, work):
     Most points are decided by cos δ against cos(limit) = 1/(cρ) − sqrt(1 − 1/c²) sqrt(1 − 1/ρ²)
     (cos is decreasing on [0, π] and the limit is below π), which needs no arccos; the few within
     VISIBILITY_MARGIN of the limit are decided by the exact test on δ = delta_at(indices).
-    c : (1,) or (m,); rho, cos_delta : (m,); work : (2, m) scratch
+    c : (1,) or (m,); rho, cos_delta : (m,); work : (_HALF_ANGLE_ROWS, m) scratch: leaves 1/ρ and
+    sqrt(1 − 1/ρ²) in its last two rows for :func:`_half_angle_solve`
     returns : (m,) bool
     """
-    inverse_rho, margin = work
-    basic = c > 1.0 + SURFACE_TOLERANCE                                  # False for NaN
-    basic = basic & (rho > 1.0 + SURFACE_TOLERANCE) & np.isfinite(rho) & np.isfinite(c)
+    margin, inverse_rho, point_sine = work[0], work[-2], work[-1]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        basic = rho > 1.0 + SURFACE_TOLERANCE                            # False for NaN
+        basic &= rho < np.inf
+        camera_ok = (c > 1.0 + SURFACE_TOLERANCE) & (c < np.inf)         # on c's shape
+        if camera_ok.size == 1:
+            if not camera_ok[0]:
+                basic[:] = False
+        else:
+            basic &= camera_ok
         inverse_c = 1.0 / c
         np.divide(1.0, rho, out=inverse_rho)
-        np.multiply(inverse_rho, inverse_rho, out=margin)
-        np.subtract(1.0, margin, out=margin)
-        np.sqrt(margin, out=margin)
-        margin *= np.sqrt(1.0 - inverse_c * inverse_c)                   # sin acos(1/c) sin acos(1/ρ)
-        inverse_rho *= inverse_c
-        margin -= inverse_rho                                            # −cos(limit)
+        np.multiply(inverse_rho, inverse_rho, out=point_sine)
+        np.subtract(1.0, point_sine, out=point_sine)
+        np.sqrt(point_sine, out=point_sine)                              # sin acos(1/ρ)
+        np.multiply(point_sine, np.sqrt(1.0 - inverse_c * inverse_c), out=margin)  # sin acos(1/c) sin acos(1/ρ)
+        np.multiply(inverse_rho, inverse_c, out=work[1])
+        margin -= work[1]                                                # −cos(limit)
         margin += cos_delta                                              # cos δ − cos(limit)
-    candidate = basic & (margin > VISIBILITY_MARGIN)
-    unsure = np.flatnonzero(basic & ~candidate & ~(margin < -VISIBILITY_MARGIN))
+        candidate = margin > VISIBILITY_MARGIN
+        candidate &= basic
+        np.abs(margin, out=margin)
+        unsure = margin <= VISIBILITY_MARGIN                             # False for NaN, like before
+        unsure &= basic
+    unsure = np.flatnonzero(unsure)
     if unsure.size:
         delta = delta_at(unsure)
         c_unsure = np.broadcast_to(c, rho.shape)[unsure]
@@ -524,22 +557,24 @@ def _solve_plane_halley(c, rho, cos_delta, sin_delta, delta_at, on_axis, newton_
     those points (computed only for the few that need it); on_axis : (m,) bool, δ = 0 (θ = 0);
     work : (_HALF_ANGLE_ROWS, m) scratch
     """
-    candidate = _candidates(c, rho, cos_delta, delta_at, work[:2])
+    candidate = _candidates(c, rho, cos_delta, delta_at, work)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         cos_theta, sin_theta, valid = _half_angle_solve(c, rho, cos_delta, sin_delta, work)
     valid &= candidate
     on_axis = on_axis & candidate                                        # θ = 0, facing the camera
-    cos_theta[on_axis], sin_theta[on_axis], valid[on_axis] = 1.0, 0.0, True
-    retry = np.flatnonzero(candidate & ~valid)
+    if on_axis.any():
+        cos_theta[on_axis], sin_theta[on_axis], valid[on_axis] = 1.0, 0.0, True
+    retry = np.flatnonzero(candidate > valid)                            # candidate and not valid
     if retry.size:
         # the quartic path (Aberth roots, selection, polish, bisection, verification)
         theta_retry, valid_retry = _solve_plane_angles_quartic(
             np.broadcast_to(c, rho.shape)[retry], rho[retry], delta_at(retry), newton_steps, "aberth"
         )
         cos_theta[retry], sin_theta[retry], valid[retry] = np.cos(theta_retry), np.sin(theta_retry), valid_retry
-    invalid = ~valid
-    cos_theta[invalid] = np.nan
-    sin_theta[invalid] = np.nan
+    if not valid.all():
+        invalid = ~valid
+        cos_theta[invalid] = np.nan
+        sin_theta[invalid] = np.nan
     return cos_theta, sin_theta, valid, retry.size
 
 
@@ -595,6 +630,56 @@ def solve_plane_angles(
         if info is not None:
             info["fallbacks"] += count
     return theta.reshape(shape), valid.reshape(shape)
+
+
+def solve_plane_cosines(
+    c: np.ndarray,
+    rho: np.ndarray,
+    cos_delta: np.ndarray,
+    sin_delta: np.ndarray,
+    *,
+    newton_steps: int = 3,
+    info: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve_plane_angles` with δ given by its cosine and sine, returning cos θ and sin θ.
+
+    For callers that know cos δ and sin δ without δ: seen from the sphere centre, δ depends only on
+    the direction of p, so a lat-long map gets cos δ and sin δ from its separable direction grid
+    and never needs an arccos or an arctan2 per point (the solver itself works on them; δ is only
+    formed, by arctan2, for the rare points near the visibility limit or handed to the fallback).
+
+    c : scalar or (m,) float64, D/R; rho : (m,) float64, |p − S|/R; cos_delta, sin_delta : (m,)
+    float64, with sin δ >= 0 and cos² δ + sin² δ = 1 to rounding (p on the C–S axis in front of the
+    sphere: sin δ <= ``AXIS_TOLERANCE`` and cos δ > 0, θ = 0)
+    newton_steps, info : as in :func:`solve_plane_angles`
+    returns : cos_theta, sin_theta (m,) float64 (NaN where invalid), valid (m,) bool -- the
+              decisions of ``solve_plane_angles(c, rho, arctan2(sin_delta, cos_delta))``
+    """
+    rho, cos_delta, sin_delta = (np.asarray(x, dtype=np.float64).reshape(-1) for x in (rho, cos_delta, sin_delta))
+    c = np.asarray(c, dtype=np.float64).reshape(-1)
+    m = rho.size
+    cos_theta, sin_theta = np.empty(m), np.empty(m)
+    valid = np.empty(m, dtype=bool)
+    if info is not None:
+        info["fallbacks"] = 0
+    work = np.empty((_HALF_ANGLE_ROWS, min(max(m, 1), PLANE_COSINES_CHUNK_SIZE)))
+    for start in range(0, m, PLANE_COSINES_CHUNK_SIZE):
+        block = slice(start, min(start + PLANE_COSINES_CHUNK_SIZE, m))
+        cos_block, sin_block = cos_delta[block], sin_delta[block]
+        with np.errstate(invalid="ignore"):
+            in_front = (sin_block <= AXIS_TOLERANCE) & (cos_block > 0.0)     # δ = 0
+
+        def delta_at(indices, cos_block=cos_block, sin_block=sin_block, in_front=in_front):
+            return np.where(in_front[indices], 0.0, np.arctan2(sin_block[indices], cos_block[indices]))
+
+        block_cos, block_sin, valid[block], count = _solve_plane_halley(
+            c if c.size == 1 else c[block], rho[block], cos_block, sin_block, delta_at, in_front, newton_steps,
+            work[:, : block.stop - block.start],
+        )
+        cos_theta[block], sin_theta[block] = block_cos, block_sin
+        if info is not None:
+            info["fallbacks"] += count
+    return cos_theta, sin_theta, valid
 
 
 # --------------------------------------------------------------------------------------------

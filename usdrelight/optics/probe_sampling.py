@@ -28,39 +28,46 @@ SAMPLE_CHUNK = 2**16
 _THREADS = max(1, min(os.cpu_count() or 1, 8))
 
 
-def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear interpolation of ``image`` at continuous pixel positions.
+class BilinearImage:
+    """An image prepared once for many bilinear reads (see :func:`bilinear_sample`).
 
-    image : (H, W, C) float
-    pixels : (n, 2) float, (x, y) in the +0.5-centre convention
-    valid_mask : (H, W) bool or None; a sample is valid only if its four taps are valid
-    returns : values (n, C) float32 (0 where invalid), valid (n,) bool
-    Samples within half a pixel of the border clamp to the edge texels; samples outside the image
-    are invalid.
+    Holds the flattened float32 texels and the (H, W) mask of "all four taps valid" per top-left
+    tap (one gather per sample instead of four), so that callers that sample in their own
+    cache-sized chunks, on their own threads, do not redo that per chunk.
+
+    image : (H, W, C) float; valid_mask : (H, W) bool or None
     """
-    height, width = image.shape[:2]
-    channels = image.shape[2] if image.ndim == 3 else 1
-    flat = np.ascontiguousarray(image, dtype=np.float32).reshape(height * width, channels)
-    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
-    n = len(pixels)
-    step_x = 1 if width > 1 else 0
-    step_y = width if height > 1 else 0
-    # one (H, W) mask of "all four taps valid" per top-left tap: one gather per sample instead of four
-    quad = None
-    if valid_mask is not None:
-        mask = np.asarray(valid_mask, dtype=bool).reshape(-1)
-        if not mask.all():
-            quad = mask.copy()
-            quad[: mask.size - step_x] &= mask[step_x:]
-            quad[: mask.size - step_y] &= mask[step_y:]
-            quad[: mask.size - step_x - step_y] &= mask[step_x + step_y:]
-    values = np.empty((n, channels), dtype=np.float32)
-    valid = np.empty(n, dtype=bool)
 
-    def chunk(rows: slice) -> None:
-        x = pixels[rows, 0] - 0.5
-        y = pixels[rows, 1] - 0.5
+    def __init__(self, image: np.ndarray, valid_mask: np.ndarray | None = None):
+        self.height, self.width = image.shape[:2]
+        self.channels = image.shape[2] if image.ndim == 3 else 1
+        self.flat = np.ascontiguousarray(image, dtype=np.float32).reshape(self.height * self.width, self.channels)
+        self.step_x = 1 if self.width > 1 else 0
+        self.step_y = self.width if self.height > 1 else 0
+        self.quad = None
+        if valid_mask is not None:
+            mask = np.asarray(valid_mask, dtype=bool).reshape(-1)
+            if not mask.all():
+                step_x, step_y = self.step_x, self.step_y
+                quad = mask.copy()
+                quad[: mask.size - step_x] &= mask[step_x:]
+                quad[: mask.size - step_y] &= mask[step_y:]
+                quad[: mask.size - step_x - step_y] &= mask[step_x + step_y:]
+                self.quad = quad
+
+    def sample_into(self, x: np.ndarray, y: np.ndarray, values: np.ndarray, valid: np.ndarray) -> None:
+        """Bilinear values at pixel positions (x, y) (+0.5-centre convention), one chunk, this thread.
+
+        x, y : (m,) float64, overwritten (used as scratch); values : (m, C) float32 output (0 where
+        invalid); valid : (m,) bool output
+        """
+        x -= 0.5
+        y -= 0.5
+        self._sample_shifted(x, y, values, valid)
+
+    def _sample_shifted(self, x, y, values, valid) -> None:
+        """:meth:`sample_into` with x, y already minus 0.5 (overwritten)."""
+        width, height, flat, step_x, step_y = self.width, self.height, self.flat, self.step_x, self.step_y
         with np.errstate(invalid="ignore"):
             inside = (x >= -0.5) & (y >= -0.5) & (x <= width - 0.5) & (y <= height - 0.5)  # False for NaN
         all_inside = inside.all()
@@ -73,34 +80,59 @@ def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarra
         y0 = np.minimum(y.astype(np.int64), max(height - 2, 0))
         fx = (x - x0).astype(np.float32)
         fy = (y - y0).astype(np.float32)
-        index = y0 * width
-        index += x0
-        # Gathers on the flattened image (one index per tap) are several times faster than 2-D
-        # fancy indexing; the arithmetic is in place but in the same order (bit-identical values).
-        fx1 = (1 - fx)[:, None]
-        fx = fx[:, None]
-        top = flat[index]
-        top *= fx1
-        tap = np.take(flat, index + step_x, axis=0)
-        tap *= fx
-        top += tap
-        index += step_y
-        bottom = np.take(flat, index, axis=0)
-        bottom *= fx1
-        np.take(flat, index + step_x, axis=0, out=tap)
-        tap *= fx
-        bottom += tap
-        top *= (1 - fy)[:, None]
-        bottom *= fy[:, None]
-        out = values[rows]
-        np.add(top, bottom, out=out)
+        fx1 = 1 - fx
+        fy1 = 1 - fy
+        top_left = y0 * width
+        top_left += x0
+        top_right = top_left + step_x
+        bottom_left = top_left + step_y
+        bottom_right = bottom_left + step_x
+        # One channel at a time, gathering from the channel's strided column of the flattened image:
+        # 1-D gathers and 1-D arithmetic. (Gathering (m, C) rows and weighting them by (m, 1) columns
+        # runs numpy's inner loops over the C channels: twice slower.) Same operations in the same
+        # order as the interleaved form: bit-identical values.
+        for channel in range(self.channels):
+            plane = flat[:, channel]
+            top = plane[top_left]
+            top *= fx1
+            tap = plane[top_right]
+            tap *= fx
+            top += tap
+            bottom = plane[bottom_left]
+            bottom *= fx1
+            tap = plane[bottom_right]
+            tap *= fx
+            bottom += tap
+            top *= fy1
+            bottom *= fy
+            np.add(top, bottom, out=values[:, channel])
         ok = inside
-        if quad is not None:
-            index -= step_y
-            ok &= quad[index]
+        if self.quad is not None:
+            ok &= self.quad[top_left]
         if not ok.all():
-            out[~ok] = 0.0
-        valid[rows] = ok
+            values[~ok] = 0.0
+        valid[:] = ok
+
+
+def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear interpolation of ``image`` at continuous pixel positions.
+
+    image : (H, W, C) float
+    pixels : (n, 2) float, (x, y) in the +0.5-centre convention
+    valid_mask : (H, W) bool or None; a sample is valid only if its four taps are valid
+    returns : values (n, C) float32 (0 where invalid), valid (n,) bool
+    Samples within half a pixel of the border clamp to the edge texels; samples outside the image
+    are invalid.
+    """
+    prepared = BilinearImage(image, valid_mask)
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    n = len(pixels)
+    values = np.empty((n, prepared.channels), dtype=np.float32)
+    valid = np.empty(n, dtype=bool)
+
+    def chunk(rows: slice) -> None:
+        prepared._sample_shifted(pixels[rows, 0] - 0.5, pixels[rows, 1] - 0.5, values[rows], valid[rows])
 
     chunks = [slice(first, min(first + SAMPLE_CHUNK, n)) for first in range(0, n, SAMPLE_CHUNK)]
     if len(chunks) <= 1 or _THREADS <= 1:
