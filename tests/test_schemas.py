@@ -47,7 +47,7 @@ def test_api_schemas_apply_to_their_types_only():
     assert mesh.GetAttribute(tokens.ROLE).Get() == tokens.ROLE_NEUTRAL
     allowed = Usd.SchemaRegistry().FindAppliedAPIPrimDefinition(tokens.MATERIAL_API).GetPropertyDefinition(
         tokens.ROLE).GetMetadata("allowedTokens")
-    assert set(allowed) == {tokens.ROLE_ESTIMATE, tokens.ROLE_NEUTRAL}
+    assert set(allowed) == {tokens.ROLE_ESTIMATE, tokens.ROLE_NEUTRAL, tokens.ROLE_VIRTUAL}
 
 
 def test_generated_schema_files_are_not_stale():

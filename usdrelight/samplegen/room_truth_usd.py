@@ -22,6 +22,7 @@ from pathlib import Path
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 from usdrelight.samplegen.room_scene import CONDITIONS, hdri_directory
+from usdrelight.usd import tokens
 
 TRUTH_DIR = "truth"
 MATERIALS_SCOPE = "TruthMaterials"
@@ -62,6 +63,10 @@ def write_truth_stage(sample_dir, condition: str) -> Path:
             UsdShade.MaterialBindingAPI.Apply(prim).Bind(material)
 
     # --- lights ------------------------------------------------------------------------------
+    # The user's lighting rigs are novel light for relighting, not this condition's: deactivated.
+    rigs = [prim.GetPath() for prim in stage.Traverse() if prim.HasAPI(tokens.LIGHTING_RIG_API)]
+    for rig in rigs:
+        stage.GetPrimAtPath(rig).SetActive(False)
     lights = truth["conditions"][condition]["lights"]
     for light in lights:
         if light["type"] == "area" and light.get("on") and any(light["radiance"]):
