@@ -37,7 +37,7 @@ from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.io import read_image
 from usdrelight.optics.camera import Intrinsics
-from usdrelight.optics.probe_sampling import bilinear_sample
+from usdrelight.optics.probe_sampling import resample_image
 from usdrelight.samplegen.scoring import load_truth
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "room"
@@ -54,9 +54,7 @@ def _probe(size: int) -> tuple[ProbeView, SceneMesh]:
     photo = read_image(SAMPLE / entry["image"])
     # resample the photo to size x size (same field of view): bilinear at the new pixel centres
     scale = photo.width / size
-    ys, xs = np.mgrid[0:size, 0:size]
-    pixels = np.stack([(xs.ravel() + 0.5) * scale, (ys.ravel() + 0.5) * scale], axis=1)
-    rgb, _ = bilinear_sample(photo.rgb, pixels)
+    rgb = resample_image(photo.rgb, size, size)
     intrinsics_entry = entry["intrinsics"]
     intrinsics = Intrinsics(intrinsics_entry["focal_length"], intrinsics_entry["horizontal_aperture"],
                             intrinsics_entry["vertical_aperture"], size, size)

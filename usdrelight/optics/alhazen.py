@@ -351,20 +351,17 @@ _HALF_ANGLE_ROWS = 20
 def _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope) -> None:
     """G(t) = a4 t⁴ + a3 t³ + a2 t² + a1 t + a0 and G'(t) = d3 t³ + d2 t² + d1 t + a1 (Horner,
     in place into ``value`` and ``slope``: no temporaries)."""
-    np.multiply(a4, t, out=value)
-    value += a3
-    value *= t
-    value += a2
-    value *= t
-    value += a1
-    value *= t
-    value += a0
-    np.multiply(d3, t, out=slope)
-    slope += d2
-    slope *= t
-    slope += d1
-    slope *= t
-    slope += a1
+    _horner_into(value, t, a4, a3, a2, a1, a0)
+    _horner_into(slope, t, d3, d2, d1, a1)
+
+
+def _horner_into(out, t, leading, *coefficients) -> None:
+    """out = (((leading t + c1) t + c2) t + ...) + c_last, in place."""
+    np.multiply(leading, t, out=out)
+    for coefficient in coefficients[:-1]:
+        out += coefficient
+        out *= t
+    out += coefficients[-1]
 
 
 def _halley_steps(count, t, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, value, slope, curve, tmp) -> None:

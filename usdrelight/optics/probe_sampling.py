@@ -145,6 +145,15 @@ def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarra
     return values, valid
 
 
+def resample_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(H, W, C) image -> (height, width, C): bilinear at the new pixel centres (same field of view)."""
+    source_height, source_width = image.shape[:2]
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = np.stack([(xs.ravel() + 0.5) * source_width / width, (ys.ravel() + 0.5) * source_height / height], 1)
+    values, _ = bilinear_sample(image, pixels)
+    return values.reshape(height, width, -1)
+
+
 def naive_directions_to_pixels(directions: np.ndarray, camera_rotation: np.ndarray, center_pixel, radius_pixels: float
                                ) -> tuple[np.ndarray, np.ndarray]:
     """Naive (orthographic, scene-at-infinity) mirror-ball pixel of world directions.

@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
-from usdrelight.errors import UnsupportedShading
+from usdrelight.errors import InputError, UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import Problem, _read_mesh, _triangulate, is_virtual, world_pose
@@ -616,17 +616,13 @@ def _no_specular_lobe(shader: UsdShade.Shader) -> bool:
     ``useSpecularWorkflow = 1``, ``specularColor = 0``, no metal, no clearcoat). It is exactly
     Lambertian, and must render as ``diffuse``: Mitsuba's ``principled`` with specular 0 still has
     the Disney diffuse lobe (retro-reflection at grazing angles), which is not the estimated BRDF."""
-    def value(name, default):
-        found, source, _ = _input_value(shader, name)
-        return "connected" if source is not None else (default if found is None else found)
-
-    specular_workflow = value("useSpecularWorkflow", 0)
-    specular_color = value("specularColor", (0.0, 0.0, 0.0) if specular_workflow else None)
-    if specular_workflow == "connected" or specular_color == "connected":
-        return False
-    no_specular = bool(specular_workflow) and not np.any(np.asarray(specular_color, dtype=float))
-    return no_specular and value("clearcoat", 0.0) == 0.0 and (
-        bool(specular_workflow) or value("metallic", 0.0) == 0.0)
+    inputs = {name: _input_value(shader, name) for name in ("useSpecularWorkflow", "specularColor", "clearcoat")}
+    if any(source is not None for _, source, _ in inputs.values()):
+        return False  # a textured input: not a constant zero
+    workflow, specular, clearcoat = (inputs[name][0] for name in inputs)
+    # the metallic workflow always has the dielectric (ior) lobe; the specular one has specularColor
+    return bool(workflow) and not np.any(np.asarray(specular if specular is not None else 0.0, dtype=float)) \
+        and not clearcoat
 
 
 #: shader id -> converter(shader, face_albedo) -> (bsdf, emission, uses_uv)
@@ -661,9 +657,21 @@ def material_bsdf(material: UsdShade.Material | None, *, double_sided: bool = Fa
 # =============================================================================================
 
 def camera_prim(stage: Usd.Stage, camera) -> Usd.Prim:
-    prim = camera if isinstance(camera, Usd.Prim) else stage.GetPrimAtPath(str(camera))
-    if not prim or not prim.IsA(UsdGeom.Camera):
-        raise ValueError(f"{camera} is not a UsdGeomCamera on the stage")
+    """The UsdGeomCamera prim (or path) ``camera``; InputError when it is none or has no intrinsics."""
+    if isinstance(camera, Usd.Prim):
+        prim = camera
+    else:
+        prim = stage.GetPrimAtPath(str(camera)) if str(camera).startswith("/") else Usd.Prim()
+    where = str(prim.GetPath()) if prim else str(camera)
+    if not prim:
+        raise InputError(f"no prim at {camera}", where=where, fix="pass the path of a UsdGeomCamera prim")
+    if not prim.IsA(UsdGeom.Camera):
+        raise InputError(f"{where} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeomCamera", where=where,
+                         fix="pass the path of a UsdGeomCamera prim")
+    schema = UsdGeom.Camera(prim)
+    if not schema.GetFocalLengthAttr().Get() or not schema.GetHorizontalApertureAttr().Get():
+        raise InputError("the camera has no focal length or horizontal aperture", where=where,
+                         fix="author focalLength and horizontalAperture")
     return prim
 
 

@@ -34,20 +34,6 @@ from usdrelight.usd.lighting import Lighting
 PASS_SPP = 16
 
 
-def check_camera(stage: Usd.Stage, camera: str) -> Usd.Prim:
-    prim = stage.GetPrimAtPath(str(camera)) if str(camera).startswith("/") else Usd.Prim()
-    if not prim:
-        raise InputError(f"no prim at {camera}", where=str(camera), fix="pass the path of a UsdGeomCamera prim")
-    if not prim.IsA(UsdGeom.Camera):
-        raise InputError(f"{camera} is a {prim.GetTypeName() or 'typeless prim'}, not a UsdGeomCamera",
-                         where=str(camera), fix="pass the path of a UsdGeomCamera prim")
-    camera_schema = UsdGeom.Camera(prim)
-    if not camera_schema.GetFocalLengthAttr().Get() or not camera_schema.GetHorizontalApertureAttr().Get():
-        raise InputError("the camera has no focal length or horizontal aperture", where=str(camera),
-                         fix="author focalLength and horizontalAperture")
-    return prim
-
-
 def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
     """A probe lighting needs a calibrated, registered probe; a rig needs lights."""
     prim = stage.GetPrimAtPath(lighting.source)
@@ -77,7 +63,7 @@ def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
 
 def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int) -> dict:
     """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``."""
-    check_camera(stage, camera)
+    bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
     if lighting.kind == tokens.LIGHTING_KIND_PROBE:
         neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
@@ -93,8 +79,8 @@ def render_progressive(scene_dict: dict, spp: int, seed: int = 0,
     spp = max(1, int(spp))
     passes = max(1, -(-spp // PASS_SPP))
     per_pass = [spp // passes + (1 if i < spp % passes else 0) for i in range(passes)]
-    scene = bridge.load_scene(scene_dict)
-    mi = bridge._mi()
+    scene = bridge.load_scene(scene_dict)  # selects the Mitsuba variant
+    import mitsuba as mi
     total, started = None, time.perf_counter()
     for index, pass_spp in enumerate(per_pass):
         image = np.array(mi.render(scene, spp=pass_spp, seed=int(seed) * passes + index), dtype=np.float64)[..., :3]
@@ -123,7 +109,7 @@ def camera_resolution(stage: Usd.Stage, camera: str, width: int | None = None) -
     wide with the aperture's aspect."""
     from usdrelight.images.io import image_size
 
-    prim = check_camera(stage, camera)
+    prim = bridge.camera_prim(stage, camera)
     image = prim.GetAttribute(tokens.IMAGE)
     if width is None and prim.HasAPI(tokens.CAPTURE_API) and image and image.Get() is not None:
         asset = image.Get()
@@ -163,7 +149,7 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
     if resolution is not None and (resolution[0] < 1 or resolution[1] < 1):
         raise InputError(f"--resolution must be positive, got {resolution[0]} {resolution[1]}", where="usdrelight render")
     stage = layers.open_stage(stage_path, what="result stage")
-    check_camera(stage, camera)
+    bridge.camera_prim(stage, camera)
     width, height = resolution if resolution is not None else camera_resolution(stage, camera)
     started = time.perf_counter()
     with lighting_selected(stage, lighting_name) as lighting:

@@ -18,12 +18,11 @@ import numpy as np
 
 from usdrelight.errors import EnvironmentProblem
 from usdrelight.optics.camera import Intrinsics
+from usdrelight.render.bridge import sensor_to_world  # one camera convention for truth and bridge
 
 #: The variant used for truth passes: vectorised CPU, float32.
 MITSUBA_VARIANT = "llvm_ad_rgb"
 
-#: Mitsuba's local camera frame is USD's with X and Z flipped.
-USD_TO_MITSUBA_CAMERA = np.diag([-1.0, 1.0, -1.0])
 
 
 def mitsuba():
@@ -41,14 +40,6 @@ def mitsuba():
                 "for mitsuba 3.9.0 (see NOTES.md)"
             ) from err
     return mi
-
-
-def sensor_to_world(camera_rotation: np.ndarray, camera_center: np.ndarray) -> np.ndarray:
-    """(4, 4) Mitsuba ``to_world`` (column vectors) of a camera with our (USD) pose."""
-    to_world = np.eye(4)
-    to_world[:3, :3] = np.asarray(camera_rotation, dtype=np.float64) @ USD_TO_MITSUBA_CAMERA
-    to_world[:3, 3] = camera_center
-    return to_world
 
 
 def horizontal_fov_degrees(intrinsics: Intrinsics) -> float:

@@ -46,6 +46,7 @@ from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.exr import read_exr
 from usdrelight.images.io import read_image
 from usdrelight.optics.camera import pixel_rays_world
+from usdrelight.optics.probe_sampling import resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import ProbeData, read_calibration
@@ -310,20 +311,10 @@ def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, n
     photo = observation["field"].view.radiance
     usable = observation["usable"]
     if (render_width, render_height) != (width, height):
-        photo = _resample(photo, render_width, render_height)
+        photo = resample_image(photo, render_width, render_height)
         # a resampled pixel is usable only if every source pixel it blends is
-        usable = _resample(np.repeat(usable[..., None].astype(np.float32), 3, axis=2), render_width,
-                           render_height)[..., 0] > 0.999
+        usable = resample_image(usable[..., None].astype(np.float32), render_width, render_height)[..., 0] > 0.999
     return rendered, ids, photo, usable
-
-
-def _resample(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    from usdrelight.optics.probe_sampling import bilinear_sample
-
-    ys, xs = np.mgrid[0:height, 0:width]
-    pixels = np.stack([(xs.ravel() + 0.5) * image.shape[1] / width, (ys.ravel() + 0.5) * image.shape[0] / height], 1)
-    values, _ = bilinear_sample(image, pixels)
-    return values.reshape(height, width, 3)
 
 
 def _compare(photo, rendered, ids, triangles, triangle_count, usable=None):

@@ -26,6 +26,7 @@ from pxr import Gf, Sdf, Usd, UsdGeom
 from usdrelight.images import compare, ldr, preview
 from usdrelight.images.exr import write_exr
 from usdrelight.images.io import read_image
+from usdrelight.optics.probe_sampling import resample_image
 from usdrelight.render import bridge, relight
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import lighting as lighting_usd
@@ -104,11 +105,7 @@ def _photo(view, width: int, height: int) -> np.ndarray:
     image = read_image(view.image, view.color_space)
     radiance = np.where(image.valid[..., None], image.rgb * np.float32(2.0 ** -view.exposure), np.nan)
     if (image.width, image.height) != (width, height):
-        from usdrelight.optics.probe_sampling import bilinear_sample
-
-        ys, xs = np.mgrid[0:height, 0:width]
-        pixels = np.stack([(xs.ravel() + 0.5) * image.width / width, (ys.ravel() + 0.5) * image.height / height], 1)
-        radiance = bilinear_sample(radiance, pixels)[0].reshape(height, width, 3)
+        radiance = resample_image(radiance, width, height)
     return radiance.astype(np.float32)
 
 
