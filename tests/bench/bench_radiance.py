@@ -8,8 +8,11 @@ stage is needed) and times, in the same run:
 
 * the baseline: the naive unwarp of the same probe (skylibs/HDRShop-style, vectorized numpy:
   directions -> orthographic mirror-ball pixels -> bilinear resampling);
-* usdrelight's registration: position map (Embree), Alhazen per point, occlusion of the reflected
-  segments, resampling; and the naive map + distortion image that the stage also writes.
+* usdrelight's registration: position map, Alhazen per point, occlusion of the reflected segments,
+  resampling; and the naive map + distortion image that the stage also writes. Twice: with the
+  position map rasterized exactly (geometry/latlong_raster.py, the default for scenes of up to
+  ``latlong_raster.MAX_TRIANGLES`` triangles; it also proves most reflected segments unblocked, so
+  only the rest are ray-cast) and with one Embree ray per pixel (the path for larger scenes).
 
 Prints seconds per step, the ratio (registration core / naive unwarp), Alhazen solves/s, rays/s and
 the peak memory (ru_maxrss). Timings never gate tests: the machine is shared and noisy.
@@ -29,44 +32,12 @@ import resource
 import time
 from pathlib import Path
 
-import numpy as np
-
 from usdrelight.geometry import probe_registration
-from usdrelight.geometry.probe_registration import ProbeView, grid_directions, naive_unwarp, register_probe
+from usdrelight.geometry.probe_registration import grid_directions, naive_unwarp, register_probe
 from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images.io import read_image
-from usdrelight.optics.camera import Intrinsics
-from usdrelight.optics.probe_sampling import resample_image
-from usdrelight.samplegen.scoring import load_truth
+from usdrelight.samplegen.scoring import true_probe_view
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "room"
-
-
-def _probe(size: int) -> tuple[ProbeView, SceneMesh]:
-    from pxr import Usd
-
-    import usdrelight  # noqa: F401
-    from usdrelight.usd.capture import read_capture
-
-    truth = load_truth(SAMPLE)
-    entry = truth["probes"]["morning"]
-    photo = read_image(SAMPLE / entry["image"])
-    # resample the photo to size x size (same field of view): bilinear at the new pixel centres
-    scale = photo.width / size
-    rgb = resample_image(photo.rgb, size, size)
-    intrinsics_entry = entry["intrinsics"]
-    intrinsics = Intrinsics(intrinsics_entry["focal_length"], intrinsics_entry["horizontal_aperture"],
-                            intrinsics_entry["vertical_aperture"], size, size)
-    ellipse = entry["outline_ellipse"]
-    probe = ProbeView(
-        radiance=rgb.reshape(size, size, 3) / np.float32(entry["reflectance"][0]), valid=np.ones((size, size), bool),
-        intrinsics=intrinsics, camera_rotation=np.array(entry["camera"]["rotation"]),
-        camera_center=np.array(entry["camera"]["center"]), sphere_center=np.array(entry["sphere_center"]),
-        sphere_radius=entry["sphere_radius"], outline_center=np.array(ellipse["center"]) / scale,
-        outline_radius=float(np.sqrt(ellipse["axes"][0] * ellipse["axes"][1])) / scale)
-    scene = SceneMesh.from_capture(read_capture(Usd.Stage.Open(str(SAMPLE / "stage.usda"))))
-    return probe, scene
 
 
 def main() -> None:
@@ -79,12 +50,16 @@ def main() -> None:
     if args.threads is not None:
         probe_registration.PIPELINE_THREADS = max(1, args.threads)
     width, height = args.width, args.width // 2
-    probe, scene = _probe(args.probe_size)
+    probe, scene = true_probe_view(SAMPLE, "morning", args.probe_size)
     caster = RayCaster(scene)
     print(f"{width}x{height} lat-long from a {args.probe_size}² probe; {scene.triangle_count} triangles; "
           f"ray casting: {caster.backend}; {probe_registration.PIPELINE_THREADS} pipeline thread(s)")
 
-    naive_times, core_times, naive_cpu, core_cpu, steps = [], [], [], [], []
+    variants = {"rasterized": True, "ray-cast": False}  # position map: latlong_raster or Embree per pixel
+    naive_times, naive_cpu = [], []
+    core_times = {name: [] for name in variants}
+    core_cpu = {name: [] for name in variants}
+    steps = {name: [] for name in variants}
     for _ in range(args.repeats):
         start, start_cpu = time.perf_counter(), time.process_time()
         # a competent vectorized baseline: separable direction grid (sines/cosines per row and column),
@@ -93,27 +68,31 @@ def main() -> None:
         naive_unwarp(probe, directions)
         naive_times.append(time.perf_counter() - start)
         naive_cpu.append(time.process_time() - start_cpu)
+        for name, rasterize in variants.items():
+            probe_registration.RASTERIZE_POSITION_MAP = rasterize
+            timings: dict = {}
+            start, start_cpu = time.perf_counter(), time.process_time()
+            register_probe(caster, scene.face_normals, probe, width, height, naive=False, distortion=False,
+                           timings=timings)
+            core_times[name].append(time.perf_counter() - start)
+            core_cpu[name].append(time.process_time() - start_cpu)
+            full: dict = {}
+            register_probe(caster, scene.face_normals, probe, width, height, timings=full)
+            steps[name].append({**timings, "naive": full["naive"], "distortion": full["distortion"]})
+    probe_registration.RASTERIZE_POSITION_MAP = True
 
-        timings: dict = {}
-        start, start_cpu = time.perf_counter(), time.process_time()
-        register_probe(caster, scene.face_normals, probe, width, height, naive=False, distortion=False, timings=timings)
-        core_times.append(time.perf_counter() - start)
-        core_cpu.append(time.process_time() - start_cpu)
-        full: dict = {}
-        register_probe(caster, scene.face_normals, probe, width, height, timings=full)
-        steps.append({**timings, "naive": full["naive"], "distortion": full["distortion"]})
-
-    naive_s, core_s = min(naive_times), min(core_times)
-    best = {key: min(s[key] for s in steps) for key in steps[0]}
+    naive_s = min(naive_times)
     n = width * height
     print(f"naive unwarp (baseline)           : {naive_s:7.3f} s  (CPU {min(naive_cpu):6.3f} s)")
-    print(f"registration core                 : {core_s:7.3f} s  = {core_s / naive_s:5.2f} x the naive unwarp  "
-          f"(CPU {min(core_cpu):6.3f} s)")
-    for key in ("position_map", "alhazen", "occlusion", "resampling", "naive", "distortion"):
-        print(f"  {key:<32}: {best[key]:7.3f} s")
-    print(f"Alhazen solves/s                  : {n / best['alhazen'] / 1e6:7.2f} M/s")
-    print(f"rays/s (position map, closest hit): {n / best['position_map'] / 1e6:7.2f} M/s")
-    print(f"rays/s (occlusion, any hit)       : {n / best['occlusion'] / 1e6:7.2f} M/s")
+    for name in variants:
+        core_s = min(core_times[name])
+        best = {key: min(s[key] for s in steps[name]) for key in steps[name][0]}
+        print(f"registration core, {name:<15}: {core_s:7.3f} s  = {core_s / naive_s:5.2f} x the naive unwarp  "
+              f"(CPU {min(core_cpu[name]):6.3f} s = {min(core_cpu[name]) / min(naive_cpu):5.2f} x)")
+        for key in ("position_map", "alhazen", "occlusion", "resampling", "naive", "distortion"):
+            print(f"  {key:<32}: {best[key]:7.3f} s")
+        print(f"  Alhazen solves/s                : {n / best['alhazen'] / 1e6:7.2f} M/s")
+        print(f"  position map, pixels/s          : {n / best['position_map'] / 1e6:7.2f} M/s")
     print(f"peak memory (ru_maxrss)           : {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:7.0f} MiB")
 
 

@@ -30,6 +30,12 @@ How it is computed (the speed matters: a 2048 x 1024 map is 2 M rays, Alhazen so
   sin θ (:class:`_ProbeFrame`): no per-pixel trigonometry, no (n, 3) arrays.
 * The naive map reuses the camera-frame directions of the projection; the distortion image reuses
   the probe pixels and the position map, and casts only the naive rays.
+* Every position-map ray starts at S, so for scenes of up to ``latlong_raster.MAX_TRIANGLES``
+  triangles the whole position map is *rasterized* onto the sphere of directions instead
+  (geometry/latlong_raster.py: exact, watertight, float64, ~3x cheaper than one Embree ray per
+  pixel), and the same machinery proves most reflected segments unblocked (a triangle can block
+  x -> p only if p lies behind its plane and ω lies near its footprint), so occlusion rays are cast
+  only for the few candidates; larger scenes take Embree rays for both.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from usdrelight.geometry import latlong_raster
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.optics import latlong
 from usdrelight.optics.alhazen import solve_plane_cosines
@@ -122,6 +129,7 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     first_vertices = caster.scene_mesh.triangle_vertices[:, 0]
     seen_from_behind = np.zeros(len(face_normals) + 1, dtype=bool)
     seen_from_behind[:-1] = np.einsum("ij,ij->i", face_normals, first_vertices - probe.sphere_center) > 0
+    precomputed = _position_map(caster, frame, outputs, width, height, up_axis, timings)
     rows_per_chunk = max(1, PIPELINE_CHUNK_PIXELS // width)
     bands = [(first, min(first + rows_per_chunk, height)) for first in range(0, height, rows_per_chunk)]
     step_seconds: list[dict] = []
@@ -130,7 +138,7 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
         seconds: dict = {}
         step_seconds.append(seconds)  # list.append is atomic under the GIL
         return _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band, naive, distortion,
-                              seconds)
+                              seconds, precomputed)
 
     workers = min(PIPELINE_THREADS, len(bands))
     if workers <= 1:
@@ -140,7 +148,7 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
             back_facing_count = sum(pool.map(run, bands))
     if timings is not None:
         for key in STEPS:
-            timings[key] = sum(seconds.get(key, 0.0) for seconds in step_seconds) / workers
+            timings[key] = timings.get(key, 0.0) + sum(seconds.get(key, 0.0) for seconds in step_seconds) / workers
         timings["wall"] = clock() - wall_start
 
     hit_count = int(np.count_nonzero(outputs.hit))
@@ -259,7 +267,34 @@ class _Outputs:
         self.distortion = np.empty(n) if distortion else np.full(n, np.nan)
 
 
-def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band, naive, distortion, seconds) -> int:
+def _position_map(caster, frame, outputs, width, height, up_axis, timings) -> dict | None:
+    """The whole position map by exact spherical rasterization (geometry/latlong_raster.py), written
+    into ``outputs``, and the occlusion candidates: when the scene is small enough for the
+    rasterizer to beat ray casting (``latlong_raster.MAX_TRIANGLES``); None: cast rays per chunk."""
+    vertices = caster.scene_mesh.triangle_vertices
+    if not frame.usable or len(vertices) > latlong_raster.MAX_TRIANGLES or not RASTERIZE_POSITION_MAP:
+        return None
+    clock = time.perf_counter
+    start = clock()
+    rasterizer = latlong_raster.LatlongRasterizer(width, height, up_axis)
+    triangles = rasterizer.triangles(vertices, frame.sphere_center)
+    distance = outputs.distance.reshape(height, width)
+    rasterizer.closest_hits(triangles, t_min=frame.radius, out=(distance, outputs.triangle.reshape(height, width)))
+    middle = clock()
+    candidates = rasterizer.occlusion_candidates(triangles, vertices, frame.sphere_center, frame.radius, distance)
+    if timings is not None:
+        timings["position_map"] = middle - start
+        timings["occlusion"] = clock() - middle
+    return {"candidates": None if candidates is None else candidates.reshape(-1)}
+
+
+#: Use the spherical rasterizer for the position map when the scene allows (False: always Embree;
+#: the tests compare both).
+RASTERIZE_POSITION_MAP = True
+
+
+def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band, naive, distortion, seconds,
+                   precomputed=None) -> int:
     """All steps for the pixels of lat-long rows ``band``; returns the number of back-facing hits.
 
     Arrays are coordinate rows ((3, m), contiguous): numpy is several times slower on (m, 3)
@@ -274,15 +309,18 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
 
     # --- 1. position map: what the sphere centre sees -----------------------------------------
     # float32 hits are ample here: ~1e-7 x the distance (sub-micron), far below any probe pixel
-    if frame.usable:
+    if precomputed is not None:  # rasterized (exact, float64) for the whole map beforehand
+        t, triangle = outputs.distance[rows], outputs.triangle[rows]
+    elif frame.usable:
         t, triangle = caster.closest_hit_rows(S, omega, t_min=R)
     else:
         t, triangle = np.full(m, np.inf), np.full(m, -1, dtype=np.int64)
     hit = triangle >= 0
     all_hit = bool(hit.all())
     outputs.hit[rows] = hit
-    outputs.distance[rows] = t
-    outputs.triangle[rows] = triangle
+    if precomputed is None:
+        outputs.distance[rows] = t
+        outputs.triangle[rows] = triangle
     position = outputs.position[rows]
     scratch = np.empty(m)
     for axis in range(3):
@@ -358,6 +396,8 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
     t_min = R * OCCLUSION_MARGIN
     occluded = outputs.occluded[rows]
     castable = usable & (t_max > t_min)  # (a p within the margin of the sphere: nothing to test)
+    if precomputed is not None and precomputed["candidates"] is not None:
+        castable &= precomputed["candidates"][rows]  # the others are provably unblocked
     if castable.all():
         occluded[:] = caster.occluded_rows(reflection, segment, t_max, t_min=t_min)
     else:

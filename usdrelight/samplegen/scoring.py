@@ -75,3 +75,41 @@ def score_registration(sample_dir: Path, entry: dict, position: np.ndarray, prob
     distance = distance[same_patch]
     return RegistrationScore(float(np.median(distance)), float(np.percentile(distance, 99)), float(distance.max()),
                              int(distance.size), int(mask.sum() - distance.size))
+
+
+def true_probe_view(sample_dir: Path, probe_name: str, size: int | None = None):
+    """A sample probe with its TRUE calibration (truth.json), as registration takes it, and the
+    sample's scene: (ProbeView, SceneMesh). For benchmarks and tests that need no earlier stage.
+
+    size : resample the photo to size x size (same field of view, bilinear at the new pixel
+    centres); None keeps the photo as it is
+    """
+    from pxr import Usd
+
+    import usdrelight  # noqa: F401  (registers the schemas)
+    from usdrelight.geometry.probe_registration import ProbeView
+    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.images.io import read_image
+    from usdrelight.optics.camera import Intrinsics
+    from usdrelight.optics.probe_sampling import resample_image
+    from usdrelight.usd.capture import read_capture
+
+    sample_dir = Path(sample_dir)
+    entry = load_truth(sample_dir)["probes"][probe_name]
+    photo = read_image(sample_dir / entry["image"])
+    width, height = (size, size) if size is not None else (photo.width, photo.height)
+    scale = photo.width / width
+    rgb = resample_image(photo.rgb, width, height) if size is not None else photo.rgb
+    intrinsics_entry = entry["intrinsics"]
+    intrinsics = Intrinsics(intrinsics_entry["focal_length"], intrinsics_entry["horizontal_aperture"],
+                            intrinsics_entry["vertical_aperture"], width, height)
+    ellipse = entry["outline_ellipse"]
+    probe = ProbeView(
+        radiance=rgb.reshape(height, width, 3) / np.float32(entry["reflectance"][0]),
+        valid=np.ones((height, width), bool), intrinsics=intrinsics,
+        camera_rotation=np.array(entry["camera"]["rotation"]), camera_center=np.array(entry["camera"]["center"]),
+        sphere_center=np.array(entry["sphere_center"]), sphere_radius=entry["sphere_radius"],
+        outline_center=np.array(ellipse["center"]) / scale,
+        outline_radius=float(np.sqrt(ellipse["axes"][0] * ellipse["axes"][1])) / scale)
+    scene = SceneMesh.from_capture(read_capture(Usd.Stage.Open(str(sample_dir / "stage.usda"))))
+    return probe, scene

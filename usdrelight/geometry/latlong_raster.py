@@ -1,0 +1,460 @@
+r"""Exact spherical rasterization of a triangle soup into a lat-long map seen from one point (numpy).
+
+The position map of radiance registration (probe_registration.py, paper section 4.3) casts one ray
+per lat-long pixel from the sphere centre S. Every one of those rays starts at S, so instead of
+casting them one by one, each triangle can be *rasterized* onto the sphere of directions around S,
+exactly, the way a GPU rasterizes a triangle onto the screen -- with the screen replaced by the
+lat-long grid, and the edge functions by the planes through S and each edge:
+
+* With P_k = V_k − S (the triangle's vertices seen from S), the directions ω whose ray from S
+  meets the triangle form the cone {Σ λ_k P_k, λ_k ≥ 0}. Its three faces are the planes through S
+  and the edges, with inward normals
+
+      n_01 = o · (P_0 × P_1),   n_12 = o · (P_1 × P_2),   n_20 = o · (P_2 × P_0),   o = sign(det[P_0 P_1 P_2]),
+
+  and ω is inside iff n_k·ω ≥ 0 for all k (the *edge functions*).
+* The ray meets the triangle's plane, with normal N = (P_1 − P_0) × (P_2 − P_0), at distance
+  t = (P_0·N) / (ω·N) (the closest hit: a z-buffer keeps the smallest t > t_min per pixel).
+* Lat-long pixel (row j, column i) has, in the OpenEXR Y-up frame of optics/latlong.py,
+  ω = (cos φ_j sin λ_i, sin φ_j, cos φ_j cos λ_i), so any n·ω is separable:
+  n·ω = cos φ_j (n_x sin λ_i + n_z cos λ_i) + sin φ_j n_y -- a multiply-add per pixel from a
+  per-column factor, no (pixels, 3) arrays.
+
+**Watertight by construction.** Two triangles sharing an edge (a, b) compute its edge function from
+the same two vertex vectors: P_b × P_a = −(P_a × P_b) bit for bit in IEEE arithmetic (the products
+are the same numbers, x − y = −(y − x) exactly), and so is every per-column factor and every edge
+value -- one triangle's edge function is exactly the negation of the other's. A pixel with a
+non-zero value is inside exactly one of them; a pixel exactly on the edge (value ±0) goes to the
+triangle whose edge normal's first non-zero coordinate is positive (a top-left rule). No pixel of a
+closed surface is lost or counted twice along an edge -- the property Embree's watertight
+intersection has, here in float64.
+
+**Where it is cheaper than ray casting.** The cost is one dense pass over each triangle's
+lat-long bounding rectangle (its spherical latitude/longitude box, plus a pixel of margin), about
+twenty numpy operations per candidate pixel plus a Python-level loop over the triangles: for a set
+of hundreds of large triangles (the sample room: 636 triangles, 2 M pixels) it is ~3× faster than
+Embree through embreex; for meshes of many small triangles the per-triangle loop dominates and the
+callers use Embree instead (:data:`MAX_TRIANGLES`, measured in tests/bench/bench_radiance.py).
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from usdrelight.optics import latlong
+
+#: Above this many triangles, the per-triangle loop costs more than Embree's ray casting of a
+#: 2048 x 1024 map (~0.18 s on 2 cores): callers fall back to ray casting.
+MAX_TRIANGLES = 3000
+#: Pixels of margin around each triangle's lat-long bounding rectangle (the exact edge test decides;
+#: the margin only guards the bounding box against rounding in atan2/asin).
+BOX_MARGIN_PX = 1
+#: A vertex closer than this (relative to its distance) to the polar axis through S has no usable
+#: longitude: its triangle's bounding box takes every column.
+POLE_TOLERANCE = 1.0e-12
+#: Row bands per thread (load balance: the triangles are not spread evenly over the rows).
+BANDS_PER_THREAD = 1
+#: Threads, each rasterizing its own band of rows (numpy releases the GIL on these array sizes).
+THREADS = max(1, min(os.cpu_count() or 1, 8))
+
+
+@dataclass
+class SphericalTriangles:
+    """Per-triangle data of the rasterization, in the Y-up lat-long frame centred on S.
+
+    edge_normals : (T, 3, 3) inward edge-plane normals n_k (k = 01, 12, 20), coordinates last
+    edge_normals32 : the same in float32, each scaled by a power of two (exact) into float32's range
+    plane_normals : (T, 3) N; plane_offsets : (T,) P_0·N (t = P_0·N / ω·N)
+    plane_distances : (T,) distance from S to the triangle's plane (a lower bound of every hit's t)
+    usable : (T,) bool: a proper triangle whose plane does not pass through S
+    row_ranges : (T, 2) int first and last+1 row of the bounding box
+    column_ranges : (T, 2) int first column in [0, W) and last+1 (past W: wraps around to column 0)
+    angular_boxes : (T, 4) top, bottom latitude, west, east longitude (rad, Y-up lat-long frame)
+    touches_pole : (T,) bool: the triangle contains or touches a pole (every longitude)
+    """
+
+    edge_normals: np.ndarray
+    edge_normals32: np.ndarray
+    plane_normals: np.ndarray
+    plane_offsets: np.ndarray
+    plane_distances: np.ndarray
+    usable: np.ndarray
+    row_ranges: np.ndarray
+    column_ranges: np.ndarray
+    angular_boxes: np.ndarray
+    touches_pole: np.ndarray
+
+
+def spherical_triangles(triangle_vertices: np.ndarray, center: np.ndarray, width: int, height: int,
+                        up_axis: str = "Y") -> SphericalTriangles:
+    """Edge functions, planes and lat-long bounding boxes of triangles seen from ``center``.
+
+    triangle_vertices : (T, 3, 3) float world positions; center : (3,) world
+    """
+    latlong._check_up_axis(up_axis)
+    relative = np.asarray(triangle_vertices, dtype=np.float64) - np.asarray(center, dtype=np.float64)
+    local = latlong._world_to_y_up(relative, up_axis)  # a signed permutation: exact
+    p0, p1, p2 = local[:, 0], local[:, 1], local[:, 2]
+    edges = np.stack([np.cross(p0, p1), np.cross(p1, p2), np.cross(p2, p0)], axis=1)  # (T, 3, 3)
+    determinant = np.einsum("ij,ij->i", p0, edges[:, 1])  # P_0·(P_1 × P_2)
+    orientation = np.sign(determinant)
+    edges *= orientation[:, None, None]  # inward normals (a sign flip: exact)
+    plane_normals = np.cross(p1 - p0, p2 - p0)
+    plane_offsets = np.einsum("ij,ij->i", p0, plane_normals)
+    usable = np.isfinite(determinant) & (determinant != 0.0) & (plane_offsets != 0.0)
+    usable &= np.isfinite(edges).all(axis=(1, 2))
+    edges[~usable] = 0.0
+    boxes = _angular_boxes(local, edges)
+    row_ranges, column_ranges = _pixel_ranges(*boxes, usable, width, height)
+    plane_distances = np.abs(plane_offsets) / np.maximum(np.linalg.norm(plane_normals, axis=1), 1e-300)
+    # float32 copies for the sign tests: scale each normal by a power of two (exact, sign-symmetric)
+    # so that its largest coordinate is ~1, then round: n and −n still round to exact negatives
+    exponent = np.frexp(np.abs(edges).max(axis=2, keepdims=True))[1]
+    edges32 = np.ldexp(edges, -exponent).astype(np.float32)
+    return SphericalTriangles(edges, edges32, plane_normals, plane_offsets, plane_distances, usable, row_ranges,
+                              column_ranges, np.stack(boxes[:4], axis=1), boxes[4])
+
+
+def _angular_boxes(local: np.ndarray, edges: np.ndarray):
+    """(top, bottom, west, east) latitudes and longitudes (T,) of each triangle's directions, and
+    (T,) bool: it contains or touches a pole (then every longitude).
+
+    Latitude: the extremes over the spherical triangle are at a vertex, at the top (bottom) of an
+    edge's great-circle arc, or at a pole the triangle contains. Longitude: along a minor
+    great-circle arc that misses the poles, longitude moves monotonically by less than π, so a
+    triangle containing no pole spans the range of its vertices' longitudes unwrapped along its
+    edges; one containing (or touching) a pole takes every column.
+    """
+    norms = np.linalg.norm(local, axis=2)  # (T, 3)
+    unit = local / np.where(norms > 0, norms, 1.0)[..., None]
+    latitude = np.arcsin(np.clip(unit[..., 1], -1.0, 1.0))
+    horizontal = np.hypot(unit[..., 0], unit[..., 2])
+    longitude = np.arctan2(unit[..., 0], unit[..., 2])
+    top, bottom = latitude.max(axis=1), latitude.min(axis=1)
+    for k, (a, b) in enumerate(((0, 1), (1, 2), (2, 0))):
+        ua, ub = unit[:, a], unit[:, b]
+        normal = np.cross(ua, ub)
+        normal_length = np.linalg.norm(normal, axis=1)
+        normal /= np.where(normal_length > 0, normal_length, 1.0)[:, None]
+        # the highest point of the edge's great circle: the pole projected onto its plane
+        highest = np.zeros_like(ua)
+        highest[:, 1] = 1.0
+        highest -= normal[:, 1:2] * normal
+        highest_length = np.linalg.norm(highest, axis=1)
+        highest /= np.where(highest_length > 0, highest_length, 1.0)[:, None]
+        for sign in (1.0, -1.0):
+            extreme = sign * highest
+            on_arc = (np.einsum("ij,ij->i", np.cross(ua, extreme), normal) >= 0) & (
+                np.einsum("ij,ij->i", np.cross(extreme, ub), normal) >= 0) & (normal_length > 0)
+            value = np.arcsin(np.clip(extreme[:, 1], -1.0, 1.0))
+            if sign > 0:
+                top = np.where(on_arc, np.maximum(top, value), top)
+            else:
+                bottom = np.where(on_arc, np.minimum(bottom, value), bottom)
+    contains_north = (edges[:, :, 1] >= 0.0).all(axis=1)  # n_k·(0, 1, 0) >= 0 for all k
+    contains_south = (edges[:, :, 1] <= 0.0).all(axis=1)
+    top = np.where(contains_north, np.pi / 2, top)
+    bottom = np.where(contains_south, -np.pi / 2, bottom)
+    touches_pole = contains_north | contains_south | (horizontal < POLE_TOLERANCE).any(axis=1)
+
+    # longitude unwrapped along the edges 0 -> 1 -> 2, relative to vertex 0
+    step01 = _wrapped(longitude[:, 1] - longitude[:, 0])
+    step12 = _wrapped(longitude[:, 2] - longitude[:, 1])
+    relative = np.stack([np.zeros(len(local)), step01, step01 + step12], axis=1)
+    west, east = longitude[:, 0] + relative.min(axis=1), longitude[:, 0] + relative.max(axis=1)
+    return top, bottom, west, east, touches_pole
+
+
+def _pixel_ranges(top, bottom, west, east, full_longitude, usable, width: int, height: int):
+    """Rows and columns (with :data:`BOX_MARGIN_PX`) whose pixel centres can lie in angular boxes."""
+    # pixel centres: column i at x = i + 1/2 with x = W (1/2 − λ / 2π); row j at y = j + 1/2 with
+    # y = H (1/2 − φ / π); x decreases with λ and y with φ. Centres inside [lo, hi]: ceil(lo − 1/2)
+    # to floor(hi − 1/2), inclusive.
+    row_first = np.ceil(height * (0.5 - top / np.pi) - 0.5).astype(np.int64) - BOX_MARGIN_PX
+    row_end = np.floor(height * (0.5 - bottom / np.pi) - 0.5).astype(np.int64) + 1 + BOX_MARGIN_PX
+    column_first = np.ceil(width * (0.5 - east / (2 * np.pi)) - 0.5).astype(np.int64) - BOX_MARGIN_PX
+    column_end = np.floor(width * (0.5 - west / (2 * np.pi)) - 0.5).astype(np.int64) + 1 + BOX_MARGIN_PX
+    full = full_longitude | (column_end - column_first >= width)
+    shift = np.floor_divide(column_first, width) * width  # first column into [0, W); the end may pass W
+    column_first, column_end = np.where(full, 0, column_first - shift), np.where(full, width, column_end - shift)
+    row_ranges = np.stack([np.clip(row_first, 0, height), np.clip(row_end, 0, height)], axis=1)
+    column_ranges = np.stack([column_first, column_end], axis=1)
+    row_ranges[~usable] = 0
+    column_ranges[~usable] = 0
+    return row_ranges, column_ranges
+
+
+def _wrapped(angle: np.ndarray) -> np.ndarray:
+    """Angle differences wrapped into [−π, π)."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class LatlongRasterizer:
+    """Closest hits from one point S for every pixel of a W x H lat-long map (exact, float64).
+
+    Equivalent to casting a ray from S through every pixel centre (``RayCaster.closest_hit_rows``
+    with ``t_min``) and keeping the distance and triangle id of the first hit.
+    """
+
+    def __init__(self, width: int, height: int, up_axis: str = "Y"):
+        latlong._check_up_axis(up_axis)
+        self.width, self.height, self.up_axis = int(width), int(height), up_axis
+        longitude = (0.5 - (np.arange(width) + 0.5) / width) * 2.0 * np.pi
+        latitude = (0.5 - (np.arange(height) + 0.5) / height) * np.pi
+        self.sin_longitude, self.cos_longitude = np.sin(longitude), np.cos(longitude)
+        self.cos_latitude, self.sin_latitude = np.cos(latitude), np.sin(latitude)
+        self.tan_latitude = np.tan(latitude)
+        self.sin_longitude32, self.cos_longitude32 = (self.sin_longitude.astype(np.float32),
+                                                      self.cos_longitude.astype(np.float32))
+        self.tan_latitude32 = self.tan_latitude.astype(np.float32)
+
+    def triangles(self, triangle_vertices: np.ndarray, center: np.ndarray) -> SphericalTriangles:
+        """The per-triangle data of :meth:`closest_hits` and :meth:`occlusion_candidates` (compute once)."""
+        return spherical_triangles(triangle_vertices, center, self.width, self.height, self.up_axis)
+
+    def closest_hits(self, triangles: SphericalTriangles, t_min: float = 0.0, threads: int | None = None,
+                     out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Distance t (H, W) float64 (inf: no hit) and triangle id (H, W) int64 (-1: no hit).
+
+        triangles : :meth:`triangles` of the scene seen from S; t_min : hits at t <= t_min are
+        ignored (as a ray's t_min); out : optional (distance, triangle) arrays to fill
+        """
+        shape = (self.height, self.width)
+        distance, triangle = out if out is not None else (np.empty(shape), np.empty(shape, dtype=np.int64))
+        inverse_distance = distance  # the w-buffer, turned into distances at the end
+        inverse_distance.fill(0.0)
+        triangle32 = np.full(shape, -1, dtype=np.int32)
+        threads = THREADS if threads is None else max(1, int(threads))
+        edges = np.linspace(0, self.height, threads * BANDS_PER_THREAD + 1).round().astype(int)
+        bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+        def run(band):
+            self._rasterize_band(triangles, float(t_min), band, inverse_distance, triangle32)
+
+        if threads == 1:
+            for band in bands:
+                run(band)
+        else:
+            with ThreadPoolExecutor(max_workers=threads) as pool:
+                list(pool.map(run, bands))
+        with np.errstate(divide="ignore"):
+            np.divide(1.0, inverse_distance, out=distance)  # 1/0 = inf: no hit
+        triangle[...] = triangle32
+        return distance, triangle
+
+    def _rasterize_band(self, triangles: SphericalTriangles, t_min: float, band, inverse_distance, triangle) -> None:
+        first_row, last_row = band
+        rows = triangles.row_ranges
+        active = np.flatnonzero(triangles.usable & (rows[:, 0] < last_row) & (rows[:, 1] > first_row))
+        width = self.width
+        for index in active:
+            r0, r1 = max(int(rows[index, 0]), first_row), min(int(rows[index, 1]), last_row)
+            c0, c1 = (int(c) for c in triangles.column_ranges[index])
+            spans = ((c0, width), (0, c1 - width)) if c1 > width else ((c0, c1),)
+            for s0, s1 in spans:
+                if s1 > s0:
+                    self._rasterize_rect(triangles, index, t_min, r0, r1, s0, s1, inverse_distance, triangle)
+
+    def _rasterize_rect(self, triangles, index, t_min, r0, r1, c0, c1, inverse_distance, triangle) -> None:
+        # Edge tests. Dividing n·ω by cos φ > 0 keeps its sign: n·ω >= 0 <=> (n_x sin λ + n_z cos λ)
+        # + tan φ n_y >= 0, one outer sum per edge, in float32 (a sign needs no more, and the negation
+        # symmetry that makes shared edges watertight holds in any precision). min_k >= 0 <=> inside;
+        # closed, so a pixel exactly on a shared edge is inside both triangles and the z-buffer keeps
+        # the first: no gaps, no double hits.
+        tan_latitude = self.tan_latitude32[r0:r1, None]
+        sin_longitude, cos_longitude = self.sin_longitude32[c0:c1], self.cos_longitude32[c0:c1]
+        inside = None
+        for normal in triangles.edge_normals32[index]:
+            column = normal[0] * sin_longitude + normal[2] * cos_longitude
+            value = np.add(column[None, :], tan_latitude * normal[1])
+            inside = value if inside is None else np.minimum(inside, value, out=inside)
+        inside = np.greater_equal(inside, 0.0)
+        # Inverse depth 1/t = ω·N / (P_0·N) = cos φ (N_x sin λ + N_z cos λ)/(P_0·N) + sin φ N_y/(P_0·N),
+        # float64, > 0 inside; 0 outside (a w-buffer: the closest hit has the largest 1/t, a miss 0).
+        # Branch-free (masked numpy writes cost ~5 ns per element, arithmetic ~0.5).
+        normal = triangles.plane_normals[index] / triangles.plane_offsets[index]
+        column = normal[0] * self.sin_longitude[c0:c1] + normal[2] * self.cos_longitude[c0:c1]
+        inverse = np.multiply(self.cos_latitude[r0:r1, None], column[None, :])
+        if normal[1] != 0.0:
+            inverse += (self.sin_latitude[r0:r1] * normal[1])[:, None]
+        inverse *= inside
+        np.maximum(inverse, 0.0, out=inverse)  # (−0 from a negative product, and NaN, become 0)
+        if triangles.plane_distances[index] <= t_min:  # the plane passes within t_min of S: honour t_min
+            inverse[inverse >= 1.0 / t_min] = 0.0
+        buffer_view = inverse_distance[r0:r1, c0:c1]
+        closer = np.greater(inverse, buffer_view, out=inside)
+        np.maximum(buffer_view, inverse, out=buffer_view)
+        triangle_view = triangle[r0:r1, c0:c1]
+        triangle_view += (np.int32(index) - triangle_view) * closer
+
+    # --- which reflected segments can be blocked at all ------------------------------------------
+
+    def occlusion_candidates(self, triangles: SphericalTriangles, triangle_vertices: np.ndarray,
+                             center: np.ndarray, radius: float, distance: np.ndarray) -> np.ndarray | None:
+        """(H, W) bool: the pixels whose reflected segment x -> p *can* be blocked; None: all can.
+
+        Radiance registration tests the segment from the reflection point x (on the sphere, so
+        |x − S| = R) to p = S + t ω (the position-map hit, or the point at infinity along ω) for
+        occluders. A triangle T blocks it only at an interior point X of the segment; then:
+
+        * **sidedness** -- if the sphere lies strictly on one side of T's plane, x does, and the
+          plane meets the segment between x and p only if p lies strictly on the other side (a
+          linear function positive at x and zero at X < p is negative at p). A triangle with no
+          scene vertex strictly behind its plane (a wall of a convex room) can block nothing; the
+          others only pixels whose p is behind it;
+        * **direction** -- X lies in the convex hull of the sphere and p, so its component across
+          ω is at most R and, when |X − S| > √2 R, ω is within asin(R / |X − S|) of the
+          direction of X: ω lies in T's spherical footprint dilated by α = asin(R / ρ_T), ρ_T the
+          distance from S to T (n̂_k·ω >= −sin α for the unit inward edge normals, and in the
+          dilated latitude/longitude box).
+
+        Every pixel outside the union of those sets is exactly unblocked, so only the candidates
+        need an occlusion ray (on the sample room ~5 % of the map). Returns None (test every pixel)
+        when a triangle comes within √2 R of S or the scene has more than :data:`MAX_TRIANGLES`.
+
+        triangles : :meth:`triangles` of the same vertices and S; triangle_vertices : (T, 3, 3)
+        world; center : (3,) S; radius : R; distance : (H, W) the position map's t (inf where the
+        ray from S leaves the scene)
+        """
+        vertices = np.asarray(triangle_vertices, dtype=np.float64)
+        if len(vertices) > MAX_TRIANGLES:
+            return None
+        relative = latlong._world_to_y_up(vertices - np.asarray(center, dtype=np.float64), self.up_axis)
+        nearest = _distance_to_triangles(relative)
+        if np.any(nearest[triangles.usable] <= np.sqrt(2.0) * radius * (1.0 + SIDE_TOLERANCE)):
+            return None
+        # sidedness: f_T(X) = N·(X − S) − P_0·N; S is at f = −offset; the sphere straddles the plane
+        # when the plane passes within R of S
+        normal_length = np.linalg.norm(triangles.plane_normals, axis=1)
+        offsets = triangles.plane_offsets
+        straddles = triangles.plane_distances <= radius * (1.0 + SIDE_TOLERANCE)
+        points = relative.reshape(-1, 3)
+        scale = np.abs(points).max() + 1.0
+        behind_values = (points @ triangles.plane_normals.T - offsets) * np.sign(offsets)  # (3T, T) > 0: behind
+        has_vertex_behind = (behind_values > SIDE_TOLERANCE * scale * normal_length).any(axis=0)
+        # dilated footprints of every triangle
+        sine = radius / nearest
+        top, bottom, west, east = (triangles.angular_boxes[:, k] for k in range(4))
+        dilation = np.arcsin(np.clip(sine, 0.0, 1.0))
+        top, bottom = np.minimum(top + dilation, np.pi / 2), np.maximum(bottom - dilation, -np.pi / 2)
+        cos_extreme = np.cos(np.maximum(np.abs(top), np.abs(bottom)))
+        full = triangles.touches_pole | (sine >= cos_extreme)
+        widening = np.arcsin(np.clip(sine / np.where(full, 1.0, cos_extreme), 0.0, 1.0))
+        rows, columns = _pixel_ranges(top, bottom, west - widening, east + widening, full, triangles.usable,
+                                      self.width, self.height)
+        unit_edges = triangles.edge_normals / np.maximum(np.linalg.norm(triangles.edge_normals, axis=2,
+                                                                        keepdims=True), 1e-300)
+        candidates = np.zeros((self.height, self.width), dtype=bool)
+        for index in np.flatnonzero(triangles.usable & (has_vertex_behind | straddles)):
+            (r0, r1), (c0, c1) = rows[index], columns[index]
+            spans = ((c0, self.width), (0, c1 - self.width)) if c1 > self.width else ((c0, c1),)
+            for s0, s1 in spans:
+                if s1 > s0 and r1 > r0:
+                    self._mark_candidates(unit_edges[index], -sine[index], triangles.plane_normals[index],
+                                          offsets[index], bool(straddles[index]), scale * normal_length[index],
+                                          int(r0), int(r1), int(s0), int(s1), distance, candidates)
+        # A distant p (the ray from S leaves the scene) is a point at infinity, behind every plane its
+        # ray crosses -- the wall around a window. For a triangle with nothing else behind it, only
+        # distant pixels can be candidates: test just those (few), in one matrix product per batch.
+        distant = ~np.isfinite(distance)
+        distant_only = triangles.usable & ~(has_vertex_behind | straddles) & _any_in_ranges(distant, rows, columns)
+        self._mark_distant_candidates(np.flatnonzero(distant_only), triangles, unit_edges, sine, distant, candidates)
+        return candidates
+
+    def _separable(self, vector: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
+        """vector·ω over rows r0:r1, columns c0:c1: cos φ (v_x sin λ + v_z cos λ) + sin φ v_y (float64)."""
+        column = vector[0] * self.sin_longitude[c0:c1] + vector[2] * self.cos_longitude[c0:c1]
+        values = np.multiply(self.cos_latitude[r0:r1, None], column[None, :])
+        if vector[1] != 0.0:
+            values += (self.sin_latitude[r0:r1] * vector[1])[:, None]
+        return values
+
+    def _mark_distant_candidates(self, selected, triangles, unit_edges, sine, distant, candidates) -> None:
+        """Mark the distant pixels in the dilated footprints of ``selected`` triangles whose ray goes
+        to the back of the triangle's plane (ω·N with the sign of P_0·N)."""
+        rows, columns = np.nonzero(distant)
+        if selected.size == 0 or rows.size == 0:
+            return
+        directions = np.stack([self.cos_latitude[rows] * self.sin_longitude[columns], self.sin_latitude[rows],
+                               self.cos_latitude[rows] * self.cos_longitude[columns]], axis=1)  # (m, 3)
+        marked = np.zeros(rows.size, dtype=bool)
+        batch = max(1, DISTANT_BATCH_VALUES // max(rows.size, 1))
+        for first in range(0, selected.size, batch):
+            chosen = selected[first:first + batch]
+            edge_values = (directions @ unit_edges[chosen].reshape(-1, 3).T).reshape(rows.size, chosen.size, 3)
+            footprint = np.minimum(np.minimum(edge_values[..., 0], edge_values[..., 1]), edge_values[..., 2])
+            footprint += sine[chosen]  # >= 0: in the dilated footprint
+            back = directions @ (triangles.plane_normals[chosen] * np.sign(triangles.plane_offsets[chosen])[:, None]).T
+            np.minimum(footprint, back, out=footprint)  # > 0 in both: a candidate (back: strictly)
+            marked |= footprint.max(axis=1) > 0.0
+        candidates[rows[marked], columns[marked]] = True
+
+    def _mark_candidates(self, unit_edges, threshold, plane_normal, offset, straddles, tolerance,
+                         r0, r1, c0, c1, distance, candidates) -> None:
+        inside = self._separable(unit_edges[0], r0, r1, c0, c1)
+        np.minimum(inside, self._separable(unit_edges[1], r0, r1, c0, c1), out=inside)
+        np.minimum(inside, self._separable(unit_edges[2], r0, r1, c0, c1), out=inside)
+        marked = inside >= threshold  # in the dilated footprint
+        if not straddles:
+            # p = S + t ω behind the plane: (t ω·N − P_0·N) has the sign of P_0·N (S's value is −P_0·N);
+            # a distant p (t = inf) is behind when ω·N has that sign (inf·0 = NaN: kept, conservatively)
+            with np.errstate(invalid="ignore"):
+                value = self._separable(plane_normal, r0, r1, c0, c1)
+                value *= distance[r0:r1, c0:c1]
+                value -= offset
+                value *= np.sign(offset)
+                marked &= ~(value <= tolerance * SIDE_TOLERANCE)
+        candidates[r0:r1, c0:c1] |= marked
+
+
+#: Values per batch (pixels x triangles x 3) of the distant-pixel candidate test.
+DISTANT_BATCH_VALUES = 1 << 22
+#: Relative tolerance of the sidedness tests (scene scale): a p within it of T's plane (on T, or on a
+#: coplanar neighbour) counts as in front -- the occlusion test itself leaves the last
+#: OCCLUSION_MARGIN (1e-4) of every segment out, far more than this.
+SIDE_TOLERANCE = 1.0e-9
+
+
+#: Block size (pixels) of the occupancy grid that :func:`_any_in_ranges` counts on.
+OCCUPANCY_BLOCK_PX = 8
+
+
+def _any_in_ranges(mask: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(T,) bool: may ``mask`` (H, W) have a True pixel in each row range x column range (columns
+    may wrap past W)? Conservative: counted on a grid of OCCUPANCY_BLOCK_PX blocks (a summed-area
+    table of the blocks holding any True pixel), each range widened to whole blocks."""
+    height, width = mask.shape
+    block = OCCUPANCY_BLOCK_PX
+    block_rows, block_columns = -(-height // block), -(-width // block)
+    padded = np.zeros((block_rows * block, block_columns * block), dtype=bool)
+    padded[:height, :width] = mask
+    occupied = padded.reshape(block_rows, block, block_columns, block).any(axis=(1, 3))
+    table = np.zeros((block_rows + 1, 2 * block_columns + 1), dtype=np.int32)  # columns doubled: wrap
+    np.cumsum(np.cumsum(np.concatenate([occupied, occupied], axis=1), axis=0, dtype=np.int32), axis=1,
+              out=table[1:, 1:])
+    r0, r1 = rows[:, 0] // block, -(-rows[:, 1] // block)
+    c0 = columns[:, 0] // block
+    c1 = np.minimum(-(-columns[:, 1] // block), c0 + block_columns)
+    return (table[r1, c1] - table[r0, c1] - table[r1, c0] + table[r0, c0]) > 0
+
+
+def _distance_to_triangles(relative: np.ndarray) -> np.ndarray:
+    """(T,) distance from the origin to each triangle (T, 3, 3): the plane distance where the origin
+    projects inside the triangle, else the nearest of its three edges."""
+    p0, p1, p2 = relative[:, 0], relative[:, 1], relative[:, 2]
+    normal = np.cross(p1 - p0, p2 - p0)
+    normal_squared = np.einsum("ij,ij->i", normal, normal)
+    projected = normal * (np.einsum("ij,ij->i", p0, normal) / np.maximum(normal_squared, 1e-300))[:, None]
+    inside = np.ones(len(relative), dtype=bool)
+    nearest = np.full(len(relative), np.inf)
+    for a, b in ((p0, p1), (p1, p2), (p2, p0)):
+        inside &= np.einsum("ij,ij->i", np.cross(b - a, projected - a), normal) >= 0
+        edge = b - a
+        along = np.clip(-np.einsum("ij,ij->i", a, edge) / np.maximum(np.einsum("ij,ij->i", edge, edge), 1e-300),
+                        0.0, 1.0)
+        nearest = np.minimum(nearest, np.linalg.norm(a + along[:, None] * edge, axis=1))
+    return np.where(inside & (normal_squared > 0), np.linalg.norm(projected, axis=1), nearest)
