@@ -32,9 +32,12 @@ import resource
 import time
 from pathlib import Path
 
-from usdrelight.geometry import probe_registration
+import numpy as np
+
+from usdrelight.geometry import latlong_raster, probe_registration
 from usdrelight.geometry.probe_registration import grid_directions, naive_unwarp, register_probe
 from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.samplegen.scoring import true_probe_view
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "room"
@@ -94,6 +97,45 @@ def main() -> None:
         print(f"  Alhazen solves/s                : {n / best['alhazen'] / 1e6:7.2f} M/s")
         print(f"  position map, pixels/s          : {n / best['position_map'] / 1e6:7.2f} M/s")
     print(f"peak memory (ru_maxrss)           : {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:7.0f} MiB")
+    _crossover(scene, probe, width, height, args.repeats)
+
+
+def _crossover(scene, probe, width: int, height: int, repeats: int) -> None:
+    """Position map alone, rasterized vs one Embree ray per pixel, for the scene's triangles split
+    1 -> 4 (midpoints) 0, 1, 2 times: where latlong_raster.MAX_TRIANGLES should sit."""
+    directions = grid_directions(width, height).T.copy()
+    triangles = scene.triangle_vertices
+    print("position map alone (process CPU seconds, all threads):")
+    for level in range(3):
+        subdivided = SceneMesh.from_arrays([("/Split", triangles.reshape(-1, 3),
+                                             np.arange(3 * len(triangles)).reshape(-1, 3))])
+        caster = RayCaster(subdivided)
+        rasterizer = latlong_raster.LatlongRasterizer(width, height)
+
+        def rasterize():
+            rasterizer.closest_hits(rasterizer.triangles(triangles, probe.sphere_center), t_min=probe.sphere_radius)
+
+        def cast():
+            caster.closest_hit_rows(probe.sphere_center, directions, t_min=probe.sphere_radius)
+
+        seconds = {}
+        for name, work in (("rasterized", rasterize), ("ray-cast", cast)):
+            best = np.inf
+            for _ in range(repeats):
+                start = time.process_time()
+                work()
+                best = min(best, time.process_time() - start)
+            seconds[name] = best
+        print(f"  {len(triangles):6d} triangles: rasterized {seconds['rasterized']:6.3f} s, ray-cast "
+              f"{seconds['ray-cast']:6.3f} s  (ratio {seconds['rasterized'] / seconds['ray-cast']:5.2f})")
+        triangles = _split(triangles)
+
+
+def _split(triangles: np.ndarray) -> np.ndarray:
+    """Each triangle (T, 3, 3) into four at its edge midpoints (same surface)."""
+    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
+    ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+    return np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))])
 
 
 if __name__ == "__main__":

@@ -23,18 +23,20 @@ lat-long grid, and the edge functions by the planes through S and each edge:
 **Watertight by construction.** Two triangles sharing an edge (a, b) compute its edge function from
 the same two vertex vectors: P_b × P_a = −(P_a × P_b) bit for bit in IEEE arithmetic (the products
 are the same numbers, x − y = −(y − x) exactly), and so is every per-column factor and every edge
-value -- one triangle's edge function is exactly the negation of the other's. A pixel with a
-non-zero value is inside exactly one of them; a pixel exactly on the edge (value ±0) goes to the
-triangle whose edge normal's first non-zero coordinate is positive (a top-left rule). No pixel of a
-closed surface is lost or counted twice along an edge -- the property Embree's watertight
-intersection has, here in float64.
+value, in float64 or in the float32 the sign tests use (each normal is first scaled by a power of
+two, which is exact and the same for n and −n) -- one triangle's edge function is exactly the
+negation of the other's. The test is closed (>= 0), so a pixel exactly on a shared edge is inside
+both and the z-buffer keeps one: no pixel of a closed surface is lost along an edge (the property
+Embree's watertight intersection has). The depth is float64 (Embree's is float32).
 
 **Where it is cheaper than ray casting.** The cost is one dense pass over each triangle's
-lat-long bounding rectangle (its spherical latitude/longitude box, plus a pixel of margin), about
-twenty numpy operations per candidate pixel plus a Python-level loop over the triangles: for a set
-of hundreds of large triangles (the sample room: 636 triangles, 2 M pixels) it is ~3× faster than
-Embree through embreex; for meshes of many small triangles the per-triangle loop dominates and the
-callers use Embree instead (:data:`MAX_TRIANGLES`, measured in tests/bench/bench_radiance.py).
+lat-long bounding rectangle (its spherical latitude/longitude box, plus a pixel of margin), a dozen
+branch-free numpy operations per candidate pixel (masked writes cost ~10x more than arithmetic in
+numpy, hence the w-buffer of 1/t and the arithmetic triangle-id update), plus a Python-level loop
+over the triangles. For a set of hundreds of large triangles (the sample room: 636 triangles,
+2 M pixels) it costs ~1/3 of the CPU time of one Embree ray per pixel through embreex; for meshes
+of many small triangles the per-triangle loop dominates and the callers use Embree instead
+(:data:`MAX_TRIANGLES`; tests/bench/bench_radiance.py measures the crossover).
 """
 
 from __future__ import annotations
