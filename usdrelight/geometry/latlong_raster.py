@@ -267,14 +267,13 @@ class LatlongRasterizer:
         # symmetry that makes shared edges watertight holds in any precision). min_k >= 0 <=> inside;
         # closed, so a pixel exactly on a shared edge is inside both triangles and the z-buffer keeps
         # the first: no gaps, no double hits.
-        tan_latitude = self.tan_latitude32[r0:r1, None]
-        sin_longitude, cos_longitude = self.sin_longitude32[c0:c1], self.cos_longitude32[c0:c1]
-        inside = None
-        for normal in triangles.edge_normals32[index]:
-            column = normal[0] * sin_longitude + normal[2] * cos_longitude
-            value = np.add(column[None, :], tan_latitude * normal[1])
-            inside = value if inside is None else np.minimum(inside, value, out=inside)
-        inside = np.greater_equal(inside, 0.0)
+        # (The three edges in one (3, rows, columns) array: a third of the numpy calls, which is what
+        # small rectangles cost.)
+        normals = triangles.edge_normals32[index]  # (3, 3)
+        columns = normals[:, 0:1] * self.sin_longitude32[None, c0:c1]
+        columns += normals[:, 2:3] * self.cos_longitude32[None, c0:c1]
+        values = np.add(columns[:, None, :], normals[:, 1, None, None] * self.tan_latitude32[None, r0:r1, None])
+        inside = np.greater_equal(values.min(axis=0), 0.0)
         # Inverse depth 1/t = ω·N / (P_0·N) = cos φ (N_x sin λ + N_z cos λ)/(P_0·N) + sin φ N_y/(P_0·N),
         # float64, > 0 inside; 0 outside (a w-buffer: the closest hit has the largest 1/t, a miss 0).
         # Branch-free (masked numpy writes cost ~5 ns per element, arithmetic ~0.5).
@@ -284,7 +283,7 @@ class LatlongRasterizer:
         if normal[1] != 0.0:
             inverse += (self.sin_latitude[r0:r1] * normal[1])[:, None]
         inverse *= inside
-        np.maximum(inverse, 0.0, out=inverse)  # (−0 from a negative product, and NaN, become 0)
+        np.maximum(inverse, 0.0, out=inverse)  # (−0 from a negative product becomes +0)
         if triangles.plane_distances[index] <= t_min:  # the plane passes within t_min of S: honour t_min
             inverse[inverse >= 1.0 / t_min] = 0.0
         buffer_view = inverse_distance[r0:r1, c0:c1]
