@@ -131,23 +131,28 @@ def test_registration_is_the_same_rasterized_or_ray_cast(monkeypatch):
 
     rasterizer = LatlongRasterizer(512, 256)
     triangles = rasterizer.triangles(scene.triangle_vertices, probe.sphere_center)
-    candidates = rasterizer.occlusion_candidates(triangles, scene.triangle_vertices, probe.sphere_center,
-                                                 probe.sphere_radius, rasterized.distance)
+    cull = rasterizer.occlusion_cull(triangles, scene.triangle_vertices, probe.sphere_center, probe.sphere_radius)
+    candidates = rasterizer.occlusion_candidates(cull, rasterized.distance)
+    # band by band (as the registration calls it) gives the same candidates
+    halves = [rasterizer.occlusion_candidates(cull, rasterized.distance, rows=rows) for rows in ((0, 100), (100, 256))]
+    np.testing.assert_array_equal(np.concatenate(halves), candidates)
     print(f"occlusion candidates: {candidates.mean():.1%} of the map; occluded {cast.occluded.mean():.2%}")
     assert not (cast.occluded & ~candidates).any()
     assert candidates.mean() < 0.2
 
 
 def test_occlusion_candidates_give_up_near_geometry():
-    """A triangle within √2 R of the sphere centre breaks the direction bound: every pixel is a
-    candidate (None), and a scene above MAX_TRIANGLES is not culled either."""
+    """A triangle within √2 R of the sphere centre breaks the direction bound: no cull (None: every
+    pixel is a candidate); one triangle more than MAX_TRIANGLES neither."""
     scene, center = _soup_scene()
     rasterizer = LatlongRasterizer(WIDTH, HEIGHT)
     triangles = rasterizer.triangles(scene.triangle_vertices, center)
-    t, _ = rasterizer.closest_hits(triangles)
     nearest = latlong_raster._distance_to_triangles(scene.triangle_vertices - center).min()
-    assert rasterizer.occlusion_candidates(triangles, scene.triangle_vertices, center, nearest, t) is None
-    assert rasterizer.occlusion_candidates(triangles, scene.triangle_vertices, center, nearest / 10, t) is not None
+    assert rasterizer.occlusion_cull(triangles, scene.triangle_vertices, center, nearest) is None
+    assert rasterizer.occlusion_cull(triangles, scene.triangle_vertices, center, nearest / 10) is not None
+    many = np.repeat(scene.triangle_vertices, -(-(latlong_raster.MAX_TRIANGLES + 1) // len(scene.triangle_vertices)),
+                     axis=0)
+    assert rasterizer.occlusion_cull(rasterizer.triangles(many, center), many, center, nearest / 10) is None
 
 
 def test_distance_to_triangles_matches_dense_sampling():

@@ -41,8 +41,6 @@ of many small triangles the per-triangle loop dominates and the callers use Embr
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,10 +56,6 @@ BOX_MARGIN_PX = 1
 #: A vertex closer than this (relative to its distance) to the polar axis through S has no usable
 #: longitude: its triangle's bounding box takes every column.
 POLE_TOLERANCE = 1.0e-12
-#: Row bands per thread (load balance: the triangles are not spread evenly over the rows).
-BANDS_PER_THREAD = 1
-#: Threads, each rasterizing its own band of rows (numpy releases the GIL on these array sizes).
-THREADS = max(1, min(os.cpu_count() or 1, 8))
 
 
 @dataclass
@@ -218,34 +212,28 @@ class LatlongRasterizer:
         """The per-triangle data of :meth:`closest_hits` and :meth:`occlusion_candidates` (compute once)."""
         return spherical_triangles(triangle_vertices, center, self.width, self.height, self.up_axis)
 
-    def closest_hits(self, triangles: SphericalTriangles, t_min: float = 0.0, threads: int | None = None,
-                     out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def closest_hits(self, triangles: SphericalTriangles, t_min: float = 0.0,
+                     out: tuple[np.ndarray, np.ndarray] | None = None,
+                     rows: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Distance t (H, W) float64 (inf: no hit) and triangle id (H, W) int64 (-1: no hit).
 
         triangles : :meth:`triangles` of the scene seen from S; t_min : hits at t <= t_min are
-        ignored (as a ray's t_min); out : optional (distance, triangle) arrays to fill
+        ignored (as a ray's t_min); out : optional (distance, triangle) (H, W) arrays to fill;
+        rows : (first, last) fill only these rows (a caller working band by band)
+
+        One thread: the loop over triangles is Python glue between numpy calls on small arrays, so
+        threads only fight over the GIL (measured: 2 threads are slower than 1).
         """
         shape = (self.height, self.width)
         distance, triangle = out if out is not None else (np.empty(shape), np.empty(shape, dtype=np.int64))
-        inverse_distance = distance  # the w-buffer, turned into distances at the end
+        first, last = rows if rows is not None else (0, self.height)
+        inverse_distance = distance[first:last]  # the w-buffer, turned into distances at the end
         inverse_distance.fill(0.0)
-        triangle32 = np.full(shape, -1, dtype=np.int32)
-        threads = THREADS if threads is None else max(1, int(threads))
-        edges = np.linspace(0, self.height, threads * BANDS_PER_THREAD + 1).round().astype(int)
-        bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
-
-        def run(band):
-            self._rasterize_band(triangles, float(t_min), band, inverse_distance, triangle32)
-
-        if threads == 1:
-            for band in bands:
-                run(band)
-        else:
-            with ThreadPoolExecutor(max_workers=threads) as pool:
-                list(pool.map(run, bands))
+        triangle32 = np.full((last - first, self.width), -1, dtype=np.int32)
+        self._rasterize_band(triangles, float(t_min), (first, last), inverse_distance, triangle32)
         with np.errstate(divide="ignore"):
-            np.divide(1.0, inverse_distance, out=distance)  # 1/0 = inf: no hit
-        triangle[...] = triangle32
+            np.divide(1.0, inverse_distance, out=inverse_distance)  # 1/0 = inf: no hit
+        triangle[first:last] = triangle32
         return distance, triangle
 
     def _rasterize_band(self, triangles: SphericalTriangles, t_min: float, band, inverse_distance, triangle) -> None:
@@ -259,9 +247,13 @@ class LatlongRasterizer:
             spans = ((c0, width), (0, c1 - width)) if c1 > width else ((c0, c1),)
             for s0, s1 in spans:
                 if s1 > s0:
-                    self._rasterize_rect(triangles, index, t_min, r0, r1, s0, s1, inverse_distance, triangle)
+                    self._rasterize_rect(triangles, index, t_min, r0, r1, s0, s1, first_row, inverse_distance,
+                                         triangle)
 
-    def _rasterize_rect(self, triangles, index, t_min, r0, r1, c0, c1, inverse_distance, triangle) -> None:
+    def _rasterize_rect(self, triangles, index, t_min, r0, r1, c0, c1, buffer_row, inverse_distance,
+                        triangle) -> None:
+        """One triangle over rows r0:r1, columns c0:c1 of the map; the buffers' row 0 is map row
+        ``buffer_row``."""
         # Edge tests. Dividing n·ω by cos φ > 0 keeps its sign: n·ω >= 0 <=> (n_x sin λ + n_z cos λ)
         # + tan φ n_y >= 0, one outer sum per edge, in float32 (a sign needs no more, and the negation
         # symmetry that makes shared edges watertight holds in any precision). min_k >= 0 <=> inside;
@@ -286,17 +278,17 @@ class LatlongRasterizer:
         np.maximum(inverse, 0.0, out=inverse)  # (−0 from a negative product becomes +0)
         if triangles.plane_distances[index] <= t_min:  # the plane passes within t_min of S: honour t_min
             inverse[inverse >= 1.0 / t_min] = 0.0
-        buffer_view = inverse_distance[r0:r1, c0:c1]
+        buffer_view = inverse_distance[r0 - buffer_row:r1 - buffer_row, c0:c1]
         closer = np.greater(inverse, buffer_view, out=inside)
         np.maximum(buffer_view, inverse, out=buffer_view)
-        triangle_view = triangle[r0:r1, c0:c1]
+        triangle_view = triangle[r0 - buffer_row:r1 - buffer_row, c0:c1]
         triangle_view += (np.int32(index) - triangle_view) * closer
 
     # --- which reflected segments can be blocked at all ------------------------------------------
 
-    def occlusion_candidates(self, triangles: SphericalTriangles, triangle_vertices: np.ndarray,
-                             center: np.ndarray, radius: float, distance: np.ndarray) -> np.ndarray | None:
-        """(H, W) bool: the pixels whose reflected segment x -> p *can* be blocked; None: all can.
+    def occlusion_cull(self, triangles: SphericalTriangles, triangle_vertices: np.ndarray, center: np.ndarray,
+                       radius: float) -> "OcclusionCull | None":
+        """What decides which reflected segments x -> p *can* be blocked; None: every one can.
 
         Radiance registration tests the segment from the reflection point x (on the sphere, so
         |x − S| = R) to p = S + t ω (the position-map hit, or the point at infinity along ω) for
@@ -314,12 +306,12 @@ class LatlongRasterizer:
           dilated latitude/longitude box).
 
         Every pixel outside the union of those sets is exactly unblocked, so only the candidates
-        need an occlusion ray (on the sample room ~5 % of the map). Returns None (test every pixel)
-        when a triangle comes within √2 R of S or the scene has more than :data:`MAX_TRIANGLES`.
+        (:meth:`occlusion_candidates`) need an occlusion ray (on the sample room ~4 % of the map).
+        Returns None (test every pixel) when a triangle comes within √2 R of S or the scene has
+        more than :data:`MAX_TRIANGLES`.
 
         triangles : :meth:`triangles` of the same vertices and S; triangle_vertices : (T, 3, 3)
-        world; center : (3,) S; radius : R; distance : (H, W) the position map's t (inf where the
-        ray from S leaves the scene)
+        world; center : (3,) S; radius : R
         """
         vertices = np.asarray(triangle_vertices, dtype=np.float64)
         if len(vertices) > MAX_TRIANGLES:
@@ -349,21 +341,40 @@ class LatlongRasterizer:
                                       self.width, self.height)
         unit_edges = triangles.edge_normals / np.maximum(np.linalg.norm(triangles.edge_normals, axis=2,
                                                                         keepdims=True), 1e-300)
-        candidates = np.zeros((self.height, self.width), dtype=bool)
-        for index in np.flatnonzero(triangles.usable & (has_vertex_behind | straddles)):
-            (r0, r1), (c0, c1) = rows[index], columns[index]
+        return OcclusionCull(triangles, rows, columns, sine, unit_edges, straddles, scale * normal_length,
+                             np.flatnonzero(triangles.usable & (has_vertex_behind | straddles)),
+                             triangles.usable & ~(has_vertex_behind | straddles))
+
+    def occlusion_candidates(self, cull: "OcclusionCull", distance: np.ndarray,
+                             rows: tuple[int, int] | None = None) -> np.ndarray:
+        """(rows, W) bool: the pixels whose reflected segment can be blocked (see
+        :meth:`occlusion_cull`), over map rows ``rows`` (default: all).
+
+        distance : (H, W) the position map's t (inf where the ray from S leaves the scene); only
+        the rows asked for are read
+        """
+        first, last = rows if rows is not None else (0, self.height)
+        triangles = cull.triangles
+        candidates = np.zeros((last - first, self.width), dtype=bool)
+        for index in cull.behind:
+            (r0, r1), (c0, c1) = cull.rows[index], cull.columns[index]
+            r0, r1 = max(int(r0), first), min(int(r1), last)
             spans = ((c0, self.width), (0, c1 - self.width)) if c1 > self.width else ((c0, c1),)
             for s0, s1 in spans:
                 if s1 > s0 and r1 > r0:
-                    self._mark_candidates(unit_edges[index], -sine[index], triangles.plane_normals[index],
-                                          offsets[index], bool(straddles[index]), scale * normal_length[index],
-                                          int(r0), int(r1), int(s0), int(s1), distance, candidates)
+                    self._mark_candidates(triangles.plane_normals[index], triangles.plane_offsets[index],
+                                          bool(cull.straddles[index]), cull.tolerances[index], r0, r1, int(s0),
+                                          int(s1), first, distance, candidates)
         # A distant p (the ray from S leaves the scene) is a point at infinity, behind every plane its
         # ray crosses -- the wall around a window. For a triangle with nothing else behind it, only
-        # distant pixels can be candidates: test just those (few), in one matrix product per batch.
-        distant = ~np.isfinite(distance)
-        distant_only = triangles.usable & ~(has_vertex_behind | straddles) & _any_in_ranges(distant, rows, columns)
-        self._mark_distant_candidates(np.flatnonzero(distant_only), triangles, unit_edges, sine, distant, candidates)
+        # distant pixels can be candidates: test just those (few).
+        distant = np.isinf(distance[first:last])
+        distant_rows = np.flatnonzero(distant.any(axis=1))
+        if distant_rows.size:
+            band_rows = np.clip(cull.rows - first, 0, last - first)
+            selected = cull.distant_only & _any_in_ranges(distant, distant_rows, band_rows, cull.columns)
+            self._mark_distant_candidates(np.flatnonzero(selected), triangles, cull.unit_edges, cull.sine, distant,
+                                          distant_rows, first, candidates)
         return candidates
 
     def _separable(self, vector: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
@@ -374,42 +385,80 @@ class LatlongRasterizer:
             values += (self.sin_latitude[r0:r1] * vector[1])[:, None]
         return values
 
-    def _mark_distant_candidates(self, selected, triangles, unit_edges, sine, distant, candidates) -> None:
+    def _mark_distant_candidates(self, selected, triangles, unit_edges, sine, distant, distant_rows, first_row,
+                                 candidates) -> None:
         """Mark the distant pixels in the dilated footprints of ``selected`` triangles whose ray goes
-        to the back of the triangle's plane (ω·N with the sign of P_0·N)."""
-        rows, columns = np.nonzero(distant)
-        if selected.size == 0 or rows.size == 0:
+        to the back of the triangle's plane (ω·N with the sign of P_0·N); ``distant`` and
+        ``candidates`` start at map row ``first_row``."""
+        if selected.size == 0 or distant_rows.size == 0:
             return
-        directions = np.stack([self.cos_latitude[rows] * self.sin_longitude[columns], self.sin_latitude[rows],
-                               self.cos_latitude[rows] * self.cos_longitude[columns]], axis=1)  # (m, 3)
+        local_rows, columns = np.nonzero(distant[distant_rows])
+        local_rows = distant_rows[local_rows]
+        rows = local_rows + first_row
+        # ω as (m, 1) coordinate columns; dot products by broadcasting (thin BLAS products are slower)
+        cos_latitude = self.cos_latitude[rows]
+        directions = (cos_latitude * self.sin_longitude[columns], self.sin_latitude[rows],
+                      cos_latitude * self.cos_longitude[columns])
+        directions = [component[:, None] for component in directions]
+
+        def dots(vectors):  # (m, k) ω·v for vectors (k, 3)
+            values = directions[0] * vectors[None, :, 0]
+            values += directions[1] * vectors[None, :, 1]
+            values += directions[2] * vectors[None, :, 2]
+            return values
+
         marked = np.zeros(rows.size, dtype=bool)
-        batch = max(1, DISTANT_BATCH_VALUES // max(rows.size, 1))
+        batch = max(1, DISTANT_BATCH_VALUES // max(3 * rows.size, 1))
         for first in range(0, selected.size, batch):
             chosen = selected[first:first + batch]
-            edge_values = (directions @ unit_edges[chosen].reshape(-1, 3).T).reshape(rows.size, chosen.size, 3)
-            footprint = np.minimum(np.minimum(edge_values[..., 0], edge_values[..., 1]), edge_values[..., 2])
-            footprint += sine[chosen]  # >= 0: in the dilated footprint
-            back = directions @ (triangles.plane_normals[chosen] * np.sign(triangles.plane_offsets[chosen])[:, None]).T
-            np.minimum(footprint, back, out=footprint)  # > 0 in both: a candidate (back: strictly)
+            # min_k n̂_k·ω + sin α >= 0: in the dilated footprint; ω·N sign(P_0·N) > 0: towards the back
+            footprint = dots(unit_edges[chosen, 0])
+            for k in (1, 2):
+                np.minimum(footprint, dots(unit_edges[chosen, k]), out=footprint)
+            footprint += sine[chosen]
+            np.minimum(footprint, dots(triangles.plane_normals[chosen] * np.sign(triangles.plane_offsets[chosen])[:, None]),
+                       out=footprint)  # > 0 in both: a candidate
             marked |= footprint.max(axis=1) > 0.0
-        candidates[rows[marked], columns[marked]] = True
+        candidates[local_rows[marked], columns[marked]] = True
 
-    def _mark_candidates(self, unit_edges, threshold, plane_normal, offset, straddles, tolerance,
-                         r0, r1, c0, c1, distance, candidates) -> None:
-        inside = self._separable(unit_edges[0], r0, r1, c0, c1)
-        np.minimum(inside, self._separable(unit_edges[1], r0, r1, c0, c1), out=inside)
-        np.minimum(inside, self._separable(unit_edges[2], r0, r1, c0, c1), out=inside)
-        marked = inside >= threshold  # in the dilated footprint
-        if not straddles:
-            # p = S + t ω behind the plane: (t ω·N − P_0·N) has the sign of P_0·N (S's value is −P_0·N);
-            # a distant p (t = inf) is behind when ω·N has that sign (inf·0 = NaN: kept, conservatively)
-            with np.errstate(invalid="ignore"):
-                value = self._separable(plane_normal, r0, r1, c0, c1)
-                value *= distance[r0:r1, c0:c1]
-                value -= offset
-                value *= np.sign(offset)
-                marked &= ~(value <= tolerance * SIDE_TOLERANCE)
-        candidates[r0:r1, c0:c1] |= marked
+    def _mark_candidates(self, plane_normal, offset, straddles, tolerance, r0, r1, c0, c1, first_row, distance,
+                         candidates) -> None:
+        """Mark the pixels of a dilated box whose p lies behind the triangle's plane (all of them when
+        the sphere straddles the plane). The dilated edge test is left out here: each extra
+        candidate costs one occlusion ray (~25 ns), about what testing it would cost."""
+        marked = candidates[r0 - first_row:r1 - first_row, c0:c1]
+        if straddles:
+            marked[...] = True
+            return
+        # p = S + t ω behind the plane: (t ω·N − P_0·N) has the sign of P_0·N (S's value is −P_0·N);
+        # a distant p (t = inf) is behind when ω·N has that sign (inf·0 = NaN: kept, conservatively)
+        with np.errstate(invalid="ignore"):
+            value = self._separable(plane_normal, r0, r1, c0, c1)
+            value *= distance[r0:r1, c0:c1]
+            value -= offset
+            value *= np.sign(offset)
+            marked |= ~(value <= tolerance * SIDE_TOLERANCE)
+
+
+@dataclass
+class OcclusionCull:
+    """The per-triangle part of the occlusion cull (:meth:`LatlongRasterizer.occlusion_cull`).
+
+    rows, columns : (T, 2) dilated pixel boxes; sine : (T,) sin α = R / ρ_T; unit_edges : (T, 3, 3);
+    straddles : (T,) the sphere meets the plane; tolerances : (T,) sidedness tolerance (scene
+    scale x |N|); behind : ids of the triangles with scene vertices behind them (or straddled);
+    distant_only : (T,) bool, the others, which only distant pixels can have behind them
+    """
+
+    triangles: SphericalTriangles
+    rows: np.ndarray
+    columns: np.ndarray
+    sine: np.ndarray
+    unit_edges: np.ndarray
+    straddles: np.ndarray
+    tolerances: np.ndarray
+    behind: np.ndarray
+    distant_only: np.ndarray
 
 
 #: Values per batch (pixels x triangles x 3) of the distant-pixel candidate test.
@@ -424,16 +473,20 @@ SIDE_TOLERANCE = 1.0e-9
 OCCUPANCY_BLOCK_PX = 8
 
 
-def _any_in_ranges(mask: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+def _any_in_ranges(mask: np.ndarray, mask_rows: np.ndarray, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
     """(T,) bool: may ``mask`` (H, W) have a True pixel in each row range x column range (columns
-    may wrap past W)? Conservative: counted on a grid of OCCUPANCY_BLOCK_PX blocks (a summed-area
-    table of the blocks holding any True pixel), each range widened to whole blocks."""
+    may wrap past W)? ``mask_rows``: the rows holding any True (sorted, not empty). Conservative:
+    counted on a grid of OCCUPANCY_BLOCK_PX blocks (a summed-area table of the blocks holding any
+    True pixel), each range widened to whole blocks."""
     height, width = mask.shape
     block = OCCUPANCY_BLOCK_PX
     block_rows, block_columns = -(-height // block), -(-width // block)
-    padded = np.zeros((block_rows * block, block_columns * block), dtype=bool)
-    padded[:height, :width] = mask
-    occupied = padded.reshape(block_rows, block, block_columns, block).any(axis=(1, 3))
+    first, last = mask_rows[0] // block, mask_rows[-1] // block + 1  # the block rows that can hold True
+    padded = np.zeros(((last - first) * block, block_columns * block), dtype=bool)
+    span = mask[first * block:min(last * block, height)]
+    padded[:len(span), :width] = span
+    occupied = np.zeros((block_rows, block_columns), dtype=bool)
+    occupied[first:last] = padded.reshape(last - first, block, block_columns, block).any(axis=(1, 3))
     table = np.zeros((block_rows + 1, 2 * block_columns + 1), dtype=np.int32)  # columns doubled: wrap
     np.cumsum(np.cumsum(np.concatenate([occupied, occupied], axis=1), axis=0, dtype=np.int32), axis=1,
               out=table[1:, 1:])
