@@ -35,14 +35,12 @@ How it is computed (the speed matters: a 2048 x 1024 map is 2 M rays, Alhazen so
   (geometry/latlong_raster.py: exact, watertight, float64, ~1/3 of the CPU time of one Embree ray
   per pixel on the sample), and the same machinery proves most reflected segments unblocked (a triangle can block
   x -> p only if p lies behind its plane and ω lies near its footprint), so occlusion rays are cast
-  only for the few candidates; larger scenes take Embree rays for both. The rasterizer runs on its
-  own thread, a few bands ahead of the pipeline's workers (:class:`_PositionMapRaster`).
+  only for the few candidates; larger scenes take Embree rays for both (:class:`_PositionMapRaster`).
 """
 
 from __future__ import annotations
 
 import os
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -134,32 +132,26 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
     rows_per_chunk = max(1, PIPELINE_CHUNK_PIXELS // width)
     bands = [(first, min(first + rows_per_chunk, height)) for first in range(0, height, rows_per_chunk)]
     workers = min(PIPELINE_THREADS, len(bands))
-    raster = _PositionMapRaster.start(caster, frame, outputs, width, height, up_axis, bands)
+    raster = _PositionMapRaster.run(caster, frame, outputs, width, height, up_axis)
     step_seconds: list[dict] = []
 
     def run(band: tuple[int, int]) -> int:
         seconds: dict = {}
         step_seconds.append(seconds)  # list.append is atomic under the GIL
-        if raster is not None:
-            raster.wait(band)
         return _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band, naive, distortion,
                               seconds, raster)
 
-    try:
-        if workers <= 1:
-            back_facing_count = sum(run(band) for band in bands)
-        else:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                back_facing_count = sum(pool.map(run, bands))
-    finally:
-        if raster is not None:
-            raster.join()
+    if workers <= 1:
+        back_facing_count = sum(run(band) for band in bands)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            back_facing_count = sum(pool.map(run, bands))
     if timings is not None:
         for key in STEPS:
             timings[key] = sum(seconds.get(key, 0.0) for seconds in step_seconds) / workers
-        if raster is not None:  # the rasterizing thread's seconds, as a share of the workers' wall time
-            timings["position_map"] += raster.seconds["position_map"] / workers
-            timings["occlusion"] += raster.seconds["occlusion"] / workers
+        if raster is not None:  # run before the workers: its wall time adds to the steps'
+            timings["position_map"] += raster.seconds["position_map"]
+            timings["occlusion"] += raster.seconds["occlusion"]
         timings["wall"] = clock() - wall_start
 
     hit_count = int(np.count_nonzero(outputs.hit))
@@ -178,11 +170,12 @@ def register_probe(caster: RayCaster, face_normals: np.ndarray, probe: ProbeView
 #: The pipeline's steps, as reported in ``register_probe(timings=...)``.
 STEPS = ("position_map", "alhazen", "occlusion", "resampling", "naive", "distortion")
 #: Pixels per pipeline chunk (whole lat-long rows): a chunk's per-pixel arrays (a few dozen rows of
-#: 32768 float64) stay in the caches between the steps, which whole-map arrays of 2 M pixels per step
-#: do not (the whole-map version was ~2x slower for the same arithmetic); and chunks this large keep
-#: the numpy calls few, hence the threads' round trips through the GIL (on 2 cores, 2048 x 1024:
-#: 8192 pixels 0.80 s, 16384 0.59 s, 32768 0.52 s, 65536 0.50 s).
-PIPELINE_CHUNK_PIXELS = 1 << 15
+#: float64) stay in the caches between the steps, which whole-map arrays of 2 M pixels per step do
+#: not (the whole-map version was ~2x slower for the same arithmetic); and chunks this large keep
+#: the numpy calls few, hence the threads' round trips through the GIL (on 2 cores, 2048 x 1024, the
+#: core with Embree position maps / rasterized ones: 16384 pixels 0.57 / 0.60 s, 32768 0.49 / 0.47 s,
+#: 65536 0.49 / 0.44 s, 131072 0.49 / 0.44 s).
+PIPELINE_CHUNK_PIXELS = 1 << 16
 #: Threads running chunks concurrently: Embree (embreex) and numpy's loops release the GIL.
 PIPELINE_THREADS = max(1, min(os.cpu_count() or 1, 8))
 
@@ -279,73 +272,35 @@ class _Outputs:
 
 
 class _PositionMapRaster:
-    """The position map by exact spherical rasterization (geometry/latlong_raster.py) and the
-    occlusion candidates, produced band by band on their own thread while the pipeline's workers
-    consume the bands already done (the rasterizer is Python-heavy and the pipeline numpy-heavy,
-    so the two overlap on the cores). Used when the scene is small enough for the rasterizer to
-    beat ray casting (``latlong_raster.MAX_TRIANGLES``); otherwise every chunk casts Embree rays.
+    """The whole position map by exact spherical rasterization (geometry/latlong_raster.py), written
+    into the outputs before the pipeline runs, and the occlusion candidates. Used when the scene is
+    small enough for the rasterizer to beat ray casting (``latlong_raster.MAX_TRIANGLES``);
+    otherwise every chunk casts Embree rays.
+
+    One thread, before the workers start: the rasterizer is a Python loop over triangles, and run
+    beside the workers (measured) it slows their numpy steps by more than it saves -- the two fight
+    over the GIL.
     """
 
-    #: Rows rasterized per step of the producer (a few pipeline bands: the first workers start early,
-    #: and each triangle is visited only a few times).
-    BAND_GROUPS = 8
-
-    def __init__(self, rasterizer, triangles, cull, t_min, outputs, width, height, bands):
-        self.rasterizer, self.triangles, self.cull, self.t_min = rasterizer, triangles, cull, t_min
-        self.distance = outputs.distance.reshape(height, width)
-        self.triangle = outputs.triangle.reshape(height, width)
-        self.candidates = None if cull is None else np.zeros(height * width, dtype=bool)
-        per_group = max(1, -(-len(bands) // self.BAND_GROUPS))
-        self.groups = [(bands[k][0], bands[min(k + per_group, len(bands)) - 1][1])
-                       for k in range(0, len(bands), per_group)]
-        self.ready = [threading.Event() for _ in self.groups]
-        self.seconds = {"position_map": 0.0, "occlusion": 0.0}
-        self.failure: BaseException | None = None
-        self.thread = threading.Thread(target=self._produce, name="latlong-raster", daemon=True)
+    def __init__(self, candidates: np.ndarray | None, seconds: dict):
+        self.candidates = candidates  # (H * W,) bool, or None: every segment is tested
+        self.seconds = seconds
 
     @classmethod
-    def start(cls, caster, frame, outputs, width, height, up_axis, bands) -> "_PositionMapRaster | None":
+    def run(cls, caster, frame, outputs, width, height, up_axis) -> "_PositionMapRaster | None":
         vertices = caster.scene_mesh.triangle_vertices
         if not frame.usable or len(vertices) > latlong_raster.MAX_TRIANGLES or not RASTERIZE_POSITION_MAP:
             return None
+        clock = time.perf_counter
+        start = clock()
         rasterizer = latlong_raster.LatlongRasterizer(width, height, up_axis)
         triangles = rasterizer.triangles(vertices, frame.sphere_center)
+        distance = outputs.distance.reshape(height, width)
+        rasterizer.closest_hits(triangles, t_min=frame.radius, out=(distance, outputs.triangle.reshape(height, width)))
+        middle = clock()
         cull = rasterizer.occlusion_cull(triangles, vertices, frame.sphere_center, frame.radius)
-        raster = cls(rasterizer, triangles, cull, frame.radius, outputs, width, height, bands)
-        raster.thread.start()
-        return raster
-
-    def _produce(self) -> None:
-        clock = time.perf_counter
-        try:
-            for group, ready in zip(self.groups, self.ready):
-                start = clock()
-                self.rasterizer.closest_hits(self.triangles, t_min=self.t_min, out=(self.distance, self.triangle),
-                                             rows=group)
-                middle = clock()
-                if self.cull is not None:
-                    rows = slice(group[0] * self.distance.shape[1], group[1] * self.distance.shape[1])
-                    self.candidates[rows] = self.rasterizer.occlusion_candidates(self.cull, self.distance,
-                                                                                 rows=group).reshape(-1)
-                self.seconds["position_map"] += middle - start
-                self.seconds["occlusion"] += clock() - middle
-                ready.set()
-        except BaseException as error:  # noqa: BLE001 -- re-raised on the waiting workers' side
-            self.failure = error
-            for ready in self.ready:
-                ready.set()
-
-    def wait(self, band: tuple[int, int]) -> None:
-        """Block until the rows of pipeline band ``band`` are rasterized (re-raise a failure)."""
-        for group, ready in zip(self.groups, self.ready):
-            if group[0] <= band[0] < group[1]:
-                ready.wait()
-                break
-        if self.failure is not None:
-            raise self.failure
-
-    def join(self) -> None:
-        self.thread.join()
+        candidates = None if cull is None else rasterizer.occlusion_candidates(cull, distance).reshape(-1)
+        return cls(candidates, {"position_map": middle - start, "occlusion": clock() - middle})
 
 
 #: Use the spherical rasterizer for the position map when the scene allows (False: always Embree;
@@ -369,7 +324,7 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
 
     # --- 1. position map: what the sphere centre sees -----------------------------------------
     # float32 hits are ample here: ~1e-7 x the distance (sub-micron), far below any probe pixel
-    if precomputed is not None:  # rasterized (exact, float64) by the _PositionMapRaster thread
+    if precomputed is not None:  # rasterized (exact, float64) by _PositionMapRaster beforehand
         t, triangle = outputs.distance[rows], outputs.triangle[rows]
     elif frame.usable:
         t, triangle = caster.closest_hit_rows(S, omega, t_min=R)
