@@ -14,10 +14,11 @@ from usdrelight.stages.materials import coherent_albedo, weighted_median
 from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
-#: Accuracy measured on the committed sample after the rendered iterations (default parameters):
-#: red wall 0.011, blue wall 0.012, white box 0.025 (max absolute error per channel). The issue's
-#: target is 0.015: the box is not there yet (it is lit by a sun patch the morning probe did not
-#: see, and its few triangles per view make E noisy). This bound is the measured figure + margin.
+#: Accuracy measured on the committed sample after the rendered iterations (default parameters,
+#: with the refined triangulation of section 5.1): red wall 0.011, blue wall 0.012, white box 0.023
+#: (max absolute error per channel; without refinement 0.011, 0.012, 0.025). The issue's target is
+#: 0.015: the box is not there yet (it is lit by a sun patch the morning probe did not see, and its
+#: few triangles per view make E noisy). This bound is the measured figure + margin.
 INITIAL_TOLERANCE = 0.04
 
 
@@ -52,6 +53,9 @@ def test_estimated_clusters_match_the_true_albedos(processed_room):
             albedo = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("relight:albedo")
             assert albedo.GetInterpolation() == UsdGeom.Tokens.uniform
             assert len(albedo.Get()) == len(UsdGeom.Mesh(mesh).GetFaceVertexCountsAttr().Get())
+            # section 5.1: the walls' large triangles are refined (0.125 m² > refine_max_area), the
+            # box's (0.045 m², homogeneous enough) are not (tests/test_refinement.py checks the rest)
+            assert mesh.HasAPI("RelightRefinedMeshAPI") == (mesh_name != "Box"), mesh_name
     print("\n".join(rows))
     layer = processed_room / "stage.usdrelight" / "materials.usda"
     assert Sdf.Layer.FindOrOpen(os.fspath(layer)).customLayerData[tokens.WORKING_COLOR_SPACE_KEY] == "lin_rec709"
@@ -162,8 +166,10 @@ def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, capl
     saturated = unusable[("/Room/Capture/Views/evening", "white_box")]
     assert saturated["triangles"] >= 3 and saturated["saturated_pixels"] > 100
     assert set(unusable) == {("/Room/Capture/Views/morning", "red_wall"), ("/Room/Capture/Views/evening", "white_box")}
-    # not estimated from that view: the night and morning views see most of them well enough
-    assert black["elsewhere"] >= black["triangles"] - 2 and saturated["elsewhere"] >= saturated["triangles"] - 2
+    # not estimated from that view: the night and morning views see most of them well enough (a
+    # refined triangle they do not see takes the estimate of the rest of its modelled triangle).
+    # Measured: 28 of 30 refined red-wall triangles (16 of 17 unrefined), 14 of 15 box triangles.
+    assert black["elsewhere"] >= 0.9 * black["triangles"] and saturated["elsewhere"] >= 0.9 * saturated["triangles"]
     warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
     assert any("/Room/Capture/Views/morning" in w and "'red_wall'" in w and "black" in w for w in warnings), warnings
     assert any("/Room/Capture/Views/evening" in w and "'white_box'" in w and "saturated" in w for w in warnings)

@@ -2,11 +2,29 @@
 
 For every surface marked ``relight:role = "estimate"``:
 
+0. **Refinement** (5.1: "the original triangles are further triangulated based on a variance and
+   area constraint"): each estimated triangle is split (conforming longest-edge bisection,
+   usdrelight/geometry/refinement.py) until its area is at most ``refine_max_area`` m² and the
+   relative standard deviation of the radiance over it -- the luminance of the pixels of the input
+   view that shows it best, with the photo's pixel noise removed (von Neumann's estimate from
+   adjacent pixels: noise cannot be split away) -- is at most ``refine_variance``, for at most
+   ``refine_max_depth`` levels. A triangle is split for its variance only while its children can
+   expect ``refine_min_pixels`` pixels each: radiance cannot be made homogeneous below the photo's
+   pixel footprint (what still varies there is *patterned*, below). A refined triangle that no
+   view shows with ``min_pixels`` takes the estimate of the rest of its source triangle for
+   rendering and for the per-face primvar (as the source triangle had one), not for the coherent
+   estimate. Defaults: 0.1 m², 0.15, 24
+   pixels, 2 levels; on the committed sample they take the estimated walls from 180 to 390
+   triangles (the box needs no split) for 1-2 s more of a ~85 s stage; the albedo errors stay
+   within the noise of the rendered iterations (README: Refinement). Finer settings (0.05 m²,
+   0.1, 16 pixels, 3 levels) refined the box too and made its estimate worse (0.040 against
+   0.025): fewer pixels per triangle, noisier E.
+   ``refine_max_depth = 0`` turns it off.
 1. **Illumination clusters** (5.1): each estimated triangle is assigned to the input view I_i (and
    so to the probe LP_i shot under the same light) that sees it with the most pixels; a material
    cluster's triangles seen by the same view form an illumination cluster. Triangles whose radiance
-   varies strongly inside them (relative standard deviation above ``patterned_threshold``) are
-   reported as *patterned*.
+   varies strongly inside them (relative standard deviation above ``patterned_threshold``, noise
+   included) are reported as *patterned*.
 2. **Initial estimate** (eq. 2): ρ = π L_r / ∫ L_i cos θ dω at the triangle's centroid (eq. 2 gives
    the BRDF ρ/π: the paper's ρ_d; we store the albedo), L_r the
    triangle's mean radiance in I_i, the incoming radiance gathered over the hemisphere with Embree
@@ -31,9 +49,27 @@ Authors one UsdShade Material per estimated cluster (UsdPreviewSurface ``diffuse
 coherent estimate) bound to its meshes, per-face estimates as the uniform primvar
 ``primvars:relight:albedo``, and on each Material ``relight:materialCluster`` and the history
 ``relight:estimate:history`` (initial estimate first).
+
+**The refined topology is authored over the mesh's own** in this stage's layer, so muting
+materials.usda shows the mesh as modelled (see :func:`_author_refined_mesh`): ``points`` (the
+authored ones first, unchanged, then the new edge midpoints), ``faceVertexCounts`` (all 3) and
+``faceVertexIndices``; primvars, ``normals``, ``velocities`` and GeomSubsets carried over (uniform
+data exactly through the parent face, vertex and faceVarying data interpolated); and
+``RelightRefinedMeshAPI`` with ``primvars:relight:parentFace``, ``:parentTriangle`` and
+``:parentBarycentric`` (the lineage of every refined face). Meshes that need no split are not
+touched. **Triangle numbering**: the global triangle id (SceneMesh: meshes in stage order, fan
+triangles) is a function of the composed stage. Every reader computes it from the stage it
+reads -- this stage from the refined topology it authored (read back and checked), the relight
+stage and the bridge from result.usda -- so ids agree above the materials layer, and differ from
+the ids below it (the radiance stage's position-map triangle channel, the proxies): the proxies are
+read through the lineage (a refined triangle's atlas st interpolates its parent's corners; its
+back-projected mean radiance is its parent's). Refined triangles follow their parent's order, so a
+mesh's ids stay a contiguous range; the meshes after a refined one shift by its added triangles.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
@@ -42,6 +78,8 @@ from usdrelight.errors import InputError, StageOrderError
 from usdrelight.geometry.backprojection import ViewImage
 from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
+from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
+                                            refine)
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.exr import read_exr
 from usdrelight.images.io import read_image
@@ -49,7 +87,7 @@ from usdrelight.optics.camera import pixel_rays_world
 from usdrelight.optics.probe_sampling import resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
-from usdrelight.usd.capture import ProbeData, read_calibration
+from usdrelight.usd.capture import MeshData, ProbeData, _triangulate, read_calibration, read_capture
 
 NAME = "materials"
 LAYER = "materials.usda"
@@ -57,6 +95,10 @@ REQUIRES = ("calibrate", "radiance")
 DEFAULTS = {
     "initial_albedo": "eq2",  # "eq2" (paper eq. 2) or a grey level such as 0.5
     "hemisphere_samples": 2048,  # importance samples per triangle for eq. 2
+    "refine_max_area": 0.1,  # m²: split estimated triangles larger than this (0: no area bound)
+    "refine_variance": 0.15,  # split where the radiance's relative std (noise removed) exceeds this (0: off)
+    "refine_min_pixels": 24,  # pixels a child must expect for a split by variance (the photo's footprint)
+    "refine_max_depth": 2,  # refinement levels (a triangle is cut at most twice per level); 0: no refinement
     "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
     "patterned_threshold": 0.35,  # relative radiance std above which a triangle is "patterned"
     "weighting": "distance",  # "distance" (paper), "distance+variance" or "equal" (baseline)
@@ -94,21 +136,20 @@ def run(context: StageContext) -> StageReport:
     if not pairs:
         report.lines.append("no 'estimate' probe has an input view: nothing to estimate")
         return report
-    observations = [_observe(context, scene, caster, probe, view) for probe, view in pairs]
+    # ---- refinement of the estimated surfaces (5.1), authored over their topology ---------------
+    photos = {view.path: _photo(view) for _, view in pairs}
+    lineage = _refine(context, scene, caster, estimated, pairs, photos, report)
+    if lineage.refined:
+        # the numbering every later reader (bridge, relight) computes from the composed stage
+        capture = context.capture = read_capture(context.stage)
+        scene = lineage.check(SceneMesh.from_capture(capture))
+        caster = RayCaster(scene)
+        estimated = _estimated_triangles(capture, scene)
+    observations = [_observe(context, scene, caster, probe, view, photos[view.path], lineage)
+                    for probe, view in pairs]
     min_pixels = int(context.parameters["min_pixels"])
     assignment = _assign(observations, estimated, min_pixels)
     clusters = _clusters(capture, scene, estimated)
-    unusable = unusable_observations(observations, clusters, assignment, min_pixels)
-    for entry in unusable:
-        message = (f"input view {entry['view']} ({entry['image']}) shows {entry['triangles']} triangle(s) of "
-                   f"cluster '{entry['cluster']}' only through unusable pixels ({entry['saturated_pixels']} "
-                   f"saturated or invalid, {entry['black_pixels']} black): not estimated from this view "
-                   f"({entry['elsewhere']} estimated from another view, {entry['triangles'] - entry['elsewhere']} "
-                   f"left unestimated)")
-        context.logger.warning("materials: %s -- check the photograph's exposure (%s) or reshoot it",
-                               message, tokens.EXPOSURE)
-        report.lines.append(message)
-    report.figures["unusable_views"] = unusable
 
     # ---- initial estimate per triangle (eq. 2) --------------------------------------------------
     albedo = np.full((scene.triangle_count, 3), np.nan)
@@ -124,6 +165,23 @@ def run(context: StageContext) -> StageReport:
         extrapolated[triangles] = observation["extrapolated"][triangles]
         variation[triangles] = observation["variation"][triangles]
         distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
+    # a refined triangle that no view shows well enough takes the estimate of the rest of its source
+    # triangle (as the source triangle would have had): rendering and the per-face primvar use it,
+    # the coherent estimate does not (it is no measurement of its own)
+    covered = np.all(np.isfinite(lineage.filled(albedo, scene.areas)), axis=1)
+    unusable = unusable_observations(observations, clusters, assignment, min_pixels, covered)
+    for entry in unusable:
+        through = (f", {entry['from_source_triangle']} of them through the rest of their modelled triangle"
+                   if entry["from_source_triangle"] else "")
+        message = (f"input view {entry['view']} ({entry['image']}) shows {entry['triangles']} triangle(s) of "
+                   f"cluster '{entry['cluster']}' only through unusable pixels ({entry['saturated_pixels']} "
+                   f"saturated or invalid, {entry['black_pixels']} black): not estimated from this view "
+                   f"({entry['elsewhere']} estimated from another view{through}, "
+                   f"{entry['triangles'] - entry['elsewhere']} left unestimated)")
+        context.logger.warning("materials: %s -- check the photograph's exposure (%s) or reshoot it",
+                               message, tokens.EXPOSURE)
+        report.lines.append(message)
+    report.figures["unusable_views"] = unusable
 
     patterned = variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
@@ -150,7 +208,7 @@ def run(context: StageContext) -> StageReport:
     iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
         albedo, history, stop, errors, error_previews = _iterate(
-            context, scene, observations, assignment, albedo, clusters, weights_of, history)
+            context, scene, observations, assignment, albedo, clusters, weights_of, history, lineage)
         report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
         report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s) kept, {stop['reason']}"
@@ -162,7 +220,7 @@ def run(context: StageContext) -> StageReport:
         report.figures.setdefault(name, {})["history"] = [np.asarray(v).tolist() for v in values]
         report.figures[name]["albedo"] = np.asarray(values[-1]).tolist()
         report.lines.append(f"cluster {name}: " + " -> ".join(str(np.round(v, 4).tolist()) for v in values))
-    _author(context, scene, clusters, coherent, albedo, history)
+    _author(context, scene, clusters, coherent, albedo, history, lineage)
     if context.parameters["preview"]:
         report.previews += _convergence_plots(context, history)
     return report
@@ -191,7 +249,8 @@ def iteration_decision(score: float, best_score: float, tolerance: float) -> str
     return "continue"
 
 
-def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history):
+def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history,
+             lineage: _Lineage):
     """ρ ← E ρ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba.
 
     Estimated triangles render as diffuse surfaces with their current albedo; every other triangle
@@ -220,7 +279,8 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             if not triangles.size:
                 continue
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
-            rendered, ids, photo, photo_usable = _render_view(context, scene, observation, albedo, neutral, bridge)
+            rendered, ids, photo, photo_usable = _render_view(context, scene, observation,
+                                                              lineage.filled(albedo, scene.areas), neutral, bridge)
             ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
             last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
@@ -395,19 +455,32 @@ def _clusters(capture, scene: SceneMesh, estimated: np.ndarray) -> dict[str, np.
     return {name: np.concatenate(parts) for name, parts in clusters.items()}
 
 
-def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData, view) -> dict:
-    """Per-triangle statistics of one input view, and the radiance field of its lighting."""
-    calibration = read_calibration(context.stage, probe)
-    if calibration is None:
-        raise StageOrderError("probe is not calibrated", where=probe.path, fix="run the calibrate stage first")
+def _photo(view):
+    """(image, radiance (h, w, 3) float32: the photograph with its exposure undone)."""
     image = read_image(view.image, view.color_space)
-    radiance = image.rgb * np.float32(2.0 ** -view.exposure)
+    return image, image.rgb * np.float32(2.0 ** -view.exposure)
+
+
+def _pixel_hits(caster: RayCaster, view):
+    """The scene point seen through each pixel centre of the view's photograph (RayHits, row-major)."""
     width, height = view.image_size
     intrinsics = view.camera.intrinsics(width, height)
     ys, xs = np.mgrid[0:height, 0:width]
     pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
     origins, directions = pixel_rays_world(pixels, intrinsics, view.camera.camera_rotation, view.camera.camera_center)
-    hits = caster.intersect(origins, directions)
+    return caster.intersect(origins, directions)
+
+
+def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData, view, photo,
+             lineage: _Lineage) -> dict:
+    """Per-triangle statistics of one input view, and the radiance field of its lighting."""
+    calibration = read_calibration(context.stage, probe)
+    if calibration is None:
+        raise StageOrderError("probe is not calibrated", where=probe.path, fix="run the calibrate stage first")
+    image, radiance = photo
+    width, height = view.image_size
+    intrinsics = view.camera.intrinsics(width, height)
+    hits = _pixel_hits(caster, view)
     # pixels that measure radiance (section 7): the reader masks saturated (8-bit clipped),
     # non-finite and transparent ones; a triangle whose remaining pixels are black on average
     # (below BLACK_RELATIVE of the view's bright end: a lens cap, a wrong exposure setting, a
@@ -424,20 +497,17 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     usable = valid.reshape(image.valid.shape) | (image.valid & ~hits.hit.reshape(image.valid.shape))
     triangle = hits.triangle[valid]
     values = radiance.reshape(-1, 3)[valid].astype(np.float64)
-    count = np.bincount(triangle, minlength=scene.triangle_count)
     total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
-    luminance = values @ LUMINANCE
+    count, variation = radiance_variation(triangle, values @ LUMINANCE, scene.triangle_count)
     mean = total / np.maximum(count, 1)[:, None]
-    mean_luminance = np.bincount(triangle, luminance, scene.triangle_count) / np.maximum(count, 1)
-    square = np.bincount(triangle, luminance**2, scene.triangle_count) / np.maximum(count, 1)
-    std = np.sqrt(np.maximum(square - mean_luminance**2, 0.0))
-    variation = np.where(mean_luminance > 0, std / np.maximum(mean_luminance, 1e-12), np.inf)
     field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
                                                    view.camera.camera_center),
-                          _atlas(context, scene, probe), _distant(context, probe, context.capture.up_axis))
+                          _atlas(context, lineage, probe), _distant(context, probe, context.capture.up_axis))
     # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
-    # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar)
-    radiance_mean = np.where((count >= 1)[:, None], mean, _proxy_triangle_radiance(context, scene, probe))
+    # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar; a
+    # refined triangle takes its parent's)
+    radiance_mean = np.where((count >= 1)[:, None], mean,
+                             _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent])
     power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
     return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation, "field": field,
             "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
@@ -457,11 +527,14 @@ def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: in
 
 
 def unusable_observations(observations: list[dict], clusters: dict, assignment: np.ndarray,
-                          min_pixels: int) -> list[dict]:
+                          min_pixels: int, covered: np.ndarray | None = None) -> list[dict]:
     """Per (view, cluster): the estimated triangles the view shows with at least ``min_pixels``
     pixels, but with fewer than ``min_pixels`` usable ones, mostly because the others are
     saturated, invalid or black: the view cannot estimate them. ``elsewhere``: how many of them
-    another view estimates."""
+    have an estimate all the same (``covered`` (T,) bool; default: another view estimates them,
+    ``assignment >= 0``), ``from_source_triangle``: how many of those only through the rest of
+    their source triangle (refined triangles)."""
+    covered = assignment >= 0 if covered is None else covered
     found = []
     for observation in observations:
         seen, usable = observation["seen"], observation["count"]
@@ -472,7 +545,8 @@ def unusable_observations(observations: list[dict], clusters: dict, assignment: 
             if not lost.size:
                 continue
             found.append({"view": observation["view"].path, "image": str(observation["view"].image), "cluster": name,
-                          "triangles": int(lost.size), "elsewhere": int(np.sum(assignment[lost] >= 0)),
+                          "triangles": int(lost.size), "elsewhere": int(np.sum(covered[lost])),
+                          "from_source_triangle": int(np.sum(covered[lost] & (assignment[lost] < 0))),
                           "saturated_pixels": int(observation["saturated"][lost].sum()),
                           "black_pixels": int(observation["black"][lost].sum())})
     return found
@@ -487,16 +561,342 @@ def _assign(observations: list[dict], estimated: np.ndarray, min_pixels: int) ->
 
 
 # ------------------------------------------------------------------------------------------------
+# refinement of the estimated surfaces (5.1), authored over their topology
+# ------------------------------------------------------------------------------------------------
+
+#: Applied to every mesh whose topology the materials stage refined (schemas/usdRelight/schema.usda).
+#: (These names belong in usdrelight/usd/tokens.py with the others.)
+REFINED_MESH_API = "RelightRefinedMeshAPI"
+PARENT_FACE_PRIMVAR = "relight:parentFace"  # uniform int: the authored face of the source mesh
+PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"  # uniform int: its fan triangle (the proxies' k)
+PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"  # faceVarying float3: weights of its corners
+#: Most refinement levels accepted (each level can cut a triangle into 4).
+MAX_REFINE_DEPTH = 8
+#: A refined mesh read back must match the refinement to this fraction of the scene's size (the
+#: points are authored as float32).
+READ_BACK_TOLERANCE = 1e-5
+
+
+@dataclass
+class _Lineage:
+    """Where each triangle of the scene the stage computes on comes from in the capture's own
+    triangulation (``source``: the numbering of the radiance stage's proxies)."""
+
+    source: SceneMesh
+    parent: np.ndarray  # (T,) int64 source triangle of each triangle
+    corner_barycentric: np.ndarray  # (T, 3, 3) weights of the source triangle's corners at each corner
+    refined: bool = False
+
+    @classmethod
+    def identity(cls, source: SceneMesh) -> _Lineage:
+        count = source.triangle_count
+        return cls(source, np.arange(count, dtype=np.int64), np.broadcast_to(np.eye(3), (count, 3, 3)))
+
+    def corners(self, values: np.ndarray) -> np.ndarray:
+        """Per-corner data of the source triangles (T0, 3, k) -> of the triangles (T, 3, k)."""
+        values = np.asarray(values)[self.parent]
+        finite = np.isfinite(values).all(axis=(1, 2))  # NaN corners (no proxy) stay NaN
+        lifted = np.full_like(values, np.nan)
+        lifted[finite] = np.einsum("tck,tkd->tcd", self.corner_barycentric[finite], values[finite])
+        return lifted
+
+    def filled(self, values: np.ndarray, areas: np.ndarray) -> np.ndarray:
+        """(T, k) ``values`` with each non-finite row of a refined triangle replaced by the
+        area-weighted mean (``areas`` (T,)) of the finite rows of the other triangles of its source
+        triangle (NaN where none has one)."""
+        own = np.all(np.isfinite(values), axis=1)
+        if not self.refined or own.all():
+            return values
+        count = self.source.triangle_count
+        weight = np.bincount(self.parent[own], areas[own], count)
+        total = np.stack([np.bincount(self.parent[own], areas[own] * values[own, c], count)
+                          for c in range(values.shape[1])], axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.where(weight[:, None] > 0, total / np.maximum(weight, 1e-300)[:, None], np.nan)
+        filled = values.copy()
+        filled[~own] = mean[self.parent[~own]]
+        return filled
+
+    def check(self, scene: SceneMesh) -> SceneMesh:
+        """``scene`` (read back from the composed stage) if it is the refined scene, triangle by
+        triangle; else an internal error (the numbering the later stages see would differ)."""
+        expected = np.einsum("tck,tkd->tcd", self.corner_barycentric, self.source.triangle_vertices[self.parent])
+        if scene.triangle_count != len(self.parent) or scene.mesh_paths != self.source.mesh_paths or not np.allclose(
+                scene.triangle_vertices, expected, rtol=0.0, atol=READ_BACK_TOLERANCE * max(self.source.scale, 1.0)):
+            raise RuntimeError("materials: the refined meshes read back from the stage differ from the refinement")
+        return scene
+
+
+def _refine(context: StageContext, scene: SceneMesh, caster: RayCaster, estimated: np.ndarray, pairs, photos,
+            report: StageReport) -> _Lineage:
+    """Refine the estimated meshes (paper 5.1: "further triangulated based on a variance and area
+    constraint") and author the refined topology over theirs in this stage's layer.
+
+    Each source triangle is refined with the pixels of the input view that shows it with the most
+    usable pixels (the view it is estimated from, unless a child is better seen elsewhere), their
+    luminance as the radiance statistic and the photo's pixel noise removed from its variance
+    (geometry/refinement.py). Meshes that need no split keep their authored topology.
+    returns the lineage of the triangles (identity when nothing was refined)
+    """
+    parameters = context.parameters
+    lineage = _Lineage.identity(scene)
+    depth = int(parameters["refine_max_depth"])
+    units = float(context.capture.meters_per_unit)
+    max_area = float(parameters["refine_max_area"]) / units**2 if parameters["refine_max_area"] else np.inf
+    max_variation = float(parameters["refine_variance"]) or np.inf
+    min_pixels = int(parameters["refine_min_pixels"])
+    if depth == 0 or (max_area == np.inf and max_variation == np.inf):
+        return lineage
+
+    # ---- samples: per estimated triangle, the pixels of its best view --------------------------
+    views = []
+    for _, view in pairs:
+        image, radiance = photos[view.path]
+        hits = _pixel_hits(caster, view)
+        valid = hits.hit & image.valid.ravel()
+        luminance = radiance.reshape(-1, 3).astype(np.float64) @ LUMINANCE
+        black = black_triangles(radiance.reshape(-1, 3)[valid], hits.triangle[valid], scene.triangle_count,
+                                radiance[image.valid])
+        valid &= ~black[np.where(hits.hit, hits.triangle, 0)]
+        label = np.where(valid, hits.triangle, -1)
+        noise = pixel_noise_variance(luminance.reshape(image.valid.shape), label.reshape(image.valid.shape)).ravel()
+        views.append((label, hits.barycentric, luminance, noise))
+    counts = np.stack([np.bincount(label[label >= 0], minlength=scene.triangle_count) for label, *_ in views])
+    best = np.argmax(counts, axis=0)
+    chosen = [(label >= 0) & estimated[np.maximum(label, 0)] & (best[np.maximum(label, 0)] == index)
+              for index, (label, *_) in enumerate(views)]
+    sample_triangle = np.concatenate([label[keep] for keep, (label, *_) in zip(chosen, views)])
+    sample_barycentric = np.concatenate([bary[keep] for keep, (_, bary, _, _) in zip(chosen, views)])
+    sample_value = np.concatenate([value[keep] for keep, (_, _, value, _) in zip(chosen, views)])
+    sample_noise = np.concatenate([noise[keep] for keep, (*_, noise) in zip(chosen, views)])
+
+    # ---- refine and author, mesh by mesh ------------------------------------------------------
+    parents, barycentrics, summary = [], [], {}
+    for index, mesh in enumerate(context.capture.meshes):
+        start, end = scene.mesh_offsets[index], scene.mesh_offsets[index + 1]
+        refinement = None
+        if mesh.role == tokens.ROLE_ESTIMATE:
+            here = (sample_triangle >= start) & (sample_triangle < end)
+            refinement = refine(mesh.points_world, mesh.triangles, max_area=max_area, max_variation=max_variation,
+                                sample_triangle=sample_triangle[here] - start,
+                                sample_barycentric=sample_barycentric[here], sample_value=sample_value[here],
+                                sample_noise=sample_noise[here], min_samples=min_pixels, max_depth=depth)
+            prim = context.stage.GetPrimAtPath(mesh.path)
+            if refinement.levels and _animated(prim):
+                context.logger.warning("materials: %s has time-sampled points or topology: not refined", mesh.path)
+                refinement = None
+        if refinement is None or not refinement.levels:
+            parents.append(np.arange(start, end, dtype=np.int64))
+            barycentrics.append(lineage.corner_barycentric[start:end])
+            continue
+        _author_refined_mesh(context, context.stage.GetPrimAtPath(mesh.path), mesh, refinement)
+        parents.append(start + refinement.parent)
+        barycentrics.append(refinement.corner_barycentric)
+        summary[mesh.path] = _refinement_summary(refinement, max_area, max_variation, min_pixels, depth)
+        figures = summary[mesh.path]
+        report.lines.append(
+            f"{mesh.path}: refined {end - start} -> {refinement.face_count} triangles in {refinement.levels} level(s) "
+            f"(area <= {parameters['refine_max_area']} m², radiance variation <= {parameters['refine_variance']}); "
+            f"{figures['unresolved_footprint']} still vary more with fewer than "
+            f"{SPLIT_SAMPLE_FACTOR * min_pixels} pixels (the photo's footprint), "
+            f"{figures['unresolved_depth']} at the depth limit")
+    report.figures["refinement"] = summary
+    if not summary:
+        report.lines.append("refinement: every estimated triangle already meets the area and variance bounds")
+        return lineage
+    return _Lineage(scene, np.concatenate(parents), np.concatenate(barycentrics), refined=True)
+
+
+def _refinement_summary(refinement: Refinement, max_area: float, max_variation: float, min_pixels: int,
+                        depth: int) -> dict:
+    """Triangle counts, and the triangles that still break a bound: below the photo's pixel
+    footprint (too few pixels to split by variance) or at the depth limit."""
+    varies = np.isfinite(refinement.variation) & (refinement.variation > max_variation)
+    measurable = refinement.sample_count >= SPLIT_SAMPLE_FACTOR * min_pixels
+    return {"triangles_before": int(refinement.parent.max()) + 1 if refinement.face_count else 0,
+            "triangles_after": refinement.face_count, "levels": refinement.levels,
+            "unresolved_footprint": int(np.sum(varies & ~measurable)),
+            "unresolved_depth": int(np.sum((varies & measurable) | (refinement.areas() > max_area)))}
+
+
+def _animated(prim: Usd.Prim) -> bool:
+    mesh = UsdGeom.Mesh(prim)
+    return any(attribute.GetNumTimeSamples() > 0 for attribute in
+               (mesh.GetPointsAttr(), mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()))
+
+
+def _author_refined_mesh(context: StageContext, prim: Usd.Prim, mesh: MeshData, refinement: Refinement) -> None:
+    """Override the mesh's topology with the refinement, in this stage's layer (the edit target).
+
+    * ``points`` = the authored points, then the new ones (each interpolates the points of its
+      parent triangle: an edge midpoint); ``faceVertexCounts`` all 3; ``faceVertexIndices`` the
+      refined triangles, in the mesh's ``orientation`` (so the fan triangulation of the composed
+      mesh is the refinement, triangle for triangle, in the order of their parents);
+    * primvars (and ``normals``, ``velocities``, ``accelerations``): constant unchanged; uniform
+      expanded through the parent face (exact: indexed ones get new indices over the same values);
+      vertex / varying / faceVarying interpolated with the barycentric origin (normals
+      renormalised; integers, booleans and tokens take the nearest corner's value) and authored
+      flattened (their indices blocked); time samples are not carried (the default value is);
+    * GeomSubsets: face subsets get the refined faces of their faces; point subsets keep their
+      points plus the new points between them; ``holeIndices`` likewise;
+    * the lineage: RelightRefinedMeshAPI with ``primvars:relight:parentFace`` (the authored face),
+      ``primvars:relight:parentTriangle`` (the source fan triangle: the radiance proxies' index)
+      and ``primvars:relight:parentBarycentric`` (faceVarying: at each corner of a refined face, in
+      its authored order, the weights of the source triangle's corners in the order of the radiance
+      proxy's triangle -- the fan triangle re-wound right-handed, as capture.py reads it).
+    """
+    geom = UsdGeom.Mesh(prim)
+    counts = np.asarray(geom.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    # the refinement works on right-handed triangles (capture.py re-winds left-handed meshes); the
+    # authored faces, face-varying data and lineage follow the mesh's own orientation
+    left_handed = geom.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
+    # the corners (face-vertex indices) of each source triangle, as capture.py triangulates
+    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
+    winding = [0, 2, 1] if left_handed else [0, 1, 2]  # authored corner order <-> right-handed (an involution)
+    corners = corners[:, winding]
+    carry = _Carry(refinement, mesh.triangle_faces[refinement.parent], corners, winding, len(counts))
+
+    points = np.asarray(geom.GetPointsAttr().Get(), dtype=np.float64)
+    geom.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(refinement.interpolate_vertex(points).astype(np.float32)))
+    geom.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.full(refinement.face_count, 3, dtype=np.int32)))
+    geom.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(
+        np.ascontiguousarray(refinement.triangles[:, winding], dtype=np.int32).ravel()))
+
+    for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvarsWithAuthoredValues():
+        _carry_primvar(context, primvar, carry)
+    for attribute, interpolation in ((geom.GetNormalsAttr(), geom.GetNormalsInterpolation()),
+                                     (geom.GetVelocitiesAttr(), UsdGeom.Tokens.vertex),
+                                     (geom.GetAccelerationsAttr(), UsdGeom.Tokens.vertex)):
+        if attribute.HasAuthoredValue() and interpolation != UsdGeom.Tokens.constant:
+            values = carry.values(np.asarray(attribute.Get()), interpolation, 1, attribute.GetName() == "normals")
+            if values is None:
+                context.logger.warning("materials: %s.%s does not match the topology: not carried over",
+                                       prim.GetPath(), attribute.GetName())
+            else:
+                attribute.Set(_vt_like(attribute.Get(), values))
+    holes = geom.GetHoleIndicesAttr()
+    if holes.HasAuthoredValue() and len(holes.Get()):
+        holes.Set(Vt.IntArray.FromNumpy(carry.faces(np.asarray(holes.Get())).astype(np.int32)))
+    if geom.GetCreaseIndicesAttr().HasAuthoredValue() or geom.GetCornerIndicesAttr().HasAuthoredValue():
+        context.logger.warning("materials: %s: subdivision creases and corners refer to the source cage's edges and "
+                               "vertices: kept as authored", prim.GetPath())
+    for subset in UsdGeom.Subset.GetAllGeomSubsets(geom):
+        element = subset.GetElementTypeAttr().Get()
+        indices = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
+        if element == UsdGeom.Tokens.face:
+            subset.GetIndicesAttr().Set(Vt.IntArray.FromNumpy(carry.faces(indices).astype(np.int32)))
+        elif element == UsdGeom.Tokens.point:
+            subset.GetIndicesAttr().Set(Vt.IntArray.FromNumpy(carry.points(indices, len(points)).astype(np.int32)))
+        else:
+            context.logger.warning("materials: GeomSubset %s has elementType '%s': not remapped to the refined "
+                                   "topology", subset.GetPath(), element)
+
+    prim.ApplyAPI(REFINED_MESH_API)
+    primvars = UsdGeom.PrimvarsAPI(prim)
+    primvars.CreatePrimvar(PARENT_FACE_PRIMVAR, Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
+        Vt.IntArray.FromNumpy(carry.parent_face.astype(np.int32)))
+    primvars.CreatePrimvar(PARENT_TRIANGLE_PRIMVAR, Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
+        Vt.IntArray.FromNumpy(refinement.parent.astype(np.int32)))
+    primvars.CreatePrimvar(PARENT_BARYCENTRIC_PRIMVAR, Sdf.ValueTypeNames.Float3Array, UsdGeom.Tokens.faceVarying).Set(
+        Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(refinement.corner_barycentric[:, winding], dtype=np.float32)
+                                .reshape(-1, 3)))
+
+
+@dataclass
+class _Carry:
+    """How per-face, per-point and per-corner data of a source mesh maps onto its refinement."""
+
+    refinement: Refinement
+    parent_face: np.ndarray  # (F',) int64 authored source face of each refined face
+    corners: np.ndarray  # (n, 3) int64 face-vertex index of each source triangle's corners (right-handed)
+    winding: list  # authored corner order of a refined face
+    face_count: int  # authored source faces
+
+    def values(self, values: np.ndarray, interpolation: str, element_size: int = 1,
+               normalize: bool = False) -> np.ndarray | None:
+        """Data of one interpolation on the source -> on the refinement (None: sizes do not match)."""
+        refinement = self.refinement
+        size = {UsdGeom.Tokens.uniform: self.face_count, UsdGeom.Tokens.vertex: refinement.input_vertex_count,
+                UsdGeom.Tokens.varying: refinement.input_vertex_count,
+                UsdGeom.Tokens.faceVarying: int(self.corners.max()) + 1 if self.corners.size else 0}.get(interpolation)
+        if size is None or len(values) != size * element_size:
+            return None
+        rows = values.reshape(size, -1)
+        nearest = not np.issubdtype(rows.dtype, np.floating)
+        if interpolation == UsdGeom.Tokens.uniform:
+            carried = rows[self.parent_face]
+        elif interpolation == UsdGeom.Tokens.faceVarying:
+            carried = refinement.interpolate_corners(rows[self.corners], nearest)[:, self.winding]
+            carried = carried.reshape(-1, rows.shape[1])
+        else:
+            carried = refinement.interpolate_vertex(rows, nearest)
+        carried = carried.reshape((-1,) + values.shape[1:])
+        if normalize and not nearest:
+            length = np.linalg.norm(carried, axis=-1, keepdims=True)
+            carried = np.where(length > 0, carried / np.maximum(length, 1e-30), carried)
+        return carried
+
+    def faces(self, source_faces: np.ndarray) -> np.ndarray:
+        """Refined faces of a set of source faces (sorted)."""
+        return np.flatnonzero(np.isin(self.parent_face, source_faces))
+
+    def points(self, source_points: np.ndarray, point_count: int) -> np.ndarray:
+        """Refined points of a set of source points: themselves and the new points whose every
+        source (non-zero weight) is in the set."""
+        member = np.zeros(point_count, dtype=bool)
+        member[source_points[(source_points >= 0) & (source_points < point_count)]] = True
+        inside = member[self.refinement.vertex_sources] | (self.refinement.vertex_weights == 0)
+        return np.flatnonzero(inside.all(axis=1))
+
+
+def _carry_primvar(context: StageContext, primvar: UsdGeom.Primvar, carry: _Carry) -> None:
+    interpolation = primvar.GetInterpolation()
+    if interpolation == UsdGeom.Tokens.constant:
+        return
+    where = f"{primvar.GetAttr().GetPath()}"
+    if primvar.GetAttr().GetNumTimeSamples() > 0:
+        context.logger.warning("materials: %s is time-sampled: its default value is carried over to the refined "
+                               "topology", where)
+    if interpolation == UsdGeom.Tokens.uniform and primvar.IsIndexed():
+        indices = carry.values(np.asarray(primvar.GetIndices()), interpolation, primvar.GetElementSize())
+        if indices is not None:
+            primvar.SetIndices(Vt.IntArray.FromNumpy(np.ascontiguousarray(indices, dtype=np.int32)))
+            return
+    else:
+        template = primvar.ComputeFlattened()
+        values = carry.values(np.asarray(template), interpolation, primvar.GetElementSize(),
+                              primvar.GetPrimvarName() == "normals")
+        if values is not None:
+            primvar.Set(_vt_like(template, values))
+            if primvar.IsIndexed():
+                primvar.BlockIndices()
+            return
+    context.logger.warning("materials: %s (%s) does not match the mesh's topology: not carried over", where,
+                           interpolation)
+
+
+def _vt_like(template, values: np.ndarray):
+    """``values`` as a Vt array of the type of ``template``."""
+    kind = type(template)
+    if hasattr(kind, "FromNumpy") and np.asarray(template).dtype != object:
+        return kind.FromNumpy(np.ascontiguousarray(values, dtype=np.asarray(template).dtype))
+    return kind([v.item() if hasattr(v, "item") else v for v in values])
+
+
+# ------------------------------------------------------------------------------------------------
 # radiance stage outputs, read back through USD
 # ------------------------------------------------------------------------------------------------
 
-def _atlas(context: StageContext, scene: SceneMesh, probe: ProbeData) -> Atlas | None:
+def _atlas(context: StageContext, lineage: _Lineage, probe: ProbeData) -> Atlas | None:
+    """The probe's atlas with the st of every (refined) triangle's corners: the proxies carry the
+    source topology; a refined corner's st interpolates its parent's corners (st is affine over a
+    triangle, so atlas look-ups are unchanged)."""
     prim = context.stage.GetPrimAtPath(probe.path)
     attribute = prim.GetAttribute(tokens.RADIANCE_ATLAS)
     if not attribute or not attribute.Get():
         raise StageOrderError("probe has no back-projected radiance", where=probe.path, fix="run the radiance stage")
     image = read_exr(attribute.Get().resolvedPath)
-    corner_st = _proxy_corner_st(context, scene, probe)
+    corner_st = lineage.corners(_proxy_corner_st(context, lineage.source, probe))
     return Atlas(np.ascontiguousarray(image.rgb()), image.channels["A"] > 0.5, corner_st)
 
 
@@ -596,6 +996,18 @@ def _check_parameters(parameters: dict) -> None:
     if parameters["weighting"] not in WEIGHTINGS:
         raise InputError(f"unknown weighting {parameters['weighting']!r}", where="materials.weighting",
                          fix="use one of " + ", ".join(repr(w) for w in WEIGHTINGS))
+    bounds = {"refine_max_area": ("a number >= 0 (square metres; 0: no area bound)", 0, np.inf, False),
+              "refine_variance": ("a number >= 0 (0: no variance bound)", 0, np.inf, False),
+              "refine_min_pixels": ("an integer >= 1", 1, np.inf, True),
+              "refine_max_depth": (f"an integer from 0 (no refinement) to {MAX_REFINE_DEPTH}", 0, MAX_REFINE_DEPTH,
+                                   True)}
+    for name, (wanted, low, high, integer) in bounds.items():
+        value = parameters[name]
+        number = value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+        if (number is None or not np.isfinite(number) or not low <= number <= high
+                or (integer and number != int(number))):
+            raise InputError(f"{name} = {value!r} is not {wanted}", where=f"materials.{name}",
+                             fix=f"pass --param materials.{name}=VALUE with {wanted}")
 
 
 def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.ndarray,
@@ -659,8 +1071,9 @@ def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
 # ------------------------------------------------------------------------------------------------
 
 def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray,
-            history: dict) -> None:
+            history: dict, lineage: _Lineage) -> None:
     stage = context.stage
+    face_albedo = lineage.filled(albedo, scene.areas)
     default = stage.GetDefaultPrim()
     scope_path = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(MATERIALS_SCOPE)
     UsdGeom.Scope.Define(stage, scope_path)
@@ -686,7 +1099,7 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
                 mesh_prim = stage.GetPrimAtPath(mesh.path)
                 UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
                 ids = np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1])
-                _author_face_albedo(mesh_prim, mesh, albedo[ids])
+                _author_face_albedo(mesh_prim, mesh, face_albedo[ids])
 
 
 def _identifier(name: str) -> str:
