@@ -484,3 +484,37 @@ def test_a_virtual_object_with_an_unsupported_material_renders_the_default_and_w
     ids = bridge.render_triangle_ids(scene)
     image = bridge.render(scene, 16, seed=6)
     assert image[ids == bridge.VIRTUAL_ID].mean() == pytest.approx(bridge.DEFAULT_ALBEDO[0] * 2.0, rel=MC_TOLERANCE)
+
+
+def test_refined_meshes_look_the_atlas_up_where_their_parents_do(processed_room):
+    """The materials stage may refine estimated meshes after the radiance stage (RelightRefinedMeshAPI):
+    the renderer's emitters and radiance_atlas then map every refined triangle into its parent's
+    atlas cell. Checked geometrically: the st at each triangle's centroid equals the st of that
+    world point in the proxy triangle that contains it (found by a point-in-triangle search)."""
+    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.usd.capture import read_capture
+
+    stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))
+    probe = "/Room/Capture/Probes/relight"
+    atlas = bridge.radiance_atlas(stage, probe).atlas
+    scene = SceneMesh.from_capture(read_capture(stage))
+    refined = 0
+    for proxy in bridge._proxies(stage, probe):
+        ids = scene.triangle_ids(proxy.source)
+        refined += len(ids) != len(proxy.triangles)
+        centroid = scene.centroids[ids]
+        corners = proxy.points[proxy.triangles]  # (k, 3, 3)
+        e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+        normal = np.cross(e1, e2)
+        offset = centroid[:, None] - corners[None, :, 0]  # (t, k, 3)
+        u = np.einsum("tkj,kj->tk", np.cross(offset, e2[None]), normal) / np.einsum("kj,kj->k", normal, normal)
+        v = np.einsum("tkj,kj->tk", np.cross(e1[None], offset), normal) / np.einsum("kj,kj->k", normal, normal)
+        height = np.abs(np.einsum("tkj,kj->tk", offset, normal)) / np.linalg.norm(normal, axis=1)
+        inside = (u >= -1e-6) & (v >= -1e-6) & (u + v <= 1 + 1e-6) & (height < 1e-5)
+        assert inside.any(axis=1).all()
+        parent = np.argmax(inside, axis=1)
+        rows = np.arange(len(ids))
+        w = np.stack([1 - u[rows, parent] - v[rows, parent], u[rows, parent], v[rows, parent]], axis=1)
+        expected = np.einsum("tj,tjk->tk", w, proxy.st[parent])
+        np.testing.assert_allclose(atlas.corner_st[ids].mean(axis=1), expected, atol=1e-5)
+    print(f"{refined} refined mesh(es) checked against their proxies")

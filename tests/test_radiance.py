@@ -218,3 +218,180 @@ def test_latlong_map_as_an_environment_reproduces_the_view_from_the_sphere_centr
     print(f"median relative error of the environment render: corrected {corrected:.3f}, naive {naive:.3f}")
     assert corrected < 0.06
     assert naive > 1.3 * corrected
+
+
+# ---------------------------------------------------------------------------------------------
+# a room lit through a window (numpy geometry, analytic and ray-traced truth)
+# ---------------------------------------------------------------------------------------------
+
+ROOM_MIN, ROOM_MAX = np.array([-2.0, 0.0, -1.75]), np.array([2.0, 3.0, 1.75])
+WINDOW_X, WINDOW_Y = (-0.75, 0.75), (1.0, 2.0)  # in the front wall z = +1.75
+
+
+def _quad(corner, u, v, nu=1, nv=1):
+    """Triangles (k, 3, 3) of a grid of nu x nv quads spanning corner + [0, 1] u + [0, 1] v."""
+    corner, u, v = (np.asarray(a, dtype=np.float64) for a in (corner, u, v))
+    triangles = []
+    for i in range(nu):
+        for j in range(nv):
+            p = [corner + ((i + a) / nu) * u + ((j + b) / nv) * v for a, b in ((0, 0), (1, 0), (1, 1), (0, 1))]
+            triangles += [(p[0], p[1], p[2]), (p[0], p[2], p[3])]
+    return np.array(triangles)
+
+
+def _window_room(back_wall_cells=(1, 1)) -> SceneMesh:
+    """A closed 4 x 3 x 3.5 m room with a 1.5 x 1 m window in its front wall (z = +1.75)."""
+    (x0, y0, z0), (x1, y1, z1) = ROOM_MIN, ROOM_MAX
+    (wx0, wx1), (wy0, wy1) = WINDOW_X, WINDOW_Y
+    pieces = {
+        "/Room/Back": _quad((x0, y0, z0), (x1 - x0, 0, 0), (0, y1 - y0, 0), *back_wall_cells),
+        "/Room/Floor": _quad((x0, y0, z0), (x1 - x0, 0, 0), (0, 0, z1 - z0)),
+        "/Room/Ceiling": _quad((x0, y1, z0), (x1 - x0, 0, 0), (0, 0, z1 - z0)),
+        "/Room/Left": _quad((x0, y0, z0), (0, y1 - y0, 0), (0, 0, z1 - z0)),
+        "/Room/Right": _quad((x1, y0, z0), (0, y1 - y0, 0), (0, 0, z1 - z0)),
+        "/Room/Front": np.concatenate([
+            _quad((x0, y0, z1), (wx0 - x0, 0, 0), (0, y1 - y0, 0)),
+            _quad((wx1, y0, z1), (x1 - wx1, 0, 0), (0, y1 - y0, 0)),
+            _quad((wx0, y0, z1), (wx1 - wx0, 0, 0), (0, wy0 - y0, 0)),
+            _quad((wx0, wy1, z1), (wx1 - wx0, 0, 0), (0, y1 - wy1, 0))]),
+    }
+    return SceneMesh.from_arrays([(path, t.reshape(-1, 3), np.arange(t.shape[0] * 3).reshape(-1, 3))
+                                  for path, t in pieces.items()])
+
+
+def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersampling=4):
+    """A mirror-sphere photo of the window room, ray-traced: every pixel the mean of its
+    supersampling² sub-pixel rays (a box filter: edge pixels mix the wall and the sky)."""
+    from usdrelight.geometry.probe_registration import ProbeView
+    from usdrelight.optics.camera import Intrinsics, look_at_rotation
+    from usdrelight.optics.mirror_sphere import reflect_pixels
+
+    center, radius, distance, size = np.array([0.0, 1.5, 0.0]), 0.05, 0.9, 128
+    camera_center = center + np.array([0.0, 0.0, distance])  # between the sphere and the window
+    rotation = look_at_rotation(camera_center, center)
+    half_angle = np.arcsin(radius / distance) * 1.05
+    intrinsics = Intrinsics(18.0 / np.tan(half_angle), 36.0, 36.0, size, size)
+    offsets = (np.arange(supersampling) + 0.5) / supersampling
+    ys, xs = np.mgrid[0:size, 0:size]
+    total = np.zeros(size * size)
+    on_sphere = np.ones(size * size, dtype=bool)
+    for oy in offsets:
+        for ox in offsets:
+            pixels = np.stack([xs.ravel() + ox, ys.ravel() + oy], axis=1)
+            points, directions, hit = reflect_pixels(pixels, intrinsics, rotation, camera_center, center, radius)
+            escaped = np.zeros(len(pixels), dtype=bool)
+            escaped[hit] = ~caster.occluded(points[hit], directions[hit], np.inf, t_min=1e-6)
+            total += np.where(escaped, sky_radiance, wall_radiance)
+            on_sphere &= hit
+    image = np.repeat((total / supersampling**2).reshape(size, size, 1), 3, axis=2).astype(np.float32)
+    outline = intrinsics.pixel_focal[0] * np.tan(np.arcsin(radius / distance))
+    return ProbeView(image, on_sphere.reshape(size, size), intrinsics, rotation, camera_center, center, radius,
+                     np.array([size / 2, size / 2]), float(outline))
+
+
+def test_probe_pixels_that_mix_in_the_sky_are_not_used_for_the_wall_beside_the_window(monkeypatch):
+    """A pixel at a window's edge integrates wall and sky: read for the wall beside it, it makes the
+    wall as bright as a piece of sky (on the sample: 20-70x near the window, doubling the wall's
+    emitted power under relighting). Ray-traced probe photo, walls 1, sky 100: every wall texel the
+    probe resolves reads 1; with the mixed pixels allowed (radius 0) some read far more."""
+    from usdrelight.geometry import backprojection
+
+    scene = _window_room()
+    caster = RayCaster(scene)
+    probe = _window_probe(scene, caster)
+    front = scene.mesh_of_triangle == scene.mesh_paths.index("/Room/Front")
+
+    def wall_texels(projected):
+        texel_triangle = projected.atlas.texel_triangle.ravel()
+        known = (projected.source.ravel() == SOURCE_PROBE) & (texel_triangle >= 0)
+        known &= front[np.maximum(texel_triangle, 0)]
+        return projected.radiance.reshape(-1, 3)[known, 0]
+
+    kept = wall_texels(backproject(scene, caster, probe, None))
+    monkeypatch.setattr(backprojection, "MIXED_PIXEL_RADIUS", 0)
+    mixed = wall_texels(backproject(scene, caster, probe, None))
+    print(f"front-wall texels: {kept.size} kept, max {kept.max():.3f}; without the margin {mixed.size}, "
+          f"max {mixed.max():.1f}")
+    assert kept.size > 0.8 * mixed.size  # only a strip along the window is left out
+    assert kept.max() < 1.0 + 1e-3
+    assert mixed.max() > 5.0
+
+
+def _parallel_rectangle_view_factor(a0, a1, b0, b1, c):
+    """View factor from a surface element to a parallel rectangle [a0, a1] x [b0, b1] at distance c
+    (coordinates relative to the foot of the element's normal): the corner formula
+    f(a, b) = [a/√(a²+c²) atan(b/√(a²+c²)) + b/√(b²+c²) atan(a/√(b²+c²))] / 2π, odd in a and b,
+    superposed over the four corners."""
+    def f(a, b):
+        ra, rb = np.sqrt(a * a + c * c), np.sqrt(b * b + c * c)
+        return (a / ra * np.arctan(b / ra) + b / rb * np.arctan(a / rb)) / (2 * np.pi)
+
+    return f(a1, b1) - f(a0, b1) - f(a1, b0) + f(a0, b0)
+
+
+def test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance():
+    """Paper 4.4 / 5.2.1 read the other way round (radiance_field.fit_unseen_sky): a black room whose
+    back wall (albedo 0.5) is lit only through the window by a sky of radiance 4 above the horizon
+    and 1 below (the ground); the probe, hung above the window's top, saw only the ground through
+    it. The wall's radiance is exact (the view factors of the window's parts above and below the
+    wall point's horizon). The fitted sky must give the irradiance at other points of the
+    wall within 5 %; the nearest-seen extrapolation (the sky as 1 everywhere) is far off."""
+    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, filled_distant_map,
+                                                    fit_unseen_sky, sky_visibility, subdivision_centroids)
+
+    high, low, slope = 4.0, 1.0, 0.0  # the sky is `high` above the plane y = slope z
+    scene = _window_room(back_wall_cells=(8, 6))
+    caster = RayCaster(scene)
+    depth = ROOM_MAX[2] - ROOM_MIN[2]
+
+    def irradiance_true(points):  # back-wall points, normal +z: E = π Σ L F over the window's two parts
+        split = np.clip(slope * depth, WINDOW_Y[0] - points[:, 1], WINDOW_Y[1] - points[:, 1])
+        a0, a1 = WINDOW_X[0] - points[:, 0], WINDOW_X[1] - points[:, 0]
+        b0, b1 = WINDOW_Y[0] - points[:, 1], WINDOW_Y[1] - points[:, 1]
+        return np.pi * (low * _parallel_rectangle_view_factor(a0, a1, b0, split, depth)
+                        + high * _parallel_rectangle_view_factor(a0, a1, split, b1, depth))
+
+    # what the probe saw: the distant directions from its centre, all below the horizon (radiance 1)
+    width, height = 256, 128
+    directions = latlong.latlong_grid_directions(width, height).reshape(-1, 3)
+    center = np.array([0.0, 2.2, 0.0])
+    seen = ~caster.occluded(np.broadcast_to(center, directions.shape), directions, np.inf)
+    assert seen.any() and np.all(directions[seen, 1] < slope * directions[seen, 2])
+    sky_seen = np.repeat(np.where(seen, low, 0.0)[:, None], 3, axis=1).reshape(height, width, 3)
+    distant = DistantRadiance(sky_seen.astype(np.float32), seen.reshape(height, width))
+    # observations: the back wall's triangles, radiance ρ E / π averaged over each triangle's quadrature
+    back = np.flatnonzero(scene.mesh_of_triangle == scene.mesh_paths.index("/Room/Back"))
+    quadrature = subdivision_centroids(3)
+    corners = scene.triangle_vertices[back]
+    points = (corners[:, None, 0] * (1 - quadrature.sum(1))[None, :, None]
+              + corners[:, None, 1] * quadrature[None, :, :1]
+              + corners[:, None, 2] * quadrature[None, :, 1:]).reshape(-1, 3) + [0.0, 0.0, 1e-4]
+    group = np.repeat(np.arange(back.size), len(quadrature))
+    albedo = 0.5
+    radiance = albedo / np.pi * np.bincount(group, irradiance_true(points)) / len(quadrature)
+    black_room = Atlas(np.zeros((4, 4, 3), np.float32), np.ones((4, 4), bool),
+                       np.full((scene.triangle_count, 3, 2), 0.5))
+    field = RadianceField(scene, caster, None, black_room, distant)
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    fit = fit_unseen_sky(field, points, normals, group, np.repeat(radiance[:, None], 3, axis=1),
+                         np.full((back.size, 3), albedo), scene.areas, seed=1)
+
+    rng = np.random.default_rng(5)
+    held_out = np.column_stack([rng.uniform(-1.9, 1.9, 200), rng.uniform(0.1, 2.9, 200),
+                                np.full(200, ROOM_MIN[2] + 1e-4)])
+    truth = irradiance_true(held_out)
+
+    def predicted(sky_map):
+        pair_point, pair_pixel, weight = sky_visibility(caster, held_out, np.tile([0.0, 0.0, 1.0], (200, 1)),
+                                                        sky_map.shape[1])
+        return np.bincount(pair_point, weight * sky_map.reshape(-1, 3)[pair_pixel, 0], 200)
+
+    lit = truth > 0.05 * truth.max()
+    fitted = np.abs(predicted(fit.radiance)[lit] / truth[lit] - 1.0)
+    nearest = np.abs(predicted(filled_distant_map(distant, width)[0])[lit] / truth[lit] - 1.0)
+    print(f"{fit.observations} patches, weights {fit.weights}, residual {fit.residual:.3f} "
+          f"(nearest {fit.residual_nearest:.3f}); held-out irradiance error: fitted median {np.median(fitted):.3f} "
+          f"p90 {np.percentile(fitted, 90):.3f}, nearest median {np.median(nearest):.3f}")
+    assert fit.observations == back.size
+    assert np.median(fitted) < 0.05 and np.percentile(fitted, 90) < 0.10
+    assert np.median(nearest) > 0.3

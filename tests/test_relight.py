@@ -42,11 +42,22 @@ def test_scores_of_a_known_error():
     assert score.mean_relative_error == pytest.approx(0.1, rel=1e-6)  # the error image is float32
     assert score.p95_relative_error == pytest.approx(0.1, rel=1e-6)
     assert score.triangle_relative_error == pytest.approx(0.1, rel=1e-9)
+    assert score.triangle_mean_relative_error == pytest.approx(0.1, rel=1e-9)
     peak = np.percentile(photo[mask].mean(axis=-1), compare.PSNR_PEAK_PERCENTILE)
     mse = np.mean((0.1 * photo[mask]) ** 2)
     assert score.psnr == pytest.approx(10 * np.log10(peak**2 / mse), rel=1e-9)
     error = compare.relative_error_image(rendered, photo, mask)
     assert np.isnan(error[:5]).all() and np.allclose(error[5:], 0.1)
+
+
+def test_per_triangle_figures_weigh_each_triangle_by_its_pixels():
+    photo = np.ones((4, 10, 3))
+    ids = np.zeros((4, 10), dtype=np.int64)
+    ids[:, :4] = 1  # triangle 0: 24 pixels 10 % too bright; triangle 1: 16 pixels 30 % too dark
+    rendered = photo * np.where(ids == 0, 1.1, 0.7)[..., None]
+    median, mean = compare.triangle_relative_error(rendered, photo, np.ones((4, 10), bool), ids, with_mean=True)
+    assert median == pytest.approx(0.2)
+    assert mean == pytest.approx((24 * 0.1 + 16 * 0.3) / 40)
 
 
 def test_dark_pixels_are_measured_against_a_floor():
@@ -112,10 +123,22 @@ def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(pr
     score = compare.score(image, photo, on_estimated, ids)
     assert score.mean_relative_error == pytest.approx(figure["estimated:meanRelativeError"], rel=1e-5)
     # Per triangle (Monte Carlo noise of the render and of the path-traced photo averaged out).
-    # measured: see the README results section
-    assert score.triangle_relative_error < 0.10
-    assert figure["estimated:meanRelativeError"] < 0.5  # per pixel: includes the noise of both images
+    # measured with the sky the sphere did not see fitted to the walls it saw (radiance_field.
+    # fit_unseen_sky): median 3.8 %, pixel-weighted mean 6.1 %, per pixel 19.0 %; with the nearest
+    # seen sky instead 5.6 %, 20.6 % and 35.7 % (its sun-lit patches off by 30-100 %)
+    assert score.triangle_relative_error < 0.06
+    assert score.triangle_mean_relative_error < 0.09
+    assert figure["estimated:meanRelativeError"] < 0.3  # per pixel: includes the noise of both images
     assert figure["neutral:meanRelativeError"] < 0.5
+
+
+def test_an_unknown_unseen_sky_method_is_an_input_error(processed_room):
+    from usdrelight.render import relight
+
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    lighting = next(l for l in lighting_usd.find_lightings(stage) if l.name == "relight")
+    with pytest.raises(InputError, match="unknown unseen-sky method 'closest'"):
+        relight.lighting_environment(stage, lighting, method="closest")
 
 
 # ---------------------------------------------------------------------------------------------

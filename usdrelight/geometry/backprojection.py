@@ -12,6 +12,15 @@ radiance under lighting condition i comes from
 Unlike the paper, which looks texels up in the lat-long map LL_i through the position map, this
 solves Alhazen per texel: the same exact mapping without a second resampling (and its blur).
 
+Pixels that mix in the sky: a photo's pixel integrates its whole footprint (and the lens's
+spread), so a pixel at the edge of a window mixes the sky, often 10-100x brighter, into the wall
+beside it. On the sample, wall texels within ~5 cm of the window read 20-70x the wall's radiance,
+which doubled the emitted power of the window wall under relighting. Pixels within
+:data:`MIXED_PIXEL_RADIUS` of a pixel whose ray leaves the scene (reflected on the sphere, or
+straight from the view; :func:`sky_pixels`) are therefore not used for surfaces: a texel there
+interpolates its other taps (:func:`_sample_without`), so the surface keeps its coverage (an
+unknown strip along every window would darken the irradiance that eq. 2 divides by).
+
 Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
 (the disc of radius r_px pixels maps to ~4π sr: dω ≈ 4π / (π r_px²) = 4 / r_px² per pixel). A
 surface at distance d from S therefore receives one probe sample per ~(2 d / r_px) of length
@@ -30,7 +39,8 @@ from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN, ProbeView
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.optics.alhazen import solve_reflection_points
-from usdrelight.optics.camera import Intrinsics, project_points
+from usdrelight.optics.camera import Intrinsics, pixel_rays_world, project_points
+from usdrelight.optics.mirror_sphere import reflect_pixels
 from usdrelight.optics.probe_sampling import bilinear_sample
 
 SOURCE_UNKNOWN, SOURCE_PROBE, SOURCE_VIEW = 0, 1, 2
@@ -99,6 +109,43 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
                           float(known.mean()) if known.size else 0.0)
 
 
+#: Pixels this close (in pixels, Chebyshev) to a pixel that sees the distant sky are mixed: not used
+#: for surfaces. 1 covers a box-filtered pixel's footprint; a lens with a wider spread needs more.
+MIXED_PIXEL_RADIUS = 1
+
+
+def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: ``mask`` grown by ``radius`` pixels (a (2r+1)² square, no wrap)."""
+    grown = mask.copy()
+    height, width = mask.shape
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            if dy or dx:
+                grown[max(dy, 0):height + min(dy, 0), max(dx, 0):width + min(dx, 0)] |= \
+                    mask[max(-dy, 0):height + min(-dy, 0), max(-dx, 0):width + min(-dx, 0)]
+    return grown
+
+
+def sky_pixels(caster: RayCaster, shape: tuple[int, int], intrinsics: Intrinsics, camera_rotation: np.ndarray,
+               camera_center: np.ndarray, sphere: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """(H, W) bool: pixels whose centre ray leaves the scene -- straight from the camera, or, with
+    ``sphere = (centre, radius)``, after its mirror reflection on the sphere (rays that miss the
+    sphere are not sky)."""
+    height, width = shape
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1).astype(np.float64)
+    if sphere is None:
+        origins, directions = pixel_rays_world(pixels, intrinsics, camera_rotation, camera_center)
+        on, t_min = np.ones(len(pixels), dtype=bool), 0.0
+    else:
+        origins, directions, on = reflect_pixels(pixels, intrinsics, camera_rotation, camera_center, *sphere)
+        t_min = sphere[1] * OCCLUSION_MARGIN
+    sky = np.zeros(len(pixels), dtype=bool)
+    index = np.flatnonzero(on)
+    sky[index] = ~caster.occluded(origins[index], directions[index], np.inf, t_min=t_min)
+    return sky.reshape(height, width)
+
+
 def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     reflection, valid = solve_reflection_points(points, probe.camera_center, probe.sphere_center, probe.sphere_radius)
     pixels, in_front = project_points(np.where(valid[:, None], reflection, probe.sphere_center), probe.intrinsics,
@@ -110,7 +157,9 @@ def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tupl
     blocked = caster.occluded(reflection[check], segment[check] / length[check, None],
                               length[check] * (1.0 - OCCLUSION_MARGIN), t_min=probe.sphere_radius * OCCLUSION_MARGIN)
     valid[check[blocked]] = False
-    values, sampled = bilinear_sample(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid)
+    mixed = dilate(sky_pixels(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation, probe.camera_center,
+                              (probe.sphere_center, probe.sphere_radius)), MIXED_PIXEL_RADIUS)
+    values, sampled = _sample_without(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid, mixed)
     return valid & sampled, values
 
 
@@ -123,8 +172,24 @@ def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[
                               length[check] * (1.0 - OCCLUSION_MARGIN))
     visible = in_front.copy()
     visible[check[blocked]] = False
-    values, sampled = bilinear_sample(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid)
+    mixed = dilate(sky_pixels(caster, view.valid.shape, view.intrinsics, view.camera_rotation, view.camera_center),
+                   MIXED_PIXEL_RADIUS)
+    values, sampled = _sample_without(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid, mixed)
     return visible & sampled, values
+
+
+def _sample_without(image: np.ndarray, pixels: np.ndarray, valid: np.ndarray, mixed: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear samples (n, 3) of ``image`` over its taps that are not ``mixed``, renormalised:
+    Σ w_k c_k L_k / Σ w_k c_k with c = 1 - mixed (the four taps must be ``valid``, as in
+    bilinear_sample). A sample beside a window reads the clean pixels of its own surface; one whose
+    four taps are all mixed is not sampled. returns values (n, 3) float32, sampled (n,) bool"""
+    clean = (~mixed).astype(np.float32)[..., None]
+    weighted, sampled = bilinear_sample(np.concatenate([image * clean, clean], axis=2), pixels, valid)
+    weight = weighted[:, 3]
+    sampled &= weight > 1e-6
+    values = np.where(sampled[:, None], weighted[:, :3] / np.maximum(weight, 1e-6)[:, None], 0.0)
+    return values.astype(np.float32), sampled
 
 
 def _mean_per_triangle(triangle: np.ndarray, values: np.ndarray, count: int) -> np.ndarray:

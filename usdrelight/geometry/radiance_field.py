@@ -25,6 +25,8 @@ from usdrelight.optics.probe_sampling import bilinear_sample
 
 #: Hemisphere samples per point for the initial estimate (stratified, cosine-weighted).
 DEFAULT_HEMISPHERE_SAMPLES = 1024
+#: Rec. 709 luminance weights (the working space is linear Rec. 709).
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
@@ -209,9 +211,8 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
         total += distant
     else:
         extrapolated = np.zeros((len(points), 3))
-    luminance = np.array([0.2126, 0.7152, 0.0722])
     with np.errstate(invalid="ignore", divide="ignore"):
-        extrapolated_fraction = np.nan_to_num((extrapolated @ luminance) / (total @ luminance))
+        extrapolated_fraction = np.nan_to_num((extrapolated @ LUMINANCE) / (total @ LUMINANCE))
     return total, known_fraction, extrapolated_fraction
 
 
@@ -262,26 +263,449 @@ def filled_distant_map(distant: DistantRadiance, width: int = DISTANT_INTEGRATIO
     return filled, seen
 
 
+def sky_visibility(caster: RayCaster, points: np.ndarray, normals: np.ndarray, width: int, *, up_axis: str = "Y",
+                   pixels: np.ndarray | None = None, t_min: float = 1e-4, coarse: bool = False
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The open sky each point sees, on a width x width/2 lat-long grid (pixel centres).
+
+    points, normals : (n, 3) world; pixels : optional (m,) flat row-major pixel ids to test (default
+    all). Pixel j irradiates point i with E_ij = L_j cos θ_ij Ω_j V_ij (V: the ray from the point
+    towards the pixel's centre leaves the scene).
+    coarse : test a grid of half the width first, then only the pixels within one coarse pixel of
+        an open coarse one (~4x fewer rays in a room lit through windows). An opening that no
+        coarse ray from a point finds (one narrower than 2 pixels of ``width`` seen from it) is
+        missed for that point.
+    returns : point index (k,), pixel index (k,), weight cos θ Ω (k,) of the unoccluded pairs
+    """
+    height = width // 2
+    if pixels is None:
+        pixels = np.arange(width * height)
+    pixels = np.asarray(pixels, dtype=np.int64)
+    rows, columns = np.divmod(pixels, width)
+    directions = latlong.latlong_pixels_to_directions(np.stack([columns + 0.5, rows + 0.5], axis=1), width, height,
+                                                      up_axis=up_axis)
+    solid_angle = latlong.latlong_pixel_solid_angles(width, height)[rows]
+    cos_p = normals @ directions.T  # (n, m)
+    candidate = cos_p > 0
+    if coarse and width >= 4:
+        half = width // 2
+        coarse_point, coarse_pixel, _ = sky_visibility(caster, points, normals, half, up_axis=up_axis, t_min=t_min)
+        found = np.zeros((len(points), half // 2, half), dtype=bool)
+        found.reshape(len(points), -1)[coarse_point, coarse_pixel] = True
+        near = found.copy()
+        for dy in (-1, 0, 1):  # one coarse pixel around every open one (longitude wraps)
+            shifted = np.roll(found, dy, axis=1)
+            if dy:
+                shifted[:, 0 if dy > 0 else -1] = False
+            for dx in (-1, 0, 1):
+                near |= np.roll(shifted, dx, axis=2)
+        candidate &= near[:, np.minimum(rows // 2, half // 2 - 1), columns // 2]
+    # every remaining (point, sky direction) pair in one occlusion query
+    point_index, direction_index = np.nonzero(candidate)
+    open_sky = ~caster.occluded(points[point_index], directions[direction_index], np.inf, t_min=t_min)
+    point_index, direction_index = point_index[open_sky], direction_index[open_sky]
+    weight = cos_p[point_index, direction_index] * solid_angle[direction_index]
+    return point_index, pixels[direction_index], weight
+
+
 def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
     filled, seen = filled_distant_map(field.distant)
     height, width = filled.shape[:2]
-    rows, columns = np.nonzero(np.any(filled > 0, axis=2))
-    if rows.size == 0:
+    lit = np.flatnonzero(np.any(filled > 0, axis=2).ravel())
+    if lit.size == 0:
         return np.zeros((len(points), 3)), np.zeros((len(points), 3))
-    unseen = ~seen[rows, columns]
-    pixels = np.stack([columns + 0.5, rows + 0.5], axis=1)
-    directions = latlong.latlong_pixels_to_directions(pixels, width, height, up_axis=field.distant.up_axis)
-    solid_angle = latlong.latlong_pixel_solid_angles(width, height)[rows]
-    radiance = filled[rows, columns]
-    # every (point, sky direction) pair in one occlusion query
-    cos_p = normals @ directions.T  # (n, m)
-    point_index, direction_index = np.nonzero(cos_p > 0)
-    open_sky = ~field.caster.occluded(points[point_index], directions[direction_index], np.inf, t_min=1e-4)
-    point_index, direction_index = point_index[open_sky], direction_index[open_sky]
-    contribution = radiance[direction_index] * (cos_p[point_index, direction_index] * solid_angle[direction_index])[:, None]
+    point_index, pixel_index, weight = sky_visibility(field.caster, points, normals, width,
+                                                      up_axis=field.distant.up_axis, pixels=lit)
+    contribution = filled.reshape(-1, 3)[pixel_index] * weight[:, None]
     result = np.zeros((len(points), 3))
     extrapolated = np.zeros((len(points), 3))
     np.add.at(result, point_index, contribution)
-    unseen_rows = unseen[direction_index]
+    unseen_rows = ~seen.ravel()[pixel_index]
     np.add.at(extrapolated, point_index[unseen_rows], contribution[unseen_rows])
     return result, extrapolated
+
+
+# =============================================================================================
+# the sky the sphere did not see, inferred from the surfaces it lit (paper sections 4.4, 5.4)
+# =============================================================================================
+
+#: Width of the coarse lat-long grid (height = width / 2) of the unseen sky's unknowns: 5.6° cells.
+#: Measured on the sample: 11.25° cells blurred the sun's window patch on the back wall by ~0.5 m
+#: (per-triangle error 6.3 % -> 5.3 % with 5.6°, relighting probe, 64 spp).
+SKY_FIT_GRID_WIDTH = 64
+#: Candidate penalty weights (relative to the data term's mean diagonal): smoothness (first
+#: differences between cells) and ridge (shrinkage towards 0), chosen by cross-validation.
+SKY_FIT_SMOOTHNESS = (1e-4, 1e-2)
+SKY_FIT_RIDGE = (0.0, 1e-2, 1e-1)
+#: Folds of the cross-validation when the caller gives no grouping (or a single group).
+SKY_FIT_FOLDS = 5
+#: Surface-light samples per observation point (irradiance_importance): on most patches the unseen
+#: sky is a small share of the irradiance, and E_s's Monte Carlo error must stay below it.
+SKY_FIT_SURFACE_SAMPLES = 512
+#: Observations whose surface irradiance is known for less than this share of its power are left out.
+SKY_FIT_MIN_KNOWN = 0.8
+
+
+@dataclass
+class SkyFit:
+    """The distant radiance in every direction: seen pixels as the sphere saw them, the rest fitted."""
+
+    radiance: np.ndarray  # (H, W, 3) float32, the probe's lat-long grid
+    seen: np.ndarray  # (H, W) bool: the sphere saw the pixel as distant
+    observations: int  # surface patches that constrained the fit
+    weights: tuple[float, float]  # the chosen (smoothness, ridge) (nan: no observations, smooth extension)
+    residual: float  # relative RMS of (fitted - observed) irradiance over the observations
+    residual_nearest: float  # the same with the nearest-seen extrapolation (filled_distant_map)
+
+
+def _bilinear_operator(width: int, grid_width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear interpolation of a grid_width x grid_width/2 lat-long grid (cell centres) at the
+    pixel centres of a width x width/2 one, longitude wrapping, latitude clamped.
+
+    returns : fine pixel (4 m,), coarse cell (4 m,), weight (4 m,) (flat row-major indices)
+    """
+    height, grid_height = width // 2, grid_width // 2
+    rows, columns = np.divmod(np.arange(width * height), width)
+    gx = (columns + 0.5) * grid_width / width - 0.5
+    gy = np.clip((rows + 0.5) * grid_height / height - 0.5, 0.0, grid_height - 1.0)
+    x0, y0 = np.floor(gx).astype(np.int64), np.minimum(np.floor(gy).astype(np.int64), grid_height - 2)
+    fx, fy = gx - x0, gy - y0
+    fine, coarse, weight = [], [], []
+    for dy, dx, w in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+        fine.append(rows * width + columns)
+        coarse.append((y0 + dy) * grid_width + np.mod(x0 + dx, grid_width))
+        weight.append(w)
+    return np.concatenate(fine), np.concatenate(coarse), np.concatenate(weight)
+
+
+def _grid_differences(grid_width: int) -> np.ndarray:
+    """(e, m) first differences between neighbouring cells of the coarse grid (longitude wraps; a
+    longitude step is shorter by cos latitude, so its difference weighs 1 / cos latitude more)."""
+    grid_height = grid_width // 2
+    latitude = np.pi * (0.5 - (np.arange(grid_height) + 0.5) / grid_height)
+    rows, columns = np.divmod(np.arange(grid_width * grid_height), grid_width)
+    here = np.arange(grid_width * grid_height)
+    east = rows * grid_width + (columns + 1) % grid_width
+    south = here + grid_width
+    has_south = rows + 1 < grid_height
+    first = np.concatenate([here, here[has_south]])
+    second = np.concatenate([east, south[has_south]])
+    weight = np.concatenate([1.0 / np.maximum(np.cos(latitude[rows]), 0.1), np.ones(int(has_south.sum()))])
+    difference = np.zeros((len(first), grid_width * grid_height))
+    difference[np.arange(len(first)), first] = weight
+    difference[np.arange(len(first)), second] = -weight
+    return difference
+
+
+def _nonnegative_solve(q: np.ndarray, c: np.ndarray, free: np.ndarray | None = None) -> np.ndarray:
+    """argmin ½ xᵀ Q x − cᵀ x subject to x ≥ 0, Q symmetric positive definite.
+
+    Block principal pivoting (Kim & Park 2011, "Fast nonnegative matrix factorization", alg. 2 on
+    the normal equations): with y = Q x − c, the optimum has x ≥ 0, y ≥ 0, x · y = 0; every
+    variable that breaks it swaps between the free and the zero set at once, with the single-swap
+    safeguard that guarantees termination. ``free``: a starting guess of the positive variables
+    (e.g. a neighbouring problem's solution > 0); default none.
+    """
+    n = len(c)
+    free = np.zeros(n, dtype=bool) if free is None else np.asarray(free, dtype=bool).copy()
+    x = np.zeros(n)
+    best, backup = n + 1, 3
+    for _ in range(10 * n + 10):
+        x[:] = 0.0
+        if free.any():
+            x[free] = np.linalg.solve(q[np.ix_(free, free)], c[free])
+        y = q @ x - c
+        tolerance = 1e-12 * max(float(np.abs(c).max()), 1e-300)
+        infeasible = (free & (x < 0)) | (~free & (y < -tolerance))
+        count = int(infeasible.sum())
+        if count == 0:
+            break
+        if count < best:
+            best, backup = count, 3
+            free ^= infeasible
+        elif backup > 0:
+            backup -= 1
+            free ^= infeasible
+        else:
+            free[np.flatnonzero(infeasible)[-1]] ^= True
+    return np.maximum(x, 0.0)
+
+
+def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray, group: np.ndarray,
+                   radiance: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray, *,
+                   fold: np.ndarray | None = None,
+                   grid_width: int = SKY_FIT_GRID_WIDTH, integration_width: int = DISTANT_INTEGRATION_WIDTH,
+                   samples: int = SKY_FIT_SURFACE_SAMPLES, seed: int = 0) -> SkyFit:
+    """The distant radiance in the directions the sphere did not see as distant, from the diffuse
+    surfaces of known albedo that it saw lit (paper section 4.4: the probe's radiance back-projected
+    onto the geometry; section 5.2.1: eq. 2 read the other way round).
+
+    A sphere sees the sky through a window only along the rays from its centre through the opening;
+    each wall point sees it along others (parallax), and nothing else in the photo tells them apart.
+    But the sphere also sees those walls: a Lambertian patch g of albedo ρ_g and mean radiance L_g
+    receives Ē_g = π L_g / ρ_g on average, of which the scene's surfaces give E_s (their
+    back-projected radiance, ``field.atlas``) and the seen sky E_seen. The rest comes from the unseen
+    sky s, on a coarse lat-long grid (``grid_width``):
+
+        Σ_k A_gk s_k = π L_g / ρ_g − mean_x∈g [E_s(x) + E_seen(x)],
+        A_gk = mean_x∈g Σ_j cos θ_xj Ω_j V(x, j) (1 − f_j) B_jk
+
+    with j the pixels of the integration grid, f_j the share of pixel j the sphere saw, B the
+    bilinear interpolation of the coarse grid and V the visibility of each direction (ray casting).
+    A patch is observed through many probe texels (L_g averages their noise); its sample points x
+    average the geometry. Residuals are relative to π L_g / ρ_g: relative errors of a render.
+
+    The solution is the non-negative least-squares one with two penalties: smoothness between
+    neighbouring cells (anchored to the seen sky in the cells that hold some of it) and a ridge
+    towards 0. The ridge matters where few patches constrain a direction: there the fit would
+    otherwise put light that stands in for any model error (an albedo a little off, a strip of wall
+    the probe could not measure), and light it onto the surfaces the probe did not see; towards 0,
+    an unconstrained direction's error is bounded by the true radiance there. The weights are
+    chosen by cross-validation over ``fold`` (leave one group out): with one group per plane, each
+    candidate must predict a whole surface from the others, which is what the fit is for -- random
+    folds interleave the held-out patches with their neighbours and always pick the weakest
+    penalty (measured on the sample: box +19 % with random folds, +2 % by plane). Directions that
+    no observed point sees minimise the same penalties with the fitted cells given (the harmonic
+    extension, decaying towards 0 with the ridge): no unbounded extrapolation.
+
+    field : the lighting's radiance (atlas for E_s; ``field.distant``: the seen distant radiance)
+    points, normals : (n, 3) sample points on the observed patches (just off the surface) and their
+        normals on the side the sphere saw; group : (n,) int, the patch of each point, in [0, g)
+    radiance : (g, 3) mean back-projected radiance of each patch; albedo : (g, 3) its albedo as rendered
+    triangle_power : (T,) importance of each triangle as a light for E_s (:func:`irradiance_importance`)
+    fold : (g,) int, the cross-validation group of each patch (e.g. its plane); None: K random folds
+    returns : SkyFit on ``field.distant``'s grid
+    """
+    distant = field.distant
+    if distant is None:
+        raise ValueError("fit_unseen_sky: the field has no distant radiance")
+    height, width = distant.valid.shape
+    luminance = LUMINANCE
+
+    # ---------------- the seen sky on the integration grid: seen share f and mean radiance ------
+    factor = max(1, width // integration_width)
+    fine_height, fine_width = height // factor, width // factor
+    blocks = distant.valid[: fine_height * factor, : fine_width * factor].reshape(
+        fine_height, factor, fine_width, factor)
+    values = distant.radiance[: fine_height * factor, : fine_width * factor].reshape(
+        fine_height, factor, fine_width, factor, 3)
+    count = blocks.sum(axis=(1, 3)).ravel()
+    seen_fraction = count / float(factor * factor)
+    seen_mean = (values * blocks[..., None]).sum(axis=(1, 3)).reshape(-1, 3) / np.maximum(count, 1)[:, None]
+    cells = grid_width * (grid_width // 2)
+    fine_index, coarse_index, interpolation = _bilinear_operator(fine_width, grid_width)
+    # anchors: a coarse cell holding seen pixels continues the seen sky (weight: its seen share)
+    anchor_weight = np.zeros(cells)
+    anchor_value = np.zeros((cells, 3))
+    share = interpolation * seen_fraction[fine_index]
+    np.add.at(anchor_weight, coarse_index, share)
+    np.add.at(anchor_value, coarse_index, share[:, None] * seen_mean[fine_index])
+    anchored = anchor_weight > 0
+    anchor_value[anchored] /= anchor_weight[anchored, None]
+    anchor_weight /= max(float(anchor_weight.max()), 1e-300)
+    difference = _grid_differences(grid_width)
+
+    # ---------------- observations: one row per patch -------------------------------------------
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    group = np.asarray(group, dtype=np.int64).reshape(-1)
+    radiance = np.asarray(radiance, dtype=np.float64).reshape(-1, 3)
+    albedo = np.asarray(albedo, dtype=np.float64).reshape(-1, 3)
+    patches = len(radiance)
+    if len(albedo) != patches or len(normals) != len(points) or len(group) != len(points) or \
+            (group.size and (group.min() < 0 or group.max() >= patches)):
+        raise ValueError("fit_unseen_sky: points, normals and group must have one row per point, radiance and "
+                         "albedo one per patch, group values in [0, patches)")
+    usable = np.all(np.isfinite(radiance), axis=1) & np.all(np.isfinite(albedo) & (albedo > 0), axis=1) & \
+        (np.bincount(group, minlength=patches) > 0)
+    total = np.pi * radiance / np.where(usable[:, None], albedo, 1.0)
+    keep = usable[group]
+    points, normals, group = points[keep], normals[keep], group[keep]
+    per_patch = np.maximum(np.bincount(group, minlength=patches), 1).astype(np.float64)
+    known_share = np.ones(patches)
+    other = np.zeros((patches, 3))  # mean E_s + E_seen per patch
+    if len(points):
+        surfaces_only = RadianceField(field.scene, field.caster, field.view, field.atlas, None)
+        surface, known, _ = irradiance_importance(surfaces_only, points, normals, triangle_power, samples=samples,
+                                                  seed=seed)
+        known_share = np.bincount(group, known, patches) / per_patch
+        for c in range(3):
+            other[:, c] = np.bincount(group, surface[:, c], patches) / per_patch
+    point_index, pixel_index, weight = sky_visibility(field.caster, points, normals, fine_width,
+                                                      up_axis=distant.up_axis, coarse=True)
+    patch_of_pair = group[point_index]
+    seen_part = (weight * seen_fraction[pixel_index] / per_patch[patch_of_pair])[:, None] * seen_mean[pixel_index]
+    for c in range(3):
+        other[:, c] += np.bincount(patch_of_pair, seen_part[:, c], patches)
+    unseen_weight = weight * (1.0 - seen_fraction[pixel_index]) / per_patch[patch_of_pair]
+    corners = coarse_index.reshape(4, -1).T  # (pixels, 4): _bilinear_operator lists corner by corner
+    corner_weights = interpolation.reshape(4, -1).T
+    design = np.zeros((patches, cells))
+    for corner in range(4):
+        np.add.at(design, (patch_of_pair, corners[pixel_index, corner]),
+                  unseen_weight * corner_weights[pixel_index, corner])
+    # patches whose surface irradiance is mostly unknown would blame the sky for it: left out
+    usable &= known_share >= SKY_FIT_MIN_KNOWN
+    rows = np.flatnonzero(usable)
+    scale = np.maximum(total[rows] @ luminance, 1e-12)
+    design_w = design[rows] / scale[:, None]
+    target_w = (total[rows] - other[rows]) / scale[:, None]  # the unseen sky's share, relative
+    residual_nearest = float("nan")
+    if rows.size:
+        nearest, nearest_seen = filled_distant_map(distant, width=fine_width)
+        nearest_unseen = np.where(nearest_seen.ravel()[:, None], 0.0, nearest.reshape(-1, 3))
+        predicted = np.zeros((patches, 3))
+        contribution = (unseen_weight[:, None] * nearest_unseen[pixel_index])
+        for c in range(3):
+            predicted[:, c] = np.bincount(patch_of_pair, contribution[:, c], patches)
+        residual_nearest = float(np.sqrt(np.mean((((predicted[rows] / scale[:, None]) - target_w) @ luminance) ** 2)))
+
+    # ---------------- solve: non-negative, smooth, anchored, shrunk ---------------------------
+    # Only the cells that some observation sees, or that hold seen sky, and their neighbours are
+    # unknowns of the least-squares problem (a few hundred of the grid's cells); the others follow
+    # from the same penalties with no data (below).
+    seen_by_data = np.sqrt(np.einsum("ij,ij->j", design_w, design_w))
+    active = (seen_by_data > 1e-6 * max(float(seen_by_data.max(initial=0.0)), 1e-300)) | anchored
+    touching = np.abs(difference[:, active]).sum(axis=1) > 0
+    active |= np.abs(difference[touching]).sum(axis=0) > 0  # one ring of neighbours
+    inner = (np.abs(difference[:, ~active]).sum(axis=1) == 0)  # differences between active cells
+    smooth = difference[np.ix_(inner, active)]
+    n_active = int(active.sum())
+    regular = smooth.T @ smooth + np.diag(anchor_weight[active])
+    a_all = design_w[:, active]
+    anchor_term = anchor_weight[active, None] * anchor_value[active]
+    data_scale = max(float(np.einsum("ij,ij->", a_all, a_all)) / max(n_active, 1), 1e-300)
+    identity = np.eye(n_active)
+
+    def penalty(weights: tuple[float, float]) -> np.ndarray:
+        return data_scale * (weights[0] * regular + (weights[1] + 1e-9) * identity)
+
+    candidates = [(smoothness, ridge) for smoothness in SKY_FIT_SMOOTHNESS for ridge in SKY_FIT_RIDGE]
+    if rows.size and np.any(a_all):
+        # cross-validation on the luminance (one solve per fold and weight pair instead of three)
+        groups = np.asarray(fold)[rows] if fold is not None else None
+        if groups is None or np.unique(groups).size < 2:
+            groups = np.arange(rows.size) % SKY_FIT_FOLDS
+        target_y, anchor_y = target_w @ luminance, anchor_term @ luminance
+        errors, starts = [], {}
+        for weights in candidates:
+            q_penalty = penalty(weights)
+            linear = data_scale * weights[0] * anchor_y
+            start = starts[weights] = _nonnegative_solve(a_all.T @ a_all + q_penalty, a_all.T @ target_y + linear) > 0
+            squared = 0.0
+            for held_out in np.unique(groups):
+                held = groups == held_out
+                a = a_all[~held]
+                sky_y = _nonnegative_solve(a.T @ a + q_penalty, a.T @ target_y[~held] + linear, start)
+                squared += float(np.sum((a_all[held] @ sky_y - target_y[held]) ** 2))
+            errors.append(squared)
+        chosen = candidates[int(np.argmin(errors))]
+        q = a_all.T @ a_all + penalty(chosen)
+        linear = a_all.T @ target_w + data_scale * chosen[0] * anchor_term  # (active, 3)
+        sky_active = np.stack([_nonnegative_solve(q, linear[:, c], starts[chosen]) for c in range(3)], axis=1)
+        residual = float(np.sqrt(np.mean(((a_all @ sky_active - target_w) @ luminance) ** 2)))
+    else:  # nothing observed sees the unseen sky: the smooth continuation of the seen sky
+        chosen, residual = (float("nan"), float("nan")), float("nan")
+        sky_active = np.stack([_nonnegative_solve(regular + 1e-9 * identity, anchor_term[:, c])
+                               for c in range(3)], axis=1)
+    # the cells no observation sees: the minimum of the same penalties with the active cells given
+    # (with no ridge the harmonic extension, bounded by the active values; a ridge decays it to 0)
+    sky = np.zeros((cells, 3))
+    sky[active] = sky_active
+    if not active.all():
+        laplacian = difference.T @ difference
+        outside = ~active
+        ridge = chosen[1] / chosen[0] if np.isfinite(chosen[0]) and chosen[0] > 0 else 0.0
+        screened = laplacian[np.ix_(outside, outside)] + (ridge + 1e-9) * np.eye(int(outside.sum()))
+        sky[outside] = np.linalg.solve(screened, -laplacian[np.ix_(outside, active)] @ sky_active)
+        sky = np.maximum(sky, 0.0)
+
+    # ---------------- the map on the probe's grid: seen pixels kept, the rest interpolated ------
+    full_index, full_coarse, full_weight = _bilinear_operator(width, grid_width)
+    fitted = np.zeros((width * height, 3))
+    np.add.at(fitted, full_index, full_weight[:, None] * sky[full_coarse])
+    result = np.where(distant.valid.reshape(-1, 1), distant.radiance.reshape(-1, 3), fitted)
+    return SkyFit(result.reshape(height, width, 3).astype(np.float32), distant.valid.copy(), int(rows.size), chosen,
+                  residual, residual_nearest)
+
+
+#: Triangles of one mesh whose unit normals agree to this step per component and whose plane
+#: offsets agree to PLANE_OFFSET_STEP x the scene's size are one plane (:func:`planes`).
+PLANE_NORMAL_STEP = 1e-2
+PLANE_OFFSET_STEP = 1e-4
+
+
+def planes(scene: SceneMesh) -> np.ndarray:
+    """(T,) int: the plane of each triangle, numbered over the scene; two triangles share one when
+    they belong to the same mesh and are coplanar (quantised normals and offsets agree), e.g. the
+    cross-validation groups of :func:`fit_unseen_sky`."""
+    normals = scene.face_normals
+    offsets = np.einsum("ij,ij->i", normals, scene.centroids) / max(scene.scale, 1e-12)
+    keys = np.column_stack([scene.mesh_of_triangle, np.rint(normals / PLANE_NORMAL_STEP),
+                            np.rint(offsets / PLANE_OFFSET_STEP)])
+    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+@dataclass
+class SurfaceObservations:
+    """Patches of surfaces whose radiance an atlas measured (the rows of :func:`fit_unseen_sky`)."""
+
+    points: np.ndarray  # (n, 3) sample points, just off the surface on the observed side
+    normals: np.ndarray  # (n, 3) unit normals on the observed side
+    group: np.ndarray  # (n,) the patch of each point
+    radiance: np.ndarray  # (g, 3) mean measured radiance of each patch
+    triangle: np.ndarray  # (g,) the triangle of each patch
+
+
+#: Atlas look-ups per observed triangle: their mean is the patch's radiance (the noise of single
+#: probe texels averages out).
+OBSERVATION_LOOKUPS = 256
+#: A triangle is observed when at least this share of its look-ups was measured.
+OBSERVATION_MIN_MEASURED = 0.9
+#: Subdivision of an observed triangle into n² sub-triangles whose centroids carry its geometry:
+#: a quadrature of the triangle's mean sky visibility (a window's light has sharp edges; random
+#: points would add their sampling error to the fit, stratified ones much less).
+OBSERVATION_SUBDIVISION = 3
+
+
+def subdivision_centroids(n: int) -> np.ndarray:
+    """(n², 2) barycentrics (u, v) of the centroids of the n² sub-triangles of a triangle's
+    n-fold subdivision: equal-area cells, so their mean is a quadrature of the triangle mean."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    up = (i + j) <= n - 1
+    down = (i + j) <= n - 2
+    return np.concatenate([np.stack([(i[up] + 1 / 3) / n, (j[up] + 1 / 3) / n], axis=1),
+                           np.stack([(i[down] + 2 / 3) / n, (j[down] + 2 / 3) / n], axis=1)])
+
+
+def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, viewpoint: np.ndarray, *,
+                         lookups: int = OBSERVATION_LOOKUPS, subdivision: int = OBSERVATION_SUBDIVISION,
+                         seed: int = 0) -> SurfaceObservations:
+    """One patch per triangle of ``triangles`` that ``atlas`` measured (almost) all over: its
+    radiance the mean of ``lookups`` uniform look-ups, its geometry the centroids of its
+    ``subdivision``² sub-triangles.
+
+    atlas : its ``known`` says which texels were measured (e.g. only the probe's own)
+    viewpoint : (3,) where the measurement was taken from (the sphere centre): normals face it
+    """
+    rng = np.random.default_rng(seed)
+    triangles = np.asarray(triangles, dtype=np.int64)
+    triangle = np.repeat(triangles, lookups)
+    _, barycentric = _sample_triangle_points(scene.triangle_vertices[triangle], rng)
+    values, known = atlas.lookup(triangle, barycentric)
+    local = np.repeat(np.arange(triangles.size), lookups)
+    count = np.bincount(local[known], minlength=triangles.size)
+    observed = count >= OBSERVATION_MIN_MEASURED * lookups
+    mean = np.stack([np.bincount(local[known], values[known, c], triangles.size) for c in range(3)], axis=1)
+    mean /= np.maximum(count, 1)[:, None]
+    chosen = triangles[observed]
+    quadrature = subdivision_centroids(subdivision)
+    corners = scene.triangle_vertices[chosen]  # (g, 3, 3)
+    u, v = quadrature[:, 0], quadrature[:, 1]
+    points = (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
+              + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+    group = np.repeat(np.arange(chosen.size), len(quadrature))
+    normals = scene.face_normals[chosen][group].copy()
+    normals[np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - points) < 0] *= -1.0
+    offset = 1e-4 * max(scene.scale, 1.0)
+    return SurfaceObservations(points + offset * normals, normals, group, mean[observed], chosen)

@@ -12,7 +12,11 @@ image has no natural peak).
 
 Both images carry Monte Carlo noise when they are renders (the sample's photographs are
 path-traced too): the per-pixel figures include it. :func:`triangle_relative_error` sums the
-pixels of each triangle first, which averages the noise out and leaves the model's error.
+pixels of each triangle first, which averages the noise out and leaves the model's error: the
+median over triangles, and the mean weighted by the triangles' pixel counts (the per-pixel mean
+relative error with each pixel's error replaced by its triangle's). On the sample at 256 spp, two
+renders of one scene with different seeds differ by 1.2 % per triangle (median) and 26 % per
+pixel (mean): the per-triangle figures measure the model, the per-pixel ones mostly the noise.
 """
 
 from __future__ import annotations
@@ -32,11 +36,13 @@ class Score:
     p95_relative_error: float
     psnr: float
     triangle_relative_error: float  # median over triangles of |Σ Î − Σ I| / Σ I (noise averaged out)
+    triangle_mean_relative_error: float = float("nan")  # its mean, weighted by the triangles' pixels
 
     def as_dict(self) -> dict:
         return {"pixels": self.pixels, "meanRelativeError": self.mean_relative_error,
                 "p95RelativeError": self.p95_relative_error, "psnr": self.psnr,
-                "triangleRelativeError": self.triangle_relative_error}
+                "triangleRelativeError": self.triangle_relative_error,
+                "triangleMeanRelativeError": self.triangle_mean_relative_error}
 
 
 def relative_error_image(rendered: np.ndarray, photo: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -60,25 +66,31 @@ def score(rendered: np.ndarray, photo: np.ndarray, mask: np.ndarray, triangle_id
     peak = float(np.percentile(photo[scored].mean(axis=-1), PSNR_PEAK_PERCENTILE))
     mse = float(np.mean((rendered[scored] - photo[scored]) ** 2))
     psnr = 10.0 * np.log10(peak**2 / mse) if mse > 0 and peak > 0 else float("inf")
-    per_triangle = float("nan")
+    per_triangle = per_triangle_mean = float("nan")
     if triangle_ids is not None:
-        per_triangle = triangle_relative_error(rendered, photo, scored, triangle_ids)
-    return Score(int(scored.sum()), float(values.mean()), float(np.percentile(values, 95)), float(psnr), per_triangle)
+        per_triangle, per_triangle_mean = triangle_relative_error(rendered, photo, scored, triangle_ids,
+                                                                  with_mean=True)
+    return Score(int(scored.sum()), float(values.mean()), float(np.percentile(values, 95)), float(psnr), per_triangle,
+                 per_triangle_mean)
 
 
-def triangle_relative_error(rendered: np.ndarray, photo: np.ndarray, mask: np.ndarray, triangle_ids: np.ndarray) -> float:
-    """Median over the triangles seen on ``mask`` of |Σ Î − Σ I| / Σ I (sums over the triangle's pixels
-    and channels)."""
+def triangle_relative_error(rendered: np.ndarray, photo: np.ndarray, mask: np.ndarray, triangle_ids: np.ndarray, *,
+                            with_mean: bool = False):
+    """Median over the triangles seen on ``mask`` of e_t = |Σ Î − Σ I| / Σ I (sums over the triangle's
+    pixels and channels); with ``with_mean`` also (median, Σ_t n_t e_t / Σ_t n_t), n_t its pixels."""
     ids = np.asarray(triangle_ids)
     mask = np.asarray(mask, dtype=bool) & (ids >= 0)
     if not mask.any():
-        return float("nan")
+        return (float("nan"), float("nan")) if with_mean else float("nan")
     flat = ids[mask]
     count = int(flat.max()) + 1
     photo_sum = np.bincount(flat, photo[mask].sum(axis=-1), count)
     render_sum = np.bincount(flat, rendered[mask].sum(axis=-1), count)
+    pixels = np.bincount(flat, minlength=count)
     seen = photo_sum > 0
-    return float(np.median(np.abs(render_sum[seen] - photo_sum[seen]) / photo_sum[seen]))
+    error = np.abs(render_sum[seen] - photo_sum[seen]) / photo_sum[seen]
+    median = float(np.median(error))
+    return (median, float(np.sum(error * pixels[seen]) / pixels[seen].sum())) if with_mean else median
 
 
 def _checked(rendered: np.ndarray, photo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

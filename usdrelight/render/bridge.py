@@ -41,7 +41,9 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
   emitter (one-sided along the source winding; ``two_sided=True`` adds a reversed copy, see
   :func:`radiance_emitters`) textured with the atlas (``raw``, no sRGB),
   with a black BSDF. In ``lights=<probe>`` mode the emitting triangles are *removed* from the
-  ordinary geometry so that no surface is doubled.
+  ordinary geometry so that no surface is doubled. A mesh that the materials stage refined after
+  the radiance stage (``RelightRefinedMeshAPI``) emits its refined triangles, each looking the atlas
+  up in its parent proxy triangle's cell through its lineage (:func:`radiance_atlas` does the same).
 
 Scene dicts are plain dicts plus one extra key, :data:`META_KEY`, which :func:`load_scene` strips
 before ``mi.load_dict``.
@@ -238,20 +240,7 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
         if len(albedo) != len(global_ids):
             raise ValueError(f"{path}: albedo override has {len(albedo)} rows for {len(global_ids)} triangles")
     double_sided = bool(mesh.GetDoubleSidedAttr().Get())
-    binding = UsdShade.MaterialBindingAPI(prim)
-
-    pieces = []  # (suffix, local triangle indices, material)
-    assigned = np.zeros(len(global_ids), dtype=bool)
-    for subset in UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, "materialBind"):
-        faces = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
-        local = np.flatnonzero(np.isin(data.triangle_faces, faces) & ~assigned)
-        assigned[local] = True
-        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
-        pieces.append((subset.GetPrim().GetName(), local, material))
-    rest = np.flatnonzero(~assigned)
-    if rest.size:
-        pieces.insert(0, ("", rest, binding.ComputeBoundMaterial()[0]))
-    for suffix, local, material in pieces:
+    for suffix, local, material in _material_pieces(mesh, data.triangle_faces):
         local = local[keep[local]]
         if local.size == 0:
             continue
@@ -269,6 +258,42 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
                           emitter=None if emission is None else {"type": "area", "radiance": _rgb(emission)},
                           attributes=attributes)
         build.add(f"{path}_{suffix}" if suffix else path, shape, global_ids[local])
+
+
+def _material_pieces(mesh: UsdGeom.Mesh, triangle_faces: np.ndarray) -> list[tuple[str, np.ndarray, object]]:
+    """[(suffix, local triangle indices, bound material)]: the mesh's own binding ("") for the
+    triangles of no ``materialBind`` GeomSubset, then one piece per subset (the first subset wins)."""
+    pieces = []
+    assigned = np.zeros(len(triangle_faces), dtype=bool)
+    for subset in UsdGeom.Subset.GetGeomSubsets(mesh, UsdGeom.Tokens.face, "materialBind"):
+        faces = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
+        local = np.flatnonzero(np.isin(triangle_faces, faces) & ~assigned)
+        assigned[local] = True
+        material = UsdShade.MaterialBindingAPI(subset.GetPrim()).ComputeBoundMaterial()[0]
+        pieces.append((subset.GetPrim().GetName(), local, material))
+    rest = np.flatnonzero(~assigned)
+    if rest.size:
+        pieces.insert(0, ("", rest, UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()[0]))
+    return pieces
+
+
+def diffuse_albedo(stage) -> np.ndarray:
+    """(T, 3) float64 the Lambertian albedo each capture triangle renders with (global ids), NaN
+    where its BSDF is not a constant ``diffuse`` (a texture, a specular lobe, a mask)."""
+    stage = _open(stage)
+    offsets = mesh_offsets(stage)
+    albedo = np.full((offsets[""], 3), np.nan)
+    for prim in scene_meshes(stage):
+        data = _read_mesh(prim, [])
+        if data is None:
+            continue
+        first = offsets[str(prim.GetPath())]
+        for _, local, material in _material_pieces(UsdGeom.Mesh(prim), data.triangle_faces):
+            bsdf = material_bsdf(material)[0]
+            reflectance = bsdf.get("reflectance", {}) if bsdf.get("type") == "diffuse" else {}
+            if reflectance.get("type") == "rgb":
+                albedo[first + local] = reflectance["value"]
+    return albedo
 
 
 @convert.register
@@ -298,12 +323,13 @@ def _triangle_corners(mesh: UsdGeom.Mesh) -> np.ndarray:
     return corners
 
 
-def _face_corner_st(mesh: UsdGeom.Mesh, corners: np.ndarray, name: str = "st") -> np.ndarray | None:
-    """(t, 3, 2) float32 USD st per triangle corner (None without an ``st`` primvar)."""
+def _face_corner_st(mesh: UsdGeom.Mesh, corners: np.ndarray, name: str = "st", components: int = 2
+                    ) -> np.ndarray | None:
+    """(t, 3, components) float32 per triangle corner of a primvar, USD st by default (None without it)."""
     primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(name)
     if not primvar or not primvar.HasValue():
         return None
-    values = np.asarray(primvar.ComputeFlattened(), dtype=np.float32).reshape(-1, 2)
+    values = np.asarray(primvar.ComputeFlattened(), dtype=np.float32).reshape(-1, components)
     interpolation = primvar.GetInterpolation()
     if interpolation == UsdGeom.Tokens.faceVarying:
         return values[corners]
@@ -753,6 +779,7 @@ class _ProxyMesh:
     triangles: np.ndarray  # (t, 3)
     st: np.ndarray | None  # (t, 3, 2)
     double_sided: bool
+    radiance: np.ndarray | None = None  # (t, 3) mean known radiance per triangle (NaN: none)
 
     @classmethod
     def read(cls, prim: Usd.Prim) -> _ProxyMesh:
@@ -760,8 +787,97 @@ class _ProxyMesh:
         data = _read_mesh(prim, [])
         st = _face_corner_st(mesh, _triangle_corners(mesh))
         source = prim.GetRelationship(tokens.RADIANCE_SOURCE_MESH).GetTargets()
+        primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(tokens.RADIANCE_TRIANGLE_PRIMVAR.removeprefix("primvars:"))
+        radiance = (np.asarray(primvar.Get(), dtype=np.float64).reshape(-1, 3)
+                    if primvar and primvar.HasValue() else None)
         return cls(str(source[0]) if source else "", data.points_world, data.triangles, st,
-                   bool(mesh.GetDoubleSidedAttr().Get()))
+                   bool(mesh.GetDoubleSidedAttr().Get()),
+                   radiance if radiance is not None and len(radiance) == len(data.triangles) else None)
+
+
+@dataclass
+class RadianceAtlas:
+    """A probe's back-projected radiance as the renderer reads it, on the capture's triangle ids."""
+
+    atlas: object  # radiance_field.Atlas: RGB, known (A), corner st of every capture triangle
+    source: np.ndarray  # (h, w) uint8 backprojection.SOURCE_* of each texel
+    triangle_radiance: np.ndarray  # (T, 3) mean known radiance per triangle (NaN: none, or no proxy)
+
+
+#: RelightRefinedMeshAPI (schemas/usdRelight/schema.usda): a mesh the materials stage refined keeps,
+#: per refined face, its parent fan triangle (the radiance proxies' index) and the parent corners'
+#: weights at its own corners.
+PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"
+PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"
+
+
+def _lineage(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray] | None:
+    """(parent (t,) int64, weights (t, 3, 3)) of a refined mesh's triangles (None: not refined; an
+    incomplete lineage gives no triangles and a warning)."""
+    mesh = UsdGeom.Mesh(prim)
+    parent = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(PARENT_TRIANGLE_PRIMVAR)
+    if not parent or not parent.HasValue():
+        return None
+    weights = _face_corner_st(mesh, _triangle_corners(mesh), PARENT_BARYCENTRIC_PRIMVAR, components=3)
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    parent = np.asarray(parent.ComputeFlattened(), dtype=np.int64)
+    if weights is None or np.any(counts != 3) or len(parent) != len(counts):
+        logger.warning("%s: refined mesh without a complete lineage: its radiance is not looked up", prim.GetPath())
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 3, 3))
+    return parent, weights.astype(np.float64)
+
+
+def _proxy_on_stage(stage: Usd.Stage, proxy: _ProxyMesh, offsets: dict):
+    """(global ids (t,), corner points (t, 3, 3), corner st (t, 3, 2), mean radiance (t, 3) or None) of
+    a proxy's triangles on the composed stage's numbering; None without a source mesh or st.
+
+    A mesh that the materials stage refined after the radiance stage (RelightRefinedMeshAPI) has
+    other triangles than its proxy: each refined triangle takes its own corners and looks the atlas
+    up in its parent's cell, corner st = Σ_j w_j st_parent,j (its lineage's weights).
+    """
+    if proxy.source not in offsets or proxy.st is None:
+        return None
+    source = stage.GetPrimAtPath(proxy.source)
+    lineage = _lineage(source)
+    if lineage is None:
+        ids = offsets[proxy.source] + np.arange(len(proxy.triangles))
+        return ids, proxy.points[proxy.triangles], proxy.st, proxy.radiance
+    parent, weights = lineage
+    data = _read_mesh(source, [])
+    if data is None or len(data.triangles) != len(parent) or \
+            (parent.size and (parent.min() < 0 or parent.max() >= len(proxy.triangles))):
+        logger.warning("%s: its refinement lineage does not match the radiance proxy (%d triangles): not looked up",
+                       proxy.source, len(proxy.triangles))
+        return None
+    corner_st = np.einsum("tcj,tjk->tck", weights, proxy.st[parent].astype(np.float64)).astype(np.float32)
+    radiance = None if proxy.radiance is None else proxy.radiance[parent]
+    return offsets[proxy.source] + np.arange(len(parent)), data.points_world[data.triangles], corner_st, radiance
+
+
+def radiance_atlas(stage, probe_path) -> RadianceAtlas:
+    """The probe's atlas with every capture triangle's corner st (NaN for triangles without a proxy);
+    refined meshes are looked up through their lineage (:func:`_proxy_on_stage`)."""
+    from usdrelight.geometry.radiance_field import Atlas
+    from usdrelight.images.exr import read_exr
+
+    stage = _open(stage)
+    prim = _probe_prim(stage, str(probe_path))
+    offsets = mesh_offsets(stage)
+    corner_st = np.full((offsets[""], 3, 2), np.nan)
+    triangle_radiance = np.full((offsets[""], 3), np.nan)
+    for proxy in _proxies(stage, str(probe_path)):
+        mapped = _proxy_on_stage(stage, proxy, offsets)
+        if mapped is None:
+            continue
+        ids, _, st, radiance = mapped
+        corner_st[ids] = st
+        if radiance is not None:
+            triangle_radiance[ids] = radiance
+    image = read_exr(_asset(prim, tokens.RADIANCE_ATLAS))
+    known = image.channels["A"] > 0.5 if image.has("A") else np.ones(image.channels["R"].shape, dtype=bool)
+    source = image.channels["source"].astype(np.uint8) if image.has("source") else known.astype(np.uint8)
+    return RadianceAtlas(Atlas(np.ascontiguousarray(image.rgb(), dtype=np.float32), known, corner_st), source,
+                         triangle_radiance)
 
 
 def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = False,
@@ -785,17 +901,18 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
     points, faces, st, ids = [], [], [], []
     base = 0
     for proxy in _proxies(stage, probe_path):
-        if proxy.source not in offsets or proxy.st is None:
+        mapped = _proxy_on_stage(stage, proxy, offsets)
+        if mapped is None:
             logger.warning("%s: proxy of %s without a source mesh or st: skipped", probe_path, proxy.source)
             continue
-        global_ids = offsets[proxy.source] + np.arange(len(proxy.triangles))
+        global_ids, corners, corner_st, _ = mapped
         keep = np.ones(len(global_ids), dtype=bool) if triangles is None else np.isin(global_ids, triangles)
         if not keep.any():
             continue
-        tri_points = proxy.points[proxy.triangles[keep]].reshape(-1, 3)
+        tri_points = corners[keep].reshape(-1, 3)
         points.append(tri_points)
         faces.append(base + np.arange(len(tri_points)).reshape(-1, 3))
-        st.append(proxy.st[keep])
+        st.append(corner_st[keep])
         ids.append(global_ids[keep])
         base += len(tri_points)
     if not points:
@@ -829,29 +946,48 @@ def _atlas_bitmap(path: Path):
     return _mi().Bitmap(np.ascontiguousarray(rgb, dtype=np.float32))
 
 
-def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill_unseen: bool = False) -> dict:
-    """The probe's lat-long radiance where its position map says ``distant`` (else 0) as an envmap dict.
-
-    fill_unseen : extrapolate the distant radiance into the directions the sphere did not see as
-        distant (geometry_field.filled_distant_map): a surface sees the sky through a window in
-        other directions than the sphere does (parallax); scene geometry still occludes them.
-    """
+def seen_distant_radiance(stage, probe_path):
+    """``radiance_field.DistantRadiance``: the probe's lat-long radiance where its position map says
+    ``distant`` and the map is valid (else 0), in the stage's axes."""
+    from usdrelight.geometry.radiance_field import DistantRadiance
     from usdrelight.images.exr import read_exr
 
     stage = _open(stage)
     prim = _probe_prim(stage, str(probe_path))
     latlong = read_exr(_asset(prim, tokens.RADIANCE_LATLONG))
     position = read_exr(_asset(prim, tokens.RADIANCE_POSITION_MAP))
-    rgb = latlong.rgb()
     mask = position.channels["distant"] > 0.5
     if latlong.has("A"):
         mask &= latlong.channels["A"] > 0.5
-    rgb = np.where(mask[..., None], rgb, 0.0).astype(np.float32)
-    if fill_unseen and mask.any():
-        from usdrelight.geometry.radiance_field import DistantRadiance, filled_distant_map
+    rgb = np.where(mask[..., None], latlong.rgb(), 0.0).astype(np.float32)
+    return DistantRadiance(rgb, mask, str(UsdGeom.GetStageUpAxis(stage)))
 
-        up_axis = str(UsdGeom.GetStageUpAxis(stage))
-        rgb = filled_distant_map(DistantRadiance(rgb, mask, up_axis), width=rgb.shape[1])[0].astype(np.float32)
+
+def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill_unseen: bool = False,
+                        radiance: np.ndarray | None = None) -> dict:
+    """The probe's lat-long radiance where its position map says ``distant`` (else 0) as an envmap dict.
+
+    fill_unseen : extrapolate the distant radiance into the directions the sphere did not see as
+        distant (geometry_field.filled_distant_map): a surface sees the sky through a window in
+        other directions than the sphere does (parallax); scene geometry still occludes them.
+    radiance : (H, W, 3) a lat-long map (stage axes, the probe's convention) to use as it is, e.g.
+        radiance_field.fit_unseen_sky's (``fill_unseen`` is then ignored)
+    """
+    stage = _open(stage)
+    if radiance is None:
+        distant = seen_distant_radiance(stage, probe_path)
+        rgb = distant.radiance
+        if fill_unseen and distant.valid.any():
+            from usdrelight.geometry.radiance_field import filled_distant_map
+
+            rgb = filled_distant_map(distant, width=rgb.shape[1])[0].astype(np.float32)
+    else:
+        _probe_prim(stage, str(probe_path))
+        rgb = np.asarray(radiance, dtype=np.float32)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0] or \
+                not np.all(np.isfinite(rgb)) or np.any(rgb < 0):
+            raise ValueError(f"{probe_path}: the environment must be a finite, non-negative (H, 2H, 3) lat-long "
+                             f"map, got shape {rgb.shape}")
     to_world = Y_POLE_TO_Z_UP if str(UsdGeom.GetStageUpAxis(stage)) == "Z" else np.eye(4)
     return {"type": "envmap", "bitmap": _mi().Bitmap(np.ascontiguousarray(rgb)), "to_world": _transform(to_world),
             "sampling_weight": float(sampling_weight)}
@@ -864,7 +1000,7 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
 def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights: str = "usdlux",
                 albedo: dict | None = None, integrator: dict | None = None, emitter_triangles=None,
                 rfilter: str = "box", sampler: dict | None = None, fill_unseen_sky: bool = False,
-                light_roots=None) -> dict:
+                light_roots=None, environment: np.ndarray | None = None) -> dict:
     """The Mitsuba scene dict of a composed stage seen from ``camera``.
 
     lights : "usdlux" (the stage's UsdLux lights and emissive meshes) or a probe path (its
@@ -873,6 +1009,8 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
     albedo : {mesh path: (t, 3) float} per-triangle diffuse albedo overrides
     light_roots : with "usdlux", only the UsdLux lights (and MeshLightAPI meshes) under these prim
         paths shine (a lighting rig); None: all of them
+    environment : with a probe, (H, W, 3) lat-long distant radiance to use instead of the probe's own
+        (e.g. radiance_field.fit_unseen_sky's); ``fill_unseen_sky`` is then ignored
     """
     stage = _open(stage)
     build = _Build(stage, "usdlux" if lights == "usdlux" else str(lights), albedo=dict(albedo or {}),
@@ -890,7 +1028,8 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
         for key, shape in emitters.items():
             build.scene[key] = shape
             build.shapes[key] = meta["shapes"][key]
-        build.add("distant_environment", distant_environment(stage, build.lights, fill_unseen=fill_unseen_sky))
+        build.add("distant_environment", distant_environment(stage, build.lights, fill_unseen=fill_unseen_sky,
+                                                             radiance=environment))
     for prim in Usd.PrimRange(stage.GetPseudoRoot()):
         if prim.IsA(UsdGeom.Imageable) and prim.HasAttribute("visibility") and \
                 UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:

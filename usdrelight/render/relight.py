@@ -5,8 +5,8 @@ Shared by the relight stage (which renders every input view under every lighting
 
 * Probe lighting: ``bridge.build_scene(lights=<probe>)`` with the *neutral* triangles (every
   triangle not marked ``estimate``) as black emitters textured with the probe's back-projected
-  radiance, and the probe's distant radiance (extrapolated into the directions the sphere did not
-  see as distant) as the environment. Estimated surfaces render with the Material the materials
+  radiance, and the probe's distant radiance as the environment: as the sphere saw it, and in the
+  directions it did not see fitted to the estimated surfaces it saw lit (:func:`unseen_sky`). Estimated surfaces render with the Material the materials
   stage bound (the coherent albedo of their cluster, section 5.2.2); virtual objects and material
   edits in stronger layers render with their own materials.
 * Rig lighting: ``bridge.build_scene(lights="usdlux", light_roots=[<rig>])``: the rig's UsdLux
@@ -61,14 +61,50 @@ def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
                                  fix="fix inputs:texture:file (relative paths are relative to the layer authoring it)")
 
 
-def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int) -> dict:
-    """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``."""
+def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
+    """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
+    the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
+
+    Observations: the estimated triangles the *sphere* measured (atlas texels of source probe; a
+    capture probe's atlas also holds its view's texels, left out so that every probe lighting is
+    fitted alike), their albedo as rendered (the materials stage's coherent estimate). Surface
+    irradiance: every surface's measured atlas radiance (unknown texels are black, as rendered).
+    """
+    from usdrelight.geometry.backprojection import SOURCE_PROBE
+    from usdrelight.geometry.radiance_field import (LUMINANCE, Atlas, RadianceField, fit_unseen_sky, planes,
+                                                    surface_observations)
+    from usdrelight.geometry.raycast import RayCaster
+    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.usd.capture import read_capture, world_pose
+
+    scene = SceneMesh.from_capture(read_capture(stage))
+    measured = bridge.radiance_atlas(stage, probe_path)
+    atlas = measured.atlas
+    probe_only = Atlas(atlas.radiance, measured.source == SOURCE_PROBE, atlas.corner_st)
+    estimated = np.flatnonzero(bridge.estimated_triangles(stage))
+    sphere_center = world_pose(stage.GetPrimAtPath(probe_path))[1]
+    observations = surface_observations(scene, probe_only, estimated, sphere_center, seed=seed)
+    power = np.nan_to_num(measured.triangle_radiance @ LUMINANCE) * scene.areas
+    field = RadianceField(scene, RayCaster(scene), None, atlas, bridge.seen_distant_radiance(stage, probe_path))
+    fold = planes(scene)[observations.triangle]
+    return fit_unseen_sky(field, observations.points, observations.normals, observations.group,
+                          observations.radiance, bridge.diffuse_albedo(stage)[observations.triangle],
+                          np.maximum(power, 0.0), fold=fold, seed=seed)
+
+
+def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
+                   environment: np.ndarray | None = None) -> dict:
+    """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``.
+
+    environment : a probe lighting's distant radiance (lat-long), e.g. :func:`unseen_sky`'s; None:
+        the nearest-seen extrapolation (radiance_field.filled_distant_map)
+    """
     bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
     if lighting.kind == tokens.LIGHTING_KIND_PROBE:
         neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
         return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
-                                  emitter_triangles=neutral, fill_unseen_sky=True)
+                                  emitter_triangles=neutral, fill_unseen_sky=True, environment=environment)
     return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux",
                               light_roots=[lighting.source])
 
@@ -92,13 +128,33 @@ def render_progressive(scene_dict: dict, spp: int, seed: int = 0,
     return (total / spp).astype(np.float32), width * height * spp / max(seconds, 1e-9)
 
 
+#: How a probe lighting's unseen distant radiance is modelled: ``fit`` (:func:`unseen_sky`) or
+#: ``nearest`` (the nearest seen radiance, radiance_field.filled_distant_map).
+UNSEEN_SKY_METHODS = ("fit", "nearest")
+
+
+def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = "fit", seed: int = 0):
+    """(environment (H, W, 3) or None, SkyFit or None) of a lighting for :func:`lighting_scene`:
+    None for a rig, and with ``method = "nearest"``."""
+    if method not in UNSEEN_SKY_METHODS:
+        raise InputError(f"unknown unseen-sky method {method!r}", where="relight.unseen_sky",
+                         fix="use one of " + ", ".join(repr(m) for m in UNSEEN_SKY_METHODS))
+    if lighting.kind != tokens.LIGHTING_KIND_PROBE or method == "nearest":
+        return None, None
+    check_lighting(stage, lighting)
+    fit = unseen_sky(stage, lighting.source, seed=seed)
+    return fit.radiance, fit
+
+
 def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
-                    seed: int = 0, progress: Callable[[str], None] | None = None):
+                    seed: int = 0, progress: Callable[[str], None] | None = None, *,
+                    environment: np.ndarray | None = None):
     """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second).
 
     Triangle ids: global capture ids, -1 background, :data:`bridge.VIRTUAL_ID` virtual objects.
+    environment : see :func:`lighting_scene` (:func:`lighting_environment` makes it)
     """
-    scene_dict = lighting_scene(stage, lighting, camera, width, height, spp)
+    scene_dict = lighting_scene(stage, lighting, camera, width, height, spp, environment=environment)
     image, samples_per_second = render_progressive(scene_dict, spp, seed, progress)
     ids = bridge.render_triangle_ids(scene_dict)
     return image, ids, samples_per_second
@@ -156,8 +212,9 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
         if progress is not None:
             progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
                      f"{width}x{height} @ {spp} spp")
+        environment, _ = lighting_environment(stage, lighting, seed=int(seed))
         image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height), int(spp),
-                                                         int(seed), progress)
+                                                         int(seed), progress, environment=environment)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_exr(out_path, image)
     if preview_path is not None:

@@ -5,7 +5,9 @@ the model re-renders its own inputs) and the relighting probes (usage ``relight`
 -- and every UsdLux rig marked with ``RelightLightingRigAPI``.
 
 For each lighting and each input view the stage path-traces the view with Mitsuba through the USD
-bridge (usdrelight/render/relight.py) and writes the render (EXR + PNG). Where the lighting has a
+bridge (usdrelight/render/relight.py) and writes the render (EXR + PNG). A probe lighting's sky in
+the directions the sphere did not see is fitted once per lighting to the estimated surfaces the
+sphere saw lit (parameter ``unseen_sky``: ``fit``, or ``nearest`` for the nearest seen radiance). Where the lighting has a
 photograph of that view (a probe's or rig's ``relight:inputView``: for a relighting probe the
 comparison photograph I_r of the paper) it renders at ``score_spp`` and scores the render against
 the photo: the relative error image (EXR + false-colour PNG), its mean and 95th percentile and the
@@ -42,6 +44,7 @@ DEFAULTS = {
     "render_scale": 1.0,  # render resolution relative to each input view's photograph
     "seed": 0,
     "preview": True,  # side-by-side photo | render | error PNGs of the scored views
+    "unseen_sky": "fit",  # a probe's unseen distant radiance: "fit" (to the surfaces it saw) or "nearest"
 }
 #: Relative error shown as the top of the false-colour scale.
 ERROR_PREVIEW_MAX = 0.2
@@ -64,6 +67,10 @@ def run(context: StageContext) -> StageReport:
     renders: dict[str, list[dict]] = {}
     for number, lighting in enumerate(lightings, 1):
         renders[lighting.name] = []
+        environment, sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
+                                                        seed=int(context.parameters["seed"]))
+        if sky is not None:
+            report.lines.append(_sky_line(lighting, sky))
         for view in views:
             scored = lighting.input_view == view.path
             spp = int(context.parameters["score_spp" if scored else "spp"])
@@ -72,7 +79,7 @@ def run(context: StageContext) -> StageReport:
                              f"{width}x{height} @ {spp} spp")
             image, ids, samples_per_second = relight.render_lighting(
                 stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
-                progress=context.progress)
+                progress=context.progress, environment=environment)
             entry = {"view": view.path, "spp": spp, "resolution": (width, height),
                      "samples_per_second": samples_per_second}
             photo = _photo(view, width, height) if scored else None
@@ -166,11 +173,21 @@ def _figures(entry: dict) -> dict:
     return figures
 
 
+def _sky_line(lighting, sky) -> str:
+    if sky.observations == 0 or not np.isfinite(sky.weights[0]):
+        return (f"lighting '{lighting.name}': no estimated surface the probe saw is lit by its unseen sky: the seen "
+                "sky is continued smoothly")
+    return (f"lighting '{lighting.name}': unseen sky fitted to {sky.observations} estimated triangles the probe saw "
+            f"(relative RMS irradiance residual {sky.residual:.1%}; nearest-seen extrapolation "
+            f"{sky.residual_nearest:.1%}; smoothness {sky.weights[0]:g}, ridge {sky.weights[1]:g})")
+
+
 def _score_line(lighting, view_path: str, entry: dict) -> str:
     parts = []
     for name, score in entry["scores"].items():
         parts.append(f"{name} mean {score.mean_relative_error:.1%}, p95 {score.p95_relative_error:.1%}, "
-                     f"PSNR {score.psnr:.1f} dB, per triangle {score.triangle_relative_error:.1%}")
+                     f"PSNR {score.psnr:.1f} dB, per triangle {score.triangle_relative_error:.1%} "
+                     f"(mean {score.triangle_mean_relative_error:.1%})")
     return f"lighting '{lighting.name}' vs photo {view_path}: " + "; ".join(parts)
 
 
