@@ -807,8 +807,8 @@ class RadianceAtlas:
 #: RelightRefinedMeshAPI (schemas/usdRelight/schema.usda): a mesh the materials stage refined keeps,
 #: per refined face, its parent fan triangle (the radiance proxies' index) and the parent corners'
 #: weights at its own corners.
-PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"
-PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"
+PARENT_TRIANGLE_PRIMVAR = tokens.PARENT_TRIANGLE_PRIMVAR
+PARENT_BARYCENTRIC_PRIMVAR = tokens.PARENT_BARYCENTRIC_PRIMVAR
 
 
 def _lineage(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray] | None:

@@ -564,12 +564,11 @@ def _assign(observations: list[dict], estimated: np.ndarray, min_pixels: int) ->
 # refinement of the estimated surfaces (5.1), authored over their topology
 # ------------------------------------------------------------------------------------------------
 
-#: Applied to every mesh whose topology the materials stage refined (schemas/usdRelight/schema.usda).
-#: (These names belong in usdrelight/usd/tokens.py with the others.)
-REFINED_MESH_API = "RelightRefinedMeshAPI"
-PARENT_FACE_PRIMVAR = "relight:parentFace"  # uniform int: the authored face of the source mesh
-PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"  # uniform int: its fan triangle (the proxies' k)
-PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"  # faceVarying float3: weights of its corners
+#: Applied to every mesh whose topology the materials stage refined (names in usd/tokens.py).
+REFINED_MESH_API = tokens.REFINED_MESH_API
+PARENT_FACE_PRIMVAR = tokens.PARENT_FACE_PRIMVAR
+PARENT_TRIANGLE_PRIMVAR = tokens.PARENT_TRIANGLE_PRIMVAR
+PARENT_BARYCENTRIC_PRIMVAR = tokens.PARENT_BARYCENTRIC_PRIMVAR
 #: Most refinement levels accepted (each level can cut a triangle into 4).
 MAX_REFINE_DEPTH = 8
 #: A refined mesh read back must match the refinement to this fraction of the scene's size (the

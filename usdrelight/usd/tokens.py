@@ -104,3 +104,9 @@ SCORE_FIGURES = ("meanRelativeError", "p95RelativeError", "psnr")
 # --- layer metadata (customLayerData keys) -----------------------------------------------------
 WORKING_COLOR_SPACE_KEY = "relight:workingColorSpace"
 PROVENANCE_KEY = "relight:provenance"
+
+# --- refined meshes (materials stage; RelightRefinedMeshAPI in schemas/usdRelight/schema.usda)
+REFINED_MESH_API = "RelightRefinedMeshAPI"
+PARENT_FACE_PRIMVAR = "relight:parentFace"  # uniform int: the authored face of the source mesh
+PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"  # uniform int: its fan triangle (the proxies' k)
+PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"  # faceVarying float3: weights of its corners
