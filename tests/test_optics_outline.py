@@ -3,15 +3,21 @@
 Truth is independent of the detector: the probe image is rendered by forward ray tracing (pixel ray
 -> sphere -> mirror reflection -> a procedural environment, times the chrome's reflectance; the
 environment seen directly outside the sphere), and compared with the analytic outline of
-:func:`project_sphere_outline`.
+:func:`project_sphere_outline`. The committed sample's path-traced probe photos (samples/room) are
+checked against truth/truth.json: the issue's 0.5 px target for the photo detector is a strict xfail
+there (see usdrelight/optics/outline.py, "Known limits").
 """
 
 from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from usdrelight.errors import CalibrationError
+from usdrelight.images.exr import read_exr
 from usdrelight.optics.camera import Intrinsics, pixels_to_camera_directions
 from usdrelight.optics.mirror_sphere import intersect_sphere, reflect
 from usdrelight.optics.outline import (
@@ -216,3 +222,72 @@ def test_bad_images_raise():
         detect_sphere_outline(np.full((100, 100), np.nan))
     with pytest.raises(CalibrationError):
         detect_sphere_outline(np.ones(100))
+
+
+# ---- the committed sample's probe photos (path-traced EXRs, truth from truth.json) -------------------
+
+SAMPLE_DIR = Path(__file__).resolve().parents[1] / "samples" / "room"
+SAMPLE_PROBES = ("evening", "morning", "night", "relight")
+#: The issue's target: the outline within this distance (px) of the true one on the sample.
+SAMPLE_OUTLINE_TARGET_PX = 0.5
+LUMINANCE_WEIGHTS = np.array([0.2126, 0.7152, 0.0722])
+
+
+@pytest.fixture(scope="module")
+def sample_truth():
+    return json.loads((SAMPLE_DIR / "truth" / "truth.json").read_text())
+
+
+def _true_outline(entry):
+    ellipse = entry["outline_ellipse"]
+    return np.asarray(ellipse["center"]), np.asarray(ellipse["axes"]), float(ellipse["angle"])
+
+
+def test_sample_truth_outline_matches_the_ray_traced_sphere_mask(sample_truth):
+    """The truth used below is the sphere the renderer saw: every pixel centre the camera ray sends
+    into the sphere (truth/<probe>_probe_reflections.exr, channel ``sphere``) is inside it."""
+    for name in SAMPLE_PROBES:
+        entry = sample_truth["probes"][name]
+        mask = read_exr(SAMPLE_DIR / entry["reflections"]).channels["sphere"] > 0.5
+        conic = SphereOutline(*_true_outline(entry)).conic
+        ys, xs = np.mgrid[0:mask.shape[0], 0:mask.shape[1]] + 0.5
+        points = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=1)
+        inside = np.einsum("mi,ij,mj->m", points, conic, points).reshape(mask.shape) < 0
+        assert np.array_equal(inside, mask), name
+
+
+def test_sample_outline_from_correspondences_is_within_target(sample_truth):
+    """What calibrate authors when no outline is given (the projection of the sphere fitted to the
+    sample's exact clicks) is within the target of the truth (measured 0.002-0.007 px)."""
+    from pxr import Usd
+
+    from usdrelight.optics import registration
+    from usdrelight.usd.capture import read_capture
+
+    probes = read_capture(Usd.Stage.Open(str(SAMPLE_DIR / "stage.usda"))).probes
+    assert len(probes) == len(SAMPLE_PROBES)
+    for probe in probes:
+        entry = next(e for e in sample_truth["probes"].values() if e["prim"] == probe.path)
+        result = registration.calibrate_probe(probe.scene_points, probe.image_points, probe.intrinsics,
+                                              probe.sphere_radius, outline=None)
+        sphere_camera = (result.sphere_center - result.camera_center) @ result.camera_rotation
+        outline = SphereOutline(*project_sphere_outline(sphere_camera, probe.sphere_radius, probe.intrinsics))
+        distance = outline_distance_px(outline, _true_outline(entry))
+        print(f"{probe.path}: correspondence outline within {distance:.4f} px of the truth")
+        assert distance < SAMPLE_OUTLINE_TARGET_PX
+
+
+@pytest.mark.xfail(raises=(CalibrationError, AssertionError), strict=True,
+                   reason="issue 3 section 2 not met: on the sample's path-traced probes the image detector "
+                          "finds no consistent rim (17-48 % of the rays fit one ellipse; see the module "
+                          "docstring of usdrelight.optics.outline)")
+@pytest.mark.parametrize("name", ["night", "evening"])
+def test_detector_finds_the_sample_outline_within_target(sample_truth, name):
+    """The issue's target on real (path-traced) probe photos; night has the most rim found, evening the
+    least smooth surround. Strict: passing would mean the known limit is fixed (then drop the xfail)."""
+    entry = sample_truth["probes"][name]
+    luminance = read_exr(SAMPLE_DIR / entry["image"]).stack(("R", "G", "B")) @ LUMINANCE_WEIGHTS
+    center, semi_axes, _ = _true_outline(entry)
+    outline = detect_sphere_outline(luminance, initial_center=center + [1.0, -1.0],
+                                    initial_radius=float(np.sqrt(semi_axes.prod())) + 1.0)
+    assert outline_distance_px(outline, _true_outline(entry)) < SAMPLE_OUTLINE_TARGET_PX

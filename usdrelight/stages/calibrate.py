@@ -92,7 +92,11 @@ def _calibrate(probe: ProbeData, image, parameters):
     nearly what lies beside it; on our path-traced probes every image-based detector we built
     missed by 1-20 px (measured against ray-traced truth, see tests/test_optics_outline.py), while
     the correspondence fit lands within 0.01 px on exact clicks. The photo is still checked for a
-    sphere at the fitted place (_check_sphere_in_photo).
+    sphere at the fitted place (_check_sphere_in_photo). What that costs with noisy clicks (1 px
+    Gaussian + 2 gross outliers, the committed sample, one draw): the fitted outline is 0.7-3.5 px
+    off and S 6-64 mm off, against 2-7 mm with the true outline and 2-11 mm with one 0.5 px off; a
+    photo detector that met the issue's 0.5 px would be worth having, none here does yet (the
+    module docstring of usdrelight/optics/outline.py says why).
     """
     common = dict(seed=int(parameters["seed"]), ransac_threshold_px=float(parameters["ransac_threshold_px"]),
                   refine_distance=bool(parameters["refine_distance"]), refine_axis=bool(parameters["refine_axis"]))
