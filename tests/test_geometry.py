@@ -336,3 +336,70 @@ def test_auto_falls_back_to_numpy_with_a_warning(scene, monkeypatch, caplog):
 @embree_only
 def test_auto_uses_embree_when_installed(scene):
     assert RayCaster(scene).backend == "embree"
+
+
+# ---- unknown texels of the back-projected atlas (backprojection.fill_unknown)
+
+
+def _fill_scene():
+    """A floor of 2 x 2 quads (8 triangles, its own vertices per quad: welded by position) with a
+    vertical wall of 2 triangles on part of its x = 2 edge, and a separate square nothing saw."""
+    floor_vertices, floor_triangles = [], []
+    for i in range(2):
+        for j in range(2):
+            base = len(floor_vertices)
+            floor_vertices += [(i, 0, j), (i + 1, 0, j), (i + 1, 0, j + 1), (i, 0, j + 1)]
+            floor_triangles += [(base, base + 1, base + 2), (base, base + 2, base + 3)]
+    wall = np.array([(2, 0, 0), (2, 1, 0), (2, 1, 1), (2, 0, 1)], dtype=float)
+    vertices = np.vstack([floor_vertices, wall])
+    triangles = np.vstack([floor_triangles, [(16, 17, 18), (16, 18, 19)]])
+    lone = (np.array([(5, 0, 5), (6, 0, 5), (6, 0, 6), (5, 0, 6)], dtype=float), np.array([(0, 1, 2), (0, 2, 3)]))
+    return SceneMesh.from_arrays([("/Set", vertices, triangles), ("/Lone", *lone)])
+
+
+def test_fill_unknown_texels_by_triangle_then_coplanar_neighbours():
+    from usdrelight.geometry import atlas as atlas_layout
+    from usdrelight.geometry.backprojection import _mean_per_triangle, fill_unknown
+
+    scene = _fill_scene()
+    atlas = atlas_layout.pack(np.full(scene.triangle_count, 4))
+    texel_triangle = atlas.texel_triangle
+    rng = np.random.default_rng(0)
+    radiance = np.zeros(texel_triangle.shape + (3,), dtype=np.float32)
+    inside = texel_triangle >= 0
+    # floor triangles 0-3 measured (value 1 + t, texel noise), 4-7 not; triangle 2 only half seen;
+    # the wall (8, 9) measured at 10: a wrong value for the floor's unseen half
+    truth = np.array([1, 2, 3, 4, 0, 0, 0, 0, 10, 10, 0, 0], dtype=float)
+    known = inside & np.isin(texel_triangle, [0, 1, 2, 3, 8, 9])
+    half = (texel_triangle == 2) & (np.arange(texel_triangle.shape[1])[None, :] % 2 == 0)
+    known &= ~half
+    radiance[known] = (truth[texel_triangle[known]][:, None] * (1 + 0.1 * rng.standard_normal((known.sum(), 1))))
+    triangle_radiance = _mean_per_triangle(texel_triangle[known], radiance[known], scene.triangle_count)
+
+    filled, valid, per_triangle = fill_unknown(scene, texel_triangle, radiance, known, triangle_radiance)
+
+    np.testing.assert_array_equal(filled[known], radiance[known])  # measured texels untouched
+    np.testing.assert_allclose(filled[half], np.broadcast_to(triangle_radiance[2], filled[half].shape))
+    # the unseen floor quads take floor values only (coplanar first), never the wall's 10
+    assert np.all(per_triangle[4:8, 0] < 5.0) and np.all(per_triangle[4:8, 0] > 0.5)
+    np.testing.assert_allclose(filled[texel_triangle == 5], np.broadcast_to(per_triangle[5], filled[texel_triangle == 5].shape))
+    # the separate square has no measured neighbour: left unknown, not invented
+    lone = np.isin(texel_triangle, [10, 11])
+    assert not valid[lone].any() and np.all(filled[lone] == 0) and np.all(np.isnan(per_triangle[10:]))
+    assert valid[inside & ~lone].all()
+
+
+def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():
+    from usdrelight.geometry import atlas as atlas_layout
+    from usdrelight.geometry.backprojection import fill_unknown
+
+    scene = _fill_scene()
+    atlas = atlas_layout.pack(np.full(scene.triangle_count, 3))
+    texel_triangle = atlas.texel_triangle
+    known = np.isin(texel_triangle, [8, 9])  # only the wall was seen
+    radiance = np.repeat(np.where(known[..., None], 10.0, 0.0), 3, axis=2).astype(np.float32)
+    triangle_radiance = np.full((scene.triangle_count, 3), np.nan)
+    triangle_radiance[8:10] = 10.0
+    _, valid, per_triangle = fill_unknown(scene, texel_triangle, radiance, known, triangle_radiance)
+    np.testing.assert_allclose(per_triangle[:8], 10.0)  # the whole floor, through its edge with the wall
+    assert valid[np.isin(texel_triangle, np.arange(10))].all()

@@ -100,9 +100,11 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
         print(f"{name}: from grey {np.round(history[-1], 4).tolist()} after {len(history) - 1} iterations; "
               f"from eq. 2 {np.round(expected, 4).tolist()}")
         assert len(history) - 1 <= 4
-        # both runs render at 64 spp: the small white box (few pixels per triangle) differs by up to
-        # 0.006 between the two starts (measured); the walls by < 0.001
-        assert np.abs(history[-1] - expected).max() < 0.01
+        # both runs render at 64 spp: the small white box (24 triangles, few pixels each) differs by
+        # up to 0.014 between the two starts (measured: from grey [0.820 0.814 0.815], from eq. 2
+        # [0.810 0.803 0.801]; it was 0.006 while eq. 2 started it 0.034 high, so that both runs came
+        # down to it); the walls by < 0.001
+        assert np.abs(history[-1] - expected).max() < 0.015
 
 
 # ------------------------------------------------------------------------------------------------
@@ -175,14 +177,12 @@ def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, capl
     assert any("/Room/Capture/Views/evening" in w and "'white_box'" in w and "saturated" in w for w in warnings)
 
     truth = scoring.load_truth(sample_dir)
-    # From the other views only. Since back-projection stopped reading photo pixels that touch the
-    # window's sky (their sky light had been bleeding into the window wall's texels), these are
-    # within 0.037 (red) and 0.080 (box) here, against 0.019 and 0.016 before: the bleed had hidden
-    # the eq. 2 bias of unknown texels, which add no light to a triangle's irradiance -- a known
-    # regression (README, known limits), to be fixed in the materials stage, not in this test's
-    # subject. The bounds keep the test about what it checks: the unusable pixels are left out and
-    # named, and the cluster is still estimated from its other views.
-    bounds = {"red_wall": 0.04, "white_box": 0.09}
+    # From the other views only, eq. 2 alone (no rendered iteration): measured 0.017 (red) and 0.061
+    # (box). The box is then estimated from the night and morning views, and the morning one is lit
+    # mostly by sky the probe never saw (a third of its irradiance, extrapolated). Before unknown
+    # texels were filled (backprojection.fill_unknown) they added no light to eq. 2's irradiance:
+    # 0.037 and 0.080.
+    bounds = {"red_wall": 0.025, "white_box": 0.07}
     for name, bound in bounds.items():
         value = np.asarray(report.figures[name]["albedo"])
         error = np.abs(value - truth["materials"][name]["albedo"]).max()

@@ -10,7 +10,7 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom
 
 from usdrelight import cli
-from usdrelight.geometry.backprojection import SOURCE_PROBE, ViewImage, _from_view, backproject
+from usdrelight.geometry.backprojection import FILLED_CHANNELS, SOURCE_PROBE, ViewImage, _from_view, backproject
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.exr import read_exr, write_exr
@@ -51,7 +51,14 @@ def test_outputs_are_authored_with_the_documented_names(processed_room):
         assert {"Y"} <= set(_asset(prim, tokens.RADIANCE_DISTORTION).channels)
         assert {"R", "G", "B", "A"} <= set(_asset(prim, tokens.RADIANCE_NAIVE_LATLONG).channels)
         atlas = _asset(prim, tokens.RADIANCE_ATLAS)
-        assert {"R", "G", "B", "A", "source"} <= set(atlas.channels)
+        assert {"R", "G", "B", "A", "source", *FILLED_CHANNELS} <= set(atlas.channels)
+        # the fill is beside the measurement: equal where known, an estimate for most of the rest
+        known = atlas.channels["A"] > 0.5
+        filled = np.dstack([atlas.channels[name] for name in FILLED_CHANNELS[:3]])
+        np.testing.assert_array_equal(filled[known], atlas.rgb()[known])
+        assert np.all(atlas.rgb()[~known] == 0) and np.all(atlas.channels["source"][~known] == 0)
+        filled_valid = atlas.channels["filled.A"] > 0.5
+        assert np.all(filled_valid[known]) and filled_valid.sum() > known.sum()
         # distant pixels (the window) are valid radiance but not hits
         distant = position.channels["distant"] > 0.5
         assert distant.any() and np.all(position.channels["A"][distant] == 0)

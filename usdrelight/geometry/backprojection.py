@@ -9,6 +9,14 @@ radiance under lighting condition i comes from
    I_i, or LL_i"): P projects inside the image and the segment camera -> P is unblocked;
 3. else it is *unknown* (alpha 0, source 0), never silently zero.
 
+Unknown texels still need a value where the radiance is used as *light* (eq. 2's gather, the black
+emitters of the renders): as zero they darken the irradiance of everything they face -- on the
+sample the unknown share of a triangle's surface irradiance is 1-4 % (up to 28 %), and eq. 2 read
+albedos 2-4 % high. :func:`fill_unknown` gives each one an explicit estimate instead (the known
+mean of its own triangle; for a triangle nothing saw, the mean of its neighbours across edges of
+the same mesh, coplanar ones first), carried beside the measured radiance (the atlas's ``filled``
+channels), never in place of it: A still says unknown.
+
 Unlike the paper, which looks texels up in the lat-long map LL_i through the position map, this
 solves Alhazen per texel: the same exact mapping without a second resampling (and its blur).
 
@@ -44,6 +52,8 @@ from usdrelight.optics.mirror_sphere import reflect_pixels
 from usdrelight.optics.probe_sampling import bilinear_sample
 
 SOURCE_UNKNOWN, SOURCE_PROBE, SOURCE_VIEW = 0, 1, 2
+#: The atlas EXR's channels of :func:`fill_unknown`'s radiance (RGB, A and source are the measured).
+FILLED_CHANNELS = ("filled.R", "filled.G", "filled.B", "filled.A")
 
 
 @dataclass
@@ -65,6 +75,9 @@ class Backprojection:
     triangle_radiance: np.ndarray  # (T, 3) float32 mean over known texels (NaN when none)
     triangle_source: np.ndarray  # (T,) uint8 majority source of the triangle's texels
     known_fraction: float  # fraction of texels with a known radiance
+    filled_radiance: np.ndarray | None = None  # (h, w, 3) float32: radiance, unknown texels filled
+    filled_valid: np.ndarray | None = None  # (h, w) bool: known or filled
+    triangle_filled_radiance: np.ndarray | None = None  # (T, 3) float32: known mean, else filled (NaN: none)
 
 
 def texel_world_sizes(scene: SceneMesh, sphere_center: np.ndarray, outline_radius_pixels: float,
@@ -104,9 +117,95 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     known = source > 0
     triangle_radiance = _mean_per_triangle(triangle[known], values[known], scene.triangle_count)
     triangle_source = _majority_source(triangle, source, scene.triangle_count)
-    return Backprojection(atlas, radiance.reshape(atlas.height, atlas.width, 3),
-                          source_image.reshape(atlas.height, atlas.width), triangle_radiance, triangle_source,
-                          float(known.mean()) if known.size else 0.0)
+    radiance = radiance.reshape(atlas.height, atlas.width, 3)
+    filled, filled_valid, triangle_filled = fill_unknown(scene, atlas.texel_triangle, radiance, source_image.reshape(
+        atlas.height, atlas.width) != SOURCE_UNKNOWN, triangle_radiance)
+    return Backprojection(atlas, radiance, source_image.reshape(atlas.height, atlas.width), triangle_radiance,
+                          triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid,
+                          triangle_filled)
+
+
+def atlas_values(channels, *, filled: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """An atlas EXR's radiance (h, w, 3) float32 and where it has a value (h, w) bool.
+
+    channels : name -> (h, w) array (``ExrImage.channels``)
+    filled : the :data:`FILLED_CHANNELS` estimate where the file has it (what lights the scene), else
+        the measured RGB where A says known (0 elsewhere)
+    """
+    names = FILLED_CHANNELS if filled and all(name in channels for name in FILLED_CHANNELS) else ("R", "G", "B", "A")
+    rgb = np.stack([np.asarray(channels[name], dtype=np.float32) for name in names[:3]], axis=2)
+    valid = np.asarray(channels[names[3]]) > 0.5 if names[3] in channels else np.ones(rgb.shape[:2], dtype=bool)
+    return np.ascontiguousarray(np.where(valid[..., None], rgb, 0.0), dtype=np.float32), valid
+
+
+#: Neighbours across an edge count as coplanar (first fill pass) when their normals agree this well.
+FILL_COPLANAR_COSINE = float(np.cos(np.radians(10.0)))
+
+
+def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, radiance: np.ndarray, known: np.ndarray,
+                 triangle_radiance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An estimate for every unknown texel (see the module docstring).
+
+    texel_triangle : (h, w) int64 atlas texel -> triangle (-1 outside cells); radiance (h, w, 3);
+    known (h, w) bool; triangle_radiance (T, 3) mean over known texels (NaN where none).
+    A texel of a partly seen triangle takes the triangle's known mean (radiance is nearly uniform
+    over a triangle at the atlas's resolution); a triangle nothing saw takes the area-weighted mean
+    of its valued edge neighbours in the same mesh, spread until every connected triangle has one
+    -- coplanar neighbours first (a wall's unseen strip continues the wall, not the corner's other
+    wall), then any. Meshes with no known texel stay unfilled (0, NaN per triangle).
+    returns : filled radiance (h, w, 3) float32 (equal to ``radiance`` where known), where it has a
+    value (h, w) bool (known or filled), per-triangle fill values (T, 3) float32 (the known mean
+    where there is one)
+    """
+    values = np.asarray(triangle_radiance, dtype=np.float64).copy()
+    first, second = _edge_neighbours(scene)
+    coplanar = np.abs(np.einsum("ij,ij->i", scene.face_normals[first], scene.face_normals[second])) >= FILL_COPLANAR_COSINE
+    for keep in (coplanar, np.ones_like(coplanar)):
+        _spread(values, np.concatenate([first[keep], second[keep]]), np.concatenate([second[keep], first[keep]]),
+                scene.areas)
+    filled = np.asarray(radiance, dtype=np.float32).copy()
+    fill = ~known & (texel_triangle >= 0)
+    fill_values = values[texel_triangle[fill]]
+    reached = np.all(np.isfinite(fill_values), axis=1)
+    filled[fill] = np.where(reached[:, None], fill_values, 0.0)
+    valid = known.copy()
+    valid[fill] = reached
+    return filled, valid, values.astype(np.float32)
+
+
+def _edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh. Vertices are
+    welded by position (a mesh split at normal or uv seams still connects there)."""
+    scale = max(scene.scale, 1e-12)
+    _, welded = np.unique(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64),
+                          axis=0, return_inverse=True)
+    corners = welded.reshape(-1, 3)
+    edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
+    keys = np.column_stack([np.repeat(scene.mesh_of_triangle, 3), edges.reshape(-1, 2)])
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    group = group.ravel()
+    order = np.argsort(group, kind="stable")
+    triangle = np.repeat(np.arange(scene.triangle_count), 3)[order]
+    same = group[order][1:] == group[order][:-1]  # consecutive entries of one edge (2 on a manifold edge)
+    first, second = triangle[:-1][same], triangle[1:][same]
+    distinct = first != second
+    return first[distinct], second[distinct]
+
+
+def _spread(values: np.ndarray, source: np.ndarray, target: np.ndarray, areas: np.ndarray) -> None:
+    """In place: every non-finite row of ``values`` (T, k) with valued neighbours (directed pairs
+    ``source`` -> ``target``) becomes their area-weighted mean, repeated until nothing changes."""
+    count = len(values)
+    while True:
+        valued = np.all(np.isfinite(values), axis=1)
+        use = valued[source] & ~valued[target]
+        if not use.any():
+            return
+        weight = np.bincount(target[use], areas[source[use]], count)
+        total = np.stack([np.bincount(target[use], areas[source[use]] * values[source[use], c], count)
+                          for c in range(values.shape[1])], axis=1)
+        reached = weight > 0
+        values[reached] = total[reached] / weight[reached, None]
 
 
 #: Pixels this close (in pixels, Chebyshev) to a pixel that sees the distant sky are mixed: not used

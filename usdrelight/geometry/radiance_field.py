@@ -46,6 +46,16 @@ class Atlas:
         pixels = np.stack([st[:, 0] * width, (1.0 - st[:, 1]) * height], axis=1)
         return bilinear_sample(self.radiance, pixels, self.known)
 
+    def triangle_values(self, values: np.ndarray) -> np.ndarray:
+        """(T, 3) ``values`` (per-triangle means, NaN where none) with each NaN row that has a proxy
+        replaced by the atlas at the triangle's centroid (a filled triangle's texels are uniform)."""
+        values = np.array(values, dtype=np.float64)
+        missing = np.flatnonzero(~np.all(np.isfinite(values), axis=1) & np.all(np.isfinite(self.corner_st), axis=(1, 2)))
+        if missing.size:
+            centroid, known = self.lookup(missing, np.full((missing.size, 2), 1.0 / 3.0))
+            values[missing[known]] = centroid[known]
+        return values
+
 
 @dataclass
 class DistantRadiance:

@@ -799,9 +799,12 @@ class _ProxyMesh:
 class RadianceAtlas:
     """A probe's back-projected radiance as the renderer reads it, on the capture's triangle ids."""
 
-    atlas: object  # radiance_field.Atlas: RGB, known (A), corner st of every capture triangle
+    atlas: object  # radiance_field.Atlas: RGB, where it has a value, corner st of every capture triangle
+    #   (unknown texels carry the radiance stage's estimate, backprojection.fill_unknown; ``source`` says
+    #   which texels were measured)
     source: np.ndarray  # (h, w) uint8 backprojection.SOURCE_* of each texel
     triangle_radiance: np.ndarray  # (T, 3) mean known radiance per triangle (NaN: none, or no proxy)
+    triangle_filled: np.ndarray  # (T, 3) the same, the estimate where nothing was measured (NaN: none)
 
 
 #: RelightRefinedMeshAPI (schemas/usdRelight/schema.usda): a mesh the materials stage refined keeps,
@@ -857,6 +860,7 @@ def _proxy_on_stage(stage: Usd.Stage, proxy: _ProxyMesh, offsets: dict):
 def radiance_atlas(stage, probe_path) -> RadianceAtlas:
     """The probe's atlas with every capture triangle's corner st (NaN for triangles without a proxy);
     refined meshes are looked up through their lineage (:func:`_proxy_on_stage`)."""
+    from usdrelight.geometry.backprojection import atlas_values
     from usdrelight.geometry.radiance_field import Atlas
     from usdrelight.images.exr import read_exr
 
@@ -874,10 +878,11 @@ def radiance_atlas(stage, probe_path) -> RadianceAtlas:
         if radiance is not None:
             triangle_radiance[ids] = radiance
     image = read_exr(_asset(prim, tokens.RADIANCE_ATLAS))
-    known = image.channels["A"] > 0.5 if image.has("A") else np.ones(image.channels["R"].shape, dtype=bool)
+    radiance, valid = atlas_values(image.channels, filled=True)
+    known = atlas_values(image.channels, filled=False)[1]
     source = image.channels["source"].astype(np.uint8) if image.has("source") else known.astype(np.uint8)
-    return RadianceAtlas(Atlas(np.ascontiguousarray(image.rgb(), dtype=np.float32), known, corner_st), source,
-                         triangle_radiance)
+    atlas = Atlas(radiance, valid, corner_st)
+    return RadianceAtlas(atlas, source, triangle_radiance, atlas.triangle_values(triangle_radiance))
 
 
 def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = False,
@@ -936,14 +941,12 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
 
 
 def _atlas_bitmap(path: Path):
-    """The atlas RGB (0 where A says unknown) as a float32 ``mi.Bitmap``."""
+    """The atlas as a float32 ``mi.Bitmap``: the radiance stage's estimate where the texel is unknown
+    (backprojection.fill_unknown; an atlas without it: 0 where A says unknown)."""
+    from usdrelight.geometry.backprojection import atlas_values
     from usdrelight.images.exr import read_exr
 
-    image = read_exr(path)
-    rgb = image.rgb()
-    if image.has("A"):
-        rgb = rgb * (image.channels["A"][..., None] > 0.5)
-    return _mi().Bitmap(np.ascontiguousarray(rgb, dtype=np.float32))
+    return _mi().Bitmap(atlas_values(read_exr(path).channels, filled=True)[0])
 
 
 def seen_distant_radiance(stage, probe_path):

@@ -68,7 +68,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     Observations: the estimated triangles the *sphere* measured (atlas texels of source probe; a
     capture probe's atlas also holds its view's texels, left out so that every probe lighting is
     fitted alike), their albedo as rendered (the materials stage's coherent estimate). Surface
-    irradiance: every surface's measured atlas radiance (unknown texels are black, as rendered).
+    irradiance: every surface's atlas radiance (unknown texels filled, as rendered).
     """
     from usdrelight.geometry.backprojection import SOURCE_PROBE
     from usdrelight.geometry.radiance_field import (LUMINANCE, Atlas, RadianceField, fit_unseen_sky, planes,
@@ -84,7 +84,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     estimated = np.flatnonzero(bridge.estimated_triangles(stage))
     sphere_center = world_pose(stage.GetPrimAtPath(probe_path))[1]
     observations = surface_observations(scene, probe_only, estimated, sphere_center, seed=seed)
-    power = np.nan_to_num(measured.triangle_radiance @ LUMINANCE) * scene.areas
+    power = np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas
     field = RadianceField(scene, RayCaster(scene), None, atlas, bridge.seen_distant_radiance(stage, probe_path))
     fold = planes(scene)[observations.triangle]
     return fit_unseen_sky(field, observations.points, observations.normals, observations.group,

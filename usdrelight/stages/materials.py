@@ -75,7 +75,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import InputError, StageOrderError
-from usdrelight.geometry.backprojection import ViewImage
+from usdrelight.geometry.backprojection import ViewImage, atlas_values
 from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
@@ -500,14 +500,15 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
     count, variation = radiance_variation(triangle, values @ LUMINANCE, scene.triangle_count)
     mean = total / np.maximum(count, 1)[:, None]
+    atlas = _atlas(context, lineage, probe)
     field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
                                                    view.camera.camera_center),
-                          _atlas(context, lineage, probe), _distant(context, probe, context.capture.up_axis))
+                          atlas, _distant(context, probe, context.capture.up_axis))
     # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
     # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar; a
-    # refined triangle takes its parent's)
-    radiance_mean = np.where((count >= 1)[:, None], mean,
-                             _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent])
+    # refined triangle takes its parent's), else the atlas's fill for a triangle nothing saw
+    radiance_mean = np.where((count >= 1)[:, None], mean, atlas.triangle_values(
+        _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent]))
     power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
     return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation, "field": field,
             "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
@@ -896,7 +897,9 @@ def _atlas(context: StageContext, lineage: _Lineage, probe: ProbeData) -> Atlas 
         raise StageOrderError("probe has no back-projected radiance", where=probe.path, fix="run the radiance stage")
     image = read_exr(attribute.Get().resolvedPath)
     corner_st = lineage.corners(_proxy_corner_st(context, lineage.source, probe))
-    return Atlas(np.ascontiguousarray(image.rgb()), image.channels["A"] > 0.5, corner_st)
+    # as light, unknown texels carry the radiance stage's estimate (backprojection.fill_unknown):
+    # as zero they biased eq. 2's albedos 2-4 % up on the sample (and the renders as much)
+    return Atlas(*atlas_values(image.channels, filled=True), corner_st)
 
 
 def _proxy_triangle_radiance(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:

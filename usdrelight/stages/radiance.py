@@ -23,7 +23,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import StageOrderError
-from usdrelight.geometry.backprojection import SOURCE_UNKNOWN, Backprojection, ViewImage, backproject
+from usdrelight.geometry.backprojection import FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject
 from usdrelight.geometry.probe_registration import LatlongMaps, ProbeView, register_probe
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
@@ -211,8 +211,12 @@ def _author_atlas(context: StageContext, probe: ProbeData, projected: Backprojec
     stem = _asset_stem(probe)
     known = (projected.source != SOURCE_UNKNOWN)
     path, atlas_asset = context.asset(f"{stem}_atlas.exr")
-    write_exr(path, {"R": projected.radiance[..., 0], "G": projected.radiance[..., 1], "B": projected.radiance[..., 2],
-                     "A": known.astype(np.float32), "source": projected.source.astype(np.uint32)})
+    channels = {"R": projected.radiance[..., 0], "G": projected.radiance[..., 1], "B": projected.radiance[..., 2],
+                "A": known.astype(np.float32), "source": projected.source.astype(np.uint32)}
+    if projected.filled_radiance is not None:  # an estimate for the unknown texels (backprojection.fill_unknown)
+        filled = np.concatenate([projected.filled_radiance, projected.filled_valid[..., None]], axis=2)
+        channels.update({name: filled[..., c].astype(np.float32) for c, name in enumerate(FILLED_CHANNELS)})
+    write_exr(path, channels)
     prim = context.stage.GetPrimAtPath(probe.path)
     prim.CreateAttribute(tokens.RADIANCE_ATLAS, Sdf.ValueTypeNames.Asset, custom=False).Set(Sdf.AssetPath(atlas_asset))
     prim.CreateAttribute(tokens.RADIANCE_KNOWN_TEXEL_FRACTION, Sdf.ValueTypeNames.Float, custom=False).Set(
