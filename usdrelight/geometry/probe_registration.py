@@ -387,39 +387,27 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
     start = now
 
     # --- 3. visibility of the reflected segment x -> p (or ray x -> ∞) ------------------------
-    # p − x = (t − b) ω − α e1 (t: the far point's distance for distant pixels)
-    far_t = np.subtract(t, b, out=rho) if all_hit else np.subtract(np.where(hit, t, DISTANT_POINT_RADII * R), b,
-                                                                   out=rho)
-    segment = np.empty((3, m))
-    reflection = np.empty((3, m))
-    for axis in range(3):
-        np.multiply(far_t, omega[axis], out=segment[axis])
-        np.multiply(alpha, frame.axis[axis], out=scratch)
-        segment[axis] -= scratch
-        np.multiply(b, omega[axis], out=reflection[axis])  # x = S + α e1 + b ω
-        reflection[axis] += scratch
-        reflection[axis] += S[axis]
-    length = np.einsum("ij,ij->j", segment, segment)
-    np.sqrt(length, out=length)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(1.0, length, out=scratch)
-    segment *= scratch  # unit direction
-    t_max = length
-    t_max *= 1.0 - OCCLUSION_MARGIN
-    if not all_hit:
-        t_max[~hit] = np.inf
-    t_min = R * OCCLUSION_MARGIN
     occluded = outputs.occluded[rows]
-    castable = usable & (t_max > t_min)  # (a p within the margin of the sphere: nothing to test)
+    t_min = R * OCCLUSION_MARGIN
     if precomputed is not None and precomputed.candidates is not None:
-        castable &= precomputed.candidates[rows]  # the others are provably unblocked
-    if castable.all():
-        occluded[:] = caster.occluded_rows(reflection, segment, t_max, t_min=t_min)
-    else:
+        # only the cull's candidates can be blocked (_PositionMapRaster): their segments alone
         occluded[:] = False
-        if castable.any():
-            cast = np.flatnonzero(castable)
-            occluded[cast] = caster.occluded_rows(reflection[:, cast], segment[:, cast], t_max[cast], t_min=t_min)
+        cast = np.flatnonzero(usable & precomputed.candidates[rows])
+        if cast.size:
+            reflection, segment, t_max = _reflected_segments(frame, omega[:, cast], t[cast], b[cast], alpha[cast],
+                                                             hit[cast])
+            far = t_max > t_min  # (a p within the margin of the sphere: nothing to test)
+            occluded[cast[far]] = caster.occluded_rows(reflection[:, far], segment[:, far], t_max[far], t_min=t_min)
+    else:
+        reflection, segment, t_max = _reflected_segments(frame, omega, t, b, alpha, None if all_hit else hit)
+        castable = usable & (t_max > t_min)
+        if castable.all():
+            occluded[:] = caster.occluded_rows(reflection, segment, t_max, t_min=t_min)
+        else:
+            occluded[:] = False
+            if castable.any():
+                cast = np.flatnonzero(castable)
+                occluded[cast] = caster.occluded_rows(reflection[:, cast], segment[:, cast], t_max[cast], t_min=t_min)
     now = clock()
     seconds["occlusion"] = now - start
     start = now
@@ -450,6 +438,33 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
         _distortion_band(caster, frame, probe_pixel, valid & hit, omega, t, outputs.distortion[rows])
         seconds["distortion"] = clock() - start
     return back_facing_count
+
+
+def _reflected_segments(frame, omega, t, b, alpha, hit):
+    """The reflected segments of the pixels given as columns: reflection points x (3, k), unit
+    directions of x -> p (3, k), and the lengths to test (k,) (∞ for distant pixels, ``hit`` False;
+    ``hit`` None: all hit). x − S = α e1 + b ω and p − x = (t − b) ω − α e1."""
+    count = len(t)
+    far_t = t - b if hit is None else np.where(hit, t, DISTANT_POINT_RADII * frame.radius) - b
+    segment = np.empty((3, count))
+    reflection = np.empty((3, count))
+    scratch = np.empty(count)
+    for axis in range(3):
+        np.multiply(far_t, omega[axis], out=segment[axis])
+        np.multiply(alpha, frame.axis[axis], out=scratch)
+        segment[axis] -= scratch
+        np.multiply(b, omega[axis], out=reflection[axis])
+        reflection[axis] += scratch
+        reflection[axis] += frame.sphere_center[axis]
+    length = np.sqrt(np.einsum("ij,ij->j", segment, segment))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        np.divide(1.0, length, out=scratch)
+    segment *= scratch
+    t_max = length
+    t_max *= 1.0 - OCCLUSION_MARGIN
+    if hit is not None:
+        t_max[~hit] = np.inf
+    return reflection, segment, t_max
 
 
 #: sin δ below which it is recomputed as |ω × e1| (1 − cos² δ loses digits near δ = 0); and the floor
