@@ -35,7 +35,9 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
   F0 = ((ior - 1) / (ior + 1))², clearcoat). ``opacity`` < 1 or a connected opacity -> ``mask``.
   ``emissiveColor`` (a value) -> an ``area`` emitter. UsdUVTexture ``file`` -> ``bitmap``:
   ``raw`` -> raw; ``sRGB`` / ``auto`` -> Mitsuba's own decoding (sRGB for 8-bit, linear for float
-  EXR/HDR: the UsdUVTexture ``auto`` rule). Unbound meshes: ``diffuse`` 0.5 grey
+  EXR/HDR: the UsdUVTexture ``auto`` rule), looked up with the primvar named by the ``varname`` of
+  the ``UsdPrimvarReader_float2`` feeding its ``st`` (``st`` without one, :func:`texture_st_name`;
+  faceVarying, vertex or varying). Unbound meshes: ``diffuse`` 0.5 grey
   (:data:`DEFAULT_ALBEDO`).
 * **Back-projected radiance** (paper §5.2.1): the probe's proxy meshes become ONE merged ``area``
   emitter (one-sided along the source winding; ``two_sided=True`` adds a reversed copy, see
@@ -233,7 +235,6 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
     if build.removed_triangles is not None:
         keep &= ~np.isin(global_ids, build.removed_triangles)
     corners = _triangle_corners(mesh)
-    st = _face_corner_st(mesh, corners)
     albedo = build.albedo.get(path)
     if albedo is not None:
         albedo = np.asarray(albedo, dtype=np.float32).reshape(-1, 3)
@@ -252,7 +253,8 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
             in_rig = build.light_roots is None or any(prim.GetPath().HasPrefix(Sdf.Path(r)) for r in build.light_roots)
             emission = _mesh_light_radiance(prim, data.points_world, data.triangles) if in_rig else None
         attributes = {"face_albedo": albedo[local]} if albedo is not None else {}
-        uv = st[local] if (st is not None and uses_uv) else None
+        st = _face_corner_st(mesh, corners, texture_st_name(material)) if uses_uv else None
+        uv = st[local] if st is not None else None
         shape = make_mesh(f"{path}_{suffix}" if suffix else path, data.points_world, data.triangles[local],
                           uv=uv, bsdf=bsdf,
                           emitter=None if emission is None else {"type": "area", "radiance": _rgb(emission)},
@@ -339,6 +341,23 @@ def _face_corner_st(mesh: UsdGeom.Mesh, corners: np.ndarray, name: str = "st", c
     logger.warning("%s: primvars:%s has %s interpolation; texture coordinates ignored", mesh.GetPath(), name,
                    interpolation)
     return None
+
+
+def texture_st_name(material: UsdShade.Material | None) -> str:
+    """The primvar a material's textures read their coordinates from: the ``varname`` of the
+    ``UsdPrimvarReader_float2`` connected to a UsdUVTexture's ``st`` (the first found), else ``st``.
+    One name per material: Mitsuba meshes carry one uv set."""
+    shader = material.ComputeSurfaceSource()[0] if material else None
+    for surface_input in (shader.GetInputs() if shader else []):
+        _, texture, _ = _input_value(shader, surface_input.GetBaseName())
+        if texture is None or texture.GetIdAttr().Get() != "UsdUVTexture" or not texture.GetInput("st"):
+            continue
+        _, reader, _ = _input_value(texture, "st")
+        if reader is not None and str(reader.GetIdAttr().Get()).startswith("UsdPrimvarReader"):
+            varname = reader.GetInput("varname").Get() if reader.GetInput("varname") else None
+            if varname:
+                return str(varname)
+    return "st"
 
 
 def usd_st_to_mitsuba_uv(st: np.ndarray) -> np.ndarray:

@@ -84,6 +84,7 @@ def generate_room(
     quick: bool = False,
     progress: Callable[[str], None] | None = None,
     hdri_dir=None,
+    patterned: bool = False,
 ) -> Path:
     """Render the synthetic room capture into ``out_dir`` and return the path of ``stage.usda``.
 
@@ -92,6 +93,9 @@ def generate_room(
     quick : small images and few samples (tests: a few seconds)
     progress : called with one line per step
     hdri_dir : folder of the HDRIs (default: :func:`hdri_directory`)
+    patterned : the *patterned* variant: the red wall in stripes of two albedos
+        (room_scene.RED_WALL_STRIPES; truth.json describes them, ``truth/<view>_view_albedo.exr``
+        is the per-pixel truth); False gives the committed sample, unchanged
     """
     started = time.perf_counter()
 
@@ -109,7 +113,7 @@ def generate_room(
     mi = raytrace.mitsuba()
 
     quality = Quality.make(quick=quick, scale=scale, spp=spp)
-    surfaces = build_room_surfaces()
+    surfaces = build_room_surfaces(patterned=patterned)
     placements = place_all(quality, seed)
     rng = np.random.default_rng([seed, 1])  # correspondence picking: independent of placement draws
     correspondences, photos = {}, {}

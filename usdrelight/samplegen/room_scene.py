@@ -83,12 +83,50 @@ class Quality:
 # =============================================================================================
 
 
+@dataclass(frozen=True)
+class StripePattern:
+    """An albedo of parallel stripes (truth of the *patterned* variant, paper section 5.1).
+
+    The albedo at a point p alternates between ``albedos[0]`` and ``albedos[1]`` every ``width``
+    metres along the unit ``axis``: stripe index ⌊(p · axis − phase) / width⌋, even -> 0, odd -> 1.
+    Mitsuba sees it as a 2 x 2-texel ``bitmap`` (nearest filter, repeated) under the texture coordinate
+    u = (p · axis − phase) / (2 width), exact because u is affine in p over every triangle.
+    """
+
+    albedos: tuple[tuple[float, float, float], tuple[float, float, float]]
+    width: float
+    axis: tuple[float, float, float]
+    phase: float
+
+    def coordinate(self, points: np.ndarray) -> np.ndarray:
+        """(n,) float64 u = (p · axis − phase) / (2 width) of (n, 3) points (one period per unit)."""
+        return (np.asarray(points, dtype=np.float64) @ np.asarray(self.axis) - self.phase) / (2.0 * self.width)
+
+    def albedo_at(self, points: np.ndarray) -> np.ndarray:
+        """(n, 3) float64 true albedo at (n, 3) points."""
+        odd = np.floor(2.0 * self.coordinate(points)).astype(np.int64) % 2
+        return np.asarray(self.albedos, dtype=np.float64)[odd]
+
+    def to_json(self) -> dict:
+        return {"type": "stripes", "albedos": [list(a) for a in self.albedos], "width": self.width,
+                "axis": list(self.axis), "phase": self.phase,
+                "rule": "albedos[floor((p . axis - phase) / width) mod 2]"}
+
+
+#: The patterned variant (``generate_room(patterned=True)``): the red wall in vertical stripes of
+#: its red and a cream, 0.3 m wide (4x in luminance), their edges off the 0.5 m triangulation grid
+#: so that no triangle is one stripe only by construction.
+RED_WALL_STRIPES = StripePattern(albedos=((0.60, 0.10, 0.08), (0.85, 0.80, 0.70)), width=0.3, axis=(0.0, 0.0, 1.0),
+                                 phase=-1.65)
+
+
 @dataclass
 class Surface:
     """One mesh of the room: the same arrays go to USD and to Mitsuba.
 
     vertices : (n, 3) float64 metres; triangles : (m, 3) int64, counter-clockwise seen from the
-    room (normals face into the room); albedo : (3,) linear RGB (truth only, never in the stage).
+    room (normals face into the room); albedo : (3,) linear RGB (truth only, never in the stage);
+    pattern : an albedo pattern replacing ``albedo`` in the renders (truth only), or None.
     """
 
     name: str
@@ -98,6 +136,20 @@ class Surface:
     vertices: np.ndarray
     triangles: np.ndarray
     is_light: bool = False
+    pattern: StripePattern | None = None
+
+    def mean_albedo(self) -> tuple[float, float, float]:
+        """The area-weighted mean albedo (``albedo`` without a pattern; else by 64 samples per triangle)."""
+        if self.pattern is None:
+            return self.albedo
+        v = self.vertices[self.triangles]
+        areas = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+        rng = np.random.default_rng(0)
+        a, b = rng.random((2, 64))
+        a, b = np.where(a + b > 1, 1 - a, a), np.where(a + b > 1, 1 - b, b)  # uniform on the triangle
+        points = v[:, :1] + a[None, :, None] * (v[:, 1:2] - v[:, :1]) + b[None, :, None] * (v[:, 2:3] - v[:, :1])
+        per_triangle = self.pattern.albedo_at(points.reshape(-1, 3)).reshape(len(v), 64, 3).mean(axis=1)
+        return tuple(float(c) for c in (areas[:, None] * per_triangle).sum(axis=0) / areas.sum())
 
     @property
     def normals(self) -> np.ndarray:
@@ -153,8 +205,9 @@ def _merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.n
 X, Y, Z = np.eye(3)
 
 
-def build_room_surfaces() -> list[Surface]:
-    """The room's meshes in stage order (which defines the global triangle ids)."""
+def build_room_surfaces(*, patterned: bool = False) -> list[Surface]:
+    """The room's meshes in stage order (which defines the global triangle ids); ``patterned``: the
+    red wall in :data:`RED_WALL_STRIPES` (the geometry is the same)."""
     size = ROOM_MAX - ROOM_MIN
     lo, hi = ROOM_MIN, ROOM_MAX
     window_u = (WINDOW_Y[0] - lo[1], WINDOW_Y[1] - lo[1])
@@ -179,6 +232,8 @@ def build_room_surfaces() -> list[Surface]:
                 *grid_quad([CEILING_LIGHT_X[0], CEILING_LIGHT_Y, CEILING_LIGHT_Z[0]], X, Z,
                            np.array([0.0, 0.4, 0.8]), np.array([0.0, 0.5])), is_light=True),
     ]
+    if patterned:
+        next(s for s in surfaces if s.name == "WallLeft").pattern = RED_WALL_STRIPES
     return surfaces
 
 
@@ -400,13 +455,23 @@ def place_all(quality: Quality, seed: int) -> dict[str, Placement]:
 def _mitsuba_mesh(surface: Surface, emitted_radiance=None):
     mi = raytrace.mitsuba()
     props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": list(surface.albedo)}})
+    reflectance = {"type": "rgb", "value": list(surface.albedo)}
+    if surface.pattern is not None:
+        # (2, 2, 3): one texel column per stripe (Mitsuba wants at least 2 x 2 texels)
+        stripes = np.repeat(np.asarray(surface.pattern.albedos, dtype=np.float32)[None], 2, axis=0)
+        reflectance = {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(stripes)), "raw": True,
+                       "filter_type": "nearest", "wrap_mode": "repeat"}
+    props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": reflectance})
     if emitted_radiance is not None:
         props["emitter"] = mi.load_dict({"type": "area", "radiance": {"type": "rgb", "value": list(emitted_radiance)}})
-    mesh = mi.Mesh(surface.name, len(surface.vertices), len(surface.triangles), props)
+    mesh = mi.Mesh(surface.name, len(surface.vertices), len(surface.triangles), props,
+                   has_vertex_texcoords=surface.pattern is not None)
     params = mi.traverse(mesh)
     params["vertex_positions"] = mi.Float(surface.vertices.astype(np.float32).ravel())
     params["faces"] = mi.UInt32(surface.triangles.astype(np.uint32).ravel())
+    if surface.pattern is not None:
+        u = surface.pattern.coordinate(surface.vertices)
+        params["vertex_texcoords"] = mi.Float(np.stack([u, np.full_like(u, 0.5)], axis=1).astype(np.float32).ravel())
     params.update()
     return mesh
 

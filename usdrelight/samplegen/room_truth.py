@@ -134,6 +134,14 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def _material_json(surface: Surface) -> dict:
+    """A cluster's truth: its albedo (a patterned one's area-weighted mean) and its pattern, if any."""
+    entry = {"albedo": list(surface.mean_albedo()), "role": surface.role, "meshes": [surface.name]}
+    if surface.pattern is not None:
+        entry["pattern"] = surface.pattern.to_json()
+    return entry
+
+
 def truth_document(
     surfaces: list[Surface], placements: dict[str, Placement], hdri_dir: Path, quality: Quality, seed: int,
     correspondence_counts: dict[str, int],
@@ -208,7 +216,7 @@ def truth_document(
             "view_albedo": "RGB float32: true albedo (Mitsuba aov 'albedo', box filter, averaged over the pixel)",
             "view_triangle": "triangle float32: global id seen through the pixel centre (-1: window)",
         },
-        "materials": {s.cluster: {"albedo": list(s.albedo), "role": s.role, "meshes": [s.name]} for s in surfaces},
+        "materials": {s.cluster: _material_json(s) for s in surfaces},
         "conditions": conditions,
         "probes": probes,
         "views": views,

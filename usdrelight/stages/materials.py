@@ -22,9 +22,12 @@ For every surface marked ``relight:role = "estimate"``:
    ``refine_max_depth = 0`` turns it off.
 1. **Illumination clusters** (5.1): each estimated triangle is assigned to the input view I_i (and
    so to the probe LP_i shot under the same light) that sees it with the most pixels; a material
-   cluster's triangles seen by the same view form an illumination cluster. Triangles whose radiance
-   varies strongly inside them (relative standard deviation above ``patterned_threshold``, noise
-   included) are reported as *patterned*.
+   cluster's triangles seen by the same view form an illumination cluster. A triangle whose radiance
+   still varies strongly after refinement (relative standard deviation above ``patterned_threshold``,
+   with the photo's pixel noise removed as in the refinement: path-tracing or sensor noise alone does
+   not make a uniform wall patterned) is *patterned*; a cluster is patterned when more than
+   :data:`PATTERNED_CLUSTER_SHARE` of the area of its estimated triangles is (5.1: "parts of the
+   scene that have a large variance in radiance values are automatically set as being patterned").
 2. **Initial estimate** (eq. 2): ρ = π L_r / ∫ L_i cos θ dω at the triangle's centroid (eq. 2 gives
    the BRDF ρ/π: the paper's ρ_d; we store the albedo), L_r the
    triangle's mean radiance in I_i, the incoming radiance gathered over the hemisphere with Embree
@@ -33,7 +36,11 @@ For every surface marked ``relight:role = "estimate"``:
 3. **Iteration** (5.2.1): ρ ← E ρ with E = mean(I_i) / mean(Î_i) per triangle, Î_i rendered with
    Mitsuba through the USD bridge (neutral geometry as textured emitters) -- when the bridge is
    available (``iterations`` > 0); see usdrelight/render/bridge.py.
-4. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
+4. **Patterned clusters** (5.2.1, "a per pixel estimate ... stored in a diffuse map"): per estimated
+   triangle a cell of texels at its view's pixel footprint, ρ_texel = ρ_t · L_texel / L̄_t with ρ_t
+   the triangle's estimate after the iterations (E stays per triangle) -- see
+   usdrelight/geometry/texel_albedo.py; texels its view does not see take ρ_t.
+5. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
    w_t ∝ 1/d_t (d_t: distance to the probe that lit it), optionally times 1/(1 + cv_t²) (cv_t:
    the triangle's relative radiance variation, the variance term the paper suggests); ``equal``
    weights are the baseline (tests/bench/bench_weighting.py compares them).
@@ -48,7 +55,11 @@ kept and the report says so). Conflicting or unknown roles are rejected by the c
 Authors one UsdShade Material per estimated cluster (UsdPreviewSurface ``diffuseColor`` = the
 coherent estimate) bound to its meshes, per-face estimates as the uniform primvar
 ``primvars:relight:albedo``, and on each Material ``relight:materialCluster`` and the history
-``relight:estimate:history`` (initial estimate first).
+``relight:estimate:history`` (initial estimate first). A patterned cluster's ``diffuseColor`` is
+also connected to a ``UsdUVTexture`` (the diffuse map, ``albedo_<cluster>.exr`` in the stage's
+asset folder, ``sourceColorSpace = raw``) read through a ``UsdPrimvarReader_float2`` of the
+faceVarying ``primvars:relight:albedoSt`` authored on its meshes (a user ``st`` is left alone); the
+coherent value stays as the input's value (the fallback of renderers without textures).
 
 **The refined topology is authored over the mesh's own** in this stage's layer, so muting
 materials.usda shows the mesh as modelled (see :func:`_author_refined_mesh`): ``points`` (the
@@ -75,16 +86,18 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import InputError, StageOrderError
+from usdrelight.geometry import atlas as texel_atlas
+from usdrelight.geometry import texel_albedo
 from usdrelight.geometry.backprojection import ViewImage, atlas_values
 from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
                                             refine)
 from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images.exr import read_exr
+from usdrelight.images.exr import read_exr, write_exr
 from usdrelight.images.io import read_image
-from usdrelight.optics.camera import pixel_rays_world
-from usdrelight.optics.probe_sampling import resample_image
+from usdrelight.optics.camera import pixel_rays_world, project_points
+from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import MeshData, ProbeData, _triangulate, read_calibration, read_capture
@@ -100,7 +113,7 @@ DEFAULTS = {
     "refine_min_pixels": 24,  # pixels a child must expect for a split by variance (the photo's footprint)
     "refine_max_depth": 2,  # refinement levels (a triangle is cut at most twice per level); 0: no refinement
     "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
-    "patterned_threshold": 0.35,  # relative radiance std above which a triangle is "patterned"
+    "patterned_threshold": 0.35,  # relative radiance std (noise removed) above which a triangle is "patterned"
     "weighting": "distance",  # "distance" (paper), "distance+variance" or "equal" (baseline)
     "iterations": 3,  # rendered refinement passes (section 5.2.1); 0 = initial estimate only
     "tolerance": 0.005,  # stop when max over clusters of |E - 1| is below this
@@ -118,6 +131,22 @@ WEIGHTINGS = ("distance", "distance+variance", "equal")
 BLACK_RELATIVE = 1e-4
 #: Rec. 709 luminance weights (the working space is linear Rec. 709).
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+#: A cluster is patterned when more than this share of its estimated area is in patterned triangles:
+#: a shadow edge or a sun patch makes a few triangles vary (lighting, not a pattern), and a pattern
+#: at the triangles' scale leaves uniform the triangles inside one of its parts. Measured shares
+#: (noise removed, patterned_threshold 0.35): the committed sample 0.00, 0.02, 0.00 (red wall, blue
+#: wall, box); the quick sample with a striped red wall (tests/test_patterned.py) 0.35, 0.13, 0.09
+#: at 80 x 60 pixels and 0.50, 0.08, 0.00 at 160 x 120 (with the noise included the uniform blue
+#: wall had 82 % of its triangles above the threshold).
+PATTERNED_CLUSTER_SHARE = 0.25
+#: The faceVarying texture coordinates of the diffuse maps (the materials layer's own: a user ``st``
+#: stays as authored) and the shaders that read them.
+ALBEDO_ST_PRIMVAR = "relight:albedoSt"
+ALBEDO_TEXTURE = "AlbedoTexture"
+ALBEDO_ST_READER = "AlbedoStReader"
+#: A texel is visible from its view when nothing lies on the segment to it before this fraction of
+#: its distance (its own surface is at the end of the segment).
+VISIBILITY_MARGIN = 1e-4
 
 
 def run(context: StageContext) -> StageReport:
@@ -154,6 +183,7 @@ def run(context: StageContext) -> StageReport:
     # ---- initial estimate per triangle (eq. 2) --------------------------------------------------
     albedo = np.full((scene.triangle_count, 3), np.nan)
     variation = np.full(scene.triangle_count, np.nan)
+    pattern_variation = np.full(scene.triangle_count, np.nan)
     distance = np.full(scene.triangle_count, np.nan)
     extrapolated = np.zeros(scene.triangle_count)
     for index, observation in enumerate(observations):
@@ -164,6 +194,7 @@ def run(context: StageContext) -> StageReport:
         albedo[triangles] = _initial_estimate(context, scene, observation, triangles)
         extrapolated[triangles] = observation["extrapolated"][triangles]
         variation[triangles] = observation["variation"][triangles]
+        pattern_variation[triangles] = observation["pattern_variation"][triangles]
         distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
     # a refined triangle that no view shows well enough takes the estimate of the rest of its source
     # triangle (as the source triangle would have had): rendering and the per-face primvar use it,
@@ -183,7 +214,7 @@ def run(context: StageContext) -> StageReport:
         report.lines.append(message)
     report.figures["unusable_views"] = unusable
 
-    patterned = variation > float(context.parameters["patterned_threshold"])
+    patterned = pattern_variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
     for name, triangles in clusters.items():
         usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
@@ -198,8 +229,14 @@ def run(context: StageContext) -> StageReport:
         report.lines.append(f"cluster {name}: albedo {np.round(coherent[name], 4).tolist()} from {int(kept.sum())} "
                             f"of {usable.size} triangles ({usable.size - int(kept.sum())} rejected as outliers, "
                             f"{int(patterned[usable].sum())} patterned)")
+        share = patterned_share(patterned[usable], scene.areas[usable])
         report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
-                                "history": [coherent[name].tolist()]}
+                                "history": [coherent[name].tolist()], "patterned_share": share,
+                                "patterned": share > PATTERNED_CLUSTER_SHARE}
+        if share > PATTERNED_CLUSTER_SHARE:
+            report.lines.append(f"cluster {name}: patterned ({share:.0%} of its estimated area varies by more than "
+                                f"{context.parameters['patterned_threshold']} after refinement, noise removed): "
+                                f"a per-texel diffuse map")
     # the same weighting in the rendered iterations as in the initial coherent estimate
     weights_of = {name: coherence_weights(context.parameters["weighting"], distance[triangles],
                                           extrapolated[triangles], variation[triangles])
@@ -220,7 +257,15 @@ def run(context: StageContext) -> StageReport:
         report.figures.setdefault(name, {})["history"] = [np.asarray(v).tolist() for v in values]
         report.figures[name]["albedo"] = np.asarray(values[-1]).tolist()
         report.lines.append(f"cluster {name}: " + " -> ".join(str(np.round(v, 4).tolist()) for v in values))
-    _author(context, scene, clusters, coherent, albedo, history, lineage)
+    maps = {}
+    for name in [n for n in coherent if report.figures[n]["patterned"]]:
+        context.progress(f"diffuse map of the patterned cluster '{name}'")
+        maps[name] = _diffuse_map(scene, caster, observations, assignment,
+                                  lineage.filled(albedo, scene.areas), clusters[name], coherent[name])
+        report.figures[name]["diffuse_map"] = maps[name].summary
+        report.lines.append(f"cluster {name}: diffuse map {maps[name].summary['size']} texels, "
+                            f"{maps[name].summary['measured_share']:.0%} of its texels measured in the views")
+    _author(context, scene, clusters, coherent, albedo, history, lineage, maps)
     if context.parameters["preview"]:
         report.previews += _convergence_plots(context, history)
     return report
@@ -499,6 +544,12 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     values = radiance.reshape(-1, 3)[valid].astype(np.float64)
     total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
     count, variation = radiance_variation(triangle, values @ LUMINANCE, scene.triangle_count)
+    # the same statistic with the photo's pixel noise removed (as the refinement measures it): what
+    # labels a triangle patterned
+    label = np.where(valid, hits.triangle, -1).reshape(image.valid.shape)
+    luminance = radiance.reshape(-1, 3).astype(np.float64) @ LUMINANCE
+    noise = pixel_noise_variance(luminance.reshape(label.shape), label).ravel()
+    _, pattern_variation = radiance_variation(triangle, luminance[valid], scene.triangle_count, noise[valid])
     mean = total / np.maximum(count, 1)[:, None]
     atlas = _atlas(context, lineage, probe)
     field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
@@ -510,7 +561,8 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     radiance_mean = np.where((count >= 1)[:, None], mean, atlas.triangle_values(
         _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent]))
     power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
-    return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation, "field": field,
+    return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation,
+            "pattern_variation": pattern_variation, "pixel_triangle": label, "field": field,
             "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
             "seen": seen, "saturated": saturated, "black": dark}
 
@@ -1069,11 +1121,139 @@ def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
 
 
 # ------------------------------------------------------------------------------------------------
+# patterned surfaces (5.1, 5.2.1): per-texel diffuse maps
+# ------------------------------------------------------------------------------------------------
+
+def patterned_share(patterned: np.ndarray, areas: np.ndarray) -> float:
+    """Σ A_t [t patterned] / Σ A_t over a cluster's estimated triangles (0 without any)."""
+    total = float(np.sum(areas))
+    return float(np.sum(areas[patterned]) / total) if total > 0 else 0.0
+
+
+@dataclass
+class _DiffuseMap:
+    """A patterned cluster's diffuse map and where its triangles are in it."""
+
+    image: np.ndarray  # (h, w, 3) float32 albedo per texel
+    triangles: np.ndarray  # (n,) int64 global ids of the cluster's triangles, in atlas order
+    corner_st: np.ndarray  # (n, 3, 2) float32 USD st of their corners
+    summary: dict
+
+
+def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
+                 assignment: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, fallback: np.ndarray) -> _DiffuseMap:
+    """The diffuse map of one patterned cluster (section 5.2.1; usdrelight/geometry/texel_albedo.py).
+
+    Each triangle's cell is sized at the pixel footprint of the view it is estimated from; its
+    texels look that view's photo up (bilinear) where the view sees them -- nothing in between, all
+    four pixels around the texel's centre usable and on this cluster -- and become
+    ρ_t · L_texel / L̄_t. ρ_t: ``albedo`` (T, 3), the triangle's estimate after the rendered
+    iterations, ``fallback`` (3,) (the coherent value) where it has none.
+    """
+    view_of = assignment[triangles]
+    rho_t = albedo[triangles]
+    rho_t = np.where(np.all(np.isfinite(rho_t), axis=1)[:, None], rho_t, fallback)
+    # ---- cells at the footprint of each triangle's view (unassigned: the cluster's median) -----
+    distance, focal = np.full(triangles.size, np.nan), np.full(triangles.size, np.nan)
+    for index, observation in enumerate(observations):
+        here = view_of == index
+        camera = observation["view"].camera
+        distance[here] = np.linalg.norm(scene.centroids[triangles[here]] - camera.camera_center, axis=1)
+        focal[here] = camera.intrinsics(*observation["view"].image_size).pixel_focal[0]
+    footprint = distance / focal
+    footprint = np.where(np.isfinite(footprint), footprint,
+                         np.nanmedian(footprint) if np.isfinite(footprint).any() else scene.scale * 1e-2)
+    vertices = scene.triangle_vertices[triangles]
+    atlas = texel_atlas.pack(texel_albedo.footprint_cell_sizes(vertices, footprint))
+    texel, local, points = texel_albedo.texel_points(atlas, vertices)
+
+    # ---- L_texel from each triangle's view ---------------------------------------------------
+    radiance, measured = np.zeros((texel.size, 3)), np.zeros(texel.size, dtype=bool)
+    for index, observation in enumerate(observations):
+        here = np.flatnonzero(view_of[local] == index)
+        if not here.size:
+            continue
+        view = observation["view"]
+        camera = view.camera
+        pixels, in_front = project_points(points[here], camera.intrinsics(*view.image_size), camera.camera_rotation,
+                                          camera.camera_center)
+        offset = points[here] - camera.camera_center
+        length = np.linalg.norm(offset, axis=1)
+        origins = np.broadcast_to(camera.camera_center, offset.shape)
+        visible = in_front & ~caster.occluded(origins, offset / length[:, None], length * (1.0 - VISIBILITY_MARGIN))
+        label = observation["pixel_triangle"]
+        # measured: all four pixels around the texel's centre usable and on this cluster
+        own = np.isin(label, triangles) & observation["usable"]
+        values, taps_own = bilinear_sample(observation["field"].view.radiance, pixels, own)
+        radiance[here] = values
+        measured[here] = visible & taps_own
+    image = texel_albedo.diffuse_map(atlas, texel, local, radiance, measured, rho_t)
+    sampled = ~atlas.texel_mirrored.ravel()[texel]
+    summary = {"size": [atlas.width, atlas.height], "texels": int(sampled.sum()),
+               "measured_share": float(measured[sampled].mean()) if sampled.any() else 0.0}
+    return _DiffuseMap(image, triangles, atlas.corner_uvs(), summary)
+
+
+def _fan_corners(geom: UsdGeom.Mesh) -> np.ndarray:
+    """(t, 3) int64 face-vertex (corner) index of each fan triangle's vertices, in the SceneMesh
+    corner order (capture.py's fan, left-handed meshes re-wound)."""
+    counts = np.asarray(geom.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
+    return corners[:, [0, 2, 1]] if geom.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded else corners
+
+
+def _texturable(context: StageContext, name: str, mesh_paths: list[str]) -> bool:
+    """A per-triangle atlas is a faceVarying st only where every face is a triangle (a polygon's fan
+    triangles share corners): else the cluster keeps its constant, with a warning."""
+    polygons = [path for path in mesh_paths
+                if np.any(np.asarray(UsdGeom.Mesh(context.stage.GetPrimAtPath(path)).GetFaceVertexCountsAttr().Get()) != 3)]
+    if polygons:
+        context.logger.warning("materials: patterned cluster '%s': %s has faces of more than 3 vertices: no diffuse "
+                               "map (the constant estimate is kept) -- triangulate the mesh, or let the refinement "
+                               "split it (refine_max_area)", name, ", ".join(polygons))
+    return not polygons
+
+
+def _author_diffuse_map(context: StageContext, material: UsdShade.Material, surface: UsdShade.Shader, name: str,
+                        value: np.ndarray, diffuse_map: _DiffuseMap) -> None:
+    """diffuseColor <- UsdUVTexture (the map, raw) <- UsdPrimvarReader_float2 (primvars:relight:albedoSt);
+    the coherent value stays authored on diffuseColor and as the texture's fallback."""
+    path, asset_path = context.asset(f"albedo_{_identifier(name)}.exr")
+    write_exr(path, {"RGB": np.ascontiguousarray(diffuse_map.image, dtype=np.float32)})
+    stage = context.stage
+    reader = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(ALBEDO_ST_READER))
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set(ALBEDO_ST_PRIMVAR)
+    texture = UsdShade.Shader.Define(stage, material.GetPath().AppendChild(ALBEDO_TEXTURE))
+    texture.CreateIdAttr("UsdUVTexture")
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(asset_path))
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    for wrap in ("wrapS", "wrapT"):
+        texture.CreateInput(wrap, Sdf.ValueTypeNames.Token).Set("clamp")
+    texture.CreateInput("fallback", Sdf.ValueTypeNames.Float4).Set(Gf.Vec4f(*map(float, value), 1.0))
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+        reader.CreateOutput("result", Sdf.ValueTypeNames.Float2))
+    surface.GetInput("diffuseColor").ConnectToSource(texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3))
+
+
+def _author_albedo_st(prim: Usd.Prim, global_ids: np.ndarray, diffuse_map: _DiffuseMap) -> None:
+    """primvars:relight:albedoSt (faceVarying texCoord2f): each corner's st in the diffuse map."""
+    geom = UsdGeom.Mesh(prim)
+    corners = _fan_corners(geom)
+    position = np.full(int(max(global_ids.max(), diffuse_map.triangles.max())) + 1, -1, dtype=np.int64)
+    position[diffuse_map.triangles] = np.arange(diffuse_map.triangles.size)
+    st = np.zeros((int(corners.max()) + 1, 2), dtype=np.float32)
+    st[corners.ravel()] = diffuse_map.corner_st[position[global_ids]].reshape(-1, 2)
+    UsdGeom.PrimvarsAPI(prim).CreatePrimvar(ALBEDO_ST_PRIMVAR, Sdf.ValueTypeNames.TexCoord2fArray,
+                                            UsdGeom.Tokens.faceVarying).Set(Vt.Vec2fArray.FromNumpy(st))
+
+
+# ------------------------------------------------------------------------------------------------
 # authoring
 # ------------------------------------------------------------------------------------------------
 
 def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray,
-            history: dict, lineage: _Lineage) -> None:
+            history: dict, lineage: _Lineage, maps: dict | None = None) -> None:
     stage = context.stage
     face_albedo = lineage.filled(albedo, scene.areas)
     default = stage.GetDefaultPrim()
@@ -1096,12 +1276,21 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
             int(np.sum(np.all(np.isfinite(albedo[clusters[name]]), axis=1))))
         prim.CreateAttribute(tokens.ESTIMATE_HISTORY, Sdf.ValueTypeNames.Color3fArray, custom=False).Set(
             Vt.Vec3fArray([Gf.Vec3f(*map(float, step)) for step in history.get(name, [value])]))
-        for index, mesh in enumerate(capture.meshes):
-            if mesh.role == tokens.ROLE_ESTIMATE and (mesh.material_cluster or Sdf.Path(mesh.path).name) == name:
-                mesh_prim = stage.GetPrimAtPath(mesh.path)
-                UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
-                ids = np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1])
-                _author_face_albedo(mesh_prim, mesh, face_albedo[ids])
+        members = [index for index, mesh in enumerate(capture.meshes)
+                   if mesh.role == tokens.ROLE_ESTIMATE and (mesh.material_cluster or Sdf.Path(mesh.path).name) == name]
+        diffuse_map = (maps or {}).get(name)
+        if diffuse_map is not None and not _texturable(context, name, [capture.meshes[i].path for i in members]):
+            diffuse_map = None
+        if diffuse_map is not None:
+            _author_diffuse_map(context, material, surface, name, value, diffuse_map)
+        for index in members:
+            mesh = capture.meshes[index]
+            mesh_prim = stage.GetPrimAtPath(mesh.path)
+            UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
+            ids = np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1])
+            _author_face_albedo(mesh_prim, mesh, face_albedo[ids])
+            if diffuse_map is not None:
+                _author_albedo_st(mesh_prim, ids, diffuse_map)
 
 
 def _identifier(name: str) -> str:
