@@ -403,3 +403,19 @@ def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():
     _, valid, per_triangle = fill_unknown(scene, texel_triangle, radiance, known, triangle_radiance)
     np.testing.assert_allclose(per_triangle[:8], 10.0)  # the whole floor, through its edge with the wall
     assert valid[np.isin(texel_triangle, np.arange(10))].all()
+
+
+def test_fill_unknown_ends_when_only_degenerate_neighbours_are_left():
+    """A zero-area measured triangle gives no weight: the fill stops instead of looping forever."""
+    from usdrelight.geometry import atlas as atlas_layout
+    from usdrelight.geometry.backprojection import fill_unknown
+
+    vertices = np.array([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0.5, 0, 0)], dtype=float)
+    # the 2nd triangle is collinear (zero area) and shares the edge (0, 1) with the 1st
+    scene = SceneMesh.from_arrays([("/Sliver", vertices, np.array([(0, 1, 2), (1, 0, 3)]))])
+    atlas = atlas_layout.pack(np.full(scene.triangle_count, 2))
+    known = atlas.texel_triangle == 1
+    radiance = np.zeros(known.shape + (3,), dtype=np.float32)
+    triangle_radiance = np.array([[np.nan] * 3, [1.0] * 3])
+    _, valid, per_triangle = fill_unknown(scene, atlas.texel_triangle, radiance, known, triangle_radiance)
+    assert np.all(np.isnan(per_triangle[0])) and not valid[atlas.texel_triangle == 0].any()

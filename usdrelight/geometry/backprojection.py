@@ -205,6 +205,8 @@ def _spread(values: np.ndarray, source: np.ndarray, target: np.ndarray, areas: n
         total = np.stack([np.bincount(target[use], areas[source[use]] * values[source[use], c], count)
                           for c in range(values.shape[1])], axis=1)
         reached = weight > 0
+        if not reached.any():  # only zero-area neighbours left: no further progress
+            return
         values[reached] = total[reached] / weight[reached, None]
 
 
