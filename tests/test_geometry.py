@@ -376,13 +376,17 @@ def test_fill_unknown_texels_by_triangle_then_coplanar_neighbours():
     radiance[known] = (truth[texel_triangle[known]][:, None] * (1 + 0.1 * rng.standard_normal((known.sum(), 1))))
     triangle_radiance = _mean_per_triangle(texel_triangle[known], radiance[known], scene.triangle_count)
 
-    filled, valid, per_triangle = fill_unknown(scene, texel_triangle, radiance, known, triangle_radiance)
+    filled, valid, per_triangle = fill_unknown(scene, texel_triangle, atlas.texel_barycentric, radiance, known,
+                                               triangle_radiance)
 
     np.testing.assert_array_equal(filled[known], radiance[known])  # measured texels untouched
     np.testing.assert_allclose(filled[half], np.broadcast_to(triangle_radiance[2], filled[half].shape))
     # the unseen floor quads take floor values only (coplanar first), never the wall's 10
     assert np.all(per_triangle[4:8, 0] < 5.0) and np.all(per_triangle[4:8, 0] > 0.5)
-    np.testing.assert_allclose(filled[texel_triangle == 5], np.broadcast_to(per_triangle[5], filled[texel_triangle == 5].shape))
+    # their texels interpolate between the floor values at their corners: no wall value, no steps
+    unseen = np.isin(texel_triangle, [4, 5, 6, 7])
+    assert np.all(filled[unseen] > 0.5) and np.all(filled[unseen] < 5.0)
+    assert np.ptp(filled[texel_triangle == 5][:, 0]) > 0.1
     # the separate square has no measured neighbour: left unknown, not invented
     lone = np.isin(texel_triangle, [10, 11])
     assert not valid[lone].any() and np.all(filled[lone] == 0) and np.all(np.isnan(per_triangle[10:]))
@@ -400,7 +404,8 @@ def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():
     radiance = np.repeat(np.where(known[..., None], 10.0, 0.0), 3, axis=2).astype(np.float32)
     triangle_radiance = np.full((scene.triangle_count, 3), np.nan)
     triangle_radiance[8:10] = 10.0
-    _, valid, per_triangle = fill_unknown(scene, texel_triangle, radiance, known, triangle_radiance)
+    _, valid, per_triangle = fill_unknown(scene, texel_triangle, atlas.texel_barycentric, radiance, known,
+                                          triangle_radiance)
     np.testing.assert_allclose(per_triangle[:8], 10.0)  # the whole floor, through its edge with the wall
     assert valid[np.isin(texel_triangle, np.arange(10))].all()
 
@@ -417,5 +422,6 @@ def test_fill_unknown_ends_when_only_degenerate_neighbours_are_left():
     known = atlas.texel_triangle == 1
     radiance = np.zeros(known.shape + (3,), dtype=np.float32)
     triangle_radiance = np.array([[np.nan] * 3, [1.0] * 3])
-    _, valid, per_triangle = fill_unknown(scene, atlas.texel_triangle, radiance, known, triangle_radiance)
+    _, valid, per_triangle = fill_unknown(scene, atlas.texel_triangle, atlas.texel_barycentric, radiance, known,
+                                          triangle_radiance)
     assert np.all(np.isnan(per_triangle[0])) and not valid[atlas.texel_triangle == 0].any()

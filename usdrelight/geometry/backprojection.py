@@ -45,7 +45,7 @@ import numpy as np
 from usdrelight.geometry import atlas as atlas_layout
 from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN, ProbeView
 from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.geometry.scene_mesh import SceneMesh, planes
 from usdrelight.optics.alhazen import solve_reflection_points
 from usdrelight.optics.camera import Intrinsics, pixel_rays_world, project_points
 from usdrelight.optics.mirror_sphere import reflect_pixels
@@ -118,8 +118,9 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     triangle_radiance = _mean_per_triangle(triangle[known], values[known], scene.triangle_count)
     triangle_source = _majority_source(triangle, source, scene.triangle_count)
     radiance = radiance.reshape(atlas.height, atlas.width, 3)
-    filled, filled_valid, triangle_filled = fill_unknown(scene, atlas.texel_triangle, radiance, source_image.reshape(
-        atlas.height, atlas.width) != SOURCE_UNKNOWN, triangle_radiance)
+    filled, filled_valid, triangle_filled = fill_unknown(scene, atlas.texel_triangle, atlas.texel_barycentric, radiance,
+                                                         source_image.reshape(atlas.height, atlas.width) != SOURCE_UNKNOWN,
+                                                         triangle_radiance)
     return Backprojection(atlas, radiance, source_image.reshape(atlas.height, atlas.width), triangle_radiance,
                           triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid,
                           triangle_filled)
@@ -142,17 +143,21 @@ def atlas_values(channels, *, filled: bool = True) -> tuple[np.ndarray, np.ndarr
 FILL_COPLANAR_COSINE = float(np.cos(np.radians(10.0)))
 
 
-def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, radiance: np.ndarray, known: np.ndarray,
-                 triangle_radiance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric: np.ndarray, radiance: np.ndarray,
+                 known: np.ndarray, triangle_radiance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """An estimate for every unknown texel (see the module docstring).
 
-    texel_triangle : (h, w) int64 atlas texel -> triangle (-1 outside cells); radiance (h, w, 3);
-    known (h, w) bool; triangle_radiance (T, 3) mean over known texels (NaN where none).
+    texel_triangle : (h, w) int64 atlas texel -> triangle (-1 outside cells); texel_barycentric :
+    (h, w, 2) the (u, v) each texel samples; radiance (h, w, 3); known (h, w) bool;
+    triangle_radiance (T, 3) mean over known texels (NaN where none).
     A texel of a partly seen triangle takes the triangle's known mean (radiance is nearly uniform
-    over a triangle at the atlas's resolution); a triangle nothing saw takes the area-weighted mean
-    of its valued edge neighbours in the same mesh, spread until every connected triangle has one
-    -- coplanar neighbours first (a wall's unseen strip continues the wall, not the corner's other
-    wall), then any. Meshes with no known texel stay unfilled (0, NaN per triangle).
+    over a triangle at the atlas's resolution). A triangle nothing saw first gets a value, the
+    area-weighted mean of its valued edge neighbours in the same mesh, spread until every connected
+    triangle has one -- coplanar neighbours first (a wall's unseen strip continues the wall, not
+    the corner's other wall), then any; its texels then interpolate (barycentrically) the values at
+    its corners, each the area-weighted mean of the valued triangles of its plane around that
+    vertex (scene_mesh.planes), so that an unseen patch has no steps at its triangles' edges.
+    Meshes with no known texel stay unfilled (0, NaN per triangle).
     returns : filled radiance (h, w, 3) float32 (equal to ``radiance`` where known), where it has a
     value (h, w) bool (known or filled), per-triangle fill values (T, 3) float32 (the known mean
     where there is one)
@@ -166,6 +171,12 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, radiance: np.ndar
     filled = np.asarray(radiance, dtype=np.float32).copy()
     fill = ~known & (texel_triangle >= 0)
     fill_values = values[texel_triangle[fill]]
+    unseen = ~np.all(np.isfinite(np.asarray(triangle_radiance, dtype=np.float64)), axis=1)[texel_triangle[fill]]
+    if unseen.any():  # texels of triangles nothing saw: between their corners' values
+        corner = _corner_values(scene, values)[texel_triangle[fill][unseen]]  # (n, 3 corners, 3)
+        uv = texel_barycentric[fill][unseen]
+        weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+        fill_values[unseen] = np.einsum("nk,nkc->nc", weights, corner)
     reached = np.all(np.isfinite(fill_values), axis=1)
     filled[fill] = np.where(reached[:, None], fill_values, 0.0)
     valid = known.copy()
@@ -173,13 +184,38 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, radiance: np.ndar
     return filled, valid, values.astype(np.float32)
 
 
-def _edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
-    """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh. Vertices are
-    welded by position (a mesh split at normal or uv seams still connects there)."""
+def _welded_corners(scene: SceneMesh) -> np.ndarray:
+    """(T, 3) int64 vertex id of each triangle corner, vertices welded by position (a mesh split at
+    normal or uv seams still connects there)."""
     scale = max(scene.scale, 1e-12)
     _, welded = np.unique(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64),
                           axis=0, return_inverse=True)
-    corners = welded.reshape(-1, 3)
+    return welded.reshape(-1, 3)
+
+
+def _corner_values(scene: SceneMesh, values: np.ndarray) -> np.ndarray:
+    """(T, 3, k): at each triangle corner, the area-weighted mean of ``values`` (T, k) over the
+    triangles of the same plane (scene_mesh.planes) around that vertex whose values are finite (the
+    triangle's own value where none is)."""
+    corners = _welded_corners(scene)
+    plane = planes(scene)
+    _, group = np.unique(np.column_stack([corners.ravel(), np.repeat(plane, 3)]), axis=0, return_inverse=True)
+    group = group.ravel()
+    owner = np.repeat(np.arange(scene.triangle_count), 3)
+    valued = np.all(np.isfinite(values), axis=1)
+    weight = np.where(valued, scene.areas, 0.0)[owner]
+    total_weight = np.bincount(group, weight)
+    result = np.empty((scene.triangle_count * 3, values.shape[1]))
+    for c in range(values.shape[1]):
+        total = np.bincount(group, weight * np.where(valued, values[:, c], 0.0)[owner])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            result[:, c] = np.where(total_weight[group] > 0, total[group] / total_weight[group], values[owner, c])
+    return result.reshape(scene.triangle_count, 3, values.shape[1])
+
+
+def _edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh (welded vertices)."""
+    corners = _welded_corners(scene)
     edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
     keys = np.column_stack([np.repeat(scene.mesh_of_triangle, 3), edges.reshape(-1, 2)])
     _, group = np.unique(keys, axis=0, return_inverse=True)

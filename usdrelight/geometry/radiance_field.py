@@ -639,23 +639,6 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
                   residual, residual_nearest)
 
 
-#: Triangles of one mesh whose unit normals agree to this step per component and whose plane
-#: offsets agree to PLANE_OFFSET_STEP x the scene's size are one plane (:func:`planes`).
-PLANE_NORMAL_STEP = 1e-2
-PLANE_OFFSET_STEP = 1e-4
-
-
-def planes(scene: SceneMesh) -> np.ndarray:
-    """(T,) int: the plane of each triangle, numbered over the scene; two triangles share one when
-    they belong to the same mesh and are coplanar (quantised normals and offsets agree), e.g. the
-    cross-validation groups of :func:`fit_unseen_sky`."""
-    normals = scene.face_normals
-    offsets = np.einsum("ij,ij->i", normals, scene.centroids) / max(scene.scale, 1e-12)
-    keys = np.column_stack([scene.mesh_of_triangle, np.rint(normals / PLANE_NORMAL_STEP),
-                            np.rint(offsets / PLANE_OFFSET_STEP)])
-    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
-
-
 @dataclass
 class SurfaceObservations:
     """Patches of surfaces whose radiance an atlas measured (the rows of :func:`fit_unseen_sky`)."""

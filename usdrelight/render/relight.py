@@ -71,10 +71,10 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     irradiance: every surface's atlas radiance (unknown texels filled, as rendered).
     """
     from usdrelight.geometry.backprojection import SOURCE_PROBE
-    from usdrelight.geometry.radiance_field import (LUMINANCE, Atlas, RadianceField, fit_unseen_sky, planes,
+    from usdrelight.geometry.radiance_field import (LUMINANCE, Atlas, RadianceField, fit_unseen_sky,
                                                     surface_observations)
     from usdrelight.geometry.raycast import RayCaster
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.geometry.scene_mesh import SceneMesh, planes
     from usdrelight.usd.capture import read_capture, world_pose
 
     scene = SceneMesh.from_capture(read_capture(stage))
