@@ -90,6 +90,7 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
     result = process(copy / "stage.usda", stages=["materials"],
                      parameters={"materials.initial_albedo": 0.5, "materials.iterations": 4, "materials.preview": False})
     figures = result.outcomes[0].report.figures
+    truth = scoring.load_truth(processed_room)
     for name, entry in figures.items():
         if not isinstance(entry, dict) or "history" not in entry:
             continue  # not a cluster: rerender_error, iteration_stop, unusable_views
@@ -100,11 +101,14 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
         print(f"{name}: from grey {np.round(history[-1], 4).tolist()} after {len(history) - 1} iterations; "
               f"from eq. 2 {np.round(expected, 4).tolist()}")
         assert len(history) - 1 <= 4
-        # both runs render at 64 spp: the small white box (24 triangles, few pixels each) differs by
-        # up to 0.014 between the two starts (measured: from grey [0.820 0.814 0.815], from eq. 2
-        # [0.810 0.803 0.801]; it was 0.006 while eq. 2 started it 0.034 high, so that both runs came
-        # down to it); the walls by < 0.001
-        assert np.abs(history[-1] - expected).max() < 0.015
+        # Both starts reach the same per-triangle albedos (each triangle's fixed point does not
+        # depend on the start) and the same coherence weights (the irradiance, hence the
+        # extrapolated-sky share, is gathered alike): measured < 0.001 apart. (When a constant start
+        # gathered with 64 samples instead of 2048, the box came out 0.014 apart.)
+        assert np.abs(history[-1] - expected).max() < 0.003
+        # near the target of 0.015, from grey: measured 0.011 (red) / 0.0149 (blue) / 0.010
+        # (box) here, the blue wall at its edge (0.0154 from the eq. 2 start of this fixture)
+        assert np.abs(history[-1] - truth["materials"][name]["albedo"]).max() < 0.016, name
 
 
 # ------------------------------------------------------------------------------------------------

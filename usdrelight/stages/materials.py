@@ -1022,15 +1022,13 @@ def _facing_normals(scene: SceneMesh, observation: dict, triangles: np.ndarray) 
 
 
 def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
-    """ρ_d = L_r / E per triangle (eq. 2), or the configured constant."""
-    initial = context.parameters["initial_albedo"]
-    if initial != "eq2":
-        # the extrapolated-sky share is still needed for the coherence weights
-        _, _, extrapolated = irradiance_importance(observation["field"], scene.centroids[triangles],
-                                                   _facing_normals(scene, observation, triangles), observation["power"],
-                                                   samples=64, seed=int(context.parameters["seed"]))
-        observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
-        return np.full((triangles.size, 3), float(initial))
+    """ρ_d = L_r / E per triangle (eq. 2), or the configured constant.
+
+    The irradiance is gathered either way, with the same samples: its extrapolated-sky share sets
+    the coherence weights (:func:`_weights`), and a cheaper, noisier gather for a constant start
+    made the cluster values depend on the start (measured: the box 0.820 from grey against 0.810
+    from eq. 2 with the same per-triangle albedos, its outlier face weighted differently).
+    """
     normals = _facing_normals(scene, observation, triangles)
     offset = 1e-4 * max(scene.scale, 1.0)
     points = scene.centroids[triangles] + offset * normals
@@ -1038,6 +1036,9 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
                                                           samples=int(context.parameters["hemisphere_samples"]),
                                                           seed=int(context.parameters["seed"]))
     observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
+    initial = context.parameters["initial_albedo"]
+    if initial != "eq2":
+        return np.full((triangles.size, 3), float(initial))
     # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
     # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
     with np.errstate(invalid="ignore", divide="ignore"):
