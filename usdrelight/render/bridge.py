@@ -66,7 +66,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 from usdrelight.errors import InputError, UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
-from usdrelight.usd.capture import Problem, _read_mesh, _triangulate, is_virtual, world_pose
+from usdrelight.usd.capture import Problem, _read_mesh, is_virtual, triangle_corner_indices, world_pose
 
 logger = logging.getLogger(__name__)
 
@@ -234,7 +234,7 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
     keep = np.ones(len(global_ids), dtype=bool)
     if build.removed_triangles is not None:
         keep &= ~np.isin(global_ids, build.removed_triangles)
-    corners = _triangle_corners(mesh)
+    corners = triangle_corner_indices(mesh)
     albedo = build.albedo.get(path)
     if albedo is not None:
         albedo = np.asarray(albedo, dtype=np.float32).reshape(-1, 3)
@@ -314,15 +314,6 @@ def _(sphere: UsdGeom.Sphere, build: _Build) -> None:
     if emission is not None and build.lights == "usdlux":
         shape["emitter"] = {"type": "area", "radiance": _rgb(emission)}
     build.add(str(prim.GetPath()), shape, np.array([VIRTUAL_ID]))
-
-
-def _triangle_corners(mesh: UsdGeom.Mesh) -> np.ndarray:
-    """(t, 3) int64 face-vertex (corner) index of each triangle's vertices: the same fan as capture."""
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
-    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
-    if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
-        corners = corners[:, [0, 2, 1]]
-    return corners
 
 
 def _face_corner_st(mesh: UsdGeom.Mesh, corners: np.ndarray, name: str = "st", components: int = 2
@@ -804,7 +795,7 @@ class _ProxyMesh:
     def read(cls, prim: Usd.Prim) -> _ProxyMesh:
         mesh = UsdGeom.Mesh(prim)
         data = _read_mesh(prim, [])
-        st = _face_corner_st(mesh, _triangle_corners(mesh))
+        st = _face_corner_st(mesh, triangle_corner_indices(mesh))
         source = prim.GetRelationship(tokens.RADIANCE_SOURCE_MESH).GetTargets()
         primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(tokens.RADIANCE_TRIANGLE_PRIMVAR.removeprefix("primvars:"))
         radiance = (np.asarray(primvar.Get(), dtype=np.float64).reshape(-1, 3)
@@ -840,7 +831,7 @@ def _lineage(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray] | None:
     parent = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(PARENT_TRIANGLE_PRIMVAR)
     if not parent or not parent.HasValue():
         return None
-    weights = _face_corner_st(mesh, _triangle_corners(mesh), PARENT_BARYCENTRIC_PRIMVAR, components=3)
+    weights = _face_corner_st(mesh, triangle_corner_indices(mesh), PARENT_BARYCENTRIC_PRIMVAR, components=3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
     parent = np.asarray(parent.ComputeFlattened(), dtype=np.int64)
     if weights is None or np.any(counts != 3) or len(parent) != len(counts):

@@ -100,7 +100,7 @@ from usdrelight.optics.camera import pixel_rays_world, project_points
 from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
-from usdrelight.usd.capture import MeshData, ProbeData, _triangulate, read_calibration, read_capture
+from usdrelight.usd.capture import MeshData, ProbeData, read_calibration, read_capture, triangle_corner_indices
 
 NAME = "materials"
 LAYER = "materials.usda"
@@ -803,9 +803,8 @@ def _author_refined_mesh(context: StageContext, prim: Usd.Prim, mesh: MeshData, 
     # authored faces, face-varying data and lineage follow the mesh's own orientation
     left_handed = geom.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
     # the corners (face-vertex indices) of each source triangle, as capture.py triangulates
-    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
+    corners = triangle_corner_indices(geom)
     winding = [0, 2, 1] if left_handed else [0, 1, 2]  # authored corner order <-> right-handed (an involution)
-    corners = corners[:, winding]
     carry = _Carry(refinement, mesh.triangle_faces[refinement.parent], corners, winding, len(counts))
 
     points = np.asarray(geom.GetPointsAttr().Get(), dtype=np.float64)
@@ -1195,14 +1194,6 @@ def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
     return _DiffuseMap(image, triangles, atlas.corner_uvs(), summary)
 
 
-def _fan_corners(geom: UsdGeom.Mesh) -> np.ndarray:
-    """(t, 3) int64 face-vertex (corner) index of each fan triangle's vertices, in the SceneMesh
-    corner order (capture.py's fan, left-handed meshes re-wound)."""
-    counts = np.asarray(geom.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
-    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
-    return corners[:, [0, 2, 1]] if geom.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded else corners
-
-
 def _texturable(context: StageContext, name: str, mesh_paths: list[str]) -> bool:
     """A per-triangle atlas is a faceVarying st only where every face is a triangle (a polygon's fan
     triangles share corners): else the cluster keeps its constant, with a warning."""
@@ -1240,7 +1231,7 @@ def _author_diffuse_map(context: StageContext, material: UsdShade.Material, surf
 def _author_albedo_st(prim: Usd.Prim, global_ids: np.ndarray, diffuse_map: _DiffuseMap) -> None:
     """primvars:relight:albedoSt (faceVarying texCoord2f): each corner's st in the diffuse map."""
     geom = UsdGeom.Mesh(prim)
-    corners = _fan_corners(geom)
+    corners = triangle_corner_indices(geom)
     position = np.full(int(max(global_ids.max(), diffuse_map.triangles.max())) + 1, -1, dtype=np.int64)
     position[diffuse_map.triangles] = np.arange(diffuse_map.triangles.size)
     st = np.zeros((int(corners.max()) + 1, 2), dtype=np.float32)

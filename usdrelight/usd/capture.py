@@ -168,6 +168,17 @@ def _triangulate(counts: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, n
     return triangles, face_of_triangle
 
 
+def triangle_corner_indices(mesh: UsdGeom.Mesh) -> np.ndarray:
+    """(t, 3) int64 face-vertex (corner) index of each fan triangle's vertices, in the order of the
+    triangles :func:`read_capture` reads (left-handed meshes re-wound right-handed): where a
+    triangle's faceVarying data lives."""
+    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
+    corners, _ = _triangulate(counts, np.arange(int(counts.sum()), dtype=np.int64))
+    if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
+        corners = corners[:, [0, 2, 1]]
+    return corners
+
+
 # ------------------------------------------------------------------------------------------------
 # checks
 # ------------------------------------------------------------------------------------------------
