@@ -109,10 +109,14 @@ def test_a_triangle_through_the_centre_is_skipped_not_a_crash():
 
 # ---- the registration with the rasterized position map and the occlusion cull --------------------
 
-def test_registration_is_the_same_rasterized_or_ray_cast(monkeypatch):
+@pytest.mark.parametrize("chunk_rows, threads", [(None, None), (8, 2), (8, 1)])
+def test_registration_is_the_same_rasterized_or_ray_cast(monkeypatch, chunk_rows, threads):
     """The sample's morning probe (true pose), 512 x 256: the rasterized position map and the
     occlusion candidates change nothing but float32 -> float64 rounding, and most reflected
-    segments need no occlusion ray."""
+    segments need no occlusion ray. Also with short chunks (32 of them), on two threads and on one."""
+    if chunk_rows is not None:
+        monkeypatch.setattr(probe_registration, "PIPELINE_CHUNK_PIXELS", 512 * chunk_rows)
+        monkeypatch.setattr(probe_registration, "PIPELINE_THREADS", threads)
     probe, scene = true_probe_view(SAMPLE, "morning", 256)
     caster = RayCaster(scene)
     maps = {}

@@ -93,7 +93,7 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
     truth = scoring.load_truth(processed_room)
     for name, entry in figures.items():
         if not isinstance(entry, dict) or "history" not in entry:
-            continue  # not a cluster: rerender_error, iteration_stop, unusable_views
+            continue  # not a cluster: fit_residual, iteration_stop, unusable_views
         history = np.asarray(entry["history"])
         assert np.allclose(history[0], 0.5)
         material = reference.GetDefaultPrim().GetChild("RelightMaterials").GetChild(name)

@@ -279,7 +279,12 @@ class _PositionMapRaster:
 
     One thread, before the workers start: the rasterizer is a Python loop over triangles, and run
     beside the workers (measured) it slows their numpy steps by more than it saves -- the two fight
-    over the GIL.
+    over the GIL. Also measured and dropped: the rasterizer as a *producer* of bands of 128 rows
+    (``closest_hits(rows=...)`` and ``occlusion_candidates(rows=...)``), the first task of the pool,
+    with the chunks of each band registered as soon as it is done. On 2 cores, 2048 x 1024, the
+    core took 0.408-0.428 s against 0.416-0.417 s this way, with 0.08 s more CPU: the second core
+    gains nothing, whatever the interpreter's switch interval (2e-4 to 5e-3 s). The two threaded
+    numpy steps also scale only 1.3x, as if the two cores shared one's execution units.
     """
 
     def __init__(self, candidates: np.ndarray | None, seconds: dict):

@@ -249,9 +249,15 @@ def run(context: StageContext) -> StageReport:
         report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
         report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s) kept, {stop['reason']}"
-                            + "; median relative error per estimated triangle of the re-rendered views: "
-                            + ", ".join(f"{Sdf.Path(path).name} {value:.3f}" for path, value in errors.items()))
-        report.figures["rerender_error"] = errors
+                            + "; fit residual (median |ΣÎ − ΣI| / ΣI per estimated triangle of the last renders, "
+                            "per-triangle albedos fitted to those pixels, so near 0 by construction; the "
+                            "coherent albedos' re-render is the relight stage's capture-condition score): "
+                            + ", ".join(f"{Sdf.Path(path).name} {value:.4f}" for path, value in errors.items()))
+        # Named for what it is: the last iteration renders the *per-triangle* albedos that E = ΣI / ΣÎ
+        # fitted to these very pixels, so this measures convergence, not the model. The re-render of
+        # the input views with the coherent (per-material) albedos, issue 5's "< 3 %", is what the
+        # relight stage scores for each capture condition (relight:score:*).
+        report.figures["fit_residual"] = errors
         report.figures["iteration_stop"] = stop
     for name, values in history.items():
         report.figures.setdefault(name, {})["history"] = [np.asarray(v).tolist() for v in values]
