@@ -402,3 +402,95 @@ def test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance(
     assert fit.observations == back.size
     assert np.median(fitted) < 0.05 and np.percentile(fitted, 90) < 0.10
     assert np.median(nearest) > 0.3
+
+
+def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
+    """radiance_field.fit_unseen_sky's compact source: the window room lit through its window by a
+    sun (a distant point source, E⊥ = 20) 12° up, which the probe above the window never saw, and a
+    dim sky (0.5 above the horizon, 1 below). The back wall's triangle radiances are exact (the
+    sun's lit share of each triangle by an analytic window test on a 24² quadrature, the sky by
+    view factors). The fit must put the sun within 0.5° and 5 % of its irradiance, and predict the
+    irradiance of 0.25 m squares of the wall (another tessellation) within 5 % (median). On the
+    5.6° grid alone the sun is lost: a cell bright enough to light its patch would light a wider,
+    blurred one, and the unlit triangles around it (lit by the dim sky only) weigh that
+    over-prediction relative to their own small irradiance (measured: the lit squares 99.6 % too
+    dark)."""
+    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, fit_unseen_sky,
+                                                    sky_visibility, subdivision_centroids)
+
+    high, low, sun_irradiance = 0.5, 1.0, 20.0
+    sun = np.array([0.25, 0.21, 1.0])
+    sun /= np.linalg.norm(sun)  # towards the sun, through the window from the back wall
+    scene = _window_room(back_wall_cells=(12, 9))
+    caster = RayCaster(scene)
+    depth = ROOM_MAX[2] - ROOM_MIN[2]
+
+    def irradiance_true(points):  # back-wall points (normal +z): sky by view factors, sun by the window test
+        split = np.clip(0.0, WINDOW_Y[0] - points[:, 1], WINDOW_Y[1] - points[:, 1])
+        a0, a1 = WINDOW_X[0] - points[:, 0], WINDOW_X[1] - points[:, 0]
+        b0, b1 = WINDOW_Y[0] - points[:, 1], WINDOW_Y[1] - points[:, 1]
+        sky = np.pi * (low * _parallel_rectangle_view_factor(a0, a1, b0, split, depth)
+                       + high * _parallel_rectangle_view_factor(a0, a1, split, b1, depth))
+        through = points[:, :2] + (ROOM_MAX[2] - points[:, 2])[:, None] / sun[2] * sun[:2]
+        lit = (through[:, 0] > WINDOW_X[0]) & (through[:, 0] < WINDOW_X[1]) & \
+            (through[:, 1] > WINDOW_Y[0]) & (through[:, 1] < WINDOW_Y[1])
+        return sky + sun_irradiance * sun[2] * lit
+
+    width, height = 256, 128
+    directions = latlong.latlong_grid_directions(width, height).reshape(-1, 3)
+    seen = ~caster.occluded(np.broadcast_to([0.0, 2.2, 0.0], directions.shape), directions, np.inf)
+    assert seen.any() and np.all(directions[seen, 1] < 0) and np.max(directions[seen] @ sun) < np.cos(np.radians(15))
+    sky_seen = np.repeat(np.where(seen, low, 0.0)[:, None], 3, axis=1).reshape(height, width, 3)
+    distant = DistantRadiance(sky_seen.astype(np.float32), seen.reshape(height, width))
+    back = np.flatnonzero(scene.mesh_of_triangle == scene.mesh_paths.index("/Room/Back"))
+    corners = scene.triangle_vertices[back]
+
+    def on_triangles(quadrature):
+        return (corners[:, None, 0] * (1 - quadrature.sum(1))[None, :, None]
+                + corners[:, None, 1] * quadrature[None, :, :1]
+                + corners[:, None, 2] * quadrature[None, :, 1:]).reshape(-1, 3) + [0.0, 0.0, 1e-4]
+
+    albedo = 0.5
+    exact = subdivision_centroids(24)
+    radiance = albedo / np.pi * irradiance_true(on_triangles(exact)).reshape(back.size, -1).mean(axis=1)
+    black_room = Atlas(np.zeros((4, 4, 3), np.float32), np.ones((4, 4), bool),
+                       np.full((scene.triangle_count, 3, 2), 0.5))
+    field = RadianceField(scene, caster, None, black_room, distant)
+    quadratures = [on_triangles(subdivision_centroids(n)) for n in (3, 8)]
+    groups = [np.repeat(np.arange(back.size), n * n) for n in (3, 8)]
+    normals = [np.tile([0.0, 0.0, 1.0], (len(p), 1)) for p in quadratures]
+    observed = (np.repeat(radiance[:, None], 3, axis=1), np.full((back.size, 3), albedo), scene.areas)
+    fit = fit_unseen_sky(field, quadratures[0], normals[0], groups[0], *observed, seed=1,
+                         source_quadrature=(quadratures[1], normals[1], groups[1]))
+    grid_only = fit_unseen_sky(field, quadratures[0], normals[0], groups[0], *observed, seed=1,
+                               compact_source=False)
+
+    # held out: the wall's 0.25 m squares, each the mean of 4 x 4 stratified points
+    u = (np.arange(4) + 0.5) / 4 * 0.25
+    cells = np.stack(np.meshgrid(np.arange(-2.0, 2.0, 0.25), np.arange(0.0, 3.0, 0.25)), -1).reshape(-1, 2)
+    offsets = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
+    squares = (cells[:, None] + offsets[None]).reshape(-1, 2)
+    held_out = np.column_stack([squares, np.full(len(squares), ROOM_MIN[2] + 1e-4)])
+    up = np.tile([0.0, 0.0, 1.0], (len(held_out), 1))
+    truth = irradiance_true(held_out).reshape(len(cells), -1).mean(axis=1)
+
+    def predicted(sky_fit):
+        pair_point, pair_pixel, weight = sky_visibility(caster, held_out, up, sky_fit.radiance.shape[1], coarse=True)
+        values = np.bincount(pair_point, weight * sky_fit.radiance.reshape(-1, 3)[pair_pixel, 0], len(held_out))
+        if sky_fit.source_direction is not None:
+            d = sky_fit.source_direction
+            lit = ~caster.occluded(held_out, np.broadcast_to(d, held_out.shape), np.inf, t_min=1e-4)
+            values += sky_fit.source_irradiance[0] * np.maximum(up @ d, 0.0) * lit
+        return values.reshape(len(cells), -1).mean(axis=1)
+
+    lit = truth > 0.05 * truth.max()
+    fitted = np.abs(predicted(fit)[lit] / truth[lit] - 1.0)
+    smeared = np.abs(predicted(grid_only)[lit] / truth[lit] - 1.0)
+    angle = np.degrees(np.arccos(np.clip(fit.source_direction @ sun, -1.0, 1.0)))
+    print(f"sun found {angle:.2f}° off, E⊥ {fit.source_irradiance[0]:.2f} (true {sun_irradiance}); held out: "
+          f"median {np.median(fitted):.3f} p90 {np.percentile(fitted, 90):.3f}; grid only median "
+          f"{np.median(smeared):.3f} p90 {np.percentile(smeared, 90):.3f}")
+    assert angle < 0.5
+    assert abs(fit.source_irradiance[0] / sun_irradiance - 1.0) < 0.05
+    assert np.median(fitted) < 0.05
+    assert grid_only.source_direction is None and np.median(smeared) > 0.15

@@ -198,6 +198,28 @@ def test_lightings_need_unique_names(tmp_path):
         lighting_usd.find_lightings(stage)
 
 
+def test_an_unseen_sun_renders_as_a_directional_light_of_its_irradiance():
+    """radiance_field.SkyFit's compact source goes to Mitsuba as bridge.directional_light (direction
+    towards the sun, irradiance E⊥ on a plane facing it): a Lambertian plane of albedo ρ tilted
+    by θ from the sun must reflect L = ρ E⊥ cos θ / π (the sign of the direction decides between
+    that and black)."""
+    import mitsuba as mi
+
+    bridge.select_variant()
+    towards_sun = np.array([0.3, 0.2, 1.0])
+    irradiance, albedo = np.array([2.0, 1.0, 0.5]), 0.6
+    scene = {"type": "scene", "integrator": {"type": "path", "max_depth": 2},
+             "plane": {"type": "rectangle", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb",
+                                                                                         "value": [albedo] * 3}}},
+             "sun": bridge.directional_light(towards_sun, irradiance),
+             "sensor": {"type": "perspective", "fov": 20.0,
+                        "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 3], target=[0, 0, 0], up=[0, 1, 0]),
+                        "film": {"type": "hdrfilm", "width": 8, "height": 8, "rfilter": {"type": "box"}}}}
+    image = bridge.render(scene, spp=4)
+    expected = albedo * irradiance * (towards_sun[2] / np.linalg.norm(towards_sun)) / np.pi
+    np.testing.assert_allclose(image.reshape(-1, 3).mean(axis=0), expected, rtol=0.01)
+
+
 # ---------------------------------------------------------------------------------------------
 # Fig. 13: virtual objects and a material edit over the result
 # ---------------------------------------------------------------------------------------------

@@ -356,6 +356,32 @@ SKY_FIT_SURFACE_SAMPLES = 512
 SKY_FIT_MIN_KNOWN = 0.8
 
 
+#: Compact source (a sun the grid smears, :func:`_compact_source_search`): coarse candidates (integration
+#: grid pixels) given a joint solve, per ranking; refinement levels (7 x 7 directions each, the
+#: step a third of the previous one, from a third of an integration pixel: 0.94°, 0.31°, 0.10°)
+#: and the candidates of each given a joint solve. It is kept when it lowers the cross-validated
+#: error by SKY_SOURCE_MIN_CV_GAIN, or, not raising it, lowers the fit's relative RMS residual by
+#: the share SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP. Measured (cross-validated
+#: error ratio, RMS before -> after): the sample's morning 0.75, 0.25 -> 0.10; its relighting probe
+#: 0.74, 0.096 -> 0.0996; seed 11's relighting probe 0.72, 0.102 -> 0.088 (all kept; the renders
+#: improve, README); evening 0.97 and night 1.005 (not kept); a smooth sky already fitted within
+#: 2 % RMS (tests/test_radiance.py's window room, random folds) 0.81, 0.023 -> 0.020: a spurious
+#: point that made the held-out wall's p90 error 8 % -> 15 %, rejected by both rules.
+SKY_SOURCE_CANDIDATES = 8
+SKY_SOURCE_REFINE_LEVELS = 3
+SKY_SOURCE_REFINE_SOLVES = 8
+SKY_SOURCE_MIN_CV_GAIN = 0.2
+SKY_SOURCE_MIN_GAIN = 0.1
+SKY_SOURCE_MIN_DROP = 0.02
+#: Subdivision of an observed triangle for the compact source's columns (8² points): a sun's window
+#: patch has sharp edges across the triangles, and a 3² quadrature's error in a triangle's lit share
+#: biases the amplitude (relative residuals weigh an over-predicted dim triangle more than an
+#: under-predicted bright one).
+SKY_SOURCE_SUBDIVISION = 8
+#: A row whose points the kept source lights in a share within (this, 1 - this) is an edge row.
+SKY_SOURCE_EDGE = 0.05
+
+
 @dataclass
 class SkyFit:
     """The distant radiance in every direction: seen pixels as the sphere saw them, the rest fitted."""
@@ -366,6 +392,11 @@ class SkyFit:
     weights: tuple[float, float]  # the chosen (smoothness, ridge) (nan: no observations, smooth extension)
     residual: float  # relative RMS of (fitted - observed) irradiance over the observations
     residual_nearest: float  # the same with the nearest-seen extrapolation (filled_distant_map)
+    # a compact source (the sun) in the unseen directions, not part of ``radiance`` (rendered as a
+    # directional light, relight.lighting_scene): its direction (3,) unit, towards it (None: none
+    # kept), and its irradiance E⊥ (3,) on a plane facing it (radiance · sr)
+    source_direction: np.ndarray | None = None
+    source_irradiance: np.ndarray | None = None
 
 
 def _bilinear_operator(width: int, grid_width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -441,11 +472,128 @@ def _nonnegative_solve(q: np.ndarray, c: np.ndarray, free: np.ndarray | None = N
     return np.maximum(x, 0.0)
 
 
+def _tangent_frame(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    tangent = np.cross(direction, helper)
+    tangent /= np.linalg.norm(tangent)
+    return tangent, np.cross(direction, tangent)
+
+
+def _source_columns(caster: RayCaster, points: np.ndarray, normals: np.ndarray, point_row: np.ndarray, row_count: int,
+                    directions: np.ndarray, share: bool = False) -> np.ndarray:
+    """(rows, m) Σ_x∈row max(0, n_x·d) V(x, d) of a distant point source in each direction d (one
+    occlusion query for every point and direction); ``share``: Σ_x∈row [n_x·d > 0] V(x, d) instead."""
+    cosine = normals @ directions.T
+    point_index, direction_index = np.nonzero(cosine > 0)
+    open_sky = ~caster.occluded(points[point_index], directions[direction_index], np.inf, t_min=1e-4)
+    columns = np.zeros((row_count, len(directions)))
+    np.add.at(columns, (point_row[point_index[open_sky]], direction_index[open_sky]),
+              1.0 if share else cosine[point_index[open_sky], direction_index[open_sky]])
+    return columns
+
+
+def _compact_source_search(caster, distant, points, normals, group, rows, per_patch, scale, point_index, pixel_index,
+                           weight, seen_fraction, fine_width, a_all, target_y, joint_system, quadrature=None):
+    """The direction d of a compact source (a sun) among the unseen distant directions, and its
+    column of the fit: a_g(d) = mean_x∈g max(0, n_x·d) V(x, d) / scale_g (its irradiance E⊥ on a plane
+    facing it is the unknown; irradiance at x is E⊥ max(0, n·d) V(x, d)).
+
+    A sun that the sphere did not see lights sharp window patches; a 5.6° grid cell, bilinear and
+    smoothed, spreads it over a wider patch and the cross-validated penalties shrink it (measured on
+    the sample's morning: 0.43 of 2.6 lum·sr within 10° of the sun recovered). Coarse: the integration
+    grid's unseen pixel centres (their columns come free with the design's visibility pairs), ranked
+    by a matched filter against the grid-only fit's residual and against the target, the best
+    :data:`SKY_SOURCE_CANDIDATES` of each given a joint solve (grid + source). Fine: 7 x 7 exact
+    directions around the best (ray cast on ``quadrature``'s points where given), ranked by the
+    matched filter with the grid held at the last solution, the best :data:`SKY_SOURCE_REFINE_SOLVES`
+    given a joint solve, the step divided by 3 per level. ``joint_system(column)``: the penalised
+    normal equations (luminance). All rows and points are arrays: no per-point Python loop.
+    returns : (direction (3,), column (rows,), lit share of each row's points (rows,)) or None when no
+        unseen direction reaches an observation
+    """
+    fine_height = fine_width // 2
+    n_active = a_all.shape[1]
+    row_of_patch = np.full(len(per_patch), -1)
+    row_of_patch[rows] = np.arange(rows.size)
+    pair_row = row_of_patch[group[point_index]]
+    keep = (pair_row >= 0) & (seen_fraction[pixel_index] < 0.5) & (weight > 0)
+    if not keep.any():
+        return None
+    normaliser = per_patch[rows] * scale
+    omega = latlong.latlong_pixel_solid_angles(fine_width, fine_height)[pixel_index[keep] // fine_width]
+    pixels, column_of = np.unique(pixel_index[keep], return_inverse=True)
+    coarse = np.zeros((rows.size, pixels.size))
+    np.add.at(coarse, (pair_row[keep], column_of), weight[keep] / omega)  # cos θ V at the pixel centre
+    coarse /= normaliser[:, None]
+
+    def joint(column, free=None):
+        q, linear = joint_system(column)
+        x = _nonnegative_solve(q, linear, free)
+        return x, float(np.sum((np.column_stack([a_all, column]) @ x - target_y) ** 2))
+
+    q, linear = joint_system(None)
+    grid_only = _nonnegative_solve(q, linear)
+    norms = np.maximum(np.einsum("ij,ij->j", coarse, coarse), 1e-300)
+    picks = []
+    for residual in (target_y - a_all @ grid_only, target_y):
+        gain = np.maximum(coarse.T @ residual, 0.0) ** 2 / norms
+        picks.extend(np.argsort(gain)[::-1][:SKY_SOURCE_CANDIDATES].tolist())
+    picks = np.unique(picks)
+    solved = [joint(coarse[:, k]) for k in picks]
+    best = int(np.argmin([error for _, error in solved]))
+    solution = solved[best][0]
+    pixel = pixels[picks[best]]
+    direction = latlong.latlong_pixels_to_directions(
+        np.array([[pixel % fine_width + 0.5, pixel // fine_width + 0.5]], dtype=np.float64), fine_width, fine_height,
+        up_axis=distant.up_axis)[0]
+    column = coarse[:, picks[best]]
+
+    if quadrature is not None:  # a denser quadrature of the same patches for the exact columns
+        points, normals, group = (np.asarray(a) for a in quadrature)
+    observed = row_of_patch[group] >= 0
+    observed_points, observed_normals = points[observed], normals[observed]
+    observed_row = row_of_patch[group[observed]]
+    normaliser = np.bincount(observed_row, minlength=rows.size) * scale
+    height, width = distant.valid.shape
+    step = (2.0 * np.pi / fine_width) / 3.0
+    offsets = np.arange(-3, 4) * 1.0
+    for _ in range(SKY_SOURCE_REFINE_LEVELS):
+        tangent, bitangent = _tangent_frame(direction)
+        u, v = np.meshgrid(np.tan(offsets * step), np.tan(offsets * step))
+        directions = direction + u.reshape(-1, 1) * tangent + v.reshape(-1, 1) * bitangent
+        directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+        on_map = latlong.directions_to_latlong_pixels(directions, width, height, up_axis=distant.up_axis)
+        seen = distant.valid[np.clip(on_map[:, 1].astype(np.int64), 0, height - 1),
+                             np.clip(on_map[:, 0].astype(np.int64), 0, width - 1)]
+        columns = _source_columns(caster, observed_points, observed_normals, observed_row, rows.size,
+                                  directions) / normaliser[:, None]
+        # the best candidates by a matched filter (the grid held at the last solution), then each
+        # given a joint solve (grid + source): the matched filter alone favours directions next to
+        # the last one (measured: 0.57° off the sun instead of 0.2°)
+        residual = target_y - a_all @ solution[:n_active]
+        dot = columns.T @ residual
+        squared = np.einsum("ij,ij->j", columns, columns)
+        usable = ~seen & (squared > 0)
+        gain = np.where(usable, np.maximum(dot, 0.0) ** 2 / np.maximum(squared, 1e-300), -np.inf)
+        errors = np.full(len(directions), np.inf)
+        for k in np.argsort(-gain)[:SKY_SOURCE_REFINE_SOLVES]:
+            if usable[k]:
+                errors[k] = joint(columns[:, k], solution > 0)[1]
+        k = int(np.argmin(errors))
+        if np.isfinite(errors[k]):
+            direction, column = directions[k], columns[:, k]
+        step /= 3.0
+    lit = _source_columns(caster, observed_points, observed_normals, observed_row, rows.size, direction[None],
+                          share=True)[:, 0] / np.maximum(np.bincount(observed_row, minlength=rows.size), 1)
+    return direction, column, lit
+
+
 def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray, group: np.ndarray,
                    radiance: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray, *,
                    fold: np.ndarray | None = None,
                    grid_width: int = SKY_FIT_GRID_WIDTH, integration_width: int = DISTANT_INTEGRATION_WIDTH,
-                   samples: int = SKY_FIT_SURFACE_SAMPLES, seed: int = 0) -> SkyFit:
+                   samples: int = SKY_FIT_SURFACE_SAMPLES, seed: int = 0, compact_source: bool = True,
+                   source_quadrature: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> SkyFit:
     """The distant radiance in the directions the sphere did not see as distant, from the diffuse
     surfaces of known albedo that it saw lit (paper section 4.4: the probe's radiance back-projected
     onto the geometry; section 5.2.1: eq. 2 read the other way round).
@@ -478,12 +626,33 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     no observed point sees minimise the same penalties with the fitted cells given (the harmonic
     extension, decaying towards 0 with the ridge): no unbounded extrapolation.
 
+    A sun the sphere did not see is a compact source the grid cannot hold: spread over a 5.6° cell,
+    bilinear and smoothed, its sharp window patch blurs and the cross-validated penalties shrink it
+    (the sample's morning: 0.43 of the 2.6 lum·sr within 10° of the sun kept, the sun-lit back-wall
+    triangles rendered 82 % too dark, the room's bounce lost with it). With ``compact_source`` the
+    model gets one more unknown, a distant point source of irradiance E⊥ ≥ 0 in a direction d
+    among the unseen ones, unpenalised:
+
+        Σ_k A_gk s_k + E⊥ a_g(d) = π L_g / ρ_g − mean_x∈g [E_s(x) + E_seen(x)],
+        a_g(d) = mean_x∈g max(0, n_x·d) V(x, d)
+
+    d by a coarse-to-fine search (:func:`_compact_source_search`, exact ray-cast visibility, on
+    ``source_quadrature``'s denser points where given). It is kept when it lowers the
+    leave-one-plane-out error by :data:`SKY_SOURCE_MIN_CV_GAIN`, or, not raising it, lowers the fit's
+    relative RMS residual by :data:`SKY_SOURCE_MIN_GAIN` of it and by :data:`SKY_SOURCE_MIN_DROP`:
+    the plane cross-validation alone may not vouch for a sun that lights one plane only (held out,
+    no other plane predicts it, with or without the source). Rows it lights in part are left out
+    of the final solve (below).
+    Mitsuba renders it as a ``directional`` light (relight.lighting_scene), not as a texel of the map.
+
     field : the lighting's radiance (atlas for E_s; ``field.distant``: the seen distant radiance)
     points, normals : (n, 3) sample points on the observed patches (just off the surface) and their
         normals on the side the sphere saw; group : (n,) int, the patch of each point, in [0, g)
     radiance : (g, 3) mean back-projected radiance of each patch; albedo : (g, 3) its albedo as rendered
     triangle_power : (T,) importance of each triangle as a light for E_s (:func:`irradiance_importance`)
     fold : (g,) int, the cross-validation group of each patch (e.g. its plane); None: K random folds
+    compact_source : also fit a distant point source (above); source_quadrature : (points, normals,
+        group) a denser quadrature of the same patches for its columns (default: ``points``)
     returns : SkyFit on ``field.distant``'s grid
     """
     distant = field.distant
@@ -590,30 +759,88 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     def penalty(weights: tuple[float, float]) -> np.ndarray:
         return data_scale * (weights[0] * regular + (weights[1] + 1e-9) * identity)
 
+    def system(a, target, weights, column, anchor):
+        """Normal equations of the penalised problem; ``column``: the compact source's (unpenalised)."""
+        if column is None:
+            return a.T @ a + penalty(weights), a.T @ target + data_scale * weights[0] * anchor
+        full = np.column_stack([a, column])
+        q, linear = full.T @ full, full.T @ target
+        q[:n_active, :n_active] += penalty(weights)
+        q[-1, -1] += 1e-9 * data_scale
+        linear[:n_active] += data_scale * weights[0] * anchor
+        return q, linear
+
+    def design_with(a, column):
+        return a if column is None else np.column_stack([a, column])
+
     candidates = [(smoothness, ridge) for smoothness in SKY_FIT_SMOOTHNESS for ridge in SKY_FIT_RIDGE]
+    source_direction, source_irradiance, source_column = None, np.zeros(3), None
     if rows.size and np.any(a_all):
         # cross-validation on the luminance (one solve per fold and weight pair instead of three)
         groups = np.asarray(fold)[rows] if fold is not None else None
         if groups is None or np.unique(groups).size < 2:
             groups = np.arange(rows.size) % SKY_FIT_FOLDS
         target_y, anchor_y = target_w @ luminance, anchor_term @ luminance
-        errors, starts = [], {}
-        for weights in candidates:
-            q_penalty = penalty(weights)
-            linear = data_scale * weights[0] * anchor_y
-            start = starts[weights] = _nonnegative_solve(a_all.T @ a_all + q_penalty, a_all.T @ target_y + linear) > 0
+
+        def cross_validation(weights, column):
+            q, linear = system(a_all, target_y, weights, column, anchor_y)
+            start = _nonnegative_solve(q, linear) > 0
             squared = 0.0
             for held_out in np.unique(groups):
                 held = groups == held_out
-                a = a_all[~held]
-                sky_y = _nonnegative_solve(a.T @ a + q_penalty, a.T @ target_y[~held] + linear, start)
-                squared += float(np.sum((a_all[held] @ sky_y - target_y[held]) ** 2))
-            errors.append(squared)
-        chosen = candidates[int(np.argmin(errors))]
-        q = a_all.T @ a_all + penalty(chosen)
-        linear = a_all.T @ target_w + data_scale * chosen[0] * anchor_term  # (active, 3)
-        sky_active = np.stack([_nonnegative_solve(q, linear[:, c], starts[chosen]) for c in range(3)], axis=1)
-        residual = float(np.sqrt(np.mean(((a_all @ sky_active - target_w) @ luminance) ** 2)))
+                q, linear = system(a_all[~held], target_y[~held], weights,
+                                   None if column is None else column[~held], anchor_y)
+                x = _nonnegative_solve(q, linear, start)
+                squared += float(np.sum((design_with(a_all[held], None if column is None else column[held]) @ x
+                                         - target_y[held]) ** 2))
+            return squared, start
+
+        scored = [cross_validation(weights, None) for weights in candidates]
+        best = int(np.argmin([error for error, _ in scored]))
+        chosen, start = candidates[best], scored[best][1]
+        if compact_source:
+            # a compact source (the sun) the grid smears: its direction by a coarse-to-fine search,
+            # kept where the held-out planes are predicted no worse and the residual drops enough
+            search = _compact_source_search(
+                field.caster, distant, points, normals, group, rows, per_patch, scale, point_index, pixel_index,
+                weight, seen_fraction, fine_width, a_all, target_y, lambda column: system(
+                    a_all, target_y, chosen, column, anchor_y), source_quadrature)
+            if search is not None:
+                direction, column, lit_share = search
+                with_source = [cross_validation(weights, column) for weights in candidates]
+                best_source = int(np.argmin([error for error, _ in with_source]))
+
+                def fitted_residual(weights, column, free):
+                    q, linear = system(a_all, target_y, weights, column, anchor_y)
+                    x = _nonnegative_solve(q, linear, free)
+                    return float(np.sum((design_with(a_all, column) @ x - target_y) ** 2))
+
+                # RMS of the relative residual without and with the source
+                before = np.sqrt(fitted_residual(chosen, None, start) / rows.size)
+                after = np.sqrt(fitted_residual(candidates[best_source], column, with_source[best_source][1])
+                                / rows.size)
+                validated = with_source[best_source][0] <= (1.0 - SKY_SOURCE_MIN_CV_GAIN) * scored[best][0]
+                explains = with_source[best_source][0] <= scored[best][0] and \
+                    after <= (1.0 - SKY_SOURCE_MIN_GAIN) * before and before - after >= SKY_SOURCE_MIN_DROP
+                if validated or explains:
+                    chosen, start = candidates[best_source], with_source[best_source][1]
+                    source_direction, source_column = direction, column
+        whole = np.ones(rows.size, dtype=bool)
+        if source_column is not None:
+            # rows the source lights in part hinge on where its patch's edge falls (0.2° of d moves
+            # it 1.2 cm at 3.5 m; the sun's disk and glow soften it): left out of the final solve.
+            # Measured on the morning: the sun-lit triangles' predicted irradiance 5 % low with them
+            # (the over-predicted edge rows hold E⊥ down), E⊥ 2.13 -> 2.21 lum·sr (truth 2.25 within 0.5°)
+            edge = (lit_share > SKY_SOURCE_EDGE) & (lit_share < 1.0 - SKY_SOURCE_EDGE)
+            if np.any(~edge & (source_column > 0)):
+                whole = ~edge
+        q, linear = system(a_all[whole], target_w[whole], chosen, None if source_column is None
+                           else source_column[whole], anchor_term)  # (active [+1], 3)
+        solution = np.stack([_nonnegative_solve(q, linear[:, c], start) for c in range(3)], axis=1)
+        residual = float(np.sqrt(np.mean(((design_with(a_all, source_column) @ solution - target_w) @ luminance) ** 2)))
+        sky_active = solution[:n_active]
+        if source_column is not None:
+            source_irradiance = solution[n_active]
     else:  # nothing observed sees the unseen sky: the smooth continuation of the seen sky
         chosen, residual = (float("nan"), float("nan")), float("nan")
         sky_active = np.stack([_nonnegative_solve(regular + 1e-9 * identity, anchor_term[:, c])
@@ -636,7 +863,7 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     np.add.at(fitted, full_index, full_weight[:, None] * sky[full_coarse])
     result = np.where(distant.valid.reshape(-1, 1), distant.radiance.reshape(-1, 3), fitted)
     return SkyFit(result.reshape(height, width, 3).astype(np.float32), distant.valid.copy(), int(rows.size), chosen,
-                  residual, residual_nearest)
+                  residual, residual_nearest, source_direction, np.asarray(source_irradiance, dtype=np.float64))
 
 
 @dataclass
@@ -679,7 +906,9 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     ``subdivision``² sub-triangles.
 
     atlas : its ``known`` says which texels were measured (e.g. only the probe's own)
-    viewpoint : (3,) where the measurement was taken from (the sphere centre): normals face it
+    viewpoint : (3,) where the measurement was taken from (the sphere centre), or (len(triangles), 3)
+        one per triangle (a capture probe's texels measured by its input view were taken from the
+        camera); normals face it
     """
     rng = np.random.default_rng(seed)
     triangles = np.asarray(triangles, dtype=np.int64)
@@ -699,6 +928,8 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
               + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
     group = np.repeat(np.arange(chosen.size), len(quadrature))
     normals = scene.face_normals[chosen][group].copy()
-    normals[np.einsum("ij,ij->i", normals, np.asarray(viewpoint, dtype=np.float64) - points) < 0] *= -1.0
+    viewpoint = np.asarray(viewpoint, dtype=np.float64)
+    viewpoint = viewpoint[observed][group] if viewpoint.ndim == 2 else viewpoint
+    normals[np.einsum("ij,ij->i", normals, viewpoint - points) < 0] *= -1.0
     offset = 1e-4 * max(scene.scale, 1.0)
     return SurfaceObservations(points + offset * normals, normals, group, mean[observed], chosen)

@@ -1006,6 +1006,18 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
             "sampling_weight": float(sampling_weight)}
 
 
+def directional_light(direction_to_light, irradiance) -> dict:
+    """A distant point source (the sun) as Mitsuba's ``directional`` emitter.
+
+    direction_to_light : (3,) world (stage axes, as the scene's meshes), from the scene towards it
+    irradiance : (3,) linear RGB irradiance on a plane facing it (radiance integrated over its solid angle)
+    """
+    direction = np.asarray(direction_to_light, dtype=np.float64)
+    direction = direction / np.linalg.norm(direction)
+    return {"type": "directional", "direction": [float(c) for c in -direction],
+            "irradiance": {"type": "rgb", "value": [float(c) for c in np.asarray(irradiance, dtype=np.float64)]}}
+
+
 # =============================================================================================
 # scenes
 # =============================================================================================

@@ -6,7 +6,8 @@ Shared by the relight stage (which renders every input view under every lighting
 * Probe lighting: ``bridge.build_scene(lights=<probe>)`` with the *neutral* triangles (every
   triangle not marked ``estimate``) as black emitters textured with the probe's back-projected
   radiance, and the probe's distant radiance as the environment: as the sphere saw it, and in the
-  directions it did not see fitted to the estimated surfaces it saw lit (:func:`unseen_sky`). Estimated surfaces render with the Material the materials
+  directions it did not see fitted to the estimated surfaces it saw lit (:func:`unseen_sky`; a sun
+  among them as a ``directional`` light). Estimated surfaces render with the Material the materials
   stage bound (the coherent albedo of their cluster, section 5.2.2); virtual objects and material
   edits in stronger layers render with their own materials.
 * Rig lighting: ``bridge.build_scene(lights="usdlux", light_roots=[<rig>])``: the rig's UsdLux
@@ -65,46 +66,82 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
     the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
 
-    Observations: the estimated triangles the *sphere* measured (atlas texels of source probe; a
-    capture probe's atlas also holds its view's texels, left out so that every probe lighting is
-    fitted alike), their albedo as rendered (the materials stage's coherent estimate). Surface
-    irradiance: every surface's atlas radiance (unknown texels filled, as rendered).
+    Observations: the estimated triangles whose radiance the lighting's atlas measured, their albedo
+    as rendered (the materials stage's coherent estimate). For a capture probe (``relight:usage =
+    estimate``) that is the sphere's texels and, where the sphere did not see the surface, its input
+    view's: section 5.2.1 takes a point's radiance "from either I_i (when visible in I_i) or LL_i",
+    and both are measurements of the same lighting. A relighting probe's atlas never holds view
+    texels (the radiance stage does not fill from the comparison photograph I_r), and they are
+    excluded here all the same: I_r must not enter any fit, or the score would measure the photo
+    against itself. Surface irradiance: every surface's atlas radiance (unknown texels filled, as
+    rendered).
     """
-    from usdrelight.geometry.backprojection import SOURCE_PROBE
-    from usdrelight.geometry.radiance_field import (LUMINANCE, Atlas, RadianceField, fit_unseen_sky,
-                                                    surface_observations)
+    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_VIEW
+    from usdrelight.geometry.radiance_field import (LUMINANCE, SKY_SOURCE_SUBDIVISION, Atlas, RadianceField,
+                                                    fit_unseen_sky, subdivision_centroids, surface_observations)
     from usdrelight.geometry.raycast import RayCaster
     from usdrelight.geometry.scene_mesh import SceneMesh, planes
     from usdrelight.usd.capture import read_capture, world_pose
 
-    scene = SceneMesh.from_capture(read_capture(stage))
+    capture = read_capture(stage)
+    scene = SceneMesh.from_capture(capture)
     measured = bridge.radiance_atlas(stage, probe_path)
     atlas = measured.atlas
-    probe_only = Atlas(atlas.radiance, measured.source == SOURCE_PROBE, atlas.corner_st)
+    probe = next((p for p in capture.probes if p.path == str(probe_path)), None)
+    capture_probe = probe is not None and probe.usage == tokens.USAGE_ESTIMATE and probe.input_view is not None
+    observed_sources = (SOURCE_PROBE, SOURCE_VIEW) if capture_probe else (SOURCE_PROBE,)
+    measured_only = Atlas(atlas.radiance, np.isin(measured.source, observed_sources), atlas.corner_st)
     estimated = np.flatnonzero(bridge.estimated_triangles(stage))
-    sphere_center = world_pose(stage.GetPrimAtPath(probe_path))[1]
-    observations = surface_observations(scene, probe_only, estimated, sphere_center, seed=seed)
+    viewpoint = np.tile(world_pose(stage.GetPrimAtPath(probe_path))[1], (estimated.size, 1))
+    if capture_probe:
+        # a triangle measured mostly by the view was seen from the camera: its normal faces the camera
+        # (the sphere may lie behind its plane, e.g. the box's front face with the probe behind it)
+        view = next(v for v in capture.views if v.path == probe.input_view)
+        by_probe = Atlas((measured.source == SOURCE_PROBE).astype(np.float32)[..., None],
+                         np.ones(measured.source.shape, dtype=bool), atlas.corner_st)
+        quadrature = subdivision_centroids(3)
+        share, _ = by_probe.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
+        mostly_view = share[:, 0].reshape(estimated.size, -1).mean(axis=1) < 0.5
+        viewpoint[mostly_view] = view.camera.camera_center
+    observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed)
+    # the same patches (same seed, same look-ups) on a denser quadrature, for the compact source's
+    # sharp window patch (radiance_field.SKY_SOURCE_SUBDIVISION)
+    dense = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed,
+                                 subdivision=SKY_SOURCE_SUBDIVISION)
+    assert np.array_equal(dense.triangle, observations.triangle)
     power = np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas
     field = RadianceField(scene, RayCaster(scene), None, atlas, bridge.seen_distant_radiance(stage, probe_path))
     fold = planes(scene)[observations.triangle]
     return fit_unseen_sky(field, observations.points, observations.normals, observations.group,
                           observations.radiance, bridge.diffuse_albedo(stage)[observations.triangle],
-                          np.maximum(power, 0.0), fold=fold, seed=seed)
+                          np.maximum(power, 0.0), fold=fold, seed=seed,
+                          source_quadrature=(dense.points, dense.normals, dense.group))
 
 
 def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
-                   environment: np.ndarray | None = None) -> dict:
+                   environment=None) -> dict:
     """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``.
 
-    environment : a probe lighting's distant radiance (lat-long), e.g. :func:`unseen_sky`'s; None:
+    environment : a probe lighting's distant radiance: :func:`unseen_sky`'s SkyFit (its map, and its
+        compact source, if it kept one, as a directional light), or an (H, W, 3) lat-long map; None:
         the nearest-seen extrapolation (radiance_field.filled_distant_map)
     """
+    from usdrelight.geometry.radiance_field import SkyFit
+
     bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
     if lighting.kind == tokens.LIGHTING_KIND_PROBE:
+        source = None
+        if isinstance(environment, SkyFit):
+            if environment.source_direction is not None and np.any(environment.source_irradiance > 0):
+                source = bridge.directional_light(environment.source_direction, environment.source_irradiance)
+            environment = environment.radiance
         neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
-        return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
-                                  emitter_triangles=neutral, fill_unseen_sky=True, environment=environment)
+        scene = bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
+                                   emitter_triangles=neutral, fill_unseen_sky=True, environment=environment)
+        if source is not None:
+            scene["unseen_sky_source"] = source
+        return scene
     return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux",
                               light_roots=[lighting.source])
 
@@ -134,8 +171,8 @@ UNSEEN_SKY_METHODS = ("fit", "nearest")
 
 
 def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = "fit", seed: int = 0):
-    """(environment (H, W, 3) or None, SkyFit or None) of a lighting for :func:`lighting_scene`:
-    None for a rig, and with ``method = "nearest"``."""
+    """(environment or None, SkyFit or None) of a lighting for :func:`lighting_scene`: None for a
+    rig, and with ``method = "nearest"``; the environment is the SkyFit (its map and compact source)."""
     if method not in UNSEEN_SKY_METHODS:
         raise InputError(f"unknown unseen-sky method {method!r}", where="relight.unseen_sky",
                          fix="use one of " + ", ".join(repr(m) for m in UNSEEN_SKY_METHODS))
@@ -143,12 +180,12 @@ def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = 
         return None, None
     check_lighting(stage, lighting)
     fit = unseen_sky(stage, lighting.source, seed=seed)
-    return fit.radiance, fit
+    return fit, fit
 
 
 def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
                     seed: int = 0, progress: Callable[[str], None] | None = None, *,
-                    environment: np.ndarray | None = None):
+                    environment=None):
     """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second).
 
     Triangle ids: global capture ids, -1 background, :data:`bridge.VIRTUAL_ID` virtual objects.

@@ -70,7 +70,7 @@ def run(context: StageContext) -> StageReport:
         environment, sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
                                                         seed=int(context.parameters["seed"]))
         if sky is not None:
-            report.lines.append(_sky_line(lighting, sky))
+            report.lines.append(_sky_line(lighting, sky, UsdGeom.GetStageUpAxis(stage)))
         for view in views:
             scored = lighting.input_view == view.path
             spp = int(context.parameters["score_spp" if scored else "spp"])
@@ -91,6 +91,9 @@ def run(context: StageContext) -> StageReport:
             renders[lighting.name].append(entry)
         report.figures[lighting.name] = {"kind": lighting.kind, "source": lighting.source,
                                          "renders": [_figures(entry) for entry in renders[lighting.name]]}
+        if sky is not None and sky.source_direction is not None:  # the fitted sun (radiance_field.fit_unseen_sky)
+            report.figures[lighting.name]["unseen_sun"] = {"direction": sky.source_direction.tolist(),
+                                                           "irradiance": sky.source_irradiance.tolist()}
         rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
         report.lines.append(f"lighting '{lighting.name}' ({lighting.kind} {lighting.source}): {len(views)} view(s), "
                             f"{np.median(rates) / 1e6:.2f} M samples/s")
@@ -173,13 +176,20 @@ def _figures(entry: dict) -> dict:
     return figures
 
 
-def _sky_line(lighting, sky) -> str:
+def _sky_line(lighting, sky, up_axis: str) -> str:
     if sky.observations == 0 or not np.isfinite(sky.weights[0]):
         return (f"lighting '{lighting.name}': no estimated surface the probe saw is lit by its unseen sky: the seen "
                 "sky is continued smoothly")
-    return (f"lighting '{lighting.name}': unseen sky fitted to {sky.observations} estimated triangles the probe saw "
-            f"(relative RMS irradiance residual {sky.residual:.1%}; nearest-seen extrapolation "
+    line = (f"lighting '{lighting.name}': unseen sky fitted to {sky.observations} estimated triangles the lighting "
+            f"measured (relative RMS irradiance residual {sky.residual:.1%}; nearest-seen extrapolation "
             f"{sky.residual_nearest:.1%}; smoothness {sky.weights[0]:g}, ridge {sky.weights[1]:g})")
+    if sky.source_direction is not None:
+        up = np.array([0.0, 0.0, 1.0]) if up_axis == "Z" else np.array([0.0, 1.0, 0.0])
+        elevation = float(np.degrees(np.arcsin(np.clip(np.dot(sky.source_direction, up), -1.0, 1.0))))
+        line += (f"; and a compact source the sphere did not see (a sun) towards {np.round(sky.source_direction, 3).tolist()} "
+                 f"(world; {elevation:.1f}° above the horizon), irradiance "
+                 f"{np.round(sky.source_irradiance, 3).tolist()} on a plane facing it, rendered as a directional light")
+    return line
 
 
 def _score_line(lighting, view_path: str, entry: dict) -> str:
