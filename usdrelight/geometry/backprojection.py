@@ -77,7 +77,6 @@ class Backprojection:
     known_fraction: float  # fraction of texels with a known radiance
     filled_radiance: np.ndarray | None = None  # (h, w, 3) float32: radiance, unknown texels filled
     filled_valid: np.ndarray | None = None  # (h, w) bool: known or filled
-    triangle_filled_radiance: np.ndarray | None = None  # (T, 3) float32: known mean, else filled (NaN: none)
 
 
 def texel_world_sizes(scene: SceneMesh, sphere_center: np.ndarray, outline_radius_pixels: float,
@@ -118,12 +117,13 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     triangle_radiance = _mean_per_triangle(triangle[known], values[known], scene.triangle_count)
     triangle_source = _majority_source(triangle, source, scene.triangle_count)
     radiance = radiance.reshape(atlas.height, atlas.width, 3)
-    filled, filled_valid, triangle_filled = fill_unknown(scene, atlas.texel_triangle, atlas.texel_barycentric, radiance,
-                                                         source_image.reshape(atlas.height, atlas.width) != SOURCE_UNKNOWN,
-                                                         triangle_radiance)
+    # (consumers read a never-seen triangle's fill from the atlas, filled.R/G/B/A; the proxies'
+    # relight:radiance primvar holds measured means only)
+    filled, filled_valid, _ = fill_unknown(scene, atlas.texel_triangle, atlas.texel_barycentric, radiance,
+                                           source_image.reshape(atlas.height, atlas.width) != SOURCE_UNKNOWN,
+                                           triangle_radiance)
     return Backprojection(atlas, radiance, source_image.reshape(atlas.height, atlas.width), triangle_radiance,
-                          triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid,
-                          triangle_filled)
+                          triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid)
 
 
 def atlas_values(channels, *, filled: bool = True) -> tuple[np.ndarray, np.ndarray]:
