@@ -140,11 +140,17 @@ def cosine_hemisphere(normals: np.ndarray, samples: int, rng: np.random.Generato
     radius = np.sqrt(u1)
     phi = 2.0 * np.pi * u2
     local = np.stack([radius * np.cos(phi), radius * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u1))], axis=-1)
+    tangent, bitangent = tangent_frames(normals)
+    return (local[..., :1] * tangent[:, None] + local[..., 1:2] * bitangent[:, None] + local[..., 2:] * normals[:, None])
+
+
+def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit tangent and bitangent (n, 3) of each unit normal (n, 3): (tangent, bitangent, normal)
+    is a right-handed orthonormal frame."""
     helper = np.where(np.abs(normals[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     tangent = np.cross(normals, helper)
     tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
-    bitangent = np.cross(normals, tangent)
-    return (local[..., :1] * tangent[:, None] + local[..., 1:2] * bitangent[:, None] + local[..., 2:] * normals[:, None])
+    return tangent, np.cross(normals, tangent)
 
 
 def irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray, *,
@@ -472,13 +478,6 @@ def _nonnegative_solve(q: np.ndarray, c: np.ndarray, free: np.ndarray | None = N
     return np.maximum(x, 0.0)
 
 
-def _tangent_frame(direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    helper = np.array([1.0, 0.0, 0.0]) if abs(direction[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    tangent = np.cross(direction, helper)
-    tangent /= np.linalg.norm(tangent)
-    return tangent, np.cross(direction, tangent)
-
-
 def _source_columns(caster: RayCaster, points: np.ndarray, normals: np.ndarray, point_row: np.ndarray, row_count: int,
                     directions: np.ndarray, share: bool = False) -> np.ndarray:
     """(rows, m) Σ_x∈row max(0, n_x·d) V(x, d) of a distant point source in each direction d (one
@@ -558,7 +557,7 @@ def _compact_source_search(caster, distant, points, normals, group, rows, per_pa
     step = (2.0 * np.pi / fine_width) / 3.0
     offsets = np.arange(-3, 4) * 1.0
     for _ in range(SKY_SOURCE_REFINE_LEVELS):
-        tangent, bitangent = _tangent_frame(direction)
+        tangent, bitangent = (axis[0] for axis in tangent_frames(direction[None]))
         u, v = np.meshgrid(np.tan(offsets * step), np.tan(offsets * step))
         directions = direction + u.reshape(-1, 1) * tangent + v.reshape(-1, 1) * bitangent
         directions /= np.linalg.norm(directions, axis=1, keepdims=True)

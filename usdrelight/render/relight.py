@@ -108,7 +108,8 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     # sharp window patch (radiance_field.SKY_SOURCE_SUBDIVISION)
     dense = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed,
                                  subdivision=SKY_SOURCE_SUBDIVISION)
-    assert np.array_equal(dense.triangle, observations.triangle)
+    if not np.array_equal(dense.triangle, observations.triangle):  # the groups must be the same patches
+        raise RuntimeError("unseen_sky: the dense quadrature observed other triangles than the fit's")
     power = np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas
     field = RadianceField(scene, RayCaster(scene), None, atlas, bridge.seen_distant_radiance(stage, probe_path))
     fold = planes(scene)[observations.triangle]
@@ -171,16 +172,15 @@ UNSEEN_SKY_METHODS = ("fit", "nearest")
 
 
 def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = "fit", seed: int = 0):
-    """(environment or None, SkyFit or None) of a lighting for :func:`lighting_scene`: None for a
-    rig, and with ``method = "nearest"``; the environment is the SkyFit (its map and compact source)."""
+    """The SkyFit of a probe lighting (its map and compact source), the ``environment`` of
+    :func:`lighting_scene`; None for a rig, and with ``method = "nearest"``."""
     if method not in UNSEEN_SKY_METHODS:
         raise InputError(f"unknown unseen-sky method {method!r}", where="relight.unseen_sky",
                          fix="use one of " + ", ".join(repr(m) for m in UNSEEN_SKY_METHODS))
     if lighting.kind != tokens.LIGHTING_KIND_PROBE or method == "nearest":
-        return None, None
+        return None
     check_lighting(stage, lighting)
-    fit = unseen_sky(stage, lighting.source, seed=seed)
-    return fit, fit
+    return unseen_sky(stage, lighting.source, seed=seed)
 
 
 def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
@@ -249,7 +249,7 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
         if progress is not None:
             progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
                      f"{width}x{height} @ {spp} spp")
-        environment, _ = lighting_environment(stage, lighting, seed=int(seed))
+        environment = lighting_environment(stage, lighting, seed=int(seed))
         image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height), int(spp),
                                                          int(seed), progress, environment=environment)
     out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -67,8 +67,8 @@ def run(context: StageContext) -> StageReport:
     renders: dict[str, list[dict]] = {}
     for number, lighting in enumerate(lightings, 1):
         renders[lighting.name] = []
-        environment, sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
-                                                        seed=int(context.parameters["seed"]))
+        sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
+                                           seed=int(context.parameters["seed"]))
         if sky is not None:
             report.lines.append(_sky_line(lighting, sky, UsdGeom.GetStageUpAxis(stage)))
         for view in views:
@@ -79,7 +79,7 @@ def run(context: StageContext) -> StageReport:
                              f"{width}x{height} @ {spp} spp")
             image, ids, samples_per_second = relight.render_lighting(
                 stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
-                progress=context.progress, environment=environment)
+                progress=context.progress, environment=sky)
             entry = {"view": view.path, "spp": spp, "resolution": (width, height),
                      "samples_per_second": samples_per_second}
             photo = _photo(view, width, height) if scored else None
