@@ -73,6 +73,34 @@ def test_closest_hits_match_brute_force_rays(up_axis):
         assert np.count_nonzero(triangle == index) == np.count_nonzero(triangle_true == index), name
 
 
+@pytest.mark.parametrize("width, height", [(250, 131), (97, 40)])
+def test_maps_of_partial_tiles_and_bands_of_rows_match_brute_force(width, height, monkeypatch):
+    """Map sizes that are not whole tiles (latlong_raster.TILE_ROWS x TILE_COLUMNS: the padded
+    tiles are cropped), a band of rows (the rest of the output left untouched), one thread."""
+    scene, center = _soup_scene()
+    t_true, triangle_true, edge = _brute_force(scene, center, "Y", t_min=0.05, width=width, height=height)
+    rasterizer = LatlongRasterizer(width, height)
+    triangles = rasterizer.triangles(scene.triangle_vertices, center)
+    t, triangle = rasterizer.closest_hits(triangles, t_min=0.05)
+    clear = ~(np.isfinite(edge) & (edge < EDGE_TIE))
+    assert not ((triangle != triangle_true) & clear).any()
+    same = (triangle == triangle_true) & (triangle >= 0)
+    np.testing.assert_allclose(t[same], t_true[same], rtol=DISTANCE_RTOL)
+    band = (height // 3, height - 7)
+    t_band, triangle_band = np.full((height, width), -2.0), np.full((height, width), -2, dtype=np.int64)
+    rasterizer.closest_hits(triangles, t_min=0.05, out=(t_band, triangle_band), rows=band)
+    rows = slice(*band)
+    np.testing.assert_array_equal(t_band[rows], t[rows])
+    np.testing.assert_array_equal(triangle_band[rows], triangle[rows])
+    outside = np.ones(height, dtype=bool)
+    outside[rows] = False
+    assert (t_band[outside] == -2.0).all() and (triangle_band[outside] == -2).all()
+    monkeypatch.setattr(latlong_raster, "RASTER_THREADS", 1)  # the threads own disjoint tiles: same bits
+    t_one, triangle_one = rasterizer.closest_hits(triangles, t_min=0.05)
+    np.testing.assert_array_equal(t_one, t)
+    np.testing.assert_array_equal(triangle_one, triangle)
+
+
 def test_t_min_ignores_hits_inside_it():
     scene, center = _soup_scene()
     rasterizer = LatlongRasterizer(WIDTH, HEIGHT)

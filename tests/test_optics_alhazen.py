@@ -243,6 +243,40 @@ def test_near_the_visibility_limit_halley_matches_the_exact_visibility_and_the_q
     np.testing.assert_allclose(theta[clear], theta_aberth[clear], atol=1e-12)
 
 
+def test_the_single_precision_solve_keeps_the_decisions_and_reflects_within_its_tolerance():
+    """solve_plane_cosines(single=True), the lat-long registration's solve: the same valid points as
+    the float64 solve (visibility stays float64; uncertified points take the float64 fallback), θ
+    within 1e-6 rad, and the reflected ray within SINGLE_MISS_TOLERANCE·|p − S| of p -- over the
+    whole domain, near-sphere points and cameras (ρ, c down to 1.01) and the visibility limit."""
+    rng = np.random.default_rng(24)
+    n = 60_000
+    c = np.concatenate([rng.uniform(1.5, 50.0, n // 2), rng.uniform(1.01, 3.0, n // 2)])
+    rho = np.concatenate([rng.uniform(1.2, 80.0, n // 2), rng.uniform(1.01, 3.0, n // 2)])
+    limit = np.arccos(1.0 / c) + np.arccos(1.0 / rho)
+    fraction = np.concatenate([rng.uniform(0.0, 1.1, n - 2000), 1.0 - 10.0 ** rng.uniform(-12, -3, 2000)])
+    delta = np.minimum(fraction * limit, np.pi)
+    delta[:50] = 0.0                                                      # on the axis, in front
+    cos_delta, sin_delta = np.cos(delta), np.sin(delta)
+    sin_delta[:50] = 0.0
+    info = {}
+    cos_double, sin_double, valid_double = alhazen.solve_plane_cosines(c, rho, cos_delta, sin_delta)
+    cos_single, sin_single, valid_single = alhazen.solve_plane_cosines(c, rho, cos_delta, sin_delta, single=True,
+                                                                       info=info)
+    assert np.array_equal(valid_single, valid_double)
+    assert 0.6 < valid_double.mean() < 0.99                                # both sides of the limit
+    assert cos_single.dtype == np.float64 and np.isnan(cos_single[~valid_single]).all()
+    theta_double = np.arctan2(sin_double[valid_double], cos_double[valid_double])
+    theta_single = np.arctan2(sin_single[valid_single], cos_single[valid_single])
+    error = np.abs(theta_single - theta_double)
+    print(f"single precision: max |Δθ| {error.max():.2e} rad, {info['fallbacks']} of {n} to the float64 fallback")
+    assert error.max() < 1e-6
+    z = np.exp(1j * theta_single)
+    P = rho[valid_single] * np.exp(1j * delta[valid_single])
+    miss = np.abs(np.imag((c[valid_single] - z) * (P - z) / z**2)) / (np.abs(c[valid_single] - z) * rho[valid_single])
+    assert miss.max() <= alhazen.SINGLE_MISS_TOLERANCE
+    assert info["fallbacks"] < 0.05 * n                                    # the float32 path does the work
+
+
 def test_points_that_do_not_converge_fall_back_to_the_quartic_path(monkeypatch):
     rng = np.random.default_rng(23)
     camera_center, sphere_center, sphere_radius, scene_points = random_visible_configurations(rng, 5000)

@@ -18,11 +18,12 @@ Prints seconds per step, the ratio (registration core / naive unwarp), Alhazen s
 the peak memory (ru_maxrss). Timings never gate tests: the machine is shared and noisy.
 
 The registration runs all its steps chunk by chunk (a few lat-long rows at a time) on
-``--threads`` threads (default: all cores), so a step's line is its thread-seconds summed over the
-chunks divided by the number of threads -- its share of the wall time; the steps add up to about
-the core's wall time. Both the baseline and the core are also given in process CPU seconds, which a
-machine busy with other work disturbs less than the wall clock (the ratio of the wall times is the
-one the issue asks for). ``--threads 1`` gives each step's plain single-core cost.
+``--threads`` threads (default: all cores; the rasterizer's batches too), so a step's line is its
+thread-seconds summed over the chunks divided by the number of threads -- its share of the wall
+time; the steps add up to about the core's wall time. Both the baseline and the core are also
+given in process CPU seconds, which a machine busy with other work disturbs less than the wall
+clock (the ratio of the wall times is the one the issue asks for). ``--threads 1`` gives each
+step's plain single-core cost.
 """
 
 from __future__ import annotations
@@ -52,11 +53,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads is not None:
         probe_registration.PIPELINE_THREADS = max(1, args.threads)
+        latlong_raster.RASTER_THREADS = max(1, args.threads)
     width, height = args.width, args.width // 2
     probe, scene = true_probe_view(SAMPLE, "morning", args.probe_size)
     caster = RayCaster(scene)
     print(f"{width}x{height} lat-long from a {args.probe_size}² probe; {scene.triangle_count} triangles; "
-          f"ray casting: {caster.backend}; {probe_registration.PIPELINE_THREADS} pipeline thread(s)")
+          f"ray casting: {caster.backend}; {probe_registration.PIPELINE_THREADS} pipeline thread(s), "
+          f"{latlong_raster.RASTER_THREADS} rasterizer thread(s)")
 
     variants = {"rasterized": True, "ray-cast": False}  # position map: latlong_raster or Embree per pixel
     naive_times, naive_cpu = [], []

@@ -29,27 +29,35 @@ negation of the other's. The test is closed (>= 0), so a pixel exactly on a shar
 both and the z-buffer keeps one: no pixel of a closed surface is lost along an edge (the property
 Embree's watertight intersection has). The depth is float64 (Embree's is float32).
 
-**Where it is cheaper than ray casting.** The cost is one dense pass over each triangle's
-lat-long bounding rectangle (its spherical latitude/longitude box, plus a pixel of margin), a dozen
-branch-free numpy operations per candidate pixel (masked writes cost ~10x more than arithmetic in
-numpy, hence the w-buffer of 1/t and the arithmetic triangle-id update), plus a Python-level loop
-over the triangles. For a set of hundreds of large triangles (the sample room: 636 triangles,
-2 M pixels) it costs ~1/3 of the CPU time of one Embree ray per pixel through embreex; for meshes
-of many small triangles the per-triangle loop dominates and the callers use Embree instead
-(:data:`MAX_TRIANGLES`; tests/bench/bench_radiance.py measures the crossover).
+**Where it is cheaper than ray casting.** The map is cut into tiles (:data:`TILE_ROWS` x
+:data:`TILE_COLUMNS` pixels) and the work into (tile, triangle) pairs, one per tile that a
+triangle's lat-long bounding rectangle (its spherical latitude/longitude box, plus a pixel of
+margin) touches. Whole tiles are settled first, exactly, from the separable edge values (a tile
+the triangle misses is dropped, one it covers needs no per-pixel edge test); the rest cost a
+dozen branch-free numpy operations per pixel (masked numpy writes cost ~10x more than arithmetic,
+hence the w-buffer of 1/t and the z-buffer update by gather, compare and scatter of whole tiles).
+Batches of pairs are large numpy calls, so they run on threads. For a set of hundreds of large
+triangles (the sample room: 636 triangles, 2 M pixels) it costs ~1/3 of the CPU time of one
+Embree ray per pixel through embreex; the cost grows with the pairs, so for meshes of many small
+triangles the callers use Embree instead (:data:`MAX_TRIANGLES`; tests/bench/bench_radiance.py
+measures the crossover).
 """
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
 from usdrelight.optics import latlong
 
-#: Above this many triangles, the per-triangle loop costs more than Embree's ray casting of a
-#: 2048 x 1024 map (~0.18 s on 2 cores): callers fall back to ray casting.
-MAX_TRIANGLES = 3000
+#: Above this many triangles, rasterizing costs about what Embree's ray casting of a 2048 x 1024
+#: map does (~0.18 s on 2 cores): callers fall back to ray casting. (tests/bench/bench_radiance.py,
+#: process CPU seconds, the sample room subdivided: 636 triangles 0.09 s against 0.32 s ray-cast,
+#: 2544 0.15 s against 0.36 s, 10176 0.38 s against 0.37 s.)
+MAX_TRIANGLES = 6000
 #: Pixels of margin around each triangle's lat-long bounding rectangle (the exact edge test decides;
 #: the margin only guards the bounding box against rounding in atan2/asin).
 BOX_MARGIN_PX = 1
@@ -207,6 +215,7 @@ class LatlongRasterizer:
         self.sin_longitude32, self.cos_longitude32 = (self.sin_longitude.astype(np.float32),
                                                       self.cos_longitude.astype(np.float32))
         self.tan_latitude32 = self.tan_latitude.astype(np.float32)
+        self._tables = None  # per-tile factors, made on first use (_tile_tables)
 
     def triangles(self, triangle_vertices: np.ndarray, center: np.ndarray) -> SphericalTriangles:
         """The per-triangle data of :meth:`closest_hits` and :meth:`occlusion_candidates` (compute once)."""
@@ -221,68 +230,100 @@ class LatlongRasterizer:
         ignored (as a ray's t_min); out : optional (distance, triangle) (H, W) arrays to fill;
         rows : (first, last) fill only these rows (a caller working band by band)
 
-        One thread: the loop over triangles is Python glue between numpy calls on small arrays, so
-        threads only fight over the GIL (measured: 2 threads are slower than 1).
+        Batched over (tile, triangle) pairs (:class:`_TilePairs`) on :data:`RASTER_THREADS` threads,
+        each owning whole tile rows of the z-buffer: a batch is a few dozen numpy calls on arrays of
+        ~10⁵ elements, which release the GIL, so the threads scale (a Python loop over the
+        triangles, one rectangle each, was ~20 calls on a few thousand elements per triangle:
+        glue-bound, one thread).
         """
         shape = (self.height, self.width)
         distance, triangle = out if out is not None else (np.empty(shape), np.empty(shape, dtype=np.int64))
         first, last = rows if rows is not None else (0, self.height)
-        inverse_distance = distance[first:last]  # the w-buffer, turned into distances at the end
-        inverse_distance.fill(0.0)
-        triangle32 = np.full((last - first, self.width), -1, dtype=np.int32)
-        self._rasterize_band(triangles, float(t_min), (first, last), inverse_distance, triangle32)
+        tiles = _TilePairs(triangles, self.width, self.height, first, last, self._tile_tables())
+        inverse_distance = np.zeros((tiles.tile_count, TILE_ROWS, TILE_COLUMNS))  # the w-buffer: 0 = no hit
+        triangle32 = np.full((tiles.tile_count, TILE_ROWS, TILE_COLUMNS), -1, dtype=np.int32)
+        self._run_tiles(tiles, lambda pairs: self._rasterize_pairs(triangles, float(t_min), tiles, pairs,
+                                                                   inverse_distance, triangle32))
         with np.errstate(divide="ignore"):
-            np.divide(1.0, inverse_distance, out=inverse_distance)  # 1/0 = inf: no hit
-        triangle[first:last] = triangle32
+            tiles.write_map(inverse_distance, distance, first, last, np.reciprocal)  # 1/0 = inf: no hit
+        tiles.write_map(triangle32, triangle, first, last)
         return distance, triangle
 
-    def _rasterize_band(self, triangles: SphericalTriangles, t_min: float, band, inverse_distance, triangle) -> None:
-        first_row, last_row = band
-        rows = triangles.row_ranges
-        active = np.flatnonzero(triangles.usable & (rows[:, 0] < last_row) & (rows[:, 1] > first_row))
-        width = self.width
-        for index in active:
-            r0, r1 = max(int(rows[index, 0]), first_row), min(int(rows[index, 1]), last_row)
-            c0, c1 = (int(c) for c in triangles.column_ranges[index])
-            spans = ((c0, width), (0, c1 - width)) if c1 > width else ((c0, c1),)
-            for s0, s1 in spans:
-                if s1 > s0:
-                    self._rasterize_rect(triangles, index, t_min, r0, r1, s0, s1, first_row, inverse_distance,
-                                         triangle)
+    @staticmethod
+    def _run_tiles(tiles: "_TilePairs", work) -> None:
+        """Call ``work(pairs)`` on every batch of pairs, the tile rows split between the threads."""
+        parts = tiles.thread_parts(RASTER_THREADS)
+        if len(parts) <= 1:
+            for part in parts:
+                for pairs in part:
+                    work(pairs)
+            return
+        with ThreadPoolExecutor(max_workers=len(parts)) as pool:
+            for future in [pool.submit(lambda part=part: [work(pairs) for pairs in part]) for part in parts]:
+                future.result()
 
-    def _rasterize_rect(self, triangles, index, t_min, r0, r1, c0, c1, buffer_row, inverse_distance,
-                        triangle) -> None:
-        """One triangle over rows r0:r1, columns c0:c1 of the map; the buffers' row 0 is map row
-        ``buffer_row``."""
+    def _tile_tables(self):
+        """Per-tile row and column factors (padded to whole tiles; the padding is cropped at the end)."""
+        if self._tables is None:
+            rows = -(-self.height // TILE_ROWS) * TILE_ROWS
+            columns = -(-self.width // TILE_COLUMNS) * TILE_COLUMNS
+
+            def by_rows(values):
+                return np.pad(values, (0, rows - values.size), mode="edge").reshape(-1, TILE_ROWS)
+
+            def by_columns(values):
+                return np.pad(values, (0, columns - values.size), mode="edge").reshape(-1, TILE_COLUMNS)
+
+            self._tables = {
+                "tan32": by_rows(self.tan_latitude32), "cos_latitude": by_rows(self.cos_latitude),
+                "sin_latitude": by_rows(self.sin_latitude), "sin32": by_columns(self.sin_longitude32),
+                "cos32": by_columns(self.cos_longitude32), "sin": by_columns(self.sin_longitude),
+                "cos": by_columns(self.cos_longitude),
+            }
+        return self._tables
+
+    def _rasterize_pairs(self, triangles, t_min, tiles, pairs, inverse_distance, triangle) -> None:
+        """One batch of (tile, triangle) pairs, every tile at most once (one rank of _TilePairs)."""
+        tables = self._tile_tables()
+        index, tile_row, tile_column = tiles.triangle[pairs], tiles.tile_row[pairs], tiles.tile_column[pairs]
         # Edge tests. Dividing n·ω by cos φ > 0 keeps its sign: n·ω >= 0 <=> (n_x sin λ + n_z cos λ)
         # + tan φ n_y >= 0, one outer sum per edge, in float32 (a sign needs no more, and the negation
         # symmetry that makes shared edges watertight holds in any precision). min_k >= 0 <=> inside;
         # closed, so a pixel exactly on a shared edge is inside both triangles and the z-buffer keeps
-        # the first: no gaps, no double hits.
-        # (The three edges in one (3, rows, columns) array: a third of the numpy calls, which is what
-        # small rectangles cost.)
-        normals = triangles.edge_normals32[index]  # (3, 3)
-        columns = normals[:, 0:1] * self.sin_longitude32[None, c0:c1]
-        columns += normals[:, 2:3] * self.cos_longitude32[None, c0:c1]
-        values = np.add(columns[:, None, :], normals[:, 1, None, None] * self.tan_latitude32[None, r0:r1, None])
-        inside = np.greater_equal(values.min(axis=0), 0.0)
+        # the lower triangle id: no gaps, no double hits. Pixels of a tile outside the triangle's
+        # bounding box fail the exact test like any other outside pixel (the box only culls).
+        # (_TilePairs leaves out the tiles a triangle misses and flags those it covers only in part.)
+        partial = np.flatnonzero(tiles.partial[pairs])
+        inside = np.ones((len(pairs), TILE_ROWS, TILE_COLUMNS), dtype=bool)
+        if partial.size:
+            normals = triangles.edge_normals32[index[partial]]  # (k, 3, 3)
+            columns = normals[:, :, 0, None] * tables["sin32"][tile_column[partial]][:, None, :]  # (k, 3, TILE_COLUMNS)
+            columns += normals[:, :, 2, None] * tables["cos32"][tile_column[partial]][:, None, :]
+            rows = normals[:, :, 1, None] * tables["tan32"][tile_row[partial]][:, None, :]  # (k, 3, TILE_ROWS)
+            values = np.add(columns[:, :, None, :], rows[..., None])
+            inside[partial] = np.greater_equal(values.min(axis=1), 0.0)
         # Inverse depth 1/t = ω·N / (P_0·N) = cos φ (N_x sin λ + N_z cos λ)/(P_0·N) + sin φ N_y/(P_0·N),
         # float64, > 0 inside; 0 outside (a w-buffer: the closest hit has the largest 1/t, a miss 0).
         # Branch-free (masked numpy writes cost ~5 ns per element, arithmetic ~0.5).
-        normal = triangles.plane_normals[index] / triangles.plane_offsets[index]
-        column = normal[0] * self.sin_longitude[c0:c1] + normal[2] * self.cos_longitude[c0:c1]
-        inverse = np.multiply(self.cos_latitude[r0:r1, None], column[None, :])
-        if normal[1] != 0.0:
-            inverse += (self.sin_latitude[r0:r1] * normal[1])[:, None]
-        inverse *= inside
+        normal = triangles.plane_normals[index] / triangles.plane_offsets[index][:, None]
+        column = normal[:, 0, None] * tables["sin"][tile_column]
+        column += normal[:, 2, None] * tables["cos"][tile_column]
+        inverse = np.multiply(tables["cos_latitude"][tile_row][:, :, None], column[:, None, :])
+        inverse += (tables["sin_latitude"][tile_row] * normal[:, 1, None])[:, :, None]
+        if partial.size:
+            inverse *= inside
         np.maximum(inverse, 0.0, out=inverse)  # (−0 from a negative product becomes +0)
-        if triangles.plane_distances[index] <= t_min:  # the plane passes within t_min of S: honour t_min
-            inverse[inverse >= 1.0 / t_min] = 0.0
-        buffer_view = inverse_distance[r0 - buffer_row:r1 - buffer_row, c0:c1]
-        closer = np.greater(inverse, buffer_view, out=inside)
-        np.maximum(buffer_view, inverse, out=buffer_view)
-        triangle_view = triangle[r0 - buffer_row:r1 - buffer_row, c0:c1]
-        triangle_view += (np.int32(index) - triangle_view) * closer
+        near = np.flatnonzero(triangles.plane_distances[index] <= t_min)  # the plane passes within t_min of S
+        if near.size:
+            close = inverse[near]
+            close[close >= 1.0 / t_min] = 0.0
+            inverse[near] = close
+        tile = tiles.tile[pairs]
+        buffer = inverse_distance[tile]
+        closer = np.greater(inverse, buffer, out=inside)
+        np.maximum(buffer, inverse, out=buffer)
+        inverse_distance[tile] = buffer
+        triangle[tile] = np.where(closer, index.astype(np.int32)[:, None, None], triangle[tile])
 
     # --- which reflected segments can be blocked at all ------------------------------------------
 
@@ -373,8 +414,7 @@ class LatlongRasterizer:
         if distant_rows.size:
             band_rows = np.clip(cull.rows - first, 0, last - first)
             selected = cull.distant_only & _any_in_ranges(distant, distant_rows, band_rows, cull.columns)
-            self._mark_distant_candidates(np.flatnonzero(selected), triangles, cull.unit_edges, cull.sine, distant,
-                                          distant_rows, first, candidates)
+            self._mark_distant_candidates(np.flatnonzero(selected), cull, distant, distant_rows, first, candidates)
         return candidates
 
     def _separable(self, vector: np.ndarray, r0: int, r1: int, c0: int, c1: int) -> np.ndarray:
@@ -385,40 +425,47 @@ class LatlongRasterizer:
             values += (self.sin_latitude[r0:r1] * vector[1])[:, None]
         return values
 
-    def _mark_distant_candidates(self, selected, triangles, unit_edges, sine, distant, distant_rows, first_row,
-                                 candidates) -> None:
+    def _mark_distant_candidates(self, selected, cull, distant, distant_rows, first_row, candidates) -> None:
         """Mark the distant pixels in the dilated footprints of ``selected`` triangles whose ray goes
         to the back of the triangle's plane (ω·N with the sign of P_0·N); ``distant`` and
-        ``candidates`` start at map row ``first_row``."""
+        ``candidates`` start at map row ``first_row``. Only the pixels inside a triangle's dilated
+        box are tested against it: the box bounds the directions within α of the triangle, the
+        edge test narrows it."""
         if selected.size == 0 or distant_rows.size == 0:
             return
+        triangles, unit_edges, sine = cull.triangles, cull.unit_edges, cull.sine
         local_rows, columns = np.nonzero(distant[distant_rows])
         local_rows = distant_rows[local_rows]
         rows = local_rows + first_row
-        # ω as (m, 1) coordinate columns; dot products by broadcasting (thin BLAS products are slower)
         cos_latitude = self.cos_latitude[rows]
         directions = (cos_latitude * self.sin_longitude[columns], self.sin_latitude[rows],
                       cos_latitude * self.cos_longitude[columns])
-        directions = [component[:, None] for component in directions]
-
-        def dots(vectors):  # (m, k) ω·v for vectors (k, 3)
-            values = directions[0] * vectors[None, :, 0]
-            values += directions[1] * vectors[None, :, 1]
-            values += directions[2] * vectors[None, :, 2]
-            return values
-
         marked = np.zeros(rows.size, dtype=bool)
         batch = max(1, DISTANT_BATCH_VALUES // max(3 * rows.size, 1))
         for first in range(0, selected.size, batch):
             chosen = selected[first:first + batch]
+            box_rows, box_columns = cull.rows[chosen], cull.columns[chosen]
+            in_box = (rows >= box_rows[:, 0:1]) & (rows < box_rows[:, 1:2])  # (k, m); columns may wrap past W
+            in_box &= ((columns >= box_columns[:, 0:1]) & (columns < box_columns[:, 1:2])) | (
+                columns + self.width < box_columns[:, 1:2])
+            owner, pixel = np.nonzero(in_box)
+            triangle = chosen[owner]
+            omega = [component[pixel] for component in directions]
+
+            def dots(vectors):  # ω·v per pair, vectors (pairs, 3)
+                values = omega[0] * vectors[:, 0]
+                values += omega[1] * vectors[:, 1]
+                values += omega[2] * vectors[:, 2]
+                return values
+
             # min_k n̂_k·ω + sin α >= 0: in the dilated footprint; ω·N sign(P_0·N) > 0: towards the back
-            footprint = dots(unit_edges[chosen, 0])
+            footprint = dots(unit_edges[triangle, 0])
             for k in (1, 2):
-                np.minimum(footprint, dots(unit_edges[chosen, k]), out=footprint)
-            footprint += sine[chosen]
-            np.minimum(footprint, dots(triangles.plane_normals[chosen] * np.sign(triangles.plane_offsets[chosen])[:, None]),
+                np.minimum(footprint, dots(unit_edges[triangle, k]), out=footprint)
+            footprint += sine[triangle]
+            np.minimum(footprint, dots(triangles.plane_normals[triangle] * np.sign(triangles.plane_offsets[triangle])[:, None]),
                        out=footprint)  # > 0 in both: a candidate
-            marked |= footprint.max(axis=1) > 0.0
+            marked[pixel[footprint > 0.0]] = True
         candidates[local_rows[marked], columns[marked]] = True
 
     def _mark_candidates(self, plane_normal, offset, straddles, tolerance, r0, r1, c0, c1, first_row, distance,
@@ -438,6 +485,123 @@ class LatlongRasterizer:
             value -= offset
             value *= np.sign(offset)
             marked |= ~(value <= tolerance * SIDE_TOLERANCE)
+
+
+#: Tiles of the batched rasterization (rows x columns of the lat-long map). Smaller tiles waste
+#: fewer pixels around each triangle's box, larger ones make numpy's inner loops longer (columns)
+#: and the pairs fewer (measured on the sample room, 2048 x 1024: 16 x 32 is the best of 8-16 x 32-64).
+TILE_ROWS, TILE_COLUMNS = 16, 32
+#: Pairs per batch: a batch's edge values are 3 x TILE_ROWS x TILE_COLUMNS float32 per pair (~0.8 MB).
+TILE_BATCH_PAIRS = 256
+#: Threads of the batched rasterization (numpy releases the GIL in its loops).
+RASTER_THREADS = max(1, min(os.cpu_count() or 1, 8))
+
+
+def _enumerate_ranges(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(owner, value): for each i, the values starts[i] ... starts[i] + counts[i] − 1, owned by i."""
+    owner = np.repeat(np.arange(len(counts)), counts)
+    return owner, np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts - starts, counts)
+
+
+class _TilePairs:
+    """The (tile, triangle) pairs of a rasterization: every tile of the map that a usable
+    triangle's bounding box touches, within map rows [first, last), sorted by tile and, within a
+    tile, by triangle id, and ranked: rank r is the tile's r-th triangle. Batches take one rank at a
+    time, so no tile repeats within a batch (the z-buffer update is a gather, a compare and a
+    scatter), and lower ranks run first, so at equal depth the lower triangle id wins, as in a
+    sequential loop over the triangles.
+    """
+
+    def __init__(self, triangles: SphericalTriangles, width: int, height: int, first: int, last: int, tables: dict):
+        self.width, self.height = width, height
+        self.tile_rows, self.tile_columns = -(-height // TILE_ROWS), -(-width // TILE_COLUMNS)
+        self.tile_count = self.tile_rows * self.tile_columns
+        ids = np.flatnonzero(triangles.usable)
+        r0 = np.maximum(triangles.row_ranges[ids, 0], first)
+        r1 = np.minimum(triangles.row_ranges[ids, 1], last)
+        c0, c1 = triangles.column_ranges[ids, 0], triangles.column_ranges[ids, 1]
+        # a box past column W wraps around to column 0: two spans
+        wraps = c1 > width
+        span_ids = np.concatenate([ids, ids[wraps]])
+        span_rows = np.concatenate([np.stack([r0, r1], 1), np.stack([r0, r1], 1)[wraps]])
+        span_columns = np.concatenate([np.stack([c0, np.minimum(c1, width)], 1),
+                                       np.stack([np.zeros(int(wraps.sum()), dtype=c1.dtype), c1[wraps] - width], 1)])
+        keep = (span_rows[:, 1] > span_rows[:, 0]) & (span_columns[:, 1] > span_columns[:, 0])
+        span_ids, span_rows, span_columns = span_ids[keep], span_rows[keep], span_columns[keep]
+        row_first, row_end = span_rows[:, 0] // TILE_ROWS, -(-span_rows[:, 1] // TILE_ROWS)
+        column_first, column_end = span_columns[:, 0] // TILE_COLUMNS, -(-span_columns[:, 1] // TILE_COLUMNS)
+        across, down = column_end - column_first, row_end - row_first
+        # Whole tiles at once: an edge value is separable, f_k = A_k(λ) + B_k(φ) with
+        # A_k = n_x sin λ + n_z cos λ (per column) and B_k = n_y tan φ (per row), and rounding is
+        # monotonic, so over a tile max f_k = fl(max A_k + max B_k) and min f_k = fl(min A_k + min B_k)
+        # for the very float32 values the per-pixel test forms. A pair with max f_k < 0 for some k
+        # has no pixel inside (dropped); one with min f_k >= 0 for every k has all of them inside
+        # (no per-pixel edge test). On the sample room ~40 % of the pairs are dropped. The extremes
+        # are taken once per (span, tile column) and (span, tile row), not per pair.
+        normals = triangles.edge_normals32[span_ids]  # (spans, 3, 3)
+        column_span, column_tile = _enumerate_ranges(column_first, across)
+        values = normals[column_span, :, 0, None] * tables["sin32"][column_tile][:, None, :]
+        values += normals[column_span, :, 2, None] * tables["cos32"][column_tile][:, None, :]  # (., 3, TILE_COLUMNS)
+        column_high, column_low = values.max(axis=2), values.min(axis=2)
+        row_span, row_tile = _enumerate_ranges(row_first, down)
+        values = normals[row_span, :, 1, None] * tables["tan32"][row_tile][:, None, :]  # (., 3, TILE_ROWS)
+        row_high, row_low = values.max(axis=2), values.min(axis=2)
+        # the pairs: every (tile row, tile column) of each span's ranges
+        counts = down * across
+        span = np.repeat(np.arange(len(counts)), counts)
+        local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+        row_entry = np.repeat(np.cumsum(down) - down, counts) + local // across[span]
+        column_entry = np.repeat(np.cumsum(across) - across, counts) + local % across[span]
+        touched = ((column_high[column_entry] + row_high[row_entry]) >= 0.0).all(axis=1)
+        partial = ~((column_low[column_entry] + row_low[row_entry]) >= 0.0).all(axis=1)  # test each pixel
+        tile = row_tile[row_entry] * self.tile_columns + column_tile[column_entry]
+        key, first_pair = np.unique((tile * len(triangles.usable) + span_ids[span])[touched], return_index=True)
+        self.tile, self.triangle = key // len(triangles.usable), key % len(triangles.usable)
+        self.tile_row, self.tile_column = self.tile // self.tile_columns, self.tile % self.tile_columns
+        self.partial = partial[touched][first_pair]
+        group_start = np.flatnonzero(np.r_[True, self.tile[1:] != self.tile[:-1]])
+        group_size = np.diff(np.r_[group_start, len(key)])
+        self.rank = np.arange(len(key)) - np.repeat(group_start, group_size)
+
+    def thread_parts(self, threads: int) -> list[list[np.ndarray]]:
+        """The batches (index arrays into the pairs) of each thread: contiguous tile rows with about
+        equal numbers of pairs, each split by rank, then into TILE_BATCH_PAIRS."""
+        if len(self.tile) == 0:
+            return []
+        threads = max(1, min(threads, self.tile_rows))
+        pairs_per_row = np.bincount(self.tile_row, minlength=self.tile_rows)
+        bounds = np.searchsorted(np.cumsum(pairs_per_row), np.arange(1, threads) * len(self.tile) / threads)
+        owner = np.searchsorted(bounds, self.tile_row, side="right")  # the thread of each pair
+        parts = []
+        for thread in range(threads):
+            mine = np.flatnonzero(owner == thread)
+            if mine.size == 0:
+                continue
+            mine = mine[np.argsort(self.rank[mine], kind="stable")]
+            rank_start = np.flatnonzero(np.r_[True, np.diff(self.rank[mine]) != 0])
+            batches = []
+            for begin, end in zip(rank_start, np.r_[rank_start[1:], mine.size]):
+                batches.extend(mine[b:min(b + TILE_BATCH_PAIRS, end)] for b in range(begin, end, TILE_BATCH_PAIRS))
+            parts.append(batches)
+        return parts
+
+    def write_map(self, tiled: np.ndarray, out: np.ndarray, first: int, last: int, function=None) -> None:
+        """out (H, W)[first:last] = function(tiled) for (tiles, TILE_ROWS, TILE_COLUMNS) tiles
+        (function: a ufunc of one argument, or None: a copy). One strided pass when the rows are
+        whole tiles and ``out`` is contiguous, else through a cropped copy."""
+        grid = tiled.reshape(self.tile_rows, self.tile_columns, TILE_ROWS, TILE_COLUMNS)
+        whole = (self.height % TILE_ROWS == 0 and self.width % TILE_COLUMNS == 0 and first == 0
+                 and last == self.height and out.flags.c_contiguous)
+        if whole:
+            target = out.reshape(self.tile_rows, TILE_ROWS, self.tile_columns, TILE_COLUMNS).transpose(0, 2, 1, 3)
+            source = grid
+        else:
+            target = out[first:last]
+            source = grid.transpose(0, 2, 1, 3).reshape(self.tile_rows * TILE_ROWS, -1)[first:last, :self.width]
+        if function is None:
+            np.copyto(target, source)
+        else:
+            function(source, out=target)
 
 
 @dataclass
@@ -461,7 +625,7 @@ class OcclusionCull:
     distant_only: np.ndarray
 
 
-#: Values per batch (pixels x triangles x 3) of the distant-pixel candidate test.
+#: Values per batch (pixels x triangles x 3) of the distant-pixel candidate test's box masks.
 DISTANT_BATCH_VALUES = 1 << 22
 #: Relative tolerance of the sidedness tests (scene scale): a p within it of T's plane (on T, or on a
 #: coplanar neighbour) counts as in front -- the occlusion test itself leaves the last

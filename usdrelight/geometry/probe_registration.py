@@ -27,7 +27,9 @@ How it is computed (the speed matters: a 2048 x 1024 map is 2 M rays, Alhazen so
   multiply-add per pixel from per-column factors of the separable grid (:class:`_DirectionGrid`),
   the solver takes cos δ and sin δ (:func:`~usdrelight.optics.alhazen.solve_plane_cosines`), and
   the reflection point, its pixel and the reflected segment follow in closed form from cos θ and
-  sin θ (:class:`_ProbeFrame`): no per-pixel trigonometry, no (n, 3) arrays.
+  sin θ (:class:`_ProbeFrame`): no per-pixel trigonometry, no (n, 3) arrays. The solve runs in
+  single precision (:data:`SINGLE_PRECISION`: θ to ~2e-7 rad, below 1e-4 of a probe pixel on the
+  sample, at about half the cost), with float64 visibility decisions and a float64 fallback.
 * The naive map reuses the camera-frame directions of the projection; the distortion image reuses
   the probe pixels and the position map, and casts only the naive rays.
 * Every position-map ray starts at S, so for scenes of up to ``latlong_raster.MAX_TRIANGLES``
@@ -176,6 +178,9 @@ STEPS = ("position_map", "alhazen", "occlusion", "resampling", "naive", "distort
 #: core with Embree position maps / rasterized ones: 16384 pixels 0.57 / 0.60 s, 32768 0.49 / 0.47 s,
 #: 65536 0.49 / 0.44 s, 131072 0.49 / 0.44 s).
 PIPELINE_CHUNK_PIXELS = 1 << 16
+#: Solve Alhazen's problem in single precision (alhazen.SINGLE_STEP_TOLERANCE: θ to ~2e-7 rad,
+#: well under 1e-3 of a probe pixel, at about half the cost); False: the float64 solve.
+SINGLE_PRECISION = True
 #: Threads running chunks concurrently: Embree (embreex) and numpy's loops release the GIL.
 PIPELINE_THREADS = max(1, min(os.cpu_count() or 1, 8))
 
@@ -277,14 +282,12 @@ class _PositionMapRaster:
     small enough for the rasterizer to beat ray casting (``latlong_raster.MAX_TRIANGLES``);
     otherwise every chunk casts Embree rays.
 
-    One thread, before the workers start: the rasterizer is a Python loop over triangles, and run
-    beside the workers (measured) it slows their numpy steps by more than it saves -- the two fight
-    over the GIL. Also measured and dropped: the rasterizer as a *producer* of bands of 128 rows
-    (``closest_hits(rows=...)`` and ``occlusion_candidates(rows=...)``), the first task of the pool,
-    with the chunks of each band registered as soon as it is done. On 2 cores, 2048 x 1024, the
-    core took 0.408-0.428 s against 0.416-0.417 s this way, with 0.08 s more CPU: the second core
-    gains nothing, whatever the interpreter's switch interval (2e-4 to 5e-3 s). The two threaded
-    numpy steps also scale only 1.3x, as if the two cores shared one's execution units.
+    Before the workers start: the rasterizer threads its own batches (latlong_raster._TilePairs),
+    large numpy calls that release the GIL. (Measured and dropped, when it was a Python loop over
+    the triangles on one thread: running it beside the workers, or as a *producer* of bands of 128
+    rows whose chunks were registered as soon as each band was done. On 2 cores the two fought
+    over the GIL: the core took 0.408-0.428 s against 0.416-0.417 s, with 0.08 s more CPU.) The
+    threaded numpy steps scale only ~1.3-1.4x on this machine's two cores.
     """
 
     def __init__(self, candidates: np.ndarray | None, seconds: dict):
@@ -359,7 +362,7 @@ def _register_band(caster, seen_from_behind, grid, frame, sampler, outputs, band
     rho = np.multiply(t, 1.0 / R)
     if not all_hit:
         rho[~hit] = DISTANT_POINT_RADII
-    cos_theta, sin_theta, solvable = solve_plane_cosines(frame.c, rho, cos_delta, sin_delta)
+    cos_theta, sin_theta, solvable = solve_plane_cosines(frame.c, rho, cos_delta, sin_delta, single=SINGLE_PRECISION)
     # x − S = α e1 + b ω, b = R sin θ / sin δ (0 on the axis, where sin θ = 0), α = R cos θ − b cos δ
     np.maximum(sin_delta, AXIS_SINE_FLOOR, out=sin_delta)
     b = np.divide(sin_theta, sin_delta, out=sin_theta)

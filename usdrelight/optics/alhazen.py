@@ -134,6 +134,18 @@ HALLEY_STEP_TOLERANCE = 1e-12
 #: lat-long map (ρ >= 7.7, c = 22) and ~10 % of random configurations with ρ down to 1.2 need a third
 #: (tests/bench/bench_alhazen.py); the results are those of HALLEY_ITERATIONS steps on every point.
 HALLEY_CERTIFIED_ITERATIONS = 2
+#: Single precision (``solve_plane_cosines(single=True)``, the lat-long registration's solve): the
+#: Halley iteration, its certifying Newton step and the verification run in float32, which halves
+#: the cost of every numpy pass (and sqrt's by 3x). The certificate and the verification are then
+#: accepted at float32's scale: a last Newton step of at most SINGLE_STEP_TOLERANCE in t, and a
+#: miss of at most SINGLE_MISS_TOLERANCE·|p − S| (float32 rounding of the residual is ~1e-6 of
+#: that scale). Measured against the float64 solve on random configurations (ρ, c from 1.01 to
+#: 200): θ within 1.7e-7 rad (6e-7 with ρ, c < 3), a true miss of at most 3.5e-7·|p − S| (1.7e-6);
+#: for the sample probe (R = 5 cm, sphere ~400 px across at 1024²) that is below 1e-4 px.
+#: Validity decisions are the float64 ones: the visibility test runs in float64, and every point
+#: the float32 iteration does not certify or verify goes to the float64 quartic path.
+SINGLE_STEP_TOLERANCE = 1e-5
+SINGLE_MISS_TOLERANCE = 1e-5
 #: Points with |cos δ − cos(visibility limit)| below this get the exact visibility test on δ.
 VISIBILITY_MARGIN = 1e-9
 #: Methods of solve_reflection_points / solve_plane_angles.
@@ -346,6 +358,9 @@ def _solve_plane_angles_quartic(c, rho, delta, newton_steps, method):
 #: Rows of the per-block workspace used by _half_angle_solve: its 18 scratch rows, then 1/ρ and
 #: sin acos(1/ρ) = sqrt(1 − 1/ρ²), which _candidates computes and the bracket reuses.
 _HALF_ANGLE_ROWS = 20
+#: Rows of the float32 workspace of the single-precision solve: _half_angle_solve's, then ρ, cos δ
+#: and sin δ rounded to float32.
+_SINGLE_ROWS = _HALF_ANGLE_ROWS + 3
 
 
 def _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope) -> None:
@@ -383,20 +398,25 @@ def _halley_steps(count, t, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, value
         np.minimum(t, high, out=t)
 
 
-def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
+def _half_angle_solve(c, rho, cos_delta, sin_delta, work, step_tolerance=None, miss_tolerance=None):
     """Root t = tan(θ/2) of G in [t_lo, t_hi], then cos θ, sin θ and the verification.
 
-    c : (1,) or (m,) float64; rho, cos_delta, sin_delta : (m,) float64
-    work : (_HALF_ANGLE_ROWS, m) float64 scratch (every temporary lives there; numpy is slow when
+    c : (1,) or (m,); rho, cos_delta, sin_delta : (m,); all of work's dtype (float64, or float32
+    with the single-precision tolerances)
+    step_tolerance, miss_tolerance : the certificate and the verification (default
+    HALLEY_STEP_TOLERANCE, MISS_TOLERANCE)
+    work : (_HALF_ANGLE_ROWS, m) scratch (every temporary lives there; numpy is slow when
            a block allocates dozens of fresh arrays); its last two rows hold 1/ρ and
            sqrt(1 − 1/ρ²) on entry (from :func:`_candidates`)
     returns : cos_theta, sin_theta (views into ``work``), ok (m,) bool: converged (last Newton
-              step <= HALLEY_STEP_TOLERANCE, inside the bracket) and verified (the reflected ray
-              passes within MISS_TOLERANCE·|p − S| of p, by the trigonometric residual g, which is
+              step <= step_tolerance, inside the bracket) and verified (the reflected ray
+              passes within miss_tolerance·|p − S| of p, by the trigonometric residual g, which is
               independent of G; C and p on the outer side of the tangent, slack ANGLE_TOLERANCE).
               Meaningless (but harmless) where the inputs have no reflection: the caller masks.
     """
     k, r, a4, a3, a2, a1, a0, d3, d2, d1, h2, low, high, t, value, slope, curve, tmp, inverse_rho, point_sine = work
+    step_tolerance = HALLEY_STEP_TOLERANCE if step_tolerance is None else step_tolerance
+    miss_tolerance = MISS_TOLERANCE if miss_tolerance is None else miss_tolerance
     # Expressions of c alone are formed on c's shape: one value for the usual single camera, instead
     # of a pass over the block each.
     # ---- coefficients of G, G' = d3 t³ + d2 t² + d1 t + a1, G''/2 = h2 t² + d2 t + a2
@@ -446,7 +466,7 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     _quartic_and_slope(t, a4, a3, a2, a1, a0, d3, d2, d1, value, slope)
     value /= slope
     np.abs(value, out=curve)
-    ok = curve <= HALLEY_STEP_TOLERANCE                                  # False for NaN
+    ok = curve <= step_tolerance                                         # False for NaN
     slow = np.flatnonzero(~ok) if HALLEY_ITERATIONS > first else np.empty(0, dtype=np.intp)
     if slow.size:
         # the remaining Halley steps and the certifying Newton step on the uncertified points,
@@ -459,10 +479,10 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
         sub_value /= sub_slope
         t[slow] = sub_t
         value[slow] = sub_value
-        ok[slow] = np.abs(sub_value) <= HALLEY_STEP_TOLERANCE
+        ok[slow] = np.abs(sub_value) <= step_tolerance
     t -= value
-    low -= HALLEY_STEP_TOLERANCE
-    high += HALLEY_STEP_TOLERANCE
+    low -= step_tolerance
+    high += step_tolerance
     ok &= t >= low
     ok &= t <= high
     # ---- cos θ, sin θ and the verification in the trigonometric form (buffers reused)
@@ -489,10 +509,10 @@ def _half_angle_solve(c, rho, cos_delta, sin_delta, work):
     np.multiply(rho, sin_1, out=tmp)
     value -= tmp                                                         # g(θ)
     np.abs(value, out=value)
-    # (MISS_TOLERANCE |c − z|)² = MISS_TOLERANCE² (c² + 1 − 2c cos θ)
-    np.multiply(cos_theta, -2.0 * MISS_TOLERANCE**2 * c, out=tmp)
-    tmp += MISS_TOLERANCE**2 * (c * c + 1.0)
-    np.sqrt(tmp, out=tmp)                                                # MISS_TOLERANCE |c − z|
+    # (miss_tolerance |c − z|)² = miss_tolerance² (c² + 1 − 2c cos θ)
+    np.multiply(cos_theta, -2.0 * miss_tolerance**2 * c, out=tmp)
+    tmp += miss_tolerance**2 * (c * c + 1.0)
+    np.sqrt(tmp, out=tmp)                                                # miss_tolerance |c − z|
     tmp *= rho
     ok &= value <= tmp                                                   # |g| / (|c − z||P|)
     np.multiply(c, cos_theta, out=tmp)
@@ -547,16 +567,30 @@ def _candidates(c, rho, cos_delta, delta_at, work):
     return candidate
 
 
-def _solve_plane_halley(c, rho, cos_delta, sin_delta, delta_at, on_axis, newton_steps, work):
+def _solve_plane_halley(c, rho, cos_delta, sin_delta, delta_at, on_axis, newton_steps, work, single=None):
     """cos θ, sin θ (NaN where invalid), valid, and the number of points solved by the fallback.
 
     c : (1,) or (m,); rho, cos_delta, sin_delta : (m,), with sin δ >= 0; delta_at(indices) : δ of
     those points (computed only for the few that need it); on_axis : (m,) bool, δ = 0 (θ = 0);
-    work : (_HALF_ANGLE_ROWS, m) scratch
+    work : (_HALF_ANGLE_ROWS, m) float64 scratch
+    single : None, or a (_SINGLE_ROWS, m) float32 scratch: the Halley iteration, its certificate and
+        the verification then run in float32 (SINGLE_STEP_TOLERANCE, SINGLE_MISS_TOLERANCE); the
+        visibility test stays float64, and so does the fallback for the points float32 leaves out
     """
     candidate = _candidates(c, rho, cos_delta, delta_at, work)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        cos_theta, sin_theta, valid = _half_angle_solve(c, rho, cos_delta, sin_delta, work)
+        if single is None:
+            cos_theta, sin_theta, valid = _half_angle_solve(c, rho, cos_delta, sin_delta, work)
+        else:
+            rows = _HALF_ANGLE_ROWS
+            single[rows - 2:rows] = work[rows - 2:rows]                  # 1/ρ, sqrt(1 − 1/ρ²), rounded
+            single[rows], single[rows + 1], single[rows + 2] = rho, cos_delta, sin_delta
+            cos_single, sin_single, valid = _half_angle_solve(
+                c.astype(np.float32), single[rows], single[rows + 1], single[rows + 2], single[:rows],
+                SINGLE_STEP_TOLERANCE, SINGLE_MISS_TOLERANCE,
+            )
+            cos_theta, sin_theta = work[0], work[1]                      # float64 (the fallback's too)
+            cos_theta[:], sin_theta[:] = cos_single, sin_single
     valid &= candidate
     on_axis = on_axis & candidate                                        # θ = 0, facing the camera
     if on_axis.any():
@@ -636,6 +670,7 @@ def solve_plane_cosines(
     sin_delta: np.ndarray,
     *,
     newton_steps: int = 3,
+    single: bool = False,
     info: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`solve_plane_angles` with δ given by its cosine and sine, returning cos θ and sin θ.
@@ -649,6 +684,9 @@ def solve_plane_cosines(
     float64, with sin δ >= 0 and cos² δ + sin² δ = 1 to rounding (p on the C–S axis in front of the
     sphere: sin δ <= ``AXIS_TOLERANCE`` and cos δ > 0, θ = 0)
     newton_steps, info : as in :func:`solve_plane_angles`
+    single : run the Halley iteration in float32 (about twice as fast; θ to ~2e-7 rad, the miss
+             verified to SINGLE_MISS_TOLERANCE·|p − S|, see SINGLE_STEP_TOLERANCE): for callers that
+             need a pixel, not the last digit -- the lat-long registration
     returns : cos_theta, sin_theta (m,) float64 (NaN where invalid), valid (m,) bool -- the
               decisions of ``solve_plane_angles(c, rho, arctan2(sin_delta, cos_delta))``
     """
@@ -660,6 +698,7 @@ def solve_plane_cosines(
     if info is not None:
         info["fallbacks"] = 0
     work = np.empty((_HALF_ANGLE_ROWS, min(max(m, 1), PLANE_COSINES_CHUNK_SIZE)))
+    single_work = np.empty((_SINGLE_ROWS, work.shape[1]), dtype=np.float32) if single else None
     for start in range(0, m, PLANE_COSINES_CHUNK_SIZE):
         block = slice(start, min(start + PLANE_COSINES_CHUNK_SIZE, m))
         cos_block, sin_block = cos_delta[block], sin_delta[block]
@@ -669,9 +708,10 @@ def solve_plane_cosines(
         def delta_at(indices, cos_block=cos_block, sin_block=sin_block, in_front=in_front):
             return np.where(in_front[indices], 0.0, np.arctan2(sin_block[indices], cos_block[indices]))
 
+        size = block.stop - block.start
         block_cos, block_sin, valid[block], count = _solve_plane_halley(
             c if c.size == 1 else c[block], rho[block], cos_block, sin_block, delta_at, in_front, newton_steps,
-            work[:, : block.stop - block.start],
+            work[:, :size], None if single_work is None else single_work[:, :size],
         )
         cos_theta[block], sin_theta[block] = block_cos, block_sin
         if info is not None:
