@@ -16,22 +16,32 @@ weighting and per ``--iterations`` value (0 = the eq. 2 estimate only, fast; 3 =
 rendered refinement, ~2 min per run on 2 cores), and prints per cluster the true albedo
 (truth/truth.json), each weighting's estimate and its max absolute error over R, G, B.
 
-Measured on the committed sample (max |error| over R, G, B):
+Measured on the committed sample (max |error| over R, G, B; 2026-12-13, with the unknown-texel
+fill; ``--iterations 0 3``, 271 s):
 
     iterations  cluster      equal    distance   distance+variance
-    0           blue_wall    0.0037   0.0237     0.0220
-                red_wall     0.0230   0.0223     0.0223
-                white_box    0.0476   0.0194     0.0191
-                mean         0.0248   0.0218     0.0211
-    3           blue_wall    0.0058   0.0121     0.0117
-                red_wall     0.0117   0.0110     0.0110
-                white_box    0.0503   0.0247     0.0239
-                mean         0.0226   0.0159     0.0155
+    0           blue_wall    0.0090   0.0196     0.0189
+                red_wall     0.0050   0.0103     0.0103
+                white_box    0.0373   0.0205     0.0208
+                mean         0.0171   0.0168     0.0167
+    3           blue_wall    0.0009   0.0154     0.0154
+                red_wall     0.0096   0.0113     0.0113
+                white_box    0.0140   0.0102     0.0102
+                mean         0.0082   0.0123     0.0123
 
-On this sample 1/d halves the white box's error but doubles the blue wall's (equal weights are
-best there): no weighting wins everywhere. The variance term changes little: few triangles vary
-much inside (0-4 'patterned' of 24-95 per cluster), and the robust outlier rejection already drops
-the worst ones.
+On this sample 1/d halves the white box's eq. 2 error but doubles the blue wall's; after the
+rendered iterations equal weights are better on the walls (blue 0.0009 against 0.0154) and a
+little worse on the box. On other generated captures (``usdrelight sample room --seed N``, whole
+calibrate -> materials, 3 rendered iterations; blue / red / box):
+
+    seed 5    equal 0.0197 / 0.0099 / 0.0321    distance 0.0263 / 0.0030 / 0.0115
+    seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0143 / 0.0024 / 0.0269
+
+so equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
+measure well), and 1/d stays the default. No weighting wins everywhere. The variance term changes
+little: few triangles vary much inside, and the robust outlier rejection already drops the worst
+ones. (What the blue wall misses on seed 5 is the sky the probes did not see: with the true sky in
+those directions, an experiment outside the package, 1/d gives blue 0.0031, red 0.0096, box 0.0089.)
 """
 
 from __future__ import annotations
