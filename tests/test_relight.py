@@ -141,6 +141,26 @@ def test_an_unknown_unseen_sky_method_is_an_input_error(processed_room):
         relight.lighting_environment(stage, lighting, method="closest")
 
 
+def test_the_comparison_photo_never_enters_a_relighting_probes_radiance(processed_room):
+    """The relighting score compares a render under LP_r with its photograph I_r: I_r must not have
+    lit the scene. A capture probe's atlas fills what the sphere missed from its own input view
+    (§5.2.1); a relighting probe's holds sphere texels only, and the unseen-sky fit observes only
+    those (relight.unseen_sky)."""
+    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_VIEW
+    from usdrelight.usd.capture import read_capture
+
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    probes = read_capture(stage).probes
+    assert {probe.usage for probe in probes} == {tokens.USAGE_ESTIMATE, tokens.USAGE_RELIGHT}
+    for probe in probes:
+        source = bridge.radiance_atlas(stage, probe.path).source
+        assert (source == SOURCE_PROBE).any(), probe.path
+        if probe.usage == tokens.USAGE_RELIGHT:
+            assert not (source == SOURCE_VIEW).any(), probe.path
+        else:
+            assert (source == SOURCE_VIEW).any(), probe.path  # the fill exists: the check above can fail
+
+
 # ---------------------------------------------------------------------------------------------
 # the render command
 # ---------------------------------------------------------------------------------------------
