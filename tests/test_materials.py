@@ -15,10 +15,9 @@ from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
 #: Accuracy measured on the committed sample after the rendered iterations (default parameters,
-#: with the refined triangulation of section 5.1): red wall 0.011, blue wall 0.012, white box 0.023
-#: (max absolute error per channel; without refinement 0.011, 0.012, 0.025). The issue's target is
-#: 0.015: the box is not there yet (it is lit by a sun patch the morning probe did not see, and its
-#: few triangles per view make E noisy). This bound is the measured figure + margin.
+#: with the refined triangulation of section 5.1): red wall 0.011, blue wall 0.010, white box 0.013
+#: (max absolute error per channel; the issue's target is 0.015). This test's bound is loose: it
+#: checks the authored materials; the grey-start test below holds the figures to 0.016.
 INITIAL_TOLERANCE = 0.04
 
 
@@ -106,8 +105,8 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
         # extrapolated-sky share, is gathered alike): measured < 0.001 apart. (When a constant start
         # gathered with 64 samples instead of 2048, the box came out 0.014 apart.)
         assert np.abs(history[-1] - expected).max() < 0.003
-        # near the target of 0.015, from grey: measured 0.011 (red) / 0.0149 (blue) / 0.010
-        # (box) here, the blue wall at its edge (0.0154 from the eq. 2 start of this fixture)
+        # near the target of 0.015: the eq. 2 start of this fixture measured 0.011 (red) /
+        # 0.010 (blue) / 0.013 (box), and the grey start lands within 0.003 of it (above)
         assert np.abs(history[-1] - truth["materials"][name]["albedo"]).max() < 0.016, name
 
 

@@ -1088,11 +1088,29 @@ def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.nda
     return weights
 
 
+#: x₀ of the extrapolated-sky factor 1 / (1 + (x_t / x₀)²) of the coherence weights (:func:`_weights`).
+EXTRAPOLATED_SHARE_SCALE = 0.1
+
+
 def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
-    """Coherence weights: the paper's w_t ∝ 1/d_t (section 5.2.2), times (1 − x_t)² where x_t is
-    the share of the triangle's irradiance that comes from sky directions its probe did not see
-    (extrapolated): the estimate is only as good as the light it was computed from."""
-    return (1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)) * (1.0 - np.clip(extrapolated, 0, 1)) ** 2 + 1e-12
+    """Coherence weights: the paper's w_t ∝ 1/d_t (section 5.2.2), times 1 / (1 + (x_t / x₀)²),
+    where x_t is the share of the triangle's irradiance that comes from sky directions its probe
+    did not see (extrapolated, nearest-seen): the estimate is only as good as the light it was
+    computed from.
+
+    An inverse-variance weight: the estimate's relative error variance is σ² + (x_t σ_sky)², and
+    the extrapolated sky is far less certain than the rest (its irradiance is 20-250 % off on the
+    sample's conditions, radiance_field.SkyFit.residual_nearest, against a few % for the measured
+    light), so x₀ = σ / σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`. Measured (the final per-triangle
+    albedos of 3 rendered iterations re-weighted; the walls' triangles get 38-56 % of their light
+    from the extrapolated sky, median): with the earlier (1 − x_t)² the blue wall was 0.015 off on
+    the sample and 0.026 on ``sample room --seed 5``, now 0.010 and 0.013; red walls within 0.011,
+    the box 0.013 (it was 0.010-0.012: all its triangles share one x_t, weights cannot help it;
+    ``--seed 11``'s box is 0.027 off either way, and 0.007 with the true sky: README known limits).
+    """
+    inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
+    share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0) / EXTRAPOLATED_SHARE_SCALE
+    return inverse_distance / (1.0 + share**2) + 1e-12
 
 
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)

@@ -19,6 +19,8 @@ rounded up to a power of two and clamped to [64, 4096]: finer maps would only in
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
@@ -65,7 +67,9 @@ def run(context: StageContext) -> StageReport:
         context.progress(f"probe {index + 1}/{len(capture.probes)} {probe.path}")
         probe_view, masked_fraction = _probe_view(probe, calibration)
         width = _latlong_width(context.parameters["latlong_width"], probe_view.outline_radius)
+        started = time.perf_counter()
         maps = register_probe(caster, scene.face_normals, probe_view, width, width // 2, up_axis=capture.up_axis)
+        registration_seconds = time.perf_counter() - started
         inside = _check_sphere_center(context, probe, scene, maps)
         # Section 5.2.1 fills what the sphere did not see from the paired input view I_i. A relighting
         # probe's input view is the comparison photograph I_r (section 5.4): using it here would
@@ -73,7 +77,9 @@ def run(context: StageContext) -> StageReport:
         # back-project their own radiance only.
         fill_from_view = probe.input_view and probe.usage != tokens.USAGE_RELIGHT
         view = _view_image(views.get(probe.input_view)) if fill_from_view else None
+        started = time.perf_counter()
         projected = backproject(scene, caster, probe_view, view, texel_scale=float(context.parameters["texel_scale"]))
+        backprojection_seconds = time.perf_counter() - started
         report.previews += _author_maps(context, probe, maps, masked_fraction, inside)
         report.previews += _author_atlas(context, probe, projected)
         results.append((probe, projected))
@@ -81,11 +87,13 @@ def run(context: StageContext) -> StageReport:
             f"{probe.path}: {width}x{width // 2} lat-long, valid {maps.valid.mean():.1%} "
             f"(distant {maps.distant.mean():.1%}, occluded {maps.occluded.mean():.1%}), "
             f"median distortion {_finite_median(maps.distortion):.3g}, "
-            f"atlas {projected.atlas.width}x{projected.atlas.height} known {projected.known_fraction:.1%}")
+            f"atlas {projected.atlas.width}x{projected.atlas.height} known {projected.known_fraction:.1%}; "
+            f"registration {registration_seconds:.2f} s, back-projection {backprojection_seconds:.2f} s")
         report.figures[probe.path] = {
             "latlong_size": [width, width // 2], "valid_fraction": float(maps.valid.mean()),
             "distant_fraction": float(maps.distant.mean()), "masked_photo_fraction": masked_fraction,
             "known_texel_fraction": projected.known_fraction,
+            "registration_seconds": registration_seconds, "backprojection_seconds": backprojection_seconds,
         }
     _author_proxies(context, scene, results)
     return report
