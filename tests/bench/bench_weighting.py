@@ -16,32 +16,34 @@ weighting and per ``--iterations`` value (0 = the eq. 2 estimate only, fast; 3 =
 rendered refinement, ~2 min per run on 2 cores), and prints per cluster the true albedo
 (truth/truth.json), each weighting's estimate and its max absolute error over R, G, B.
 
-Measured on the committed sample (max |error| over R, G, B; 2026-12-13, with the unknown-texel
-fill; ``--iterations 0 3``, 271 s):
+Measured on the committed sample (max |error| over R, G, B; 2026-12-13, ``--iterations 0 3``,
+271 s; ``distance`` with the extrapolated-sky factor 1 / (1 + (x/0.1)²) of materials._weights):
 
     iterations  cluster      equal    distance   distance+variance
-    0           blue_wall    0.0090   0.0196     0.0189
-                red_wall     0.0050   0.0103     0.0103
-                white_box    0.0373   0.0205     0.0208
-                mean         0.0171   0.0168     0.0167
-    3           blue_wall    0.0009   0.0154     0.0154
-                red_wall     0.0096   0.0113     0.0113
-                white_box    0.0140   0.0102     0.0102
-                mean         0.0082   0.0123     0.0123
+    0           blue_wall    0.0090   0.0245     0.0248
+                red_wall     0.0050   0.0103     0.0104
+                white_box    0.0373   0.0297     0.0296
+                mean         0.0171   0.0215     0.0216
+    3           blue_wall    0.0009   0.0104     0.0098
+                red_wall     0.0096   0.0109     0.0109
+                white_box    0.0140   0.0132     0.0132
+                mean         0.0082   0.0115     0.0113
 
-On this sample 1/d halves the white box's eq. 2 error but doubles the blue wall's; after the
-rendered iterations equal weights are better on the walls (blue 0.0009 against 0.0154) and a
-little worse on the box. On other generated captures (``usdrelight sample room --seed N``, whole
-calibrate -> materials, 3 rendered iterations; blue / red / box):
+With the earlier factor (1 − x)² ``distance`` gave 0.0196 / 0.0103 / 0.0205 at 0 iterations and
+0.0154 / 0.0113 / 0.0102 at 3: the stronger factor is worse for eq. 2 alone and better after the
+rendered iterations, which the stage runs by default (3). Equal weights are best on this sample's
+walls. On other generated captures (``usdrelight sample room --seed N``, whole calibrate ->
+materials, 3 rendered iterations; blue / red / box):
 
-    seed 5    equal 0.0197 / 0.0099 / 0.0321    distance 0.0263 / 0.0030 / 0.0115
-    seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0143 / 0.0024 / 0.0269
+    seed 5    equal 0.0197 / 0.0099 / 0.0321    distance 0.0130 / 0.0032 / 0.0133   ((1 − x)²: 0.0263 / 0.0030 / 0.0115)
+    seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0059 / 0.0018 / 0.0276   ((1 − x)²: 0.0143 / 0.0024 / 0.0269)
 
 so equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
 measure well), and 1/d stays the default. No weighting wins everywhere. The variance term changes
 little: few triangles vary much inside, and the robust outlier rejection already drops the worst
-ones. (What the blue wall misses on seed 5 is the sky the probes did not see: with the true sky in
-those directions, an experiment outside the package, 1/d gives blue 0.0031, red 0.0096, box 0.0089.)
+ones. (What the clusters miss is the sky the probes did not see: with the true sky in those
+directions, an experiment outside the package with the (1 − x)² factor, seed 5 gives 0.0031 /
+0.0096 / 0.0089 and seed 11 0.0010 / 0.0072 / 0.0066.)
 """
 
 from __future__ import annotations
