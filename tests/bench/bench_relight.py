@@ -7,7 +7,9 @@ materials; a few minutes). Then, in the same run:
 
 * a 640 x 480 render of the relight input view under the lighting at the relight stage's default
   spp, timed end to end (scene build + render + triangle ids) and in samples per second (issue
-  target: < 30 s here);
+  target: < 30 s here), with the distant radiance the stage renders with (a probe lighting's
+  fitted unseen sky and sun, relight.lighting_environment, timed apart: it is made once per
+  lighting);
 * noise against spp: 320 x 240 renders at 4 ... 256 spp against a 1024-spp reference of the same
   scene; the relative RMS error over the estimated surfaces should fall as 1 / sqrt(spp).
 
@@ -58,15 +60,21 @@ def main() -> None:
     lighting = next(l for l in find_lightings(stage) if l.name == arguments.lighting)
     print(f"Mitsuba variant: {select_variant()}; lighting '{lighting.name}' ({lighting.kind})")
 
-    relight.render_lighting(stage, lighting, VIEW, 64, 48, 4)  # JIT warm-up, not timed
+    # the distant radiance as the relight stage and `usdrelight render` use it: the fitted unseen sky
+    # (and sun) of a probe lighting, computed once per lighting (None for a rig)
+    started = time.perf_counter()
+    environment = relight.lighting_environment(stage, lighting)
+    if environment is not None:
+        print(f"unseen-sky fit: {time.perf_counter() - started:.1f} s (once per lighting, not per render)")
+    relight.render_lighting(stage, lighting, VIEW, 64, 48, 4, environment=environment)  # JIT warm-up, not timed
     spp = int(DEFAULTS["spp"])
     started = time.perf_counter()
-    _, _, rate = relight.render_lighting(stage, lighting, VIEW, 640, 480, spp)
+    _, _, rate = relight.render_lighting(stage, lighting, VIEW, 640, 480, spp, environment=environment)
     seconds = time.perf_counter() - started
     print(f"640x480 @ {spp} spp: {seconds:.1f} s end to end (target < 30 s), render {rate / 1e6:.2f} M samples/s")
 
     width, height = 320, 240
-    scene = relight.lighting_scene(stage, lighting, VIEW, width, height, 1024)
+    scene = relight.lighting_scene(stage, lighting, VIEW, width, height, 1024, environment=environment)
     ids = bridge.render_triangle_ids(scene)
     estimated = bridge.estimated_triangles(stage)
     mask = (ids >= 0) & (ids < len(estimated)) & estimated[np.clip(ids, 0, None)]
