@@ -547,11 +547,9 @@ class _TilePairs:
         values = normals[row_span, :, 1, None] * tables["tan32"][row_tile][:, None, :]  # (., 3, TILE_ROWS)
         row_high, row_low = values.max(axis=2), values.min(axis=2)
         # the pairs: every (tile row, tile column) of each span's ranges
-        counts = down * across
-        span = np.repeat(np.arange(len(counts)), counts)
-        local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
-        row_entry = np.repeat(np.cumsum(down) - down, counts) + local // across[span]
-        column_entry = np.repeat(np.cumsum(across) - across, counts) + local % across[span]
+        span, local = _enumerate_ranges(np.zeros_like(down), down * across)
+        row_entry = (np.cumsum(down) - down)[span] + local // across[span]  # into row_tile / row_high
+        column_entry = (np.cumsum(across) - across)[span] + local % across[span]
         touched = ((column_high[column_entry] + row_high[row_entry]) >= 0.0).all(axis=1)
         partial = ~((column_low[column_entry] + row_low[row_entry]) >= 0.0).all(axis=1)  # test each pixel
         tile = row_tile[row_entry] * self.tile_columns + column_tile[column_entry]
