@@ -17,35 +17,42 @@ again with the SAME emitter mesh and texture but *uniform area sampling*: the te
 a small Python texture that reports itself as not spatially varying, so Mitsuba's ``area`` emitter
 takes its other branch -- a point uniformly by area on the mesh (``Shape::sample_direction``), the
 radiance looked up there -- with the matching ``pdf_direction`` (so MIS with BSDF sampling stays
-consistent). Everything else (BSDF sampling, MIS, the environment map and its own importance
-sampling, emitter selection) is identical.
+consistent). Everything else (BSDF sampling, MIS, emitter selection and, but in (c) below, the
+environment map and its own importance sampling) is identical.
 
 Prints, per view and at each equal spp, the MSE over the estimated surfaces (the pixels the stage
 compares with the photograph) against a reference (the mean of two importance-sampled renders at
 ``--reference-spp`` with other seeds; its own noise, estimated from their difference, is
-subtracted), the ratio uniform / importance, the seconds per render and the equal-time ratio; once
-for the scene as the stage renders it and once without the distant environment (the sky seen
-through the window), which both strategies sample identically and which otherwise dominates the
-MSE. Also how concentrated the emitted power is, and a check that both strategies agree in the
-mean (both are unbiased; a separate 4 x 1024-spp check agreed to 0.01 % (morning) and 0.08 %
-(night)).
+subtracted), the ratio uniform / importance, the seconds per render and the equal-time ratio; three
+times: (a) the scene as the stage renders it, the uniform strategy changing only the back-projected
+emitter; (b) without the distant environment (the sky seen through the window), which (a) samples
+identically in both and which otherwise dominates the MSE; (c) as (a), but with *every* emitter
+uniform: the environment becomes a far sphere mesh (1000 x the scene's size) with the same lat-long
+radiance in the envmap's own mapping, sampled uniformly by area (:func:`_uniform_environment`;
+against the envmap it renders the same mean within 0.15 % at 1024 spp, morning and evening). Also
+how concentrated the emitted power is, and a check that both strategies agree in the mean (both
+are unbiased).
 
-Measured (llvm_ad_rgb, 2 cores, 80 x 60 px, reference 2 x 512 spp; geometric mean over 4/16/64 spp):
+Measured (llvm_ad_rgb, 2 cores, 80 x 60 px, reference 2 x 512 spp; geometric mean over 4/16/64 spp;
+2026-12-13, on the committed sample processed by calibrate and radiance):
 
-    view      as the stage renders it   back-projected emitter only
-    evening   1.5x                      9.1x
-    night     4.2x                      16.2x
-    morning   1.0x                      3.3x
+    view      (a) as the stage renders it   (b) back-projected emitter only   (c) every emitter uniform
+    evening   1.52x                         9.39x                             1.61x
+    night     3.97x                         14.36x                            13.24x
+    morning   1.00x                         0.96x                             1.08x
 
 The issue's >= 4x holds for the back-projected emitters where their power is concentrated (the
-brightest 1 % of the emitter area emits 53 % (evening) and 70 % (night) of it: the ceiling lamp);
-in the morning the lamp is off, the light comes from the sun through the window (the distant
-environment) and the sunlit patches it makes (the brightest 1 % emits 25 %), so there is less to
-gain. In the full scene the distant sky through
-the window, sampled identically by both, makes most of the variance (evening: MSE 6.5e-5 vs
-3.2e-6 without it at 64 spp), which caps the ratio. Importance sampling costs ~1.6x more time per
-sample (texel distribution + a uv lookup on the mesh), so at equal time the gain is ~1x
-(evening, morning full scene) to ~2.7x (night), and 2-10x for the emitters alone.
+brightest 1 % of the emitter area emits 50 % (evening) and 64 % (night) of it: the ceiling lamp).
+In the morning the lamp is off and the emitter's radiance is nearly uniform (coefficient of
+variation 0.56, the brightest 1 % of its area emits 3 %): luminance sampling has nothing to gain
+over uniform area sampling there, and costs more per sample. In the evening the sky through the
+window makes most of the variance (MSE 6.4e-5 against 3.0e-6 without it at 64 spp), and uniform
+sampling of the sky is hardly worse than the envmap's own luminance sampling (c): most of the
+bright sky that the envmap favours is behind the walls, so both strategies waste their sky samples
+alike, and only the window's solid angle matters. At night (c) shows the whole gain (13x).
+Importance sampling costs ~1.6x more time per sample (texel distribution + a uv lookup on the
+mesh), so at equal time the gain of (b) is 5-9x at night and in the evening, below 1x in the
+morning.
 """
 
 from __future__ import annotations
@@ -130,6 +137,51 @@ def _uniform_copy(mesh):
     copy.set_id(mesh.id())
     return copy, atlas, np.array(params["vertex_positions"]).reshape(-1, 3), \
         np.array(params["faces"]).reshape(-1, 3), np.array(params["vertex_texcoords"]).reshape(-1, 2)
+
+
+def _uniform_environment(environment: dict, center: np.ndarray, radius: float, rows: int = 128):
+    """The bridge's ``envmap`` dict as an area emitter sampled *uniformly*: a sphere mesh of
+    ``radius`` (far outside the scene) around ``center``, facing inwards, textured with the same
+    lat-long radiance in the envmap's own mapping (u = atan2(v.x, -v.z) / 2π, v = acos(v.y) / π of
+    the local direction), wrapped in ``uniform_area_sampling``. Uniform by area on a sphere is
+    uniform in direction from its centre, and nearly so from anywhere inside it (the angle between
+    a point's ray and the centre's is below |x - c| / radius). Same ``sampling_weight``, so the
+    emitter choice is unchanged; MIS with BSDF sampling stays consistent (the area pdf)."""
+    import mitsuba as mi
+
+    from usdrelight.render import bridge
+
+    radiance = np.array(environment["bitmap"], dtype=np.float32)
+    to_world = np.array(environment["to_world"].matrix, dtype=np.float64)[:3, :3]
+    columns = 2 * rows
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, columns + 1), np.linspace(0.0, 1.0, rows + 1))
+    theta, phi = np.pi * v, 2.0 * np.pi * u
+    local = np.stack([np.sin(theta) * np.sin(phi), np.cos(theta), -np.sin(theta) * np.cos(phi)], axis=-1)
+    points = (center + radius * local.reshape(-1, 3) @ to_world.T)
+    index = np.arange((rows + 1) * (columns + 1)).reshape(rows + 1, columns + 1)
+    a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
+    # each quad (a b / c d) as (a, c, d) and (a, d, b), but for the degenerate ones at the poles:
+    # the first row's a and b are the north pole, the last row's c and d the south pole
+    towards_south = np.stack([a, c, d], axis=-1)[:-1]
+    towards_north = np.stack([a, d, b], axis=-1)[1:]
+    triangles = np.concatenate([towards_south.reshape(-1, 3), towards_north.reshape(-1, 3)])
+    corners = points[triangles]
+    normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    if np.sum(normal * (center - corners[:, 0])) < 0:  # face inwards: area emitters emit on the front
+        triangles = triangles[:, ::-1]
+    # Mitsuba's envmap interpolates its rows as samples at v = row / (H - 1) (poles on the first and
+    # last rows' centres; columns at pixel centres, wrapping), a bitmap texture at pixel centres
+    # (row + 0.5) / H: the texture coordinate that reads what the envmap reads in direction v
+    height = radiance.shape[0]
+    texture_v = (v * (height - 1) + 0.5) / height
+    st = np.stack([u.ravel(), 1.0 - texture_v.ravel()], axis=-1)[triangles]  # USD st (t = 0 at the bottom)
+    texture = mi.load_dict({"type": "bitmap", "bitmap": mi.Bitmap(radiance), "raw": True,
+                            "filter_type": "bilinear", "wrap_mode": "repeat"})
+    emitter = {"type": "area", "radiance": {"type": "uniform_area_sampling", "inner": texture},
+               "sampling_weight": float(environment.get("sampling_weight", 1.0))}
+    return bridge.make_mesh("uniform_environment", points, triangles, uv=st,
+                            bsdf={"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                            emitter=emitter)
 
 
 def _power_concentration(atlas, positions, faces, uv, samples=400_000, seed=0):
@@ -233,6 +285,8 @@ def main() -> None:
                 path = f"/Room/Geometry/{name}"
                 albedo[path] = np.tile(entry["albedo"], (ends[path] - offsets[path], 1))
     variant = select_variant()
+    lower, upper = scene_mesh.vertices.min(axis=0), scene_mesh.vertices.max(axis=0)
+    scene_center, scene_size = 0.5 * (lower + upper), float(np.linalg.norm(upper - lower))
     _register_uniform_texture()
 
     summary = []
@@ -260,8 +314,15 @@ def main() -> None:
         # the same variance to both: (b) isolates what §5.2.3 is about
         without_sky = {k: v for k, v in scene_dict.items() if k != "distant_environment"}
         uniform_without_sky = {k: v for k, v in uniform_dict.items() if k != "distant_environment"}
+        # (c) as (a), but the uniform strategy samples the distant sky uniformly too (every emitter
+        # uniform): what luminance importance sampling buys the stage's renders as a whole
+        uniform_everything = dict(uniform_dict)
+        uniform_everything["distant_environment"] = _uniform_environment(
+            scene_dict["distant_environment"], scene_center, 1000.0 * scene_size)
         for label, pair in (("as the stage renders it (emitter + distant sky)", (scene_dict, uniform_dict)),
-                            ("back-projected emitter only (sky removed in both)", (without_sky, uniform_without_sky))):
+                            ("back-projected emitter only (sky removed in both)", (without_sky, uniform_without_sky)),
+                            ("every emitter uniform (emitter + distant sky, both uniform)",
+                             (scene_dict, uniform_everything))):
             measured = _measure(*pair, surfaces, args.spp, args.reference_spp, args.repeats)
             print(f"  {label}: reference noise {measured['noise']:.2e} (subtracted), uniform ({args.reference_spp} spp) vs "
                   f"reference mean {measured['bias']:+.2%} (noise ~{measured['bias_sigma']:.2%})")
