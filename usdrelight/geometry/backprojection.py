@@ -194,15 +194,13 @@ def _grow_within_triangles(texel_triangle: np.ndarray, radiance: np.ndarray, kno
     triangle), each new texel the mean of its already valued neighbours, until every texel that a
     known one of its triangle reaches is valued.
 
-    Why not the triangle's known mean: what the sphere cannot see is usually next to what changes
-    the radiance -- the occluder that hides it, a bright emitter's edge (on the sample's night probe
-    36 % of the ceiling within 1 cm of the lamp is unknown, hidden by the lamp 1 cm below it and the
-    occlusion margin) -- and the mean mixes in texels a triangle's length away. Measured on the
-    committed sample (calibrate, radiance, materials with 3 rendered iterations): the white box's
-    estimate from the night view 0.813 -> 0.805 (truth 0.8), on ``sample room --seed 11`` 0.828 ->
-    0.820; the ceiling within 8 cm of the lamp holds 0.130 lum·m² instead of 0.119. Not undone: the
-    photo's blur of the lamp's edge, which moves 6 % of its power outwards (the atlas holds 3.05 of
-    the true 3.24 lum·m² within the lamp) of which the ring around it keeps 0.125.
+    Why not the triangle's known mean: a strip the sphere cannot see beside a bright emitter (the
+    ceiling along a lamp's edge, hidden by the lamp's own thickness and the occlusion margin) is
+    where the photo's blur put part of the lamp's light; measured on the sample's night probe, 36 %
+    of the ceiling within 1 cm of the lamp was unknown, and filling it with the triangles' (dark)
+    mean lost 2.4 % of the lamp's power (the atlas held 3.05 of the true 3.24 lum·m² within the lamp,
+    0.11 in the seen ring around it), which the rendered iterations read as albedos 1.5-3 % high in
+    the night view. Continuing the nearest measured values keeps that light where the blur put it.
     returns : radiance (h, w, 3) float64 (the known values where known), valued (h, w) bool
     """
     height, width = texel_triangle.shape
