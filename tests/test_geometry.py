@@ -380,7 +380,12 @@ def test_fill_unknown_texels_by_triangle_then_coplanar_neighbours():
                                                triangle_radiance)
 
     np.testing.assert_array_equal(filled[known], radiance[known])  # measured texels untouched
-    np.testing.assert_allclose(filled[half], np.broadcast_to(triangle_radiance[2], filled[half].shape))
+    # the half-seen triangle's unknown texels (every other atlas column) continue its own known
+    # texels: each the mean of its known left / right neighbours in the same triangle
+    for row, column in zip(*np.nonzero(half)):
+        neighbours = [radiance[row, c] for c in (column - 1, column + 1)
+                      if 0 <= c < texel_triangle.shape[1] and texel_triangle[row, c] == 2 and known[row, c]]
+        np.testing.assert_allclose(filled[row, column], np.mean(neighbours, axis=0), rtol=1e-6)
     # the unseen floor quads take floor values only (coplanar first), never the wall's 10
     assert np.all(per_triangle[4:8, 0] < 5.0) and np.all(per_triangle[4:8, 0] > 0.5)
     # their texels interpolate between the floor values at their corners: no wall value, no steps
@@ -391,6 +396,44 @@ def test_fill_unknown_texels_by_triangle_then_coplanar_neighbours():
     lone = np.isin(texel_triangle, [10, 11])
     assert not valid[lone].any() and np.all(filled[lone] == 0) and np.all(np.isnan(per_triangle[10:]))
     assert valid[inside & ~lone].all()
+
+
+def test_fill_unknown_continues_the_nearest_known_texels_not_the_triangle_mean():
+    """A strip the sphere could not see beside a bright edge (a ceiling along a lamp) takes the
+    edge's value, grown texel by texel from it, and never a neighbouring triangle's texels that
+    happen to lie next to it in the atlas."""
+    from usdrelight.geometry import atlas as atlas_layout
+    from usdrelight.geometry.backprojection import _mean_per_triangle, fill_unknown
+
+    scene = _fill_scene()
+    atlas = atlas_layout.pack(np.full(scene.triangle_count, 8))
+    texel_triangle = atlas.texel_triangle
+    rows, columns = np.nonzero(texel_triangle == 2)
+    local = columns - columns.min()  # the triangle's 8 x 8 cell
+    known = texel_triangle >= 0
+    radiance = np.ones(texel_triangle.shape + (3,), dtype=np.float32)
+    strip = np.zeros(known.shape, dtype=bool)
+    strip[rows[local >= 4], columns[local >= 4]] = True
+    known &= ~strip
+    radiance[rows[local == 3], columns[local == 3]] = 100.0  # the bright edge next to the unseen strip
+    # the atlas cell to the right of the strip belongs to triangle 3, measured much brighter
+    right = texel_triangle[rows, np.minimum(columns.max() + 1, texel_triangle.shape[1] - 1)]
+    assert np.all(right >= 0) and np.all(right != 2)
+    radiance[np.isin(texel_triangle, right)] = 1000.0
+    radiance[strip] = 0.0
+    triangle_radiance = _mean_per_triangle(texel_triangle[known], radiance[known], scene.triangle_count)
+
+    filled, valid, _ = fill_unknown(scene, texel_triangle, atlas.texel_barycentric, radiance, known,
+                                    triangle_radiance)
+
+    assert valid[strip].all()
+    np.testing.assert_allclose(filled[strip], 100.0)  # the known mean would be 50.5
+    assert triangle_radiance[2, 0] < 60.0
+    # without growth (a relighting probe, whose view fills nothing) the strip takes the mean
+    filled, valid, _ = fill_unknown(scene, texel_triangle, atlas.texel_barycentric, radiance, known,
+                                    triangle_radiance, grow=False)
+    assert valid[strip].all()
+    np.testing.assert_allclose(filled[strip], np.broadcast_to(triangle_radiance[2], filled[strip].shape), rtol=1e-6)
 
 
 def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():

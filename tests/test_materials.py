@@ -15,9 +15,9 @@ from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
 #: Accuracy measured on the committed sample after the rendered iterations (default parameters,
-#: with the refined triangulation of section 5.1): red wall 0.011, blue wall 0.010, white box 0.013
+#: with the refined triangulation of section 5.1): red wall 0.010, blue wall 0.008, white box 0.006
 #: (max absolute error per channel; the issue's target is 0.015). This test's bound is loose: it
-#: checks the authored materials; the grey-start test below holds the figures to 0.016.
+#: checks the authored materials; the grey-start test below holds the figures to the target.
 INITIAL_TOLERANCE = 0.04
 
 
@@ -105,9 +105,9 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
         # extrapolated-sky share, is gathered alike): measured < 0.001 apart. (When a constant start
         # gathered with 64 samples instead of 2048, the box came out 0.014 apart.)
         assert np.abs(history[-1] - expected).max() < 0.003
-        # near the issue's target of 0.015: the eq. 2 start of this fixture measured 0.011 (red) /
-        # 0.010 (blue) / 0.013 (box), and the grey start lands within 0.003 of it (above)
-        assert np.abs(history[-1] - truth["materials"][name]["albedo"]).max() < 0.016, name
+        # the issue's target of 0.015: the eq. 2 start of this fixture measured 0.010 (red) /
+        # 0.008 (blue) / 0.006 (box), and the grey start lands within 0.003 of it (above)
+        assert np.abs(history[-1] - truth["materials"][name]["albedo"]).max() < 0.015, name
 
 
 # ------------------------------------------------------------------------------------------------
@@ -180,12 +180,13 @@ def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, capl
     assert any("/Room/Capture/Views/evening" in w and "'white_box'" in w and "saturated" in w for w in warnings)
 
     truth = scoring.load_truth(sample_dir)
-    # From the other views only, eq. 2 alone (no rendered iteration): measured 0.017 (red) and 0.061
-    # (box). The box is then estimated from the night and morning views, and the morning one is lit
-    # mostly by sky the probe never saw (a third of its irradiance, extrapolated). Before unknown
-    # texels were filled (backprojection.fill_unknown) they added no light to eq. 2's irradiance:
-    # 0.037 and 0.080.
-    bounds = {"red_wall": 0.025, "white_box": 0.07}
+    # From the other views only, eq. 2 alone (no rendered iteration): measured 0.025 (red) and 0.069
+    # (box); 0.017 and 0.061 with the coherence weights' earlier x₀ = 0.1 (the stronger weights are
+    # worse for eq. 2 alone, better after the rendered iterations: materials._weights). The box is
+    # then estimated from the night and morning views, and the morning one is lit mostly by sky the
+    # probe never saw (a third of its irradiance, extrapolated). Before unknown texels were filled
+    # (backprojection.fill_unknown) they added no light to eq. 2's irradiance: 0.037 and 0.080.
+    bounds = {"red_wall": 0.035, "white_box": 0.085}
     for name, bound in bounds.items():
         value = np.asarray(report.figures[name]["albedo"])
         error = np.abs(value - truth["materials"][name]["albedo"]).max()

@@ -12,9 +12,9 @@ radiance under lighting condition i comes from
 Unknown texels still need a value where the radiance is used as *light* (eq. 2's gather, the black
 emitters of the renders): as zero they darken the irradiance of everything they face -- on the
 sample the unknown share of a triangle's surface irradiance is 1-4 % (up to 28 %), and eq. 2 read
-albedos 2-4 % high. :func:`fill_unknown` gives each one an explicit estimate instead (the known
-mean of its own triangle; for a triangle nothing saw, the mean of its neighbours across edges of
-the same mesh, coplanar ones first), carried beside the measured radiance (the atlas's ``filled``
+albedos 2-4 % high. :func:`fill_unknown` gives each one an explicit estimate instead (the nearest
+known texels of its own triangle; for a triangle nothing saw, the mean of its neighbours across
+edges of the same mesh, coplanar ones first), carried beside the measured radiance (the atlas's ``filled``
 channels), never in place of it: A still says unknown.
 
 Unlike the paper, which looks texels up in the lat-long map LL_i through the position map, this
@@ -119,9 +119,11 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     radiance = radiance.reshape(atlas.height, atlas.width, 3)
     # (consumers read a never-seen triangle's fill from the atlas, filled.R/G/B/A; the proxies'
     # relight:radiance primvar holds measured means only)
+    # continuing the nearest known texels only where the lighting's own view filled what it sees:
+    # an unknown texel is then one no camera of this lighting saw (see _grow_within_triangles)
     filled, filled_valid, _ = fill_unknown(scene, atlas.texel_triangle, atlas.texel_barycentric, radiance,
                                            source_image.reshape(atlas.height, atlas.width) != SOURCE_UNKNOWN,
-                                           triangle_radiance)
+                                           triangle_radiance, grow=view is not None)
     return Backprojection(atlas, radiance, source_image.reshape(atlas.height, atlas.width), triangle_radiance,
                           triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid)
 
@@ -144,14 +146,16 @@ FILL_COPLANAR_COSINE = float(np.cos(np.radians(10.0)))
 
 
 def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric: np.ndarray, radiance: np.ndarray,
-                 known: np.ndarray, triangle_radiance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 known: np.ndarray, triangle_radiance: np.ndarray, *, grow: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """An estimate for every unknown texel (see the module docstring).
 
     texel_triangle : (h, w) int64 atlas texel -> triangle (-1 outside cells); texel_barycentric :
     (h, w, 2) the (u, v) each texel samples; radiance (h, w, 3); known (h, w) bool;
     triangle_radiance (T, 3) mean over known texels (NaN where none).
-    A texel of a partly seen triangle takes the triangle's known mean (radiance is nearly uniform
-    over a triangle at the atlas's resolution). A triangle nothing saw first gets a value, the
+    A texel of a partly seen triangle continues the nearest known texels of its triangle
+    (:func:`_grow_within_triangles`; with ``grow`` False it takes the triangle's known mean). A
+    triangle nothing saw first gets a value, the
     area-weighted mean of its valued edge neighbours in the same mesh, spread until every connected
     triangle has one -- coplanar neighbours first (a wall's unseen strip continues the wall, not
     the corner's other wall), then any; its texels then interpolate (barycentrically) the values at
@@ -162,6 +166,10 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
     value (h, w) bool (known or filled), per-triangle fill values (T, 3) float32 (the known mean
     where there is one)
     """
+    if grow:
+        grown, reached_by_growth = _grow_within_triangles(texel_triangle, radiance, known)
+    else:
+        grown, reached_by_growth = np.zeros(radiance.shape), np.zeros(known.shape, dtype=bool)
     values = np.asarray(triangle_radiance, dtype=np.float64).copy()
     first, second = _edge_neighbours(scene)
     coplanar = np.abs(np.einsum("ij,ij->i", scene.face_normals[first], scene.face_normals[second])) >= FILL_COPLANAR_COSINE
@@ -177,11 +185,64 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
         uv = texel_barycentric[fill][unseen]
         weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
         fill_values[unseen] = np.einsum("nk,nkc->nc", weights, corner)
+    from_neighbours = reached_by_growth[fill]
+    fill_values[from_neighbours] = grown[fill][from_neighbours]
     reached = np.all(np.isfinite(fill_values), axis=1)
     filled[fill] = np.where(reached[:, None], fill_values, 0.0)
     valid = known.copy()
     valid[fill] = reached
     return filled, valid, values.astype(np.float32)
+
+
+def _grow_within_triangles(texel_triangle: np.ndarray, radiance: np.ndarray, known: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Unknown texels of partly known triangles from their nearest known texels of the same
+    triangle: grown ring by ring (4-neighbours in the atlas, whose texel grid is affine on each
+    triangle), each new texel the mean of its already valued neighbours, until every texel that a
+    known one of its triangle reaches is valued.
+
+    Why not the triangle's known mean: what the sphere cannot see is usually next to what changes
+    the radiance -- the occluder that hides it, a bright emitter's edge (on the sample's night probe
+    36 % of the ceiling within 1 cm of the lamp is unknown, hidden by the lamp 1 cm below it and the
+    occlusion margin) -- and the mean mixes in texels a triangle's length away. Measured on the
+    committed sample (calibrate, radiance, materials with 3 rendered iterations): the white box's
+    estimate from the night view 0.813 -> 0.805 (truth 0.8), on ``sample room --seed 11`` 0.828 ->
+    0.820; the ceiling within 8 cm of the lamp holds 0.130 lum·m² instead of 0.119. Not undone: the
+    photo's blur of the lamp's edge, which moves 6 % of its power outwards (the atlas holds 3.05 of
+    the true 3.24 lum·m² within the lamp) of which the ring around it keeps 0.125.
+
+    Only for a lighting whose input view filled the texels it sees (a capture probe): there every
+    texel left unknown is one that no camera of the lighting saw, and a render of that view never
+    shows what the growth put there. A relighting probe's view must not fill anything (its photo is
+    the comparison), so its unknown texels include what that view sees: grown, the lamp's blurred
+    edge and the box's surround showed in the comparison renders, and the sample's neutral surfaces
+    under the relighting probe went from 3.9 to 7.9 % per triangle (2 rings only: 6.3 %); they keep
+    the triangle's mean (``fill_unknown(grow=False)``).
+    returns : radiance (h, w, 3) float64 (the known values where known), valued (h, w) bool
+    """
+    height, width = texel_triangle.shape
+    owner = texel_triangle.ravel()
+    values = np.asarray(radiance, dtype=np.float64).reshape(-1, 3).copy()
+    valued = np.asarray(known, dtype=bool).ravel() & (owner >= 0)
+    todo = np.flatnonzero(~valued & (owner >= 0))
+    rows, columns = np.divmod(todo, width)
+    while todo.size:
+        total = np.zeros((todo.size, 3))
+        count = np.zeros(todo.size)
+        for row_step, column_step in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            row, column = rows + row_step, columns + column_step
+            inside = (row >= 0) & (row < height) & (column >= 0) & (column < width)
+            neighbour = np.where(inside, row * width + column, 0)
+            use = inside & valued[neighbour] & (owner[neighbour] == owner[todo])
+            total += np.where(use[:, None], values[neighbour], 0.0)
+            count += use
+        grow = count > 0
+        if not grow.any():
+            break
+        values[todo[grow]] = total[grow] / count[grow, None]
+        valued[todo[grow]] = True
+        todo, rows, columns = todo[~grow], rows[~grow], columns[~grow]
+    return values.reshape(height, width, 3), valued.reshape(height, width)
 
 
 def _welded_corners(scene: SceneMesh) -> np.ndarray:

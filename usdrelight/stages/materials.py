@@ -1089,7 +1089,7 @@ def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.nda
 
 
 #: x₀ of the extrapolated-sky factor 1 / (1 + (x_t / x₀)²) of the coherence weights (:func:`_weights`).
-EXTRAPOLATED_SHARE_SCALE = 0.1
+EXTRAPOLATED_SHARE_SCALE = 0.05
 
 
 def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
@@ -1101,12 +1101,23 @@ def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
     An inverse-variance weight: the estimate's relative error variance is σ² + (x_t σ_sky)², and
     the extrapolated sky is far less certain than the rest (its irradiance is 20-250 % off on the
     sample's conditions, radiance_field.SkyFit.residual_nearest, against a few % for the measured
-    light), so x₀ = σ / σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`. Measured (the final per-triangle
-    albedos of 3 rendered iterations re-weighted; the walls' triangles get 38-56 % of their light
-    from the extrapolated sky, median): with the earlier (1 − x_t)² the blue wall was 0.015 off on
-    the sample and 0.026 on ``sample room --seed 5``, now 0.010 and 0.013; red walls within 0.011,
-    the box 0.013 (it was 0.010-0.012: all its triangles share one x_t, weights cannot help it;
-    ``--seed 11``'s box is 0.027 off either way, and 0.007 with the true sky: README known limits).
+    light), so x₀ = σ / σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`. Chosen by re-weighting the final
+    per-triangle albedos of 3 rendered iterations (exact: the renders do not depend on the weights),
+    then confirmed by whole runs; the walls' triangles get 38-56 % of their light from the
+    extrapolated sky (median). Max error over R, G, B, red wall / blue wall / box:
+
+        capture                  x₀ = 0.1                  x₀ = 0.05
+        the committed sample     0.0096 / 0.0110 / 0.0054  0.0098 / 0.0076 / 0.0062
+        sample room --seed 5     0.0021 / 0.0170 / 0.0084  0.0021 / 0.0072 / 0.0100
+        sample room --seed 11    0.0016 / 0.0056 / 0.0234  0.0055 / 0.0032 / 0.0216
+
+    (both with the back-projection's nearest-texel fill, backprojection._grow_within_triangles). At
+    0.1 the evening view's blue-wall triangles (40-44 % extrapolated, their estimates 0.03-0.04
+    high) weighed as much in total as the night view's (1 % extrapolated, within 0.002-0.011). The
+    earlier factor (1 − x_t)² left the blue wall 0.015 off on the sample and 0.026 on seed 5.
+    ``--seed 11``'s box is lit by red-wall triangles estimated from the morning view with 68 %
+    guessed sky, rendered with that estimate in the night view's iterations (see README known
+    limits); weights cannot help it.
     """
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
     share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0) / EXTRAPOLATED_SHARE_SCALE
