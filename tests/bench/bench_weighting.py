@@ -38,7 +38,12 @@ materials, 3 rendered iterations; blue / red / box):
     seed 5    equal 0.0197 / 0.0099 / 0.0321    distance 0.0130 / 0.0032 / 0.0133   ((1 − x)²: 0.0263 / 0.0030 / 0.0115)
     seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0059 / 0.0018 / 0.0276   ((1 − x)²: 0.0143 / 0.0024 / 0.0269)
 
-so equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
+(Both tables predate two changes: x₀ is now 0.05, and a capture probe's unknown texels continue
+their nearest known ones, backprojection._grow_within_triangles. ``distance`` at 3 iterations then
+gives, red / blue / box: the sample 0.0098 / 0.0076 / 0.0062, seed 5 0.0021 / 0.0072 / 0.0100, seed
+11 0.0055 / 0.0032 / 0.0216; the table of materials._weights has both x₀.)
+
+So equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
 measure well), and 1/d stays the default. No weighting wins everywhere. The variance term changes
 little: few triangles vary much inside, and the robust outlier rejection already drops the worst
 ones. (What the clusters miss is the sky the probes did not see: with the true sky in those
