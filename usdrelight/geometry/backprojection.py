@@ -13,9 +13,10 @@ Unknown texels still need a value where the radiance is used as *light* (eq. 2's
 emitters of the renders): as zero they darken the irradiance of everything they face -- on the
 sample the unknown share of a triangle's surface irradiance is 1-4 % (up to 28 %), and eq. 2 read
 albedos 2-4 % high. :func:`fill_unknown` gives each one an explicit estimate instead (the nearest
-known texels of its own triangle; for a triangle nothing saw, the mean of its neighbours across
-edges of the same mesh, coplanar ones first), carried beside the measured radiance (the atlas's ``filled``
-channels), never in place of it: A still says unknown.
+known texels of its own triangle under a capture probe, its known mean under a relighting probe;
+for a triangle nothing saw, the mean of its neighbours across edges of the same mesh, coplanar
+ones first), carried beside the measured radiance (the atlas's ``filled`` channels), never in
+place of it: A still says unknown.
 
 Unlike the paper, which looks texels up in the lat-long map LL_i through the position map, this
 solves Alhazen per texel: the same exact mapping without a second resampling (and its blur).
@@ -155,12 +156,12 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
     triangle_radiance (T, 3) mean over known texels (NaN where none).
     A texel of a partly seen triangle continues the nearest known texels of its triangle
     (:func:`_grow_within_triangles`; with ``grow`` False it takes the triangle's known mean). A
-    triangle nothing saw first gets a value, the
-    area-weighted mean of its valued edge neighbours in the same mesh, spread until every connected
-    triangle has one -- coplanar neighbours first (a wall's unseen strip continues the wall, not
-    the corner's other wall), then any; its texels then interpolate (barycentrically) the values at
-    its corners, each the area-weighted mean of the valued triangles of its plane around that
-    vertex (scene_mesh.planes), so that an unseen patch has no steps at its triangles' edges.
+    triangle nothing saw first gets a value, the area-weighted mean of its valued edge neighbours
+    in the same mesh, spread until every connected triangle has one -- coplanar neighbours first
+    (a wall's unseen strip continues the wall, not the corner's other wall), then any; its texels
+    then interpolate (barycentrically) the values at its corners, each the area-weighted mean of
+    the valued triangles of its plane around that vertex (scene_mesh.planes), so that an unseen
+    patch has no steps at its triangles' edges.
     Meshes with no known texel stay unfilled (0, NaN per triangle).
     returns : filled radiance (h, w, 3) float32 (equal to ``radiance`` where known), where it has a
     value (h, w) bool (known or filled), per-triangle fill values (T, 3) float32 (the known mean
