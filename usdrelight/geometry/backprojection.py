@@ -167,10 +167,6 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
     value (h, w) bool (known or filled), per-triangle fill values (T, 3) float32 (the known mean
     where there is one)
     """
-    if grow:
-        grown, reached_by_growth = _grow_within_triangles(texel_triangle, radiance, known)
-    else:
-        grown, reached_by_growth = np.zeros(radiance.shape), np.zeros(known.shape, dtype=bool)
     values = np.asarray(triangle_radiance, dtype=np.float64).copy()
     first, second = _edge_neighbours(scene)
     coplanar = np.abs(np.einsum("ij,ij->i", scene.face_normals[first], scene.face_normals[second])) >= FILL_COPLANAR_COSINE
@@ -186,8 +182,10 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
         uv = texel_barycentric[fill][unseen]
         weights = np.column_stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
         fill_values[unseen] = np.einsum("nk,nkc->nc", weights, corner)
-    from_neighbours = reached_by_growth[fill]
-    fill_values[from_neighbours] = grown[fill][from_neighbours]
+    if grow:
+        grown, reached_by_growth = _grow_within_triangles(texel_triangle, radiance, known)
+        from_neighbours = reached_by_growth[fill]
+        fill_values[from_neighbours] = grown[fill][from_neighbours]
     reached = np.all(np.isfinite(fill_values), axis=1)
     filled[fill] = np.where(reached[:, None], fill_values, 0.0)
     valid = known.copy()
@@ -225,25 +223,38 @@ def _grow_within_triangles(texel_triangle: np.ndarray, radiance: np.ndarray, kno
     owner = texel_triangle.ravel()
     values = np.asarray(radiance, dtype=np.float64).reshape(-1, 3).copy()
     valued = np.asarray(known, dtype=bool).ravel() & (owner >= 0)
-    todo = np.flatnonzero(~valued & (owner >= 0))
-    rows, columns = np.divmod(todo, width)
-    while todo.size:
-        total = np.zeros((todo.size, 3))
-        count = np.zeros(todo.size)
-        for row_step, column_step in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-            row, column = rows + row_step, columns + column_step
-            inside = (row >= 0) & (row < height) & (column >= 0) & (column < width)
-            neighbour = np.where(inside, row * width + column, 0)
-            use = inside & valued[neighbour] & (owner[neighbour] == owner[todo])
-            total += np.where(use[:, None], values[neighbour], 0.0)
-            count += use
+    # only triangles with a known texel grow (the others interpolate their corners, fill_unknown);
+    # after the first ring, only the unknown neighbours of the last ring can be reached
+    seen_triangles = np.zeros(max(int(owner.max(initial=-1)) + 1, 1), dtype=bool)
+    seen_triangles[owner[valued]] = True
+    frontier = np.flatnonzero(~valued & (owner >= 0) & seen_triangles[np.maximum(owner, 0)])
+    while frontier.size:
+        neighbours = _same_triangle_neighbours(frontier, owner, height, width)  # (4, n), -1: none
+        usable = (neighbours >= 0) & valued[np.maximum(neighbours, 0)]
+        count = usable.sum(axis=0)
+        total = np.where(usable[..., None], values[np.maximum(neighbours, 0)], 0.0).sum(axis=0)
         grow = count > 0
         if not grow.any():
             break
-        values[todo[grow]] = total[grow] / count[grow, None]
-        valued[todo[grow]] = True
-        todo, rows, columns = todo[~grow], rows[~grow], columns[~grow]
+        values[frontier[grow]] = total[grow] / count[grow, None]
+        valued[frontier[grow]] = True
+        reached = neighbours[:, grow].ravel()
+        reached = reached[reached >= 0]
+        frontier = np.unique(reached[~valued[reached]])
     return values.reshape(height, width, 3), valued.reshape(height, width)
+
+
+def _same_triangle_neighbours(texels: np.ndarray, owner: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(4, n) flat ids of the up / down / left / right atlas neighbours of ``texels`` (flat ids)
+    that belong to the same triangle (``owner``: flat texel -> triangle), -1 where there is none."""
+    rows, columns = np.divmod(texels, width)
+    neighbours = np.full((4, texels.size), -1, dtype=np.int64)
+    for k, (row_step, column_step) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+        row, column = rows + row_step, columns + column_step
+        inside = (row >= 0) & (row < height) & (column >= 0) & (column < width)
+        neighbour = np.where(inside, row * width + column, 0)
+        neighbours[k] = np.where(inside & (owner[neighbour] == owner[texels]), neighbour, -1)
+    return neighbours
 
 
 def _welded_corners(scene: SceneMesh) -> np.ndarray:
