@@ -266,9 +266,10 @@ def _window_room(back_wall_cells=(1, 1)) -> SceneMesh:
                                   for path, t in pieces.items()])
 
 
-def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersampling=4):
+def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersampling=4, mesh_radiance=None):
     """A mirror-sphere photo of the window room, ray-traced: every pixel the mean of its
-    supersampling² sub-pixel rays (a box filter: edge pixels mix the wall and the sky)."""
+    supersampling² sub-pixel rays (a box filter: edge pixels mix the wall and the sky).
+    mesh_radiance : {mesh path: radiance} for meshes brighter or darker than ``wall_radiance``."""
     from usdrelight.geometry.probe_registration import ProbeView
     from usdrelight.optics.camera import Intrinsics, look_at_rotation
     from usdrelight.optics.mirror_sphere import reflect_pixels
@@ -286,9 +287,15 @@ def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersam
         for ox in offsets:
             pixels = np.stack([xs.ravel() + ox, ys.ravel() + oy], axis=1)
             points, directions, hit = reflect_pixels(pixels, intrinsics, rotation, camera_center, center, radius)
-            escaped = np.zeros(len(pixels), dtype=bool)
-            escaped[hit] = ~caster.occluded(points[hit], directions[hit], np.inf, t_min=1e-6)
-            total += np.where(escaped, sky_radiance, wall_radiance)
+            radiance = np.zeros(len(pixels))
+            hits = caster.intersect(points[hit], directions[hit], t_min=1e-6)
+            seen = np.full(hits.hit.size, wall_radiance)
+            for path, value in (mesh_radiance or {}).items():
+                on_mesh = hits.hit & (scene.mesh_of_triangle[np.maximum(hits.triangle, 0)]
+                                      == scene.mesh_paths.index(path))
+                seen[on_mesh] = value
+            radiance[hit] = np.where(hits.hit, seen, sky_radiance)
+            total += radiance
             on_sphere &= hit
     image = np.repeat((total / supersampling**2).reshape(size, size, 1), 3, axis=2).astype(np.float32)
     outline = intrinsics.pixel_focal[0] * np.tan(np.arcsin(radius / distance))
@@ -322,6 +329,75 @@ def test_probe_pixels_that_mix_in_the_sky_are_not_used_for_the_wall_beside_the_w
     assert kept.size > 0.8 * mixed.size  # only a strip along the window is left out
     assert kept.max() < 1.0 + 1e-3
     assert mixed.max() > 5.0
+
+
+def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(monkeypatch):
+    """Every surface edge blurs like a window's: a pixel at a ceiling lamp's edge mixes lamp and
+    ceiling. Read for both, the lamp loses power to a halo on the ceiling (on the sample's night
+    probe the lamp emitted 6 % too little). Ray-traced probe photo, a 1 x 0.6 m lamp of radiance 50
+    just below a ceiling of 1: the lamp's texels, filled where unknown, emit its true power within
+    0.5 %, and no ceiling texel reads more than the ceiling; without the margin the lamp loses 10 %
+    of its power and the ceiling beside it reads up to 3x its radiance."""
+    from usdrelight.geometry import backprojection
+
+    room = _window_room()
+    lamp = _quad((-0.5, ROOM_MAX[1] - 0.01, -0.3), (1.0, 0, 0), (0, 0, 0.6))[:, ::-1]  # facing down
+    scene = SceneMesh.from_arrays(
+        [(path, room.vertices[room.triangles[room.mesh_of_triangle == k]].reshape(-1, 3),
+          np.arange(int((room.mesh_of_triangle == k).sum()) * 3).reshape(-1, 3))
+         for k, path in enumerate(room.mesh_paths)]
+        + [("/Room/Lamp", lamp.reshape(-1, 3), np.arange(lamp.shape[0] * 3).reshape(-1, 3))])
+    caster = RayCaster(scene)
+    lamp_radiance, lamp_area = 50.0, 0.6
+    probe = _window_probe(scene, caster, sky_radiance=1.0, mesh_radiance={"/Room/Lamp": lamp_radiance})
+    lamp_mesh, ceiling_mesh = scene.mesh_paths.index("/Room/Lamp"), scene.mesh_paths.index("/Room/Ceiling")
+
+    def lamp_power_and_ceiling_max(projected):
+        texel_triangle = projected.atlas.texel_triangle.ravel()
+        inside = texel_triangle >= 0
+        triangle = texel_triangle[inside]
+        value = projected.filled_radiance.reshape(-1, 3)[inside, 0]
+        texels = np.bincount(triangle, minlength=scene.triangle_count)
+        power = np.bincount(triangle, weights=value * scene.areas[triangle] / texels[triangle],
+                            minlength=scene.triangle_count)
+        on_ceiling = (scene.mesh_of_triangle[triangle] == ceiling_mesh) & (projected.source.ravel()[inside] > 0)
+        return power[scene.mesh_of_triangle == lamp_mesh].sum(), value[on_ceiling].max()
+
+    projected = backproject(scene, caster, probe, None)
+    on_lamp = np.isin(projected.atlas.texel_triangle.ravel(), np.flatnonzero(scene.mesh_of_triangle == lamp_mesh))
+    assert (projected.source.ravel()[on_lamp] == SOURCE_PROBE).mean() > 0.5  # the probe sees the lamp
+    power, ceiling_max = lamp_power_and_ceiling_max(projected)
+    monkeypatch.setattr(backprojection, "MIXED_PIXEL_RADIUS", 0)
+    power_mixed, ceiling_max_mixed = lamp_power_and_ceiling_max(backproject(scene, caster, probe, None))
+    truth = lamp_radiance * lamp_area
+    print(f"lamp power {power:.3f} (without the margin {power_mixed:.3f}, true {truth}); ceiling max "
+          f"{ceiling_max:.3f} ({ceiling_max_mixed:.2f})")
+    assert abs(power / truth - 1.0) < 0.005
+    assert ceiling_max < 1.0 + 1e-3
+    assert power_mixed / truth < 0.95
+    assert ceiling_max_mixed > 2.0
+
+
+def test_mixed_pixels_are_the_ones_beside_another_surface_a_crease_or_the_sky_not_a_smooth_curve():
+    """A box's edge (one mesh, normals 90° apart) mixes like a mesh boundary or the sky; a tessellated
+    cylinder (normals turning 3° a pixel) is one surface; pixels off the sphere are no surface."""
+    from usdrelight.geometry.backprojection import LABEL_OFF, LABEL_SKY, mixed_pixels
+
+    height, width = 8, 12
+    mesh = np.zeros((height, width), dtype=np.int64)
+    normal = np.zeros((height, width, 3))
+    angle = np.radians(3.0) * np.arange(width)  # a smooth curve along x
+    normal[...] = np.stack([np.sin(angle), np.zeros(width), np.cos(angle)], axis=1)
+    normal[5:, :, :] = (0.0, 1.0, 0.0)  # rows 5+ : the box's top, beyond a crease
+    mesh[:2, 8:] = LABEL_SKY
+    mesh[:, 0] = LABEL_OFF
+    mixed = mixed_pixels(mesh, normal, 1)
+    expected = np.zeros((height, width), dtype=bool)
+    expected[4:6, 1:] = True  # either side of the crease
+    expected[:3, 7:9] = expected[1:3, 7:] = True  # the sky's edge and the pixels beside it
+    assert np.array_equal(mixed, expected), mixed.astype(int)
+    wider = mixed_pixels(mesh, normal, 2)
+    assert wider[3:7, 1:6].all() and not wider[:3, 1:6].any() and not wider[7:, 1:].any()
 
 
 def _parallel_rectangle_view_factor(a0, a1, b0, b1, c):

@@ -26,7 +26,7 @@ spread), so a pixel at the edge of a window mixes the sky, often 10-100x brighte
 beside it. On the sample, wall texels within ~5 cm of the window read 20-70x the wall's radiance,
 which doubled the emitted power of the window wall under relighting. Pixels within
 :data:`MIXED_PIXEL_RADIUS` of a pixel whose ray leaves the scene (reflected on the sphere, or
-straight from the view; :func:`sky_pixels`) are therefore not used for surfaces: a texel there
+straight from the view; :func:`pixel_surfaces`) are therefore not used for surfaces: a texel there
 interpolates its other taps (:func:`_sample_without`), so the surface keeps its coverage (an
 unknown strip along every window would darken the irradiance that eq. 2 divides by).
 
@@ -319,28 +319,37 @@ def _spread(values: np.ndarray, source: np.ndarray, target: np.ndarray, areas: n
         values[reached] = total[reached] / weight[reached, None]
 
 
-#: Pixels this close (in pixels, Chebyshev) to a pixel that sees the distant sky are mixed: not used
-#: for surfaces. 1 covers a box-filtered pixel's footprint; a lens with a wider spread needs more.
+#: Pixels this close (in pixels, Chebyshev) to a pixel that sees another surface (or the distant
+#: sky) are mixed: not used for surfaces. 1 covers a box-filtered pixel's footprint and the bilinear
+#: taps around a sample; a lens with a wider spread needs more.
 MIXED_PIXEL_RADIUS = 1
+#: Two pixels of one mesh see different surfaces when their normals differ by more than this (a
+#: crease: a box's edge). Smooth meshes (tessellated curves) stay one surface.
+CREASE_DEGREES = 30.0
+#: :func:`pixel_surfaces` labels: the pixel's ray leaves the scene / misses the sphere.
+LABEL_SKY, LABEL_OFF = -1, -2
 
 
-def dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    """(H, W) bool: ``mask`` grown by ``radius`` pixels (a (2r+1)² square, no wrap)."""
-    grown = mask.copy()
-    height, width = mask.shape
+def _shifted_windows(shape: tuple[int, int], radius: int):
+    """(target, source) slice pairs: ``a[target]`` and ``a[source]`` are pixels (dy, dx) apart, for
+    every offset of the (2r+1)² square but (0, 0)."""
+    height, width = shape
     for dy in range(-radius, radius + 1):
         for dx in range(-radius, radius + 1):
             if dy or dx:
-                grown[max(dy, 0):height + min(dy, 0), max(dx, 0):width + min(dx, 0)] |= \
-                    mask[max(-dy, 0):height + min(-dy, 0), max(-dx, 0):width + min(-dx, 0)]
-    return grown
+                yield ((slice(max(dy, 0), height + min(dy, 0)), slice(max(dx, 0), width + min(dx, 0))),
+                       (slice(max(-dy, 0), height + min(-dy, 0)), slice(max(-dx, 0), width + min(-dx, 0))))
 
 
-def sky_pixels(caster: RayCaster, shape: tuple[int, int], intrinsics: Intrinsics, camera_rotation: np.ndarray,
-               camera_center: np.ndarray, sphere: tuple[np.ndarray, float] | None = None) -> np.ndarray:
-    """(H, W) bool: pixels whose centre ray leaves the scene -- straight from the camera, or, with
-    ``sphere = (centre, radius)``, after its mirror reflection on the sphere (rays that miss the
-    sphere are not sky)."""
+def pixel_surfaces(caster: RayCaster, shape: tuple[int, int], intrinsics: Intrinsics, camera_rotation: np.ndarray,
+                   camera_center: np.ndarray, sphere: tuple[np.ndarray, float] | None = None
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """What each pixel's centre ray sees first -- straight from the camera, or, with ``sphere =
+    (centre, radius)``, after its mirror reflection on the sphere.
+
+    returns mesh (H, W) int64: the mesh index, :data:`LABEL_SKY` where the ray leaves the scene,
+    :data:`LABEL_OFF` where it misses the sphere; normal (H, W, 3) float64: the hit face's normal
+    (zero elsewhere)."""
     height, width = shape
     ys, xs = np.mgrid[0:height, 0:width]
     pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1).astype(np.float64)
@@ -350,10 +359,33 @@ def sky_pixels(caster: RayCaster, shape: tuple[int, int], intrinsics: Intrinsics
     else:
         origins, directions, on = reflect_pixels(pixels, intrinsics, camera_rotation, camera_center, *sphere)
         t_min = sphere[1] * OCCLUSION_MARGIN
-    sky = np.zeros(len(pixels), dtype=bool)
+    mesh = np.full(len(pixels), LABEL_OFF, dtype=np.int64)
+    normal = np.zeros((len(pixels), 3))
     index = np.flatnonzero(on)
-    sky[index] = ~caster.occluded(origins[index], directions[index], np.inf, t_min=t_min)
-    return sky.reshape(height, width)
+    hits = caster.intersect(origins[index], directions[index], t_min=t_min, refine=False)
+    triangle = hits.triangle
+    mesh[index] = np.where(hits.hit, caster.scene_mesh.mesh_of_triangle[np.maximum(triangle, 0)], LABEL_SKY)
+    normal[index[hits.hit]] = caster.scene_mesh.face_normals[triangle[hits.hit]]
+    return mesh.reshape(height, width), normal.reshape(height, width, 3)
+
+
+def mixed_pixels(mesh: np.ndarray, normal: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) bool: pixels within ``radius`` of a pixel that sees another surface -- another mesh,
+    the sky, or a face of the same mesh beyond a crease (:data:`CREASE_DEGREES`). Pixels off the
+    sphere (:data:`LABEL_OFF`) are no surface: the photo's validity mask handles them.
+
+    Why every surface edge and not only the sky's: a ceiling lamp's edge blurs just the same. On the
+    sample's night probe the lamp's texels within 8 cm of its edge read 5.1-7.9 of its 8.1 (luminance)
+    and the ceiling within 8 cm outside it 0.13-1.7 of its 0.02: the lamp emitted 6 % too little
+    and the albedos it lights came out high."""
+    crease_cos = np.cos(np.radians(CREASE_DEGREES))
+    surface = mesh != LABEL_OFF
+    mixed = np.zeros(mesh.shape, dtype=bool)
+    for target, source in _shifted_windows(mesh.shape, radius):
+        other = mesh[source] != mesh[target]
+        other |= (mesh[target] >= 0) & (np.einsum("ijk,ijk->ij", normal[source], normal[target]) < crease_cos)
+        mixed[target] |= other & surface[source] & surface[target]
+    return mixed
 
 
 def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -367,8 +399,9 @@ def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tupl
     blocked = caster.occluded(reflection[check], segment[check] / length[check, None],
                               length[check] * (1.0 - OCCLUSION_MARGIN), t_min=probe.sphere_radius * OCCLUSION_MARGIN)
     valid[check[blocked]] = False
-    mixed = dilate(sky_pixels(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation, probe.camera_center,
-                              (probe.sphere_center, probe.sphere_radius)), MIXED_PIXEL_RADIUS)
+    mixed = mixed_pixels(*pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
+                                         probe.camera_center, (probe.sphere_center, probe.sphere_radius)),
+                         MIXED_PIXEL_RADIUS)
     values, sampled = _sample_without(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid, mixed)
     return valid & sampled, values
 
@@ -382,8 +415,8 @@ def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[
                               length[check] * (1.0 - OCCLUSION_MARGIN))
     visible = in_front.copy()
     visible[check[blocked]] = False
-    mixed = dilate(sky_pixels(caster, view.valid.shape, view.intrinsics, view.camera_rotation, view.camera_center),
-                   MIXED_PIXEL_RADIUS)
+    mixed = mixed_pixels(*pixel_surfaces(caster, view.valid.shape, view.intrinsics, view.camera_rotation,
+                                         view.camera_center), MIXED_PIXEL_RADIUS)
     values, sampled = _sample_without(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid, mixed)
     return visible & sampled, values
 
