@@ -10,12 +10,13 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from usdrelight.samplegen import scoring
-from usdrelight.stages.materials import coherent_albedo, weighted_median
+from usdrelight.stages.materials import (EXTRAPOLATED_SHARE_SCALE, coherent_albedo, coherence_weights,
+                                        illumination_cluster_weights, rendered_albedo, weighted_median)
 from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
 #: Accuracy measured on the committed sample after the rendered iterations (default parameters,
-#: with the refined triangulation of section 5.1): red wall 0.010, blue wall 0.008, white box 0.006
+#: with the refined triangulation of section 5.1): red wall 0.001, blue wall 0.004, white box 0.005
 #: (max absolute error per channel; the issue's target is 0.015). This test's bound is loose: it
 #: checks the authored materials; the grey-start test below holds the figures to the target.
 INITIAL_TOLERANCE = 0.04
@@ -72,6 +73,44 @@ def test_coherent_estimate_is_the_weighted_mean_without_outliers():
     expected = (weights[3:, None] * albedo[3:]).sum(axis=0) / weights[3:].sum()
     assert np.allclose(value, expected)
     assert np.allclose(weighted_median(np.array([[1.0], [2.0], [10.0]]), np.array([1.0, 1.0, 5.0])), [10.0])
+
+
+def test_a_views_guessed_light_is_one_guess_its_many_triangles_do_not_outvote_a_few_well_lit_ones():
+    """Illumination-cluster weights (materials.illumination_cluster_weights): with no guessed light
+    they are the paper's 1/d weights unchanged; with a view whose light was 40 % guessed, its 100
+    triangles weigh together what one triangle of it would alone with its error shared, W =
+    mean(1/d) / (1/n + (x/x₀)²), and 5 triangles of a view with 1 % guessed light outweigh them."""
+    rng = np.random.default_rng(3)
+    distance = rng.uniform(1.0, 3.0, 105)
+    group = np.repeat([0, 1], [100, 5])
+    measured = np.zeros(105)
+    plain = coherence_weights("distance", distance, measured, np.zeros(105))
+    assert np.allclose(coherence_weights("distance", distance, measured, np.zeros(105), group), plain, rtol=1e-9)
+    guessed = np.where(group == 0, 0.4, 0.01)
+    weights = coherence_weights("distance", distance, guessed, np.zeros(105), group)
+    for view, share in ((0, 0.4), (1, 0.01)):
+        members = group == view
+        expected = np.mean(1.0 / distance[members]) / (1.0 / members.sum() + (share / EXTRAPOLATED_SHARE_SCALE) ** 2)
+        assert np.isclose(weights[members].sum(), expected, rtol=1e-6)
+        ratio = weights[members] * distance[members]  # within a view: still 1/d
+        assert np.allclose(ratio, ratio[0])
+    assert weights[group == 1].sum() > 10 * weights[group == 0].sum()
+    per_triangle = coherence_weights("distance", distance, guessed, np.zeros(105))
+    assert per_triangle[group == 1].sum() < 2 * per_triangle[group == 0].sum()  # what the clusters correct
+    unassigned = np.r_[group, -1]
+    kept = illumination_cluster_weights(np.r_[weights, 0.25], np.r_[distance, 1.0], np.r_[guessed, 0.0], unassigned)
+    assert kept[-1] == 0.25
+
+
+def test_renders_show_each_estimate_drawn_to_its_cluster_as_far_as_its_light_was_guessed():
+    albedo = np.array([[0.6, 0.1, 0.1], [0.2, 0.1, 0.1], [0.4, 0.4, 0.4], [np.nan, np.nan, np.nan], [0.9, 0.9, 0.9]])
+    clusters = {"wall": np.array([0, 1, 3]), "pattern": np.array([2, 4])}
+    coherent = {"wall": np.array([0.5, 0.1, 0.1]), "pattern": np.array([0.6, 0.6, 0.6])}
+    shown = rendered_albedo(albedo, clusters, coherent, {"wall": np.array([1.0, 0.25, 0.5])})
+    assert np.allclose(shown[0], albedo[0])  # measured light: its own estimate
+    assert np.allclose(shown[1], 0.25 * albedo[1] + 0.75 * coherent["wall"])
+    assert np.isnan(shown[3]).all()  # unestimated stays unestimated (the renderer's grey)
+    assert np.allclose(shown[[2, 4]], albedo[[2, 4]])  # patterned: its triangles differ by design
 
 
 def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_path):
@@ -180,13 +219,13 @@ def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, capl
     assert any("/Room/Capture/Views/evening" in w and "'white_box'" in w and "saturated" in w for w in warnings)
 
     truth = scoring.load_truth(sample_dir)
-    # From the other views only, eq. 2 alone (no rendered iteration): measured 0.025 (red) and 0.069
-    # (box); 0.017 and 0.061 with the coherence weights' earlier x₀ = 0.1 (the stronger weights are
-    # worse for eq. 2 alone, better after the rendered iterations: materials._weights). The box is
-    # then estimated from the night and morning views, and the morning one is lit mostly by sky the
+    # From the other views only, eq. 2 alone (no rendered iteration): measured 0.007 (red) and 0.043
+    # (box); 0.025 and 0.069 while the back-projection left out only the sky's mixed pixels (the
+    # lamp's edge then blurred onto the ceiling: backprojection.mixed_pixels). The box is then
+    # estimated from the night and morning views, and the morning one is lit mostly by sky the
     # probe never saw (a third of its irradiance, extrapolated). Before unknown texels were filled
     # (backprojection.fill_unknown) they added no light to eq. 2's irradiance: 0.037 and 0.080.
-    bounds = {"red_wall": 0.035, "white_box": 0.085}
+    bounds = {"red_wall": 0.015, "white_box": 0.06}
     for name, bound in bounds.items():
         value = np.asarray(report.figures[name]["albedo"])
         error = np.abs(value - truth["materials"][name]["albedo"]).max()

@@ -24,11 +24,17 @@ solves Alhazen per texel: the same exact mapping without a second resampling (an
 Pixels that mix in the sky: a photo's pixel integrates its whole footprint (and the lens's
 spread), so a pixel at the edge of a window mixes the sky, often 10-100x brighter, into the wall
 beside it. On the sample, wall texels within ~5 cm of the window read 20-70x the wall's radiance,
-which doubled the emitted power of the window wall under relighting. Pixels within
-:data:`MIXED_PIXEL_RADIUS` of a pixel whose ray leaves the scene (reflected on the sphere, or
-straight from the view; :func:`pixel_surfaces`) are therefore not used for surfaces: a texel there
-interpolates its other taps (:func:`_sample_without`), so the surface keeps its coverage (an
-unknown strip along every window would darken the irradiance that eq. 2 divides by).
+which doubled the emitted power of the window wall under relighting. Every other surface edge
+mixes too, less visibly: on the sample's night probe the ceiling lamp's texels within 8 cm of its
+edge read 63-98 % of its radiance and the ceiling around it up to 75x its own, so the lamp emitted
+6 % too little and the night view's eq. 2 albedos came out 2-4 % high. Pixels within
+:data:`MIXED_PIXEL_RADIUS` of a pixel whose centre ray (reflected on the sphere, or straight from
+the view; :func:`pixel_surfaces`) sees another surface -- another mesh, a face beyond a crease, or
+the sky (:func:`mixed_pixels`) -- are therefore not used for surfaces: a texel there interpolates
+its other taps (:func:`_sample_without`), or, when all four are mixed, is unknown and filled from
+its triangle's known texels (:func:`fill_unknown`), so the surface keeps its coverage (an unknown
+strip along every window would darken the irradiance that eq. 2 divides by). The lamp then emits
+3.2417 of its true 3.2417 lum·m².
 
 Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
 (the disc of radius r_px pixels maps to ~4π sr: dω ≈ 4π / (π r_px²) = 4 / r_px² per pixel). A

@@ -33,15 +33,20 @@ For every surface marked ``relight:role = "estimate"``:
    triangle's mean radiance in I_i, the incoming radiance gathered over the hemisphere with Embree
    from I_i where it sees the hit point, else from the back-projected probe radiance (the radiance
    stage's atlas), else -- for rays that leave the scene -- the probe's distant radiance.
-3. **Iteration** (5.2.1): ρ ← E ρ with E = mean(I_i) / mean(Î_i) per triangle, Î_i rendered with
+3. **Iteration** (5.2.1): ρ ← E ρ̂ with E = mean(I_i) / mean(Î_i) per triangle, Î_i rendered with
    Mitsuba through the USD bridge (neutral geometry as textured emitters) -- when the bridge is
-   available (``iterations`` > 0); see usdrelight/render/bridge.py.
+   available (``iterations`` > 0); see usdrelight/render/bridge.py. The renders show ρ̂: each
+   triangle's estimate drawn towards its cluster's coherent value as far as its light was guessed
+   (:func:`rendered_albedo`; the paper renders ρ, and a badly lit triangle then lights its
+   neighbours in other views with its error).
 4. **Patterned clusters** (5.2.1, "a per pixel estimate ... stored in a diffuse map"): per estimated
    triangle a cell of texels at its view's pixel footprint, ρ_texel = ρ_t · L_texel / L̄_t with ρ_t
    the triangle's estimate after the iterations (E stays per triangle) -- see
    usdrelight/geometry/texel_albedo.py; texels its view does not see take ρ_t.
 5. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
-   w_t ∝ 1/d_t (d_t: distance to the probe that lit it), optionally times 1/(1 + cv_t²) (cv_t:
+   w_t ∝ 1/d_t (d_t: distance to the probe that lit it) times a factor for the share of its light
+   that was guessed, each illumination cluster's total weight set by the guess it shares
+   (:func:`illumination_cluster_weights`), optionally times 1/(1 + cv_t²) (cv_t:
    the triangle's relative radiance variation, the variance term the paper suggests); ``equal``
    weights are the baseline (tests/bench/bench_weighting.py compares them).
 
@@ -223,7 +228,7 @@ def run(context: StageContext) -> StageReport:
                                    "unestimated", name)
             continue
         weights = coherence_weights(context.parameters["weighting"], distance[usable], extrapolated[usable],
-                                    variation[usable])
+                                    variation[usable], assignment[usable])
         coherent[name], kept = coherent_albedo(albedo[usable], weights)
         weights_used[name] = int(kept.sum())
         report.lines.append(f"cluster {name}: albedo {np.round(coherent[name], 4).tolist()} from {int(kept.sum())} "
@@ -239,13 +244,15 @@ def run(context: StageContext) -> StageReport:
                                 f"a per-texel diffuse map")
     # the same weighting in the rendered iterations as in the initial coherent estimate
     weights_of = {name: coherence_weights(context.parameters["weighting"], distance[triangles],
-                                          extrapolated[triangles], variation[triangles])
+                                          extrapolated[triangles], variation[triangles], assignment[triangles])
                   for name, triangles in clusters.items()}
     history = {name: [value] for name, value in coherent.items()}
     iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
+        measured = {name: measured_light_share(extrapolated[triangles])
+                    for name, triangles in clusters.items() if not report.figures.get(name, {}).get("patterned")}
         albedo, history, stop, errors, error_previews = _iterate(
-            context, scene, observations, assignment, albedo, clusters, weights_of, history, lineage)
+            context, scene, observations, assignment, albedo, clusters, weights_of, history, lineage, measured)
         report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
         report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s) kept, {stop['reason']}"
@@ -301,8 +308,11 @@ def iteration_decision(score: float, best_score: float, tolerance: float) -> str
 
 
 def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history,
-             lineage: _Lineage):
-    """ρ ← E ρ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba.
+             lineage: _Lineage, measured: dict):
+    """ρ ← E ρ̂ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba with the
+    albedos ρ̂ (:func:`rendered_albedo`: each triangle's estimate, drawn towards its cluster's
+    coherent value as far as its light was guessed; ``measured`` {cluster: (n,) share}, patterned
+    clusters absent: their triangles differ by design).
 
     Estimated triangles render as diffuse surfaces with their current albedo; every other triangle
     is a 'black emitter' with its back-projected radiance (section 5.2.1), and the probe's distant
@@ -323,6 +333,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
     errors: dict = {}
     last_renders: dict = {}
     for iteration in range(iterations):
+        shown = rendered_albedo(albedo, clusters, {name: values[-1] for name, values in history.items()}, measured)
         ratio = np.full((scene.triangle_count, 3), np.nan)
         errors, last_renders = {}, {}
         for index, observation in enumerate(observations):
@@ -331,7 +342,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
                 continue
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
             rendered, ids, photo, photo_usable = _render_view(context, scene, observation,
-                                                              lineage.filled(albedo, scene.areas), neutral, bridge)
+                                                              lineage.filled(shown, scene.areas), neutral, bridge)
             ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
             last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
@@ -355,8 +366,9 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
         if score < best["score"]:
             best = {"albedo": albedo.copy(), "score": score, "index": iteration, "errors": errors,
                     "renders": last_renders}
-        update = np.where(np.isfinite(ratio) & estimated[:, None], ratio, 1.0)
-        albedo = np.clip(albedo * update, 0.0, 1.0)
+        # E compares the photo with the render of ρ̂, so E ρ̂ is the albedo that matches it
+        compared = np.isfinite(ratio) & estimated[:, None]
+        albedo = np.clip(np.where(compared, shown * np.where(compared, ratio, 1.0), albedo), 0.0, 1.0)
         for name, triangles in clusters.items():
             if name in history:
                 usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
@@ -369,6 +381,36 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             break
     previews = _error_images(context, last_renders) if parameters["preview"] else []
     return albedo, history, stop, errors, previews
+
+
+def measured_light_share(extrapolated: np.ndarray) -> np.ndarray:
+    """(n,) in (0, 1]: how far a triangle's own estimate is trusted in the renders, 1 / (1 + (x_t /
+    x₀)²) -- the extrapolated-sky factor of the coherence weights (:func:`_weights`), x_t the share
+    of its irradiance from sky its probe did not see."""
+    share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0) / EXTRAPOLATED_SHARE_SCALE
+    return 1.0 / (1.0 + share**2)
+
+
+def rendered_albedo(albedo: np.ndarray, clusters: dict, coherent: dict, measured: dict) -> np.ndarray:
+    """(T, 3) albedos the rendered iterations show: ρ̂_t = s_t ρ_t + (1 − s_t) ρ_c for the triangles
+    of an unpatterned cluster c (s_t = ``measured[c]``, :func:`measured_light_share`), ρ_t elsewhere.
+
+    Why (not in the paper, which renders each triangle's own estimate): a triangle whose light was
+    mostly guessed has a wrong estimate, and in the renders of *other* views it lights the surfaces
+    beside it with that error -- on ``sample room --seed 11`` the red wall's triangles estimated
+    from the morning view (65 % guessed sky, [0.35 0.06 0.06] against the true [0.60 0.10 0.08])
+    lit the box of the night view, whose estimate went from 0.011 (eq. 2) to 0.020 off after the
+    iterations. Its cluster's coherent value is the better guess of its albedo there."""
+    shown = albedo.copy()
+    for name, share in measured.items():
+        triangles = clusters[name]
+        value = coherent.get(name)
+        if value is None or not np.all(np.isfinite(value)):
+            continue
+        own = np.all(np.isfinite(albedo[triangles]), axis=1)
+        blend = share[:, None] * albedo[triangles] + (1.0 - share[:, None]) * np.asarray(value)[None]
+        shown[triangles[own]] = blend[own]
+    return shown
 
 
 def _error_images(context: StageContext, renders: dict) -> list:
@@ -1071,13 +1113,15 @@ def _check_parameters(parameters: dict) -> None:
 
 
 def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.ndarray,
-                      variation: np.ndarray) -> np.ndarray:
+                      variation: np.ndarray, group: np.ndarray | None = None) -> np.ndarray:
     """Per-triangle weights of the coherent estimate (section 5.2.2) for one of WEIGHTINGS.
 
-    ``distance``: the paper's w_t ∝ 1/d_t times the extrapolated-sky factor (:func:`_weights`);
-    ``distance+variance``: also 1/(1 + cv_t²), cv_t the triangle's relative radiance variation (the
-    paper: "the per triangle BRDF estimate is less accurate for triangles with a large texture
-    variance"); ``equal``: 1 (the plain mean, the baseline).
+    ``distance``: the paper's w_t ∝ 1/d_t times the extrapolated-sky factor (:func:`_weights`),
+    each illumination cluster's total then set by :func:`illumination_cluster_weights` (``group``:
+    the index of the view each triangle was estimated from, -1 for none); ``distance+variance``:
+    also 1/(1 + cv_t²), cv_t the triangle's relative radiance variation (the paper: "the per
+    triangle BRDF estimate is less accurate for triangles with a large texture variance");
+    ``equal``: 1 (the plain mean, the baseline).
     """
     if weighting == "equal":
         return np.ones(len(distance))
@@ -1085,43 +1129,71 @@ def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.nda
     if weighting == "distance+variance":
         spread = np.clip(np.nan_to_num(variation, nan=0.0, posinf=1e3), 0.0, 1e3)
         weights = weights / (1.0 + spread**2)
+    if group is not None:
+        weights = illumination_cluster_weights(weights, distance, extrapolated, group)
     return weights
 
 
-#: x₀ of the extrapolated-sky factor 1 / (1 + (x_t / x₀)²) of the coherence weights (:func:`_weights`).
-EXTRAPOLATED_SHARE_SCALE = 0.05
+#: x₀ of the extrapolated-sky factor 1 / (1 + (x / x₀)²) (:func:`_weights`,
+#: :func:`illumination_cluster_weights`, :func:`measured_light_share`).
+EXTRAPOLATED_SHARE_SCALE = 0.1
 
 
 def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
-    """Coherence weights: the paper's w_t ∝ 1/d_t (section 5.2.2), times 1 / (1 + (x_t / x₀)²),
-    where x_t is the share of the triangle's irradiance that comes from sky directions its probe
-    did not see (extrapolated, nearest-seen): the estimate is only as good as the light it was
-    computed from.
-
-    An inverse-variance weight: the estimate's relative error variance is σ² + (x_t σ_sky)², and
-    the extrapolated sky is far less certain than the rest (its irradiance is 20-250 % off on the
-    sample's conditions, radiance_field.SkyFit.residual_nearest, against a few % for the measured
-    light), so x₀ = σ / σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`. Chosen by re-weighting the final
-    per-triangle albedos of 3 rendered iterations (exact: the renders do not depend on the weights),
-    then confirmed by whole runs; the walls' triangles get 38-56 % of their light from the
-    extrapolated sky (median). Max error over R, G, B, red wall / blue wall / box:
-
-        capture                  x₀ = 0.1                  x₀ = 0.05
-        the committed sample     0.0096 / 0.0110 / 0.0054  0.0098 / 0.0076 / 0.0062
-        sample room --seed 5     0.0021 / 0.0170 / 0.0084  0.0021 / 0.0072 / 0.0100
-        sample room --seed 11    0.0016 / 0.0056 / 0.0234  0.0055 / 0.0032 / 0.0216
-
-    (both with the back-projection's nearest-texel fill, backprojection._grow_within_triangles). At
-    0.1 the evening view's blue-wall triangles (40-44 % extrapolated, their estimates 0.03-0.04
-    high) weighed as much in total as the night view's (1 % extrapolated, within 0.002-0.011). The
-    earlier factor (1 − x_t)² left the blue wall 0.015 off on the sample and 0.026 on seed 5.
-    ``--seed 11``'s box is lit by red-wall triangles estimated from the morning view with 68 %
-    guessed sky, rendered with that estimate in the night view's iterations (see README known
-    limits); weights cannot help it.
+    """Per-triangle coherence weights: the paper's w_t ∝ 1/d_t (section 5.2.2), times 1 / (1 + (x_t /
+    x₀)²) (:func:`measured_light_share`), where x_t is the share of the triangle's irradiance that
+    comes from sky directions its probe did not see (extrapolated, nearest-seen): the estimate is
+    only as good as the light it was computed from. An inverse-variance weight: the estimate's
+    relative error variance is σ² + (x_t σ_sky)², and the extrapolated sky is far less certain than
+    the rest (its irradiance is 20-250 % off on the sample's conditions,
+    radiance_field.SkyFit.residual_nearest, against a few % for the measured light), so x₀ = σ /
+    σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`.
     """
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
-    share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0) / EXTRAPOLATED_SHARE_SCALE
-    return inverse_distance / (1.0 + share**2) + 1e-12
+    return inverse_distance * measured_light_share(extrapolated) + 1e-12
+
+
+def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extrapolated: np.ndarray,
+                                 group: np.ndarray) -> np.ndarray:
+    """``weights`` rescaled so that the triangles of each illumination cluster v (section 5.1: a
+    material's triangles estimated from the same view) weigh, together,
+
+        W_v = mean_v(1/d_t) / (1/n_v + (x̄_v / x₀)²),    x̄_v = Σ_v w_t x_t / Σ_v w_t,
+
+    the inverse variance of the cluster's mean when each triangle has an independent error σ and
+    all share one of x̄_v σ_sky: the guessed sky of a view is *one* guess, and its error does not
+    average out over that view's triangles. Per-triangle inverse variances alone let a view's many
+    triangles outvote a few well-lit ones (on ``sample room --seed 5`` the evening view's 124
+    blue-wall triangles, 42 % guessed light, 3 % high, against the night view's 37, 1 % guessed:
+    the coherent value was 0.019 off with them, 0.007 with these). Triangles with ``group`` < 0 keep
+    their weight.
+
+    Max |error| over R, G, B after 3 rendered iterations, whole runs (red wall / blue wall / box):
+
+        capture                  A: per-triangle,          B: A, renders of ρ̂         C: B, illumination
+                                 renders of ρ_t, x₀ 0.05   (:func:`rendered_albedo`)   clusters, x₀ 0.1
+        the committed sample     0.0001 / 0.0068 / 0.0041  0.0008 / 0.0036 / 0.0030  0.0010 / 0.0044 / 0.0054
+        sample room --seed 5     0.0067 / 0.0007 / 0.0142  0.0026 / 0.0146 / 0.0024  0.0028 / 0.0072 / 0.0024
+        sample room --seed 11    0.0175 / 0.0120 / 0.0204  0.0160 / 0.0060 / 0.0117  0.0097 / 0.0031 / 0.0125
+
+    (all with every surface edge's mixed pixels left out of the back-projection; before that, with
+    only the sky's, A gave 0.010 / 0.008 / 0.006, 0.002 / 0.007 / 0.010 and 0.006 / 0.003 / 0.022:
+    the night lamp emitted 6 % too little and errors cancelled.) Re-weighting C's final albedos
+    with per-triangle weights at x₀ = 0.1 gives 0.019 on seed 5's blue wall; at x₀ = 0.05 seed 11's
+    red wall is 0.016 off either way: its night view has triangles in a patch lit through the
+    window by light the probe did not see, which no weight can tell from the rest.
+    """
+    weights = weights.copy()
+    inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
+    share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0)
+    for view in np.unique(group[group >= 0]):
+        members = group == view
+        total = weights[members].sum()
+        mean_share = float(np.sum(weights[members] * share[members]) / total)
+        cluster_weight = inverse_distance[members].mean() / (
+            1.0 / members.sum() + (mean_share / EXTRAPOLATED_SHARE_SCALE) ** 2)
+        weights[members] *= cluster_weight / total
+    return weights
 
 
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
