@@ -33,7 +33,11 @@ the view; :func:`pixel_surfaces`) sees another surface -- another mesh, a face b
 the sky (:func:`mixed_pixels`) -- are therefore not used for surfaces: a texel there interpolates
 its other taps (:func:`_sample_without`), or, when all four are mixed, is unknown and filled from
 its triangle's known texels (:func:`fill_unknown`), so the surface keeps its coverage (an unknown
-strip along every window would darken the irradiance that eq. 2 divides by). The lamp then emits
+strip along every window would darken the irradiance that eq. 2 divides by). Those texels stay
+unknown, not read from the clean pixels of their own surface a pixel or two in (tried): the
+triangles along the edges, then measured over less than 90 % of their surface, leave the relight
+stage's sky fit (radiance_field.OBSERVATION_MIN_MEASURED), and that fit was better without them
+(the sample's night: RMS residual 3.5 % against 18.7 %; README known limits). The lamp then emits
 3.2417 of its true 3.2417 lum·m².
 
 Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
