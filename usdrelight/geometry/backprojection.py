@@ -212,13 +212,14 @@ def _grow_within_triangles(texel_triangle: np.ndarray, radiance: np.ndarray, kno
 
     Why not the triangle's known mean: what the sphere cannot see is usually next to what changes
     the radiance -- the occluder that hides it, a bright emitter's edge (on the sample's night probe
-    36 % of the ceiling within 1 cm of the lamp is unknown, hidden by the lamp 1 cm below it and the
-    occlusion margin) -- and the mean mixes in texels a triangle's length away. Measured on the
-    committed sample (calibrate, radiance, materials with 3 rendered iterations): the white box's
-    estimate from the night view 0.813 -> 0.805 (truth 0.8), on ``sample room --seed 11`` 0.828 ->
-    0.820; the ceiling within 8 cm of the lamp holds 0.130 lum·m² instead of 0.119. Not undone: the
-    photo's blur of the lamp's edge, which moves 6 % of its power outwards (the atlas holds 3.05 of
-    the true 3.24 lum·m² within the lamp) of which the ring around it keeps 0.125.
+    87 % of the ceiling within 1 cm of the lamp is unknown: hidden by the lamp 1 cm below it, the
+    occlusion margin, and the mixed pixels along every surface edge, :func:`mixed_pixels`) -- and
+    the mean mixes in texels a triangle's length away. Measured on the committed sample (calibrate,
+    radiance, materials with 3 rendered iterations), before the mixed-pixel margin covered every
+    surface edge: the white box's estimate from the night view 0.813 -> 0.805 (truth 0.8), on
+    ``sample room --seed 11`` 0.828 -> 0.820. Growth could not undo the photo's blur of the lamp's
+    edge (6 % of its power moved onto the ceiling); leaving the mixed pixels out does, and growth
+    then continues the lamp's and the ceiling's clean texels into the strip between them.
 
     Only for a lighting whose input view filled the texels it sees (a capture probe): there every
     texel left unknown is one that no camera of the lighting saw, and a render of that view never
