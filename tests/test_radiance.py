@@ -570,3 +570,51 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     assert abs(fit.source_irradiance[0] / sun_irradiance - 1.0) < 0.05
     assert np.median(fitted) < 0.05
     assert grid_only.source_direction is None and np.median(smeared) > 0.15
+
+
+def test_an_unmeasured_face_reads_the_light_of_its_own_side():
+    """radiance_field.unmeasured_radiance and SidedAtlas: a 1 m square (two triangles, normal +z) alone
+    under a uniform sky of radiance 1 and a sun of E⊥ = 2 at 60° from its normal. A diffuse face of
+    albedo 0.5 has radiance ρ (π + E⊥ cos 60°) / π on the sun's side and ρ on the other (rendering
+    equation, nothing occludes either hemisphere). Its first triangle was measured (radiance 7) and
+    keeps that from both sides; the second, unmeasured, reads the side the looking point is on
+    instead of the fill (radiance 9)."""
+    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, SidedAtlas,
+                                                    unmeasured_radiance)
+
+    scene = SceneMesh.from_arrays([("/Square", _quad((-0.5, -0.5, 0.0), (1, 0, 0), (0, 1, 0)).reshape(-1, 3),
+                                    np.arange(6).reshape(-1, 3))])
+    caster = RayCaster(scene)
+    albedo, sun_irradiance = 0.5, 2.0
+    sun = np.array([np.sin(np.radians(60.0)), 0.0, np.cos(np.radians(60.0))])
+    width = 256
+    sky = DistantRadiance(np.ones((width // 2, width, 3), np.float32), np.ones((width // 2, width), bool))
+    # atlas: triangle 0 in the left half (measured, radiance 7), triangle 1 in the right (filled, 9)
+    radiance = np.full((8, 8, 3), 9.0, np.float32)
+    radiance[:, :4] = 7.0
+    measured = np.zeros((8, 8), bool)
+    measured[:, :4] = True
+    corner_st = np.array([[[0.1, 0.1], [0.4, 0.1], [0.4, 0.9]], [[0.6, 0.1], [0.9, 0.1], [0.9, 0.9]]])
+    filled = Atlas(radiance, np.ones((8, 8), bool), corner_st)
+    field = RadianceField(scene, caster, None, filled, sky)
+    front, back = unmeasured_radiance(field, np.array([1]), np.full((1, 3), albedo), np.ones(2),
+                                      source_direction=sun, source_irradiance=np.full(3, sun_irradiance))
+    expected_front = albedo * (np.pi + sun_irradiance * np.cos(np.radians(60.0))) / np.pi
+    print(f"front {front[0, 0]:.4f} (exact {expected_front:.4f}), back {back[0, 0]:.4f} (exact {albedo:.4f})")
+    assert front[0] == pytest.approx(np.full(3, expected_front), rel=0.01)
+    assert back[0] == pytest.approx(np.full(3, albedo), rel=0.01)
+
+    nan = np.full((1, 3), np.nan)
+    sided = SidedAtlas(filled, measured, np.concatenate([nan, front]), np.concatenate([nan, back]))
+    seen = RadianceField(scene, caster, None, sided, sky)
+    # look at each triangle's centroid from 1 m above (+z side) and below
+    centroids = scene.triangle_vertices.mean(axis=1)
+    for height, side in ((1.0, front[0, 0]), (-1.0, back[0, 0])):
+        origins = centroids + [0.0, 0.0, height]
+        values, known = seen.incoming(origins, centroids - origins, 1e-6)
+        assert known.all()
+        assert values[0] == pytest.approx(np.full(3, 7.0))  # measured: the same from both sides
+        assert values[1] == pytest.approx(np.full(3, side))
+    # without a viewer (e.g. a caller that knows no side) the atlas reads as filled
+    values, _ = sided.lookup(np.array([1]), np.array([[0.3, 0.3]]))
+    assert values[0] == pytest.approx(np.full(3, 9.0))

@@ -58,6 +58,44 @@ class Atlas:
 
 
 @dataclass
+class SidedAtlas:
+    """An atlas whose unmeasured texels on some triangles read a radiance that depends on the side
+    they are seen from, instead of the radiance stage's fill (:func:`unmeasured_radiance`).
+
+    The fill continues a surface's measured neighbours (backprojection.fill_unknown): right for a
+    strip of wall just outside the probe's view, wrong for a face turned away from every camera --
+    the sample's box face towards the red wall, filled from the lit faces beside it, gave the wall
+    points 3x the box light a path tracer gives them. One value per triangle cannot hold both sides
+    of a wall or a box face (one lit by the room, the other by the outdoors or the box's inside):
+    the side is the one the looking point is on.
+    """
+
+    atlas: Atlas  # every texel valued (the fill where unmeasured)
+    measured: np.ndarray  # (h, w) bool: the texels a camera or the sphere measured
+    front: np.ndarray  # (T, 3) unmeasured radiance seen from the side the face normal points to (NaN: the fill)
+    back: np.ndarray  # (T, 3) the same from the other side
+
+    def __post_init__(self):
+        self._measured = Atlas(self.atlas.radiance, self.measured, self.atlas.corner_st)
+        self._replaced = np.all(np.isfinite(self.front), axis=1) & np.all(np.isfinite(self.back), axis=1)
+
+    def lookup(self, triangle: np.ndarray, barycentric: np.ndarray, front_side: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """As :meth:`Atlas.lookup`; ``front_side`` (n,) bool: the looking point is on the normal's side
+        (None: the fill everywhere)."""
+        values, known = self.atlas.lookup(triangle, barycentric)
+        if front_side is None:
+            return values, known
+        index = np.flatnonzero(self._replaced[triangle])
+        if index.size:
+            measured_values, measured = self._measured.lookup(triangle[index], barycentric[index])
+            side = np.where(np.asarray(front_side)[index, None], self.front[triangle[index]], self.back[triangle[index]])
+            values[index] = np.where(measured[:, None], measured_values, side)
+            known[index] = True
+        return values, known
+
+
+@dataclass
 class DistantRadiance:
     """The probe's lat-long map restricted to the directions it saw as distant (world axes)."""
 
@@ -84,9 +122,10 @@ class RadianceField:
     atlas: Atlas | None
     distant: DistantRadiance | None
 
-    def surface_radiance(self, points: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(n, 3) radiance, (n,) known, (n,) source (1 view, 2 atlas, 0 unknown) at surface points."""
+    def surface_radiance(self, points: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray,
+                         viewers: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(n, 3) radiance, (n,) known, (n,) source (1 view, 2 atlas, 0 unknown) at surface points;
+        ``viewers`` (n, 3): where each point is looked at from (the side a :class:`SidedAtlas` reads)."""
         n = len(points)
         values = np.zeros((n, 3), dtype=np.float32)
         source = np.zeros(n, dtype=np.uint8)
@@ -95,7 +134,12 @@ class RadianceField:
             values[seen], source[seen] = view_values[seen], 1
         remaining = np.flatnonzero(source == 0)
         if self.atlas is not None and remaining.size:
-            atlas_values, known = self.atlas.lookup(triangle[remaining], barycentric[remaining])
+            if isinstance(self.atlas, SidedAtlas) and viewers is not None:
+                towards = np.asarray(viewers, dtype=np.float64)[remaining] - points[remaining]
+                front = np.einsum("ij,ij->i", towards, self.scene.face_normals[triangle[remaining]]) > 0
+                atlas_values, known = self.atlas.lookup(triangle[remaining], barycentric[remaining], front)
+            else:
+                atlas_values, known = self.atlas.lookup(triangle[remaining], barycentric[remaining])
             values[remaining[known]], source[remaining[known]] = atlas_values[known], 2
         return values, source > 0, source
 
@@ -122,7 +166,7 @@ class RadianceField:
         index = np.flatnonzero(hits.hit)
         if index.size:
             surface, surface_known, _ = self.surface_radiance(hits.points[index], hits.triangle[index],
-                                                              hits.barycentric[index])
+                                                              hits.barycentric[index], origins[index])
             values[index], known[index] = surface, surface_known
         escaped = np.flatnonzero(~hits.hit)
         if escaped.size and self.distant is not None:
@@ -216,7 +260,7 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
     check = np.flatnonzero(front)
     visible[check] = ~caster.occluded(origins[check], direction.reshape(-1, 3)[check],
                                       distance.ravel()[check] * (1.0 - OCCLUSION_MARGIN), t_min=1e-4)
-    radiance, known, _ = field.surface_radiance(targets.reshape(-1, 3), triangles.ravel(), barycentric)
+    radiance, known, _ = field.surface_radiance(targets.reshape(-1, 3), triangles.ravel(), barycentric, origins)
     density = (probability[triangles] / scene.areas[triangles]).ravel()  # p(x) per unit area
     weight = np.where(visible & known, (cos_p * cos_x / np.maximum(distance**2, 1e-12)).ravel() / density, 0.0)
     total = (weight[:, None] * radiance).reshape(count, samples, 3).sum(axis=1) / samples
@@ -932,3 +976,53 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     normals[np.einsum("ij,ij->i", normals, viewpoint - points) < 0] *= -1.0
     offset = 1e-4 * max(scene.scale, 1.0)
     return SurfaceObservations(points + offset * normals, normals, group, mean[observed], chosen)
+
+
+#: Surface-light samples per point of :func:`unmeasured_radiance` (an average over a triangle's
+#: centroids and its neighbours' light: a few hundred keep its Monte Carlo error under 2 %).
+UNMEASURED_SURFACE_SAMPLES = 256
+
+
+def unmeasured_radiance(field: RadianceField, triangles: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray,
+                        *, source_direction: np.ndarray | None = None, source_irradiance: np.ndarray | None = None,
+                        subdivision: int = OBSERVATION_SUBDIVISION, samples: int = UNMEASURED_SURFACE_SAMPLES,
+                        seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The radiance a diffuse triangle of albedo ρ has under ``field``'s light, on each side:
+    L = ρ Ē / π, Ē its mean irradiance over the centroids of its ``subdivision``² sub-triangles
+    (:func:`irradiance_importance`: the field's surfaces and distant radiance, plus a compact
+    source of irradiance E⊥ towards ``source_direction``, E⊥ max(0, n·d) V(x, d)).
+
+    This is what one path-traced bounce gives the surface from its neighbours' radiance: for the
+    texels no camera measured, it replaces a fill that copied lit neighbours onto a face turned away
+    from the light (:class:`SidedAtlas`).
+
+    triangles : (k,) global ids; albedo : (k, 3); triangle_power : (T,) as irradiance_importance's
+    returns : radiance (k, 3) on the side the face normal points to, and (k, 3) on the other
+    """
+    scene = field.scene
+    triangles = np.asarray(triangles, dtype=np.int64)
+    if triangles.size == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    quadrature = subdivision_centroids(subdivision)
+    corners = scene.triangle_vertices[triangles]
+    u, v = quadrature[:, 0], quadrature[:, 1]
+    points = (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
+              + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+    group = np.repeat(np.arange(triangles.size), len(quadrature))
+    offset = 1e-4 * max(scene.scale, 1.0)
+    sides = []
+    for sign in (1.0, -1.0):
+        normals = sign * scene.face_normals[triangles][group]
+        lifted = points + offset * normals
+        irradiance_at, _, _ = irradiance_importance(field, lifted, normals, triangle_power, samples=samples, seed=seed)
+        if source_direction is not None and source_irradiance is not None and np.any(np.asarray(source_irradiance) > 0):
+            direction = np.asarray(source_direction, dtype=np.float64)
+            cosine = np.maximum(normals @ direction, 0.0)
+            lit = np.flatnonzero(cosine > 0)
+            open_sky = np.zeros(len(points), dtype=bool)
+            open_sky[lit] = ~field.caster.occluded(lifted[lit], np.broadcast_to(direction, (lit.size, 3)), np.inf,
+                                                   t_min=1e-4)
+            irradiance_at = irradiance_at + np.outer(cosine * open_sky, np.asarray(source_irradiance, dtype=np.float64))
+        mean = np.stack([np.bincount(group, irradiance_at[:, c], triangles.size) for c in range(3)], axis=1)
+        sides.append(np.asarray(albedo, dtype=np.float64) * mean / (len(quadrature) * np.pi))
+    return sides[0], sides[1]

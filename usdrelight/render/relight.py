@@ -62,6 +62,11 @@ def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
                                  fix="fix inputs:texture:file (relative paths are relative to the layer authoring it)")
 
 
+#: Refits of the unseen sky with the estimated surfaces' unmeasured texels lit by the previous fit
+#: (:func:`unseen_sky`).
+UNMEASURED_PASSES = 1
+
+
 def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
     the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
@@ -73,12 +78,15 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     and both are measurements of the same lighting. A relighting probe's atlas never holds view
     texels (the radiance stage does not fill from the comparison photograph I_r), and they are
     excluded here all the same: I_r must not enter any fit, or the score would measure the photo
-    against itself. Surface irradiance: every surface's atlas radiance (unknown texels filled, as
-    rendered).
+    against itself. Surface irradiance: every surface's atlas radiance; a neutral surface's unknown
+    texels as filled (they are rendered so), an estimated surface's as the renderer will light them
+    -- ρ Ē / π under a first fit, on the side they are seen from -- and the sky fitted again
+    (:data:`UNMEASURED_PASSES` refits).
     """
-    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_VIEW
-    from usdrelight.geometry.radiance_field import (LUMINANCE, SKY_SOURCE_SUBDIVISION, Atlas, RadianceField,
-                                                    fit_unseen_sky, subdivision_centroids, surface_observations)
+    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
+    from usdrelight.geometry.radiance_field import (LUMINANCE, OBSERVATION_SUBDIVISION, SKY_SOURCE_SUBDIVISION, Atlas,
+                                                    DistantRadiance, RadianceField, SidedAtlas, fit_unseen_sky,
+                                                    subdivision_centroids, surface_observations, unmeasured_radiance)
     from usdrelight.geometry.raycast import RayCaster
     from usdrelight.geometry.scene_mesh import SceneMesh, planes
     from usdrelight.usd.capture import read_capture, world_pose
@@ -110,13 +118,43 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
                                  subdivision=SKY_SOURCE_SUBDIVISION)
     if not np.array_equal(dense.triangle, observations.triangle):  # the groups must be the same patches
         raise RuntimeError("unseen_sky: the dense quadrature observed other triangles than the fit's")
-    power = np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas
-    field = RadianceField(scene, RayCaster(scene), None, atlas, bridge.seen_distant_radiance(stage, probe_path))
+    power = np.maximum(np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas, 0.0)
+    caster = RayCaster(scene)
+    seen_distant = bridge.seen_distant_radiance(stage, probe_path)
     fold = planes(scene)[observations.triangle]
-    return fit_unseen_sky(field, observations.points, observations.normals, observations.group,
-                          observations.radiance, bridge.diffuse_albedo(stage)[observations.triangle],
-                          np.maximum(power, 0.0), fold=fold, seed=seed,
-                          source_quadrature=(dense.points, dense.normals, dense.group))
+    albedo = bridge.diffuse_albedo(stage)
+
+    def fit(surfaces):
+        field = RadianceField(scene, caster, None, surfaces, seen_distant)
+        return fit_unseen_sky(field, observations.points, observations.normals, observations.group,
+                              observations.radiance, albedo[observations.triangle], power, fold=fold, seed=seed,
+                              source_quadrature=(dense.points, dense.normals, dense.group))
+
+    sky = fit(atlas)
+    # The estimated surfaces' texels nothing measured hold the radiance stage's fill, which copies
+    # measured neighbours: on the sample's morning the box face towards the red wall, filled from
+    # its lit faces, gave the wall 37 % more surface light than the path tracer later renders there,
+    # the fit took that much sky away, and the render came out 5 % dark. They are given the
+    # radiance the renderer will give them instead -- ρ Ē / π under this fit, on the side they are
+    # seen from -- and the sky is fitted again (radiance_field.unmeasured_radiance, SidedAtlas).
+    measured_texels = measured.source != SOURCE_UNKNOWN
+    indicator = Atlas(measured_texels.astype(np.float32)[..., None], np.ones(measured_texels.shape, dtype=bool),
+                      atlas.corner_st)
+    quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
+    measured_share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
+    unmeasured = estimated[measured_share[:, 0].reshape(estimated.size, -1).mean(axis=1) < 1.0]
+    for _ in range(UNMEASURED_PASSES):
+        if unmeasured.size == 0:
+            break
+        lit = DistantRadiance(sky.radiance, np.ones(sky.seen.shape, dtype=bool), seen_distant.up_axis)
+        front, back = unmeasured_radiance(RadianceField(scene, caster, None, atlas, lit), unmeasured,
+                                          albedo[unmeasured], power, source_direction=sky.source_direction,
+                                          source_irradiance=sky.source_irradiance, seed=seed)
+        front_all = np.full((scene.triangle_count, 3), np.nan)
+        back_all = np.full((scene.triangle_count, 3), np.nan)
+        front_all[unmeasured], back_all[unmeasured] = front, back
+        sky = fit(SidedAtlas(atlas, measured_texels, front_all, back_all))
+    return sky
 
 
 def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
