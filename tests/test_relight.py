@@ -123,13 +123,37 @@ def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(pr
     score = compare.score(image, photo, on_estimated, ids)
     assert score.mean_relative_error == pytest.approx(figure["estimated:meanRelativeError"], rel=1e-5)
     # Per triangle (Monte Carlo noise of the render and of the path-traced photo averaged out).
-    # measured with the sky the sphere did not see fitted to the walls it saw (radiance_field.
-    # fit_unseen_sky): median 3.8 %, pixel-weighted mean 6.1 %, per pixel 19.0 %; with the nearest
-    # seen sky instead 5.6 %, 20.6 % and 35.7 % (its sun-lit patches off by 30-100 %)
-    assert score.triangle_relative_error < 0.06
-    assert score.triangle_mean_relative_error < 0.09
+    # Measured with the sky the sphere did not see fitted to the walls it saw (radiance_field.
+    # fit_unseen_sky, the unmeasured texels lit by a first fit): median 1.7 %, pixel-weighted mean
+    # 2.4 %, per pixel 18.2 %; with the nearest seen sky instead 5.6 %, 20.6 % and 35.7 % (its
+    # sun-lit patches off by 30-100 %)
+    assert score.triangle_relative_error < 0.03
+    assert score.triangle_mean_relative_error < 0.035
     assert figure["estimated:meanRelativeError"] < 0.3  # per pixel: includes the noise of both images
     assert figure["neutral:meanRelativeError"] < 0.5
+
+
+@pytest.mark.parametrize("name, median, mean", [("morning", 0.035, 0.04), ("evening", 0.035, 0.04),
+                                                 ("night", 0.02, 0.025)])
+def test_each_capture_lighting_re_renders_its_own_input_view(processed_room, name, median, mean):
+    """Issue 5 section 5: the input view re-rendered under its own probe's lighting (neutral surfaces
+    as emitters, the estimated ones with their coherent albedo, the unseen sky fitted) against its
+    path-traced photo, per triangle. Measured (median / pixel-weighted mean): morning 3.0 % / 3.5 %
+    (6.0 % / 6.4 % while the fit read the unmeasured box face as filled from its lit faces),
+    evening 2.6 % / 3.1 %, night 1.2 % / 1.7 %."""
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    with lighting_usd.lighting_selected(stage, name):
+        render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(name))
+        image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
+        ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
+    photo = read_exr(processed_room / "images" / f"{name}_view.exr").rgb()
+    ids = ids.astype(np.int64)
+    on_estimated = (ids >= 0) & bridge.estimated_triangles(stage)[np.clip(ids, 0, None)]
+    score = compare.score(image, photo, on_estimated, ids)
+    print(f"{name}: per triangle median {score.triangle_relative_error:.3f}, "
+          f"mean {score.triangle_mean_relative_error:.3f}")
+    assert score.triangle_relative_error < median
+    assert score.triangle_mean_relative_error < mean
 
 
 def test_an_unknown_unseen_sky_method_is_an_input_error(processed_room):
