@@ -109,7 +109,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
                          np.ones(measured.source.shape, dtype=bool), atlas.corner_st)
         quadrature = subdivision_centroids(3)
         share, _ = by_probe.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
-        mostly_view = share[:, 0].reshape(estimated.size, -1).mean(axis=1) < 0.5
+        mostly_view = share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1) < 0.5
         viewpoint[mostly_view] = view.camera.camera_center
     observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed)
     # the same patches (same seed, same look-ups) on a denser quadrature, for the compact source's
@@ -142,7 +142,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
                       atlas.corner_st)
     quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
     measured_share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
-    unmeasured = estimated[measured_share[:, 0].reshape(estimated.size, -1).mean(axis=1) < 1.0]
+    unmeasured = estimated[measured_share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1) < 1.0]
     for _ in range(UNMEASURED_PASSES):
         if unmeasured.size == 0:
             break
