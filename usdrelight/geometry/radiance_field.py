@@ -65,7 +65,8 @@ class SidedAtlas:
     The fill continues a surface's measured neighbours (backprojection.fill_unknown): right for a
     strip of wall just outside the probe's view, wrong for a face turned away from every camera --
     the sample's box face towards the red wall, filled from the lit faces beside it, gave the wall
-    points 3x the box light a path tracer gives them. One value per triangle cannot hold both sides
+    37 % more surface irradiance on the morning than the path tracer gives it (0.034 against
+    0.025, relight.unseen_sky). One value per triangle cannot hold both sides
     of a wall or a box face (one lit by the room, the other by the outdoors or the box's inside):
     the side is the one the looking point is on.
     """

@@ -143,17 +143,19 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
     measured_share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
     unmeasured = estimated[measured_share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1) < 1.0]
+    surfaces = atlas
     for _ in range(UNMEASURED_PASSES):
         if unmeasured.size == 0:
             break
         lit = DistantRadiance(sky.radiance, np.ones(sky.seen.shape, dtype=bool), seen_distant.up_axis)
-        front, back = unmeasured_radiance(RadianceField(scene, caster, None, atlas, lit), unmeasured,
+        front, back = unmeasured_radiance(RadianceField(scene, caster, None, surfaces, lit), unmeasured,
                                           albedo[unmeasured], power, source_direction=sky.source_direction,
                                           source_irradiance=sky.source_irradiance, seed=seed)
         front_all = np.full((scene.triangle_count, 3), np.nan)
         back_all = np.full((scene.triangle_count, 3), np.nan)
         front_all[unmeasured], back_all[unmeasured] = front, back
-        sky = fit(SidedAtlas(atlas, measured_texels, front_all, back_all))
+        surfaces = SidedAtlas(atlas, measured_texels, front_all, back_all)
+        sky = fit(surfaces)
     return sky
 
 
