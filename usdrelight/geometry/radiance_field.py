@@ -979,14 +979,17 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     return SurfaceObservations(points + offset * normals, normals, group, mean[observed], chosen)
 
 
-#: Surface-light samples per point of :func:`unmeasured_radiance` (an average over a triangle's
-#: centroids and its neighbours' light: a few hundred keep its Monte Carlo error under 2 %).
-UNMEASURED_SURFACE_SAMPLES = 256
+#: Quadrature of :func:`unmeasured_radiance` (subdivision², centroids) and surface-light samples per
+#: point: an unmeasured triangle's radiance only enters the fit through its neighbours' irradiance
+#: integrals, which average its Monte Carlo error further. Measured on the sample: 2² x 128 renders
+#: the morning and the evening within 0.1 % (per triangle) of 3² x 256, in 1.1 s instead of 2.9 s.
+UNMEASURED_SUBDIVISION = 2
+UNMEASURED_SURFACE_SAMPLES = 128
 
 
 def unmeasured_radiance(field: RadianceField, triangles: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray,
                         *, source_direction: np.ndarray | None = None, source_irradiance: np.ndarray | None = None,
-                        subdivision: int = OBSERVATION_SUBDIVISION, samples: int = UNMEASURED_SURFACE_SAMPLES,
+                        subdivision: int = UNMEASURED_SUBDIVISION, samples: int = UNMEASURED_SURFACE_SAMPLES,
                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The radiance a diffuse triangle of albedo ρ has under ``field``'s light, on each side:
     L = ρ Ē / π, Ē its mean irradiance over the centroids of its ``subdivision``² sub-triangles
