@@ -138,7 +138,7 @@ def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(pr
 def test_each_capture_lighting_re_renders_its_own_input_view(processed_room, name, median, mean):
     """Issue 5 section 5: the input view re-rendered under its own probe's lighting (neutral surfaces
     as emitters, the estimated ones with their coherent albedo, the unseen sky fitted) against its
-    path-traced photo, per triangle. Measured (median / pixel-weighted mean): morning 3.0 % / 3.5 %
+    path-traced photo, per triangle. Measured (median / pixel-weighted mean): morning 3.1 % / 3.5 %
     (6.0 % / 6.4 % while the fit read the unmeasured box face as filled from its lit faces),
     evening 2.6 % / 3.1 %, night 1.2 % / 1.7 %."""
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
