@@ -942,6 +942,14 @@ def subdivision_centroids(n: int) -> np.ndarray:
                            np.stack([(i[down] + 2 / 3) / n, (j[down] + 2 / 3) / n], axis=1)])
 
 
+def quadrature_points(corners: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+    """(g · q, 3) the points of barycentrics (q, 2) (u, v) on each triangle of ``corners`` (g, 3, 3),
+    triangle by triangle."""
+    u, v = barycentric[:, 0], barycentric[:, 1]
+    return (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
+            + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+
+
 def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, viewpoint: np.ndarray, *,
                          lookups: int = OBSERVATION_LOOKUPS, subdivision: int = OBSERVATION_SUBDIVISION,
                          seed: int = 0) -> SurfaceObservations:
@@ -967,9 +975,7 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     chosen = triangles[observed]
     quadrature = subdivision_centroids(subdivision)
     corners = scene.triangle_vertices[chosen]  # (g, 3, 3)
-    u, v = quadrature[:, 0], quadrature[:, 1]
-    points = (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
-              + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+    points = quadrature_points(corners, quadrature)
     group = np.repeat(np.arange(chosen.size), len(quadrature))
     normals = scene.face_normals[chosen][group].copy()
     viewpoint = np.asarray(viewpoint, dtype=np.float64)
@@ -1009,9 +1015,7 @@ def unmeasured_radiance(field: RadianceField, triangles: np.ndarray, albedo: np.
         return np.zeros((0, 3)), np.zeros((0, 3))
     quadrature = subdivision_centroids(subdivision)
     corners = scene.triangle_vertices[triangles]
-    u, v = quadrature[:, 0], quadrature[:, 1]
-    points = (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
-              + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+    points = quadrature_points(corners, quadrature)
     group = np.repeat(np.arange(triangles.size), len(quadrature))
     offset = 1e-4 * max(scene.scale, 1.0)
     sides = []
@@ -1019,14 +1023,11 @@ def unmeasured_radiance(field: RadianceField, triangles: np.ndarray, albedo: np.
         normals = sign * scene.face_normals[triangles][group]
         lifted = points + offset * normals
         irradiance_at, _, _ = irradiance_importance(field, lifted, normals, triangle_power, samples=samples, seed=seed)
+        total = np.stack([np.bincount(group, irradiance_at[:, c], triangles.size) for c in range(3)], axis=1)
         if source_direction is not None and source_irradiance is not None and np.any(np.asarray(source_irradiance) > 0):
-            direction = np.asarray(source_direction, dtype=np.float64)
-            cosine = np.maximum(normals @ direction, 0.0)
-            lit = np.flatnonzero(cosine > 0)
-            open_sky = np.zeros(len(points), dtype=bool)
-            open_sky[lit] = ~field.caster.occluded(lifted[lit], np.broadcast_to(direction, (lit.size, 3)), np.inf,
-                                                   t_min=1e-4)
-            irradiance_at = irradiance_at + np.outer(cosine * open_sky, np.asarray(source_irradiance, dtype=np.float64))
-        mean = np.stack([np.bincount(group, irradiance_at[:, c], triangles.size) for c in range(3)], axis=1)
-        sides.append(np.asarray(albedo, dtype=np.float64) * mean / (len(quadrature) * np.pi))
+            # Σ_x max(0, n·d) V(x, d) per triangle, as the fit's own column of the source
+            lit = _source_columns(field.caster, lifted, normals, group, triangles.size,
+                                  np.asarray(source_direction, dtype=np.float64)[None])[:, 0]
+            total += np.outer(lit, np.asarray(source_irradiance, dtype=np.float64))
+        sides.append(np.asarray(albedo, dtype=np.float64) * total / (len(quadrature) * np.pi))
     return sides[0], sides[1]

@@ -100,16 +100,20 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     observed_sources = (SOURCE_PROBE, SOURCE_VIEW) if capture_probe else (SOURCE_PROBE,)
     measured_only = Atlas(atlas.radiance, np.isin(measured.source, observed_sources), atlas.corner_st)
     estimated = np.flatnonzero(bridge.estimated_triangles(stage))
+    quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
+
+    def estimated_share(texels: np.ndarray) -> np.ndarray:
+        """(len(estimated),) the share of each estimated triangle's quadrature on ``texels`` (h, w) bool."""
+        indicator = Atlas(texels.astype(np.float32)[..., None], np.ones(texels.shape, dtype=bool), atlas.corner_st)
+        share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
+        return share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1)
+
     viewpoint = np.tile(world_pose(stage.GetPrimAtPath(probe_path))[1], (estimated.size, 1))
     if capture_probe:
         # a triangle measured mostly by the view was seen from the camera: its normal faces the camera
         # (the sphere may lie behind its plane, e.g. the box's front face with the probe behind it)
         view = next(v for v in capture.views if v.path == probe.input_view)
-        by_probe = Atlas((measured.source == SOURCE_PROBE).astype(np.float32)[..., None],
-                         np.ones(measured.source.shape, dtype=bool), atlas.corner_st)
-        quadrature = subdivision_centroids(3)
-        share, _ = by_probe.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
-        mostly_view = share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1) < 0.5
+        mostly_view = estimated_share(measured.source == SOURCE_PROBE) < 0.5
         viewpoint[mostly_view] = view.camera.camera_center
     observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed)
     # the same patches (same seed, same look-ups) on a denser quadrature, for the compact source's
@@ -138,11 +142,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     # radiance the renderer will give them instead -- ρ Ē / π under this fit, on the side they are
     # seen from -- and the sky is fitted again (radiance_field.unmeasured_radiance, SidedAtlas).
     measured_texels = measured.source != SOURCE_UNKNOWN
-    indicator = Atlas(measured_texels.astype(np.float32)[..., None], np.ones(measured_texels.shape, dtype=bool),
-                      atlas.corner_st)
-    quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
-    measured_share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
-    unmeasured = estimated[measured_share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1) < 1.0]
+    unmeasured = estimated[estimated_share(measured_texels) < 1.0]
     surfaces = atlas
     for _ in range(UNMEASURED_PASSES):
         if unmeasured.size == 0:
