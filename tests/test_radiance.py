@@ -10,7 +10,8 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom
 
 from usdrelight import cli
-from usdrelight.geometry.backprojection import FILLED_CHANNELS, SOURCE_PROBE, ViewImage, _from_view, backproject
+from usdrelight.geometry.backprojection import (FILLED_CHANNELS, SOURCE_PROBE, SOURCE_VIEW, ViewImage, _from_view,
+                                               backproject)
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
 from usdrelight.images.exr import read_exr, write_exr
@@ -266,10 +267,12 @@ def _window_room(back_wall_cells=(1, 1)) -> SceneMesh:
                                   for path, t in pieces.items()])
 
 
-def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersampling=4, mesh_radiance=None):
+def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersampling=4, mesh_radiance=None,
+                  pattern=None):
     """A mirror-sphere photo of the window room, ray-traced: every pixel the mean of its
     supersampling² sub-pixel rays (a box filter: edge pixels mix the wall and the sky).
-    mesh_radiance : {mesh path: radiance} for meshes brighter or darker than ``wall_radiance``."""
+    mesh_radiance : {mesh path: radiance} for meshes brighter or darker than ``wall_radiance``;
+    pattern : optional (points (n, 3), triangle (n,)) -> radiance (n,) of the surfaces, instead."""
     from usdrelight.geometry.probe_registration import ProbeView
     from usdrelight.optics.camera import Intrinsics, look_at_rotation
     from usdrelight.optics.mirror_sphere import reflect_pixels
@@ -294,6 +297,8 @@ def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersam
                 on_mesh = hits.hit & (scene.mesh_of_triangle[np.maximum(hits.triangle, 0)]
                                       == scene.mesh_paths.index(path))
                 seen[on_mesh] = value
+            if pattern is not None and hits.hit.any():
+                seen[hits.hit] = pattern(hits.points[hits.hit], hits.triangle[hits.hit])
             radiance[hit] = np.where(hits.hit, seen, sky_radiance)
             total += radiance
             on_sphere &= hit
@@ -329,6 +334,72 @@ def test_probe_pixels_that_mix_in_the_sky_are_not_used_for_the_wall_beside_the_w
     assert kept.size > 0.8 * mixed.size  # only a strip along the window is left out
     assert kept.max() < 1.0 + 1e-3
     assert mixed.max() > 5.0
+
+
+def _window_view(scene, caster, pattern, camera_center, target, size=(320, 240), supersampling=3):
+    """An input view of the window room, ray-traced like :func:`_window_probe` (box filter), its
+    surfaces' radiance ``pattern`` (points, triangle) -> (n,), the window's sky 100."""
+    from usdrelight.optics.camera import Intrinsics, look_at_rotation, pixel_rays_world
+
+    width, height = size
+    rotation = look_at_rotation(np.asarray(camera_center, dtype=np.float64), np.asarray(target, dtype=np.float64))
+    intrinsics = Intrinsics(24.0, 36.0, 27.0, width, height)
+    ys, xs = np.mgrid[0:height, 0:width]
+    total = np.zeros(width * height)
+    for oy in (np.arange(supersampling) + 0.5) / supersampling:
+        for ox in (np.arange(supersampling) + 0.5) / supersampling:
+            pixels = np.stack([xs.ravel() + ox, ys.ravel() + oy], axis=1)
+            origins, directions = pixel_rays_world(pixels, intrinsics, rotation, camera_center)
+            hits = caster.intersect(origins, directions)
+            radiance = np.full(len(pixels), 100.0)
+            radiance[hits.hit] = pattern(hits.points[hits.hit], hits.triangle[hits.hit])
+            total += radiance
+    image = np.repeat((total / supersampling**2).reshape(height, width, 1), 3, axis=2).astype(np.float32)
+    return ViewImage(image, np.ones((height, width), dtype=bool), intrinsics, rotation,
+                     np.asarray(camera_center, dtype=np.float64))
+
+
+def test_a_texel_the_input_view_sees_reads_the_view_not_the_blurrier_probe():
+    """A capture probe's atlas reads a texel from its input view where the view sees it, and from
+    the sphere elsewhere (section 5.2.1, "from either I_i (when visible in I_i) or LL_i"). The
+    view resolves a surface far better: the sphere shows the wall behind it near its rim, where one
+    probe pixel covers decimetres (on the sample the back wall's top corner read 30 % bright from
+    the probe, and the sky fitted to it lit that corner 1.6-2.2x too much). Ray-traced truth: the
+    back wall painted in 0.25 m stripes of radiance 1 and 3, behind the sphere; texels the view
+    sees read their point's radiance, the probe's do not."""
+    scene = _window_room(back_wall_cells=(8, 6))
+    caster = RayCaster(scene)
+    back = scene.mesh_paths.index("/Room/Back")
+
+    def stripes(points, triangle):
+        on_back = scene.mesh_of_triangle[triangle] == back
+        return np.where(on_back & (np.floor(points[:, 0] / 0.25) % 2 == 1), 3.0, 1.0)
+
+    probe = _window_probe(scene, caster, pattern=stripes)
+    view = _window_view(scene, caster, stripes, camera_center=(0.5, 1.6, 0.8), target=(0.0, 1.5, -1.75))
+
+    def back_wall_texels(projected):
+        atlas = projected.atlas
+        texel_triangle = atlas.texel_triangle.ravel()
+        inside = np.flatnonzero((texel_triangle >= 0) & (projected.source.ravel() > 0))
+        inside = inside[scene.mesh_of_triangle[texel_triangle[inside]] == back]
+        uv = atlas.texel_barycentric.reshape(-1, 2)[inside]
+        corners = scene.triangle_vertices[texel_triangle[inside]]
+        points = corners[:, 0] * (1 - uv[:, :1] - uv[:, 1:]) + corners[:, 1] * uv[:, :1] + corners[:, 2] * uv[:, 1:]
+        error = np.abs(projected.radiance.reshape(-1, 3)[inside, 0] - stripes(points, texel_triangle[inside]))
+        return error / stripes(points, texel_triangle[inside]), projected.source.ravel()[inside]
+
+    with_view, source = back_wall_texels(backproject(scene, caster, probe, view))
+    probe_only, _ = back_wall_texels(backproject(scene, caster, probe, None))
+    from_view = source == SOURCE_VIEW
+    print(f"back-wall texels: {from_view.mean():.0%} from the view, within 5 % of the truth: "
+          f"{np.mean(with_view[from_view] < 0.05):.0%}; probe only {np.mean(probe_only < 0.05):.0%}, "
+          f"median error {np.median(with_view[from_view]):.4f} against {np.median(probe_only):.4f}")
+    # measured: 98 % from the view, 81 % of them within 5 % (the others within a view pixel of a
+    # stripe's edge), median error 0; probe only 10 %, median error 44 %
+    assert from_view.mean() > 0.9  # the view sees most of the wall
+    assert np.mean(with_view[from_view] < 0.05) > 0.75 and np.median(with_view[from_view]) < 0.01
+    assert np.mean(probe_only < 0.05) < 0.3 and np.median(probe_only) > 0.2
 
 
 def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(monkeypatch):

@@ -3,11 +3,19 @@
 Every texel of a per-triangle atlas (geometry/atlas.py) is a world point P on its triangle. Its
 radiance under lighting condition i comes from
 
-1. the probe LP_i, when the sphere sees P: Alhazen gives the reflection point x whose reflected
-   ray reaches P, the segment x -> P must be unblocked, and the photo is sampled at x's pixel;
-2. else the paired input view I_i, when it sees P (section 5.2.1: "from either I_i when visible in
-   I_i, or LL_i"): P projects inside the image and the segment camera -> P is unblocked;
+1. the paired input view I_i, when it sees P (section 5.2.1: "from either I_i (when visible in
+   I_i) or LL_i"): P projects inside the image and the segment camera -> P is unblocked;
+2. else the probe LP_i, when the sphere sees P: Alhazen gives the reflection point x whose
+   reflected ray reaches P, the segment x -> P must be unblocked, and the photo is sampled at x's
+   pixel;
 3. else it is *unknown* (alpha 0, source 0), never silently zero.
+
+The view comes first because it resolves the surface far better: one of its pixels covers ~1 cm
+of the sample's walls, while the sphere shows everything behind it in a thin ring at its rim,
+where one probe pixel covers decimetres and mixes neighbouring surfaces. On the sample's evening
+the back wall's top corner read 30 % brighter from the probe than in the view; the relight
+stage's sky fit, trusting it, lit that corner 1.6-2.2x too much (the evening's re-render: 3.1 % ->
+2.1 % per triangle, pixel-weighted mean, with the view first). A relighting probe has no view.
 
 Unknown texels still need a value where the radiance is used as *light* (eq. 2's gather, the black
 emitters of the renders): as zero they darken the irradiance of everything they face -- on the
@@ -111,14 +119,15 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
 
     values = np.zeros((texel_index.size, 3), dtype=np.float32)
     source = np.zeros(texel_index.size, dtype=np.uint8)
-    from_probe, probe_values = _from_probe(caster, probe, points)
-    values[from_probe] = probe_values[from_probe]
-    source[from_probe] = SOURCE_PROBE
+    remaining = np.arange(texel_index.size)
     if view is not None:
-        remaining = np.flatnonzero(~from_probe)
-        from_view, view_values = _from_view(caster, view, points[remaining])
-        values[remaining[from_view]] = view_values[from_view]
-        source[remaining[from_view]] = SOURCE_VIEW
+        from_view, view_values = _from_view(caster, view, points)
+        values[from_view] = view_values[from_view]
+        source[from_view] = SOURCE_VIEW
+        remaining = np.flatnonzero(~from_view)
+    from_probe, probe_values = _from_probe(caster, probe, points[remaining])
+    values[remaining[from_probe]] = probe_values[from_probe]
+    source[remaining[from_probe]] = SOURCE_PROBE
 
     radiance = np.zeros((atlas.height * atlas.width, 3), dtype=np.float32)
     radiance[texel_index] = values

@@ -73,9 +73,9 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
 
     Observations: the estimated triangles whose radiance the lighting's atlas measured, their albedo
     as rendered (the materials stage's coherent estimate). For a capture probe (``relight:usage =
-    estimate``) that is the sphere's texels and, where the sphere did not see the surface, its input
-    view's: section 5.2.1 takes a point's radiance "from either I_i (when visible in I_i) or LL_i",
-    and both are measurements of the same lighting. A relighting probe's atlas never holds view
+    estimate``) that is its input view's texels and, where the view did not see the surface, the
+    sphere's (geometry/backprojection.py): section 5.2.1 takes a point's radiance "from either I_i
+    (when visible in I_i) or LL_i", and both are measurements of the same lighting. A relighting probe's atlas never holds view
     texels (the radiance stage does not fill from the comparison photograph I_r), and they are
     excluded here all the same: I_r must not enter any fit, or the score would measure the photo
     against itself. Surface irradiance: every surface's atlas radiance; a neutral surface's unknown
