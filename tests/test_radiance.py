@@ -643,6 +643,34 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     assert grid_only.source_direction is None and np.median(smeared) > 0.15
 
 
+def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
+    """radiance_field.surface_observations: a triangle is offered to the sky fit as the patches of
+    its 2-fold subdivision, each observed where its look-ups were measured (90 %). A triangle whose
+    atlas knows only its quarter at corner 1 (radiance 2; the rest unknown) gives that quarter, with
+    its radiance and its quadrature points inside it; as a whole it gives nothing."""
+    from usdrelight.geometry.radiance_field import (Atlas, subdivision_centroids, subdivision_triangles,
+                                                    surface_observations)
+
+    cells = subdivision_triangles(3)
+    np.testing.assert_allclose(cells.mean(axis=1), subdivision_centroids(3))  # one order for both
+    corners = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    scene = SceneMesh.from_arrays([("/Square", corners, np.array([[0, 1, 2]]))])
+    size = 64
+    s_of_column = (np.arange(size) + 0.5) / size
+    known = np.broadcast_to(s_of_column > 0.45, (size, size)).copy()  # s > 0.45: u > 0.45
+    atlas = Atlas(np.repeat(np.where(known[..., None], 2.0, 0.0), 3, axis=2).astype(np.float32), known,
+                  np.array([[[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]]))
+    viewpoint = np.array([0.2, 0.2, 1.0])
+    whole = surface_observations(scene, atlas, np.array([0]), viewpoint, patches=1)
+    quarters = surface_observations(scene, atlas, np.array([0]), viewpoint, patches=2, subdivision=2)
+    assert whole.triangle.size == 0
+    assert quarters.triangle.tolist() == [0] and quarters.group.tolist() == [0, 0, 0, 0]
+    np.testing.assert_allclose(quarters.radiance, [[2.0, 2.0, 2.0]], rtol=1e-6)
+    assert np.all(quarters.points[:, 0] > 0.5)  # inside the quarter at corner 1
+    np.testing.assert_allclose(quarters.normals, np.tile([0.0, 0.0, 1.0], (4, 1)))  # towards the viewpoint
+    np.testing.assert_allclose(quarters.points[:, :2].mean(axis=0), [2 / 3, 1 / 6], atol=1e-9)  # its centroid
+
+
 def test_an_unmeasured_face_reads_the_light_of_its_own_side():
     """radiance_field.unmeasured_radiance and SidedAtlas: a 1 m square (two triangles, normal +z) alone
     under a uniform sky of radiance 1 and a sun of E⊥ = 2 at 60° from its normal. A diffuse face of

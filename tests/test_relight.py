@@ -124,23 +124,25 @@ def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(pr
     assert score.mean_relative_error == pytest.approx(figure["estimated:meanRelativeError"], rel=1e-5)
     # Per triangle (Monte Carlo noise of the render and of the path-traced photo averaged out).
     # Measured with the sky the sphere did not see fitted to the walls it saw (radiance_field.
-    # fit_unseen_sky, the unmeasured texels lit by a first fit): median 1.7 %, pixel-weighted mean
-    # 2.4 %, per pixel 18.2 %; with the nearest seen sky instead 5.6 %, 20.6 % and 35.7 % (its
-    # sun-lit patches off by 30-100 %)
-    assert score.triangle_relative_error < 0.03
-    assert score.triangle_mean_relative_error < 0.035
+    # fit_unseen_sky, the unmeasured texels lit by a first fit, the patches quarter triangles):
+    # median 1.8 %, pixel-weighted mean 2.4 %, per pixel 18.2 %; with the nearest seen sky instead
+    # 5.6 %, 20.6 % and 35.7 % (its sun-lit patches off by 30-100 %)
+    assert score.triangle_relative_error < 0.025
+    assert score.triangle_mean_relative_error < 0.03
     assert figure["estimated:meanRelativeError"] < 0.3  # per pixel: includes the noise of both images
     assert figure["neutral:meanRelativeError"] < 0.5
 
 
-@pytest.mark.parametrize("name, median, mean", [("morning", 0.035, 0.04), ("evening", 0.035, 0.04),
-                                                 ("night", 0.02, 0.025)])
+@pytest.mark.parametrize("name, median, mean", [("morning", 0.03, 0.03), ("evening", 0.025, 0.03),
+                                                 ("night", 0.015, 0.02)])
 def test_each_capture_lighting_re_renders_its_own_input_view(processed_room, name, median, mean):
     """Issue 5 section 5: the input view re-rendered under its own probe's lighting (neutral surfaces
     as emitters, the estimated ones with their coherent albedo, the unseen sky fitted) against its
-    path-traced photo, per triangle. Measured (median / pixel-weighted mean): morning 3.1 % / 3.5 %
-    (6.0 % / 6.4 % while the fit read the unmeasured box face as filled from its lit faces),
-    evening 2.6 % / 3.1 %, night 1.2 % / 1.7 %."""
+    path-traced photo, per triangle; the issue's target is a mean under 3 %. Measured (median /
+    pixel-weighted mean): morning 2.4 % / 2.7 %, evening 1.6 % / 1.9 %, night 1.1 % / 1.2 %. Before
+    the atlas read the view first (the probe's blurred texels of the back wall's top corner read
+    30 % bright) and the fit took quarter triangles: 3.1 % / 3.5 %, 2.6 % / 3.1 %, 1.2 % / 1.7 %;
+    before the fit lit the unmeasured box face as the renderer does, the morning was 6.0 % / 6.4 %."""
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
     with lighting_usd.lighting_selected(stage, name):
         render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(name))

@@ -412,23 +412,37 @@ SKY_FIT_MIN_KNOWN = 0.8
 #: step a third of the previous one, from a third of an integration pixel: 0.94°, 0.31°, 0.10°)
 #: and the candidates of each given a joint solve. It is kept when it lowers the cross-validated
 #: error by SKY_SOURCE_MIN_CV_GAIN, or, not raising it, lowers the fit's relative RMS residual by
-#: the share SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP. Measured (cross-validated
-#: error ratio, RMS before -> after): the sample's morning 0.75, 0.25 -> 0.10; its relighting probe
-#: 0.74, 0.096 -> 0.0996; seed 11's relighting probe 0.72, 0.102 -> 0.088 (all kept; the renders
-#: improve, README); evening 0.97 and night 1.005 (not kept); a smooth sky already fitted within
-#: 2 % RMS (tests/test_radiance.py's window room, random folds) 0.81, 0.023 -> 0.020: a spurious
-#: point that made the held-out wall's p90 error 8 % -> 15 %, rejected by both rules.
+#: the share SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP, or carries most of the light of
+#: the patches it lights (SKY_SOURCE_MIN_CARRIED). Measured on quarter-triangle patches
+#: (cross-validated error ratio, RMS before -> after, carried share): the sample's morning 0.92,
+#: 0.28 -> 0.12, 0.90; its relighting probe 0.79, 0.099 -> 0.090, 0.60; seed 5's relighting probe
+#: 0.81, 0.083 -> 0.072, 0.60 (all kept; the renders improve, README); evening 1.21 and night 1.0006
+#: (not kept); a smooth sky already fitted within 2 % RMS (tests/test_radiance.py's window room,
+#: random folds) 0.84, 0.023 -> 0.020, 0.10: a spurious point that made the held-out wall's p90
+#: error 8 % -> 15 %, rejected by every rule.
 SKY_SOURCE_CANDIDATES = 8
 SKY_SOURCE_REFINE_LEVELS = 3
 SKY_SOURCE_REFINE_SOLVES = 8
 SKY_SOURCE_MIN_CV_GAIN = 0.2
 SKY_SOURCE_MIN_GAIN = 0.1
 SKY_SOURCE_MIN_DROP = 0.02
-#: Subdivision of an observed triangle for the compact source's columns (8² points): a sun's window
-#: patch has sharp edges across the triangles, and a 3² quadrature's error in a triangle's lit share
-#: biases the amplitude (relative residuals weigh an over-predicted dim triangle more than an
-#: under-predicted bright one).
-SKY_SOURCE_SUBDIVISION = 8
+#: ... or, not raising it, carries at least this share of the unseen light of the rows it lights (a
+#: sun's window patch is lit mostly by the sun; a spurious point fitted to a residual carries little).
+#: Measured: seed 5's relighting probe 0.60 (cross-validated ratio 0.81, RMS 0.083 -> 0.072: kept
+#: by this rule only; its box rendered +14 % without it), the sample's morning 0.90 and relighting
+#: probe 0.60; the window room's spurious point 0.10.
+SKY_SOURCE_MIN_CARRIED = 0.5
+#: Shrinkage of the source's amplitude in the cross-validation, relative to its column's squared
+#: norm over all rows. A source that lights one plane only (a sun's window patch on one wall) is
+#: unconstrained when that plane is held out; without shrinkage a single row lit by its edge set
+#: the amplitude (measured: the sample's morning with view-first texels, one box row holding 0.2 %
+#: of the column's sum made the held-out wall's error 10x that of the grid alone).
+SKY_SOURCE_CV_RIDGE = 1e-2
+#: Subdivision of an observed patch for the compact source's columns (4² points, 8² per triangle of
+#: OBSERVATION_PATCHES² patches): a sun's window patch has sharp edges across the triangles, and a
+#: coarse quadrature's error in a patch's lit share biases the amplitude (relative residuals weigh
+#: an over-predicted dim patch more than an under-predicted bright one).
+SKY_SOURCE_SUBDIVISION = 4
 #: A row whose points the kept source lights in a share within (this, 1 - this) is an edge row.
 SKY_SOURCE_EDGE = 0.05
 
@@ -803,14 +817,15 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     def penalty(weights: tuple[float, float]) -> np.ndarray:
         return data_scale * (weights[0] * regular + (weights[1] + 1e-9) * identity)
 
-    def system(a, target, weights, column, anchor):
-        """Normal equations of the penalised problem; ``column``: the compact source's (unpenalised)."""
+    def system(a, target, weights, column, anchor, source_ridge=0.0):
+        """Normal equations of the penalised problem; ``column``: the compact source's (unpenalised
+        but for ``source_ridge``)."""
         if column is None:
             return a.T @ a + penalty(weights), a.T @ target + data_scale * weights[0] * anchor
         full = np.column_stack([a, column])
         q, linear = full.T @ full, full.T @ target
         q[:n_active, :n_active] += penalty(weights)
-        q[-1, -1] += 1e-9 * data_scale
+        q[-1, -1] += 1e-9 * data_scale + source_ridge
         linear[:n_active] += data_scale * weights[0] * anchor
         return q, linear
 
@@ -829,11 +844,14 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
         def cross_validation(weights, column):
             q, linear = system(a_all, target_y, weights, column, anchor_y)
             start = _nonnegative_solve(q, linear) > 0
+            # a fold whose training rows barely see the source cannot set its amplitude: shrunk
+            # (SKY_SOURCE_CV_RIDGE), it predicts the held-out rows as the grid alone would
+            source_ridge = 0.0 if column is None else SKY_SOURCE_CV_RIDGE * float(column @ column)
             squared = 0.0
             for held_out in np.unique(groups):
                 held = groups == held_out
                 q, linear = system(a_all[~held], target_y[~held], weights,
-                                   None if column is None else column[~held], anchor_y)
+                                   None if column is None else column[~held], anchor_y, source_ridge)
                 x = _nonnegative_solve(q, linear, start)
                 squared += float(np.sum((design_with(a_all[held], None if column is None else column[held]) @ x
                                          - target_y[held]) ** 2))
@@ -844,7 +862,8 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
         chosen, start = candidates[best], scored[best][1]
         if compact_source:
             # a compact source (the sun) the grid smears: its direction by a coarse-to-fine search,
-            # kept where the held-out planes are predicted no worse and the residual drops enough
+            # kept where the held-out planes are predicted better, or no worse and the residual drops
+            # enough or the source carries most of the light of the patches it lights
             search = _compact_source_search(
                 field.caster, distant, points, normals, group, rows, per_patch, scale, point_index, pixel_index,
                 weight, seen_fraction, fine_width, a_all, target_y, lambda column: system(
@@ -854,19 +873,25 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
                 with_source = [cross_validation(weights, column) for weights in candidates]
                 best_source = int(np.argmin([error for error, _ in with_source]))
 
-                def fitted_residual(weights, column, free):
+                def fitted(weights, column, free):
+                    """(squared residual, solution) of the whole data."""
                     q, linear = system(a_all, target_y, weights, column, anchor_y)
                     x = _nonnegative_solve(q, linear, free)
-                    return float(np.sum((design_with(a_all, column) @ x - target_y) ** 2))
+                    return float(np.sum((design_with(a_all, column) @ x - target_y) ** 2)), x
 
                 # RMS of the relative residual without and with the source
-                before = np.sqrt(fitted_residual(chosen, None, start) / rows.size)
-                after = np.sqrt(fitted_residual(candidates[best_source], column, with_source[best_source][1])
-                                / rows.size)
+                before = np.sqrt(fitted(chosen, None, start)[0] / rows.size)
+                squared, solution = fitted(candidates[best_source], column, with_source[best_source][1])
+                after = np.sqrt(squared / rows.size)
+                # the share of the unseen light of the rows it lights that the source carries
+                lit_rows = column > 0
+                carried = float(np.sum(column[lit_rows]) * solution[-1] / max(np.sum(target_y[lit_rows]), 1e-300))
+                not_worse = with_source[best_source][0] <= scored[best][0]
                 validated = with_source[best_source][0] <= (1.0 - SKY_SOURCE_MIN_CV_GAIN) * scored[best][0]
-                explains = with_source[best_source][0] <= scored[best][0] and \
-                    after <= (1.0 - SKY_SOURCE_MIN_GAIN) * before and before - after >= SKY_SOURCE_MIN_DROP
-                if validated or explains:
+                explains = not_worse and after <= (1.0 - SKY_SOURCE_MIN_GAIN) * before and \
+                    before - after >= SKY_SOURCE_MIN_DROP
+                dominant = not_worse and carried >= SKY_SOURCE_MIN_CARRIED
+                if validated or explains or dominant:
                     chosen, start = candidates[best_source], with_source[best_source][1]
                     source_direction, source_column = direction, column
         whole = np.ones(rows.size, dtype=bool)
@@ -921,15 +946,25 @@ class SurfaceObservations:
     triangle: np.ndarray  # (g,) the triangle of each patch
 
 
-#: Atlas look-ups per observed triangle: their mean is the patch's radiance (the noise of single
+#: Atlas look-ups per candidate patch: their mean is the patch's radiance (the noise of single
 #: probe texels averages out).
 OBSERVATION_LOOKUPS = 256
-#: A triangle is observed when at least this share of its look-ups was measured.
+#: A patch is observed when at least this share of its look-ups was measured.
 OBSERVATION_MIN_MEASURED = 0.9
-#: Subdivision of an observed triangle into n² sub-triangles whose centroids carry its geometry:
-#: a quadrature of the triangle's mean sky visibility (a window's light has sharp edges; random
-#: points would add their sampling error to the fit, stratified ones much less).
-OBSERVATION_SUBDIVISION = 3
+#: Each estimated triangle offers the fit the patches of its n-fold subdivision (n² of them), each
+#: observed on its own: a triangle measured only in part (e.g. one the view frames in part, with
+#: the rest only the probe's blurrier texels, or none) still constrains the sky through the
+#: patches measured all over. Measured on the sample, re-rendered capture conditions, per-triangle
+#: median / pixel-weighted mean, whole triangles -> quarters: morning 2.6 / 3.0 -> 2.5 / 2.7 %,
+#: evening 1.8 / 2.1 -> 1.7 / 1.9 %, night 1.1 / 1.7 -> 1.1 / 1.2 %, the relighting probe 1.7 / 2.5
+#: -> 1.9 / 2.4 %; ninths (one point each) lost the relighting probe's sun (2.9 / 4.3 %).
+OBSERVATION_PATCHES = 2
+#: Subdivision of an observed patch into n² sub-triangles whose centroids carry its geometry:
+#: a quadrature of the patch's mean sky visibility (a window's light has sharp edges; random
+#: points would add their sampling error to the fit, stratified ones much less). 2² per quarter
+#: triangle (16 per triangle) rendered the sample within 0.3 % (per triangle) of 3² (36), at 60 % of
+#: the cost.
+OBSERVATION_SUBDIVISION = 2
 
 
 def subdivision_centroids(n: int) -> np.ndarray:
@@ -950,12 +985,25 @@ def quadrature_points(corners: np.ndarray, barycentric: np.ndarray) -> np.ndarra
             + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
 
 
+def subdivision_triangles(n: int) -> np.ndarray:
+    """(n², 3, 2) barycentrics (u, v) of the corners of the n² sub-triangles of a triangle's n-fold
+    subdivision, in :func:`subdivision_centroids`' order (their centroids are its rows)."""
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    up = (i + j) <= n - 1
+    down = (i + j) <= n - 2
+    iu, ju, idn, jdn = i[up], j[up], i[down], j[down]
+    upward = np.stack([np.stack([iu, ju], 1), np.stack([iu + 1, ju], 1), np.stack([iu, ju + 1], 1)], axis=1)
+    downward = np.stack([np.stack([idn + 1, jdn], 1), np.stack([idn, jdn + 1], 1), np.stack([idn + 1, jdn + 1], 1)],
+                        axis=1)
+    return np.concatenate([upward, downward]).astype(np.float64) / n
+
+
 def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, viewpoint: np.ndarray, *,
                          lookups: int = OBSERVATION_LOOKUPS, subdivision: int = OBSERVATION_SUBDIVISION,
-                         seed: int = 0) -> SurfaceObservations:
-    """One patch per triangle of ``triangles`` that ``atlas`` measured (almost) all over: its
-    radiance the mean of ``lookups`` uniform look-ups, its geometry the centroids of its
-    ``subdivision``² sub-triangles.
+                         patches: int = OBSERVATION_PATCHES, seed: int = 0) -> SurfaceObservations:
+    """One patch per sub-triangle of each triangle's ``patches``-fold subdivision that ``atlas``
+    measured (almost) all over: its radiance the mean of ``lookups`` uniform look-ups, its geometry
+    the centroids of its own ``subdivision``² sub-triangles.
 
     atlas : its ``known`` says which texels were measured (e.g. only the probe's own)
     viewpoint : (3,) where the measurement was taken from (the sphere centre), or (len(triangles), 3)
@@ -964,25 +1012,45 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     """
     rng = np.random.default_rng(seed)
     triangles = np.asarray(triangles, dtype=np.int64)
-    triangle = np.repeat(triangles, lookups)
-    _, barycentric = _sample_triangle_points(scene.triangle_vertices[triangle], rng)
-    values, known = atlas.lookup(triangle, barycentric)
-    local = np.repeat(np.arange(triangles.size), lookups)
-    count = np.bincount(local[known], minlength=triangles.size)
+    cells = subdivision_triangles(patches)  # (c, 3, 2) in the triangle's barycentrics
+    # every (triangle, cell) pair is a candidate patch, triangle by triangle
+    candidate_triangle = np.repeat(triangles, len(cells))
+    candidate_cell = np.tile(np.arange(len(cells)), triangles.size)
+    cell_of_lookup = np.repeat(candidate_cell, lookups)
+    # uniform look-ups in each cell: a uniform point of the cell's (u, v) triangle
+    barycentric = _interpolate(cells[cell_of_lookup], _uniform_barycentrics(len(cell_of_lookup), rng))
+    values, known = atlas.lookup(np.repeat(candidate_triangle, lookups), barycentric)
+    candidate = np.repeat(np.arange(candidate_triangle.size), lookups)
+    count = np.bincount(candidate[known], minlength=candidate_triangle.size)
     observed = count >= OBSERVATION_MIN_MEASURED * lookups
-    mean = np.stack([np.bincount(local[known], values[known, c], triangles.size) for c in range(3)], axis=1)
+    mean = np.stack([np.bincount(candidate[known], values[known, c], candidate_triangle.size) for c in range(3)],
+                    axis=1)
     mean /= np.maximum(count, 1)[:, None]
-    chosen = triangles[observed]
-    quadrature = subdivision_centroids(subdivision)
-    corners = scene.triangle_vertices[chosen]  # (g, 3, 3)
-    points = quadrature_points(corners, quadrature)
-    group = np.repeat(np.arange(chosen.size), len(quadrature))
-    normals = scene.face_normals[chosen][group].copy()
+    chosen, chosen_cell = candidate_triangle[observed], candidate_cell[observed]
+    quadrature = subdivision_centroids(subdivision)  # within each patch
+    patch_of_point = np.repeat(np.arange(chosen.size), len(quadrature))
+    point_barycentric = _interpolate(cells[chosen_cell][patch_of_point], np.tile(quadrature, (chosen.size, 1)))
+    points = _interpolate(scene.triangle_vertices[chosen][patch_of_point], point_barycentric)
+    normals = scene.face_normals[chosen][patch_of_point].copy()
     viewpoint = np.asarray(viewpoint, dtype=np.float64)
-    viewpoint = viewpoint[observed][group] if viewpoint.ndim == 2 else viewpoint
+    if viewpoint.ndim == 2:
+        viewpoint = np.repeat(viewpoint, len(cells), axis=0)[observed][patch_of_point]
     normals[np.einsum("ij,ij->i", normals, viewpoint - points) < 0] *= -1.0
     offset = 1e-4 * max(scene.scale, 1.0)
-    return SurfaceObservations(points + offset * normals, normals, group, mean[observed], chosen)
+    return SurfaceObservations(points + offset * normals, normals, patch_of_point, mean[observed], chosen)
+
+
+def _uniform_barycentrics(n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 2) uniform points (u, v) of the unit triangle u, v ≥ 0, u + v ≤ 1."""
+    s, r = np.sqrt(rng.random(n)), rng.random(n)
+    return np.stack([s * (1.0 - r), s * r], axis=1)
+
+
+def _interpolate(corners: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+    """(n, k) (1 - u - v) c0 + u c1 + v c2 of corners (n, 3, k) at barycentrics (n, 2) (u, v): world
+    points of triangles, or a triangle's barycentrics of points given in those of its sub-triangles."""
+    u, v = barycentric[:, 0:1], barycentric[:, 1:2]
+    return corners[:, 0] * (1.0 - u - v) + corners[:, 1] * u + corners[:, 2] * v
 
 
 #: Quadrature of :func:`unmeasured_radiance` (subdivision², centroids) and surface-light samples per

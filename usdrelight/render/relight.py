@@ -84,7 +84,8 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     (:data:`UNMEASURED_PASSES` refits).
     """
     from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
-    from usdrelight.geometry.radiance_field import (LUMINANCE, OBSERVATION_SUBDIVISION, SKY_SOURCE_SUBDIVISION, Atlas,
+    from usdrelight.geometry.radiance_field import (LUMINANCE, OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
+                                                    SKY_SOURCE_SUBDIVISION, Atlas,
                                                     DistantRadiance, RadianceField, SidedAtlas, fit_unseen_sky,
                                                     subdivision_centroids, surface_observations, unmeasured_radiance)
     from usdrelight.geometry.raycast import RayCaster
@@ -100,7 +101,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     observed_sources = (SOURCE_PROBE, SOURCE_VIEW) if capture_probe else (SOURCE_PROBE,)
     measured_only = Atlas(atlas.radiance, np.isin(measured.source, observed_sources), atlas.corner_st)
     estimated = np.flatnonzero(bridge.estimated_triangles(stage))
-    quadrature = subdivision_centroids(OBSERVATION_SUBDIVISION)
+    quadrature = subdivision_centroids(OBSERVATION_PATCHES * OBSERVATION_SUBDIVISION)  # the fit's points
 
     def estimated_share(texels: np.ndarray) -> np.ndarray:
         """(len(estimated),) the share of each estimated triangle's quadrature on ``texels`` (h, w) bool."""

@@ -180,8 +180,8 @@ def _sky_line(lighting, sky, up_axis: str) -> str:
     if sky.observations == 0 or not np.isfinite(sky.weights[0]):
         return (f"lighting '{lighting.name}': no estimated surface the probe saw is lit by its unseen sky: the seen "
                 "sky is continued smoothly")
-    line = (f"lighting '{lighting.name}': unseen sky fitted to {sky.observations} estimated triangles the lighting "
-            f"measured (relative RMS irradiance residual {sky.residual:.1%}; nearest-seen extrapolation "
+    line = (f"lighting '{lighting.name}': unseen sky fitted to {sky.observations} patches of estimated triangles the "
+            f"lighting measured (relative RMS irradiance residual {sky.residual:.1%}; nearest-seen extrapolation "
             f"{sky.residual_nearest:.1%}; smoothness {sky.weights[0]:g}, ridge {sky.weights[1]:g})")
     if sky.source_direction is not None:
         up = np.array([0.0, 0.0, 1.0]) if up_axis == "Z" else np.array([0.0, 1.0, 0.0])
