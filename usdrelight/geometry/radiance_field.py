@@ -220,11 +220,8 @@ def irradiance(field: RadianceField, points: np.ndarray, normals: np.ndarray, *,
 
 def _sample_triangle_points(corners: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Uniform points on triangles (n, 3, 3): points (n, 3) and their barycentrics (n, 2)."""
-    r1, r2 = rng.random(len(corners)), rng.random(len(corners))
-    s = np.sqrt(r1)
-    u, v = s * (1.0 - r2), s * r2  # weights of corners 1 and 2
-    points = corners[:, 0] * (1 - u - v)[:, None] + corners[:, 1] * u[:, None] + corners[:, 2] * v[:, None]
-    return points, np.stack([u, v], axis=1)
+    barycentric = _uniform_barycentrics(len(corners), rng)
+    return _interpolate(corners, barycentric), barycentric
 
 
 def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.ndarray, triangle_power: np.ndarray,
@@ -1041,7 +1038,8 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
 
 
 def _uniform_barycentrics(n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 2) uniform points (u, v) of the unit triangle u, v ≥ 0, u + v ≤ 1."""
+    """(n, 2) uniform points (u, v) of the unit triangle u, v ≥ 0, u + v ≤ 1 (the weights of
+    corners 1 and 2)."""
     s, r = np.sqrt(rng.random(n)), rng.random(n)
     return np.stack([s * (1.0 - r), s * r], axis=1)
 
