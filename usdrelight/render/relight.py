@@ -71,11 +71,12 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
     the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
 
-    Observations: the estimated triangles whose radiance the lighting's atlas measured, their albedo
-    as rendered (the materials stage's coherent estimate). For a capture probe (``relight:usage =
-    estimate``) that is its input view's texels and, where the view did not see the surface, the
-    sphere's (geometry/backprojection.py): section 5.2.1 takes a point's radiance "from either I_i
-    (when visible in I_i) or LL_i", and both are measurements of the same lighting. A relighting probe's atlas never holds view
+    Observations: the patches of estimated triangles (quarters, radiance_field.OBSERVATION_PATCHES)
+    whose radiance the lighting's atlas measured, their albedo as rendered (the materials stage's
+    coherent estimate). For a capture probe (``relight:usage = estimate``) that is its input view's
+    texels and, where the view did not see the surface, the sphere's (geometry/backprojection.py):
+    section 5.2.1 takes a point's radiance "from either I_i (when visible in I_i) or LL_i", and both
+    are measurements of the same lighting. A relighting probe's atlas never holds view
     texels (the radiance stage does not fill from the comparison photograph I_r), and they are
     excluded here all the same: I_r must not enter any fit, or the score would measure the photo
     against itself. Surface irradiance: every surface's atlas radiance; a neutral surface's unknown
