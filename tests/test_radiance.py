@@ -643,6 +643,29 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     assert grid_only.source_direction is None and np.median(smeared) > 0.15
 
 
+@pytest.mark.parametrize("case, cv_ratio, rms_before, rms_after, carried, kept", [
+    ("sample morning (sunrise)", 0.92, 0.281, 0.120, 0.90, True),
+    ("sample relighting probe (forest)", 0.79, 0.0994, 0.0903, 0.60, True),
+    ("seed 5 relighting probe (forest)", 0.81, 0.0833, 0.0723, 0.60, True),
+    ("sample evening (sunset)", 1.21, 0.0597, 0.0509, 0.45, False),
+    ("sample night", 1.0006, 0.0793, 0.0518, 0.76, False),
+    ("window room, a spurious point", 0.84, 0.0228, 0.0199, 0.097, False),
+])
+def test_a_compact_source_is_kept_on_the_evidence_of_the_fits_measured(case, cv_ratio, rms_before, rms_after, carried,
+                                                                         kept):
+    """radiance_field.keep_compact_source on the figures its fits measured (quarter-triangle
+    patches, view-first atlas; the window room's is the fit of
+    test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance). The
+    seed-5 forest sun (found 0.85° off; its box rendered +14 % without it) is kept only because it
+    carries most of the light of the patches it lights: by the held-out error and the residual
+    alone it would be lost."""
+    from usdrelight.geometry.radiance_field import keep_compact_source
+
+    assert keep_compact_source(cv_ratio, rms_before, rms_after, carried) is kept, case
+    if case.startswith("seed 5"):
+        assert not keep_compact_source(cv_ratio, rms_before, rms_after, 0.0)
+
+
 def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
     """radiance_field.surface_observations: a triangle is offered to the sky fit as the patches of
     its 2-fold subdivision, each observed where its look-ups were measured (90 %). A triangle whose

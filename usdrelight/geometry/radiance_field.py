@@ -643,6 +643,20 @@ def _compact_source_search(caster, distant, points, normals, group, rows, per_pa
     return direction, column, lit
 
 
+def keep_compact_source(cv_ratio: float, rms_before: float, rms_after: float, carried: float) -> bool:
+    """Whether :func:`fit_unseen_sky` keeps the compact source it found: its cross-validated error
+    ratio (with / without it), the fit's relative RMS residual without and with it, and the share of
+    the unseen light of the patches it lights that it carries. Kept when it lowers the held-out
+    error by SKY_SOURCE_MIN_CV_GAIN, or, not raising it, lowers the residual by the share
+    SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP, or carries SKY_SOURCE_MIN_CARRIED."""
+    if cv_ratio <= 1.0 - SKY_SOURCE_MIN_CV_GAIN:
+        return True
+    if cv_ratio > 1.0:
+        return False
+    explains = rms_after <= (1.0 - SKY_SOURCE_MIN_GAIN) * rms_before and rms_before - rms_after >= SKY_SOURCE_MIN_DROP
+    return explains or carried >= SKY_SOURCE_MIN_CARRIED
+
+
 def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray, group: np.ndarray,
                    radiance: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray, *,
                    fold: np.ndarray | None = None,
@@ -883,12 +897,8 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
                 # the share of the unseen light of the rows it lights that the source carries
                 lit_rows = column > 0
                 carried = float(np.sum(column[lit_rows]) * solution[-1] / max(np.sum(target_y[lit_rows]), 1e-300))
-                not_worse = with_source[best_source][0] <= scored[best][0]
-                validated = with_source[best_source][0] <= (1.0 - SKY_SOURCE_MIN_CV_GAIN) * scored[best][0]
-                explains = not_worse and after <= (1.0 - SKY_SOURCE_MIN_GAIN) * before and \
-                    before - after >= SKY_SOURCE_MIN_DROP
-                dominant = not_worse and carried >= SKY_SOURCE_MIN_CARRIED
-                if validated or explains or dominant:
+                if keep_compact_source(with_source[best_source][0] / max(scored[best][0], 1e-300), before, after,
+                                       carried):
                     chosen, start = candidates[best_source], with_source[best_source][1]
                     source_direction, source_column = direction, column
         whole = np.ones(rows.size, dtype=bool)
