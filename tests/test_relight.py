@@ -106,21 +106,27 @@ def test_per_lighting_opinions_are_authored_only_inside_the_variants(processed_r
     assert [p for p in outside if p != Sdf.Path.absoluteRootPath] == [Sdf.Path("/Room")]
 
 
-def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(processed_room):
-    """Paper section 5.4: the relighting probe's radiance lights the estimated scene; the render of the
-    comparison view is scored against its photograph I_r (never used by any stage)."""
+def _estimated_score(processed_room, name: str):
+    """compare.score of lighting ``name``'s scored render (the view photographed under it) over the
+    estimated surfaces, recomputed from its render EXR, the error EXR's triangle channel and the
+    photo; and the ``relight:score:*`` figures the stage authored for it."""
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
-    with lighting_usd.lighting_selected(stage, "relight"):
-        render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild("relight"))
+    with lighting_usd.lighting_selected(stage, name):
+        render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(name))
         figure = {f"{s}:{f}": render.GetAttribute(tokens.SCORE_FIGURE.format(surfaces=s, figure=f)).Get()
                   for s in ("estimated", "neutral") for f in tokens.SCORE_FIGURES}
         image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
-        error = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath)
-    photo = read_exr(processed_room / "images" / "relight_view.exr").rgb()
-    ids = error.channels["triangle"].astype(np.int64)
-    estimated = bridge.estimated_triangles(stage)
-    on_estimated = (ids >= 0) & estimated[np.clip(ids, 0, None)]
-    score = compare.score(image, photo, on_estimated, ids)
+        ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
+    photo = read_exr(processed_room / "images" / f"{name}_view.exr").rgb()
+    ids = ids.astype(np.int64)
+    on_estimated = (ids >= 0) & bridge.estimated_triangles(stage)[np.clip(ids, 0, None)]
+    return compare.score(image, photo, on_estimated, ids), figure
+
+
+def test_relit_render_under_the_relighting_probe_matches_the_comparison_photo(processed_room):
+    """Paper section 5.4: the relighting probe's radiance lights the estimated scene; the render of the
+    comparison view is scored against its photograph I_r (never used by any stage)."""
+    score, figure = _estimated_score(processed_room, "relight")
     assert score.mean_relative_error == pytest.approx(figure["estimated:meanRelativeError"], rel=1e-5)
     # Per triangle (Monte Carlo noise of the render and of the path-traced photo averaged out).
     # Measured with the sky the sphere did not see fitted to the walls it saw (radiance_field.
@@ -143,15 +149,7 @@ def test_each_capture_lighting_re_renders_its_own_input_view(processed_room, nam
     the atlas read the view first (the probe's blurred texels of the back wall's top corner read
     30 % bright) and the fit took quarter triangles: 3.1 % / 3.5 %, 2.6 % / 3.1 %, 1.2 % / 1.7 %;
     before the fit lit the unmeasured box face as the renderer does, the morning was 6.0 % / 6.4 %."""
-    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
-    with lighting_usd.lighting_selected(stage, name):
-        render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(name))
-        image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
-        ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
-    photo = read_exr(processed_room / "images" / f"{name}_view.exr").rgb()
-    ids = ids.astype(np.int64)
-    on_estimated = (ids >= 0) & bridge.estimated_triangles(stage)[np.clip(ids, 0, None)]
-    score = compare.score(image, photo, on_estimated, ids)
+    score, _ = _estimated_score(processed_room, name)
     print(f"{name}: per triangle median {score.triangle_relative_error:.3f}, "
           f"mean {score.triangle_mean_relative_error:.3f}")
     assert score.triangle_relative_error < median

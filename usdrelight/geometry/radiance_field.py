@@ -432,7 +432,7 @@ SKY_SOURCE_MIN_CARRIED = 0.5
 #: Shrinkage of the source's amplitude in the cross-validation, relative to its column's squared
 #: norm over all rows. A source that lights one plane only (a sun's window patch on one wall) is
 #: unconstrained when that plane is held out; without shrinkage a single row lit by its edge set
-#: the amplitude (measured: the sample's morning with view-first texels, one box row holding 0.2 %
+#: the amplitude (measured: the sample's morning with view-first texels, one box row holding 0.15 %
 #: of the column's sum made the held-out wall's error 10x that of the grid alone).
 SKY_SOURCE_CV_RIDGE = 1e-2
 #: Subdivision of an observed patch for the compact source's columns (4² points, 8² per triangle of
@@ -987,9 +987,7 @@ def subdivision_centroids(n: int) -> np.ndarray:
 def quadrature_points(corners: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
     """(g · q, 3) the points of barycentrics (q, 2) (u, v) on each triangle of ``corners`` (g, 3, 3),
     triangle by triangle."""
-    u, v = barycentric[:, 0], barycentric[:, 1]
-    return (corners[:, None, 0] * (1.0 - u - v)[None, :, None] + corners[:, None, 1] * u[None, :, None]
-            + corners[:, None, 2] * v[None, :, None]).reshape(-1, 3)
+    return _interpolate(np.repeat(corners, len(barycentric), axis=0), np.tile(barycentric, (len(corners), 1)))
 
 
 def subdivision_triangles(n: int) -> np.ndarray:
