@@ -551,6 +551,34 @@ def test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance(
     assert np.median(nearest) > 0.3
 
 
+def test_a_closed_room_has_no_unseen_sky_to_fit():
+    """A closed room (no opening: no ray leaves it, the sphere saw no distant radiance) is a normal
+    capture (paper section 5.3.1): fit_unseen_sky returns a black sky and no compact source instead
+    of failing on an empty problem, whatever the lit walls' radiance."""
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, fit_unseen_sky
+
+    (x0, y0, z0), (x1, y1, z1) = ROOM_MIN, ROOM_MAX
+    pieces = [_quad((x0, y0, z0), (x1 - x0, 0, 0), (0, y1 - y0, 0), 4, 3),
+              _quad((x0, y0, z0), (x1 - x0, 0, 0), (0, 0, z1 - z0)),
+              _quad((x0, y1, z0), (x1 - x0, 0, 0), (0, 0, z1 - z0)),
+              _quad((x0, y0, z0), (0, y1 - y0, 0), (0, 0, z1 - z0)),
+              _quad((x1, y0, z0), (0, y1 - y0, 0), (0, 0, z1 - z0)),
+              _quad((x0, y0, z1), (x1 - x0, 0, 0), (0, y1 - y0, 0))]
+    scene = SceneMesh.from_arrays([(f"/Room/Face{i}", t.reshape(-1, 3), np.arange(t.shape[0] * 3).reshape(-1, 3))
+                                   for i, t in enumerate(pieces)])
+    caster = RayCaster(scene)
+    distant = DistantRadiance(np.zeros((64, 128, 3), np.float32), np.zeros((64, 128), bool))
+    atlas = Atlas(np.full((4, 4, 3), 0.3, np.float32), np.ones((4, 4), bool), np.full((scene.triangle_count, 3, 2), 0.5))
+    field = RadianceField(scene, caster, None, atlas, distant)
+    back = np.arange(24)  # the back wall's triangles, observed lit
+    points = scene.centroids[back] + [0.0, 0.0, 1e-4]
+    normals = np.tile([0.0, 0.0, 1.0], (back.size, 1))
+    fit = fit_unseen_sky(field, points, normals, np.arange(back.size), np.full((back.size, 3), 0.2),
+                         np.full((back.size, 3), 0.5), scene.areas, seed=1)
+    assert fit.radiance.shape == (64, 128, 3) and np.all(fit.radiance == 0.0)
+    assert fit.source_direction is None and np.all(fit.source_irradiance == 0.0)
+
+
 def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     """radiance_field.fit_unseen_sky's compact source: the window room lit through its window by a
     sun (a distant point source, E⊥ = 20) 12° up, which the probe above the window never saw, and a

@@ -917,15 +917,19 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
         sky_active = solution[:n_active]
         if source_column is not None:
             source_irradiance = solution[n_active]
-    else:  # nothing observed sees the unseen sky: the smooth continuation of the seen sky
+    elif n_active:  # nothing observed sees the unseen sky: the smooth continuation of the seen sky
         chosen, residual = (float("nan"), float("nan")), float("nan")
         sky_active = np.stack([_nonnegative_solve(regular + 1e-9 * identity, anchor_term[:, c])
                                for c in range(3)], axis=1)
+    else:  # no sky at all (a closed room): no observation sees a distant direction, none was seen
+        chosen, residual = (float("nan"), float("nan")), float("nan")
+        sky_active = np.zeros((0, 3))
     # the cells no observation sees: the minimum of the same penalties with the active cells given
-    # (with no ridge the harmonic extension, bounded by the active values; a ridge decays it to 0)
+    # (with no ridge the harmonic extension, bounded by the active values; a ridge decays it to 0;
+    # with no active cell, 0 everywhere)
     sky = np.zeros((cells, 3))
     sky[active] = sky_active
-    if not active.all():
+    if n_active and not active.all():
         laplacian = difference.T @ difference
         outside = ~active
         ridge = chosen[1] / chosen[0] if np.isfinite(chosen[0]) and chosen[0] > 0 else 0.0
