@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, Vt
+from pxr import Sdf, Usd, UsdGeom, Vt
 
 from usdrelight import cli
 from usdrelight.errors import CaptureError, ImageError
@@ -138,3 +138,28 @@ def test_command_line_exit_code_as_subprocess(minimal_capture):
     assert result.returncode == 2, result.stderr
     assert "probe.exr" in result.stderr and "not found" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_degenerate_meshes_and_triangles_are_named_in_a_warning(minimal_capture, caplog):
+    """A mesh whose points all coincide, and a mesh with one zero-area triangle among good ones, are
+    accepted (the capture stays valid) with a warning naming each prim; a clean mesh gets none."""
+    import logging
+
+    def add(stage):
+        collapsed = UsdGeom.Mesh.Define(stage, "/Set/Geometry/Collapsed")
+        collapsed.CreatePointsAttr([(1, 1, 1)] * 4)
+        collapsed.CreateFaceVertexCountsAttr([4])
+        collapsed.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+        sliver = UsdGeom.Mesh.Define(stage, "/Set/Geometry/Sliver")
+        sliver.CreatePointsAttr([(0, 0, 0), (1, 0, 0), (0, 1, 0), (2, 0, 0)])
+        sliver.CreateFaceVertexCountsAttr([3, 3])
+        sliver.CreateFaceVertexIndicesAttr([0, 1, 2, 0, 1, 3])  # the second is on a line
+    _edit(minimal_capture, "geometry.usda", add)
+    with caplog.at_level(logging.WARNING, logger="usdrelight"):
+        read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert any("/Set/Geometry/Collapsed" in w and "points all coincide" in w for w in warnings), warnings
+    assert any("/Set/Geometry/Sliver" in w and "1 of 2 triangles have zero area" in w for w in warnings), warnings
+    assert not any("/Set/Geometry/Room" in w for w in warnings)
+    findings = [f for f in validate(minimal_capture) if "Collapsed" in str(f) or "Sliver" in str(f)]
+    assert findings and all(f.severity == "warning" for f in findings)

@@ -91,6 +91,8 @@ class ProbeData:
     input_view: str | None
     sphere_center_pixel: np.ndarray | None  # (2,) or None (to detect)
     sphere_radius_pixels: float | None
+    #: relight:reflectance has an authored value (else ``reflectance`` is the schema's fallback, 1)
+    reflectance_authored: bool = True
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -307,6 +309,8 @@ def _read_probe(prim: Usd.Prim, problems: list[Problem]) -> ProbeData | None:
         problems.append(Problem(f"{where}.{tokens.USAGE}", f"unknown usage '{usage}'",
                                 f"use '{tokens.USAGE_ESTIMATE}' or '{tokens.USAGE_RELIGHT}'"))
     reflectance_attribute = prim.GetAttribute(tokens.REFLECTANCE)
+    # not authored: the schema's fallback (1, 1, 1) is no measurement; the radiance stage estimates it
+    reflectance_authored = bool(reflectance_attribute and reflectance_attribute.HasAuthoredValue())
     reflectance = np.asarray(reflectance_attribute.Get() if reflectance_attribute else (1, 1, 1), dtype=np.float64)
     if not np.all(reflectance > 0):
         problems.append(Problem(f"{where}.{tokens.REFLECTANCE}", f"reflectance {tuple(reflectance)} must be > 0",
@@ -338,6 +342,7 @@ def _read_probe(prim: Usd.Prim, problems: list[Problem]) -> ProbeData | None:
         input_view=input_view,
         sphere_center_pixel=None if center_pixel is None else np.asarray(center_pixel, dtype=np.float64),
         sphere_radius_pixels=None if radius_pixels is None else float(radius_pixels),
+        reflectance_authored=reflectance_authored,
     )
 
 
@@ -363,10 +368,35 @@ def _read_mesh(prim: Usd.Prim, problems: list[Problem]) -> MeshData | None:
         triangles = triangles[:, [0, 2, 1]]
     matrix = np.array(mesh.ComputeLocalToWorldTransform(Usd.TimeCode.Default()), dtype=np.float64)
     points_world = points @ matrix[:3, :3] + matrix[3, :3]
+    _check_degenerate(where, points_world, triangles, problems)
     cluster = _authored(prim, tokens.MATERIAL_CLUSTER) if prim.HasAPI(tokens.MATERIAL_API) else None
     role_attribute = prim.GetAttribute(tokens.ROLE)
     role = role_attribute.Get() if prim.HasAPI(tokens.MATERIAL_API) and role_attribute else tokens.ROLE_NEUTRAL
     return MeshData(where, points_world, triangles, faces, cluster, role)
+
+
+#: A triangle whose area is below this fraction of its mesh's squared bounding-box diagonal has no
+#: area to speak of (double precision resolves ~1e-16; modelling and scan tools leave slivers at
+#: ~1e-12 and below): it cannot be seen, lit or estimated.
+DEGENERATE_RELATIVE_AREA = 1e-12
+
+
+def _check_degenerate(where: str, points: np.ndarray, triangles: np.ndarray, problems: list[Problem]) -> None:
+    """A warning for a mesh with zero-area triangles (or no area at all): they are kept, and take no
+    part in what is seen or estimated."""
+    corners = points[triangles]
+    areas = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1)
+    diagonal = float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
+    degenerate = ~(areas > DEGENERATE_RELATIVE_AREA * diagonal**2) | (diagonal == 0.0)
+    if degenerate.all():
+        problems.append(Problem(where, f"the mesh has no area (all {len(triangles)} triangles degenerate"
+                                       f"{': its points all coincide' if diagonal == 0.0 else ''})",
+                                "fix or remove the mesh: nothing can be seen or estimated on it", severity="warning"))
+    elif degenerate.any():
+        problems.append(Problem(where, f"{int(degenerate.sum())} of {len(triangles)} triangles have zero area "
+                                       f"(first: triangle {int(np.flatnonzero(degenerate)[0])})",
+                                "clean the mesh (merge or remove degenerate faces); they are ignored",
+                                severity="warning"))
 
 
 def is_virtual(prim: Usd.Prim) -> bool:
@@ -476,6 +506,9 @@ def find_problems(stage: Usd.Stage) -> list[Problem]:
     return _scan(stage)[1]
 
 
+_WARNED: set[tuple[str, str]] = set()
+
+
 def read_capture(stage: Usd.Stage) -> Capture:
     """Read the capture; raise the first error as InputError (warnings are logged)."""
     import logging
@@ -483,7 +516,9 @@ def read_capture(stage: Usd.Stage) -> Capture:
     capture, problems = _scan(stage)
     errors = [p for p in problems if p.severity == "error"]
     for problem in problems:
-        if problem.severity != "error":
+        key = (stage.GetRootLayer().identifier, str(problem))
+        if problem.severity != "error" and key not in _WARNED:
+            _WARNED.add(key)  # every stage reads the capture: say each warning once per stage file
             logging.getLogger(__name__).warning(str(problem))
     if errors:
         error = errors[0].as_error()
