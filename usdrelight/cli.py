@@ -62,10 +62,13 @@ def _build_parser() -> argparse.ArgumentParser:
     render.add_argument("--seed", type=int, default=0, help="sampler seed (renders are deterministic per seed)")
 
     sample = commands.add_parser("sample", parents=[common], help="generate a synthetic capture with ground truth")
-    sample.add_argument("name", help="sample name (e.g. room)")
-    sample.add_argument("out", type=Path, help="output folder")
-    sample.add_argument("--seed", type=int, default=0, help="placement seed")
+    sample.add_argument("name", nargs="?", help="sample name (room, or a variant: see --list)")
+    sample.add_argument("out", type=Path, nargs="?", help="output folder")
+    sample.add_argument("--list", action="store_true", help="name every sample, one line each, and exit")
+    sample.add_argument("--seed", type=int, default=0, help="placement seed (the variants: also the room's layout)")
     sample.add_argument("--quick", action="store_true", help="small images, few samples (for tests)")
+    sample.add_argument("--locked-off", action=argparse.BooleanOptionalAction, default=None,
+                        help="one input-view camera pose for every condition (default: the variant's own)")
     return parser
 
 
@@ -142,12 +145,26 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 def _cmd_sample(args: argparse.Namespace) -> int:
     from usdrelight.errors import InputError
-    from usdrelight.samplegen import SAMPLES
+    from usdrelight.samplegen import SAMPLES, VARIANTS
 
+    if args.list:
+        width = max(len(name) for name in SAMPLES)
+        for name in SAMPLES:
+            print(f"{name:<{width}}  {VARIANTS[name].description}")
+        return EXIT_OK
+    if args.name is None or args.out is None:
+        raise InputError("a sample name and an output folder are needed", where="usdrelight sample",
+                         fix="usdrelight sample NAME OUT (usdrelight sample --list names the samples)")
     if args.name not in SAMPLES:
         raise InputError(f"unknown sample '{args.name}'", where="usdrelight sample", fix=f"choose one of: {', '.join(SAMPLES)}")
     log = logging.getLogger("usdrelight.sample")
-    stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info)
+    options = {}
+    if args.locked_off is not None:
+        if args.name == "room":
+            raise InputError("the room sample has a camera per condition", where="usdrelight sample room --locked-off",
+                             fix="use the locked-off variant (usdrelight sample locked-off OUT)")
+        options["locked_off"] = args.locked_off
+    stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info, **options)
     print(f"sample stage: {stage_path}")
     return EXIT_OK
 

@@ -38,9 +38,12 @@ from usdrelight.errors import InputError
 from usdrelight.images.exr import write_exr
 from usdrelight.samplegen import raytrace
 from usdrelight.samplegen.room_scene import (
-    CONDITIONS, HDRI_DIR_ENV, Quality, build_room_surfaces, hdri_directory, mitsuba_scene_dict, place_all, render,
+    HDRI_DIR_ENV, ROOM_LAYOUT, Layout, Quality, build_room_surfaces, hdri_directory, mitsuba_scene_dict, place_all,
+    render,
 )
-from usdrelight.samplegen.room_truth import pick_correspondences, probe_reflections, truth_document, view_triangles
+from usdrelight.samplegen.room_truth import (
+    pick_correspondences, probe_reflections, sun_truth, truth_document, view_triangles,
+)
 from usdrelight.samplegen.room_usd import (
     VIRTUAL_OBJECTS_LAYER, write_capture_layer, write_geometry_layer, write_lighting_layer, write_root_layer,
     write_virtual_objects_layer,
@@ -74,6 +77,35 @@ def write_contact_sheet(path: Path, photos: list[tuple[np.ndarray, np.ndarray]])
 # The generator
 # =============================================================================================
 
+#: Placement draws tried before giving up on input views that see every estimated cluster.
+PLACEMENT_ATTEMPTS = 50
+#: Size (pixels, 4:3) of the coarse visibility render that checks a draw of the input views.
+VISIBILITY_CHECK_SIZE = (64, 48)
+
+
+def _placements_seeing_every_cluster(quality, seed, layout: Layout, hdri_dir, surfaces, placements):
+    """Placements whose input views together see every estimated cluster (but the one the layout
+    hides from them, ``view_faces_away_from``), by coarse ray casting; redrawn from the seed
+    sequence [seed, attempt] until they do. Raises RuntimeError after :data:`PLACEMENT_ATTEMPTS`."""
+    from usdrelight.optics.camera import Intrinsics
+    from usdrelight.samplegen.room_truth import cluster_pixel_counts
+
+    mi = raytrace.mitsuba()
+    scene = mi.load_dict(mitsuba_scene_dict(surfaces, None, None, None))
+    wanted = {s.cluster for s in surfaces if s.role == "estimate"} - {layout.view_faces_away_from}
+    for attempt in range(PLACEMENT_ATTEMPTS):
+        if attempt:
+            placements = place_all(quality, [seed, attempt], layout, hdri_dir)
+        images = []
+        for placement in placements.values():
+            intr = placement.view_intrinsics
+            coarse = Intrinsics(intr.focal_length, intr.horizontal_aperture, intr.vertical_aperture, *VISIBILITY_CHECK_SIZE)
+            images.append(view_triangles(scene, surfaces, coarse, placement.view_pose))
+        counts = cluster_pixel_counts(surfaces, images)
+        if all(counts[cluster] > 0 for cluster in wanted):
+            return placements
+    raise RuntimeError(f"{layout.name}: no input views seeing every estimated cluster in {PLACEMENT_ATTEMPTS} draws")
+
 
 def generate_room(
     out_dir,
@@ -85,6 +117,7 @@ def generate_room(
     progress: Callable[[str], None] | None = None,
     hdri_dir=None,
     patterned: bool = False,
+    layout: Layout | None = None,
 ) -> Path:
     """Render the synthetic room capture into ``out_dir`` and return the path of ``stage.usda``.
 
@@ -96,7 +129,10 @@ def generate_room(
     patterned : the *patterned* variant: the red wall in stripes of two albedos
         (room_scene.RED_WALL_STRIPES; truth.json describes them, ``truth/<view>_view_albedo.exr``
         is the per-pixel truth); False gives the committed sample, unchanged
+    layout : the room, its lights and its probes (default :data:`room_scene.ROOM_LAYOUT`, the
+        committed sample); :mod:`usdrelight.samplegen.family` builds the other variants' layouts
     """
+    layout = layout or ROOM_LAYOUT
     started = time.perf_counter()
 
     def say(line: str) -> None:
@@ -105,7 +141,7 @@ def generate_room(
 
     out_dir = Path(out_dir)
     hdri_dir = Path(hdri_dir) if hdri_dir is not None else hdri_directory()
-    for name in {c.hdri for c in CONDITIONS}:
+    for name in {c.hdri for c in layout.conditions} - {None}:
         if not (hdri_dir / name).is_file():
             raise InputError("HDRI missing", where=os.fspath(hdri_dir / name), fix=f"set {HDRI_DIR_ENV}")
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
@@ -113,30 +149,37 @@ def generate_room(
     mi = raytrace.mitsuba()
 
     quality = Quality.make(quick=quick, scale=scale, spp=spp)
-    surfaces = build_room_surfaces(patterned=patterned)
-    placements = place_all(quality, seed)
+    surfaces = build_room_surfaces(patterned=patterned, layout=layout)
+    placements = place_all(quality, seed, layout, hdri_dir)
+    if not layout.is_room:
+        placements = _placements_seeing_every_cluster(quality, seed, layout, hdri_dir, surfaces, placements)
     rng = np.random.default_rng([seed, 1])  # correspondence picking: independent of placement draws
     correspondences, photos = {}, {}
-    for index, condition in enumerate(CONDITIONS):
+    extras: dict = {"view_triangles": {}, "probe_triangles": {}, "sun": {}}
+    label = layout.name
+    for index, condition in enumerate(layout.conditions):
         placement = placements[condition.name]
         render_seed = seed * 1000 + 10 * index
-        say(f"room: {condition.name}: input view {quality.view_size[0]}x{quality.view_size[1]} @ {quality.view_spp} spp")
+        say(f"{label}: {condition.name}: input view {quality.view_size[0]}x{quality.view_size[1]} @ {quality.view_spp} spp")
         view_sensor = raytrace.sensor_dict(placement.view_intrinsics, placement.view_pose.rotation, placement.view_pose.center)
-        view = render(mitsuba_scene_dict(surfaces, condition, hdri_dir, view_sensor), quality.view_spp, render_seed)
+        view = render(mitsuba_scene_dict(surfaces, condition, hdri_dir, view_sensor, layout=layout), quality.view_spp,
+                      render_seed)
         write_exr(out_dir / "images" / f"{condition.name}_view.exr", {"RGB": view[..., :3]}, half=True)
 
-        say(f"room: {condition.name}: probe {quality.probe_size}x{quality.probe_size} @ {quality.probe_spp} spp")
+        say(f"{label}: {condition.name}: probe {quality.probe_size}x{quality.probe_size} @ {quality.probe_spp} spp")
         probe_sensor = raytrace.sensor_dict(placement.probe_intrinsics, placement.probe_pose.rotation, placement.probe_pose.center)
-        probe_dict = mitsuba_scene_dict(surfaces, condition, hdri_dir, probe_sensor, sphere_center=placement.sphere_center)
+        probe_dict = mitsuba_scene_dict(surfaces, condition, hdri_dir, probe_sensor, sphere_center=placement.sphere_center,
+                                        layout=layout)
         probe = render(probe_dict, quality.probe_spp, render_seed + 1)
         write_exr(out_dir / "images" / f"{condition.name}_probe.exr", {"RGB": probe[..., :3]}, half=True)
         # As stored (half): the preview is then reproducible from the EXRs alone.
         photos[condition.name] = tuple(a[..., :3].astype(np.float16).astype(np.float32) for a in (view, probe))
 
-        say(f"room: {condition.name}: truth (reflections, correspondences, albedo, triangle ids)")
+        say(f"{label}: {condition.name}: truth (reflections, correspondences, albedo, triangle ids)")
         probe_scene = mi.load_dict(probe_dict)
-        reflections = probe_reflections(probe_scene, surfaces, placement)
-        correspondences[condition.name] = pick_correspondences(probe_scene, surfaces, placement, reflections, rng)
+        reflections = probe_reflections(probe_scene, surfaces, placement, layout.sphere_radius)
+        correspondences[condition.name] = pick_correspondences(probe_scene, surfaces, placement, reflections, rng,
+                                                               layout.sphere_radius)
         write_exr(out_dir / "truth" / f"{condition.name}_probe_reflections.exr",
                    {k: reflections[k] for k in ("X", "Y", "Z", "hit", "distant", "triangle", "sphere")})
         albedo_dict = mitsuba_scene_dict(surfaces, None, None, view_sensor, integrator={"type": "aov", "aovs": "albedo:albedo"})
@@ -145,16 +188,21 @@ def generate_room(
         geometry_scene = mi.load_dict(mitsuba_scene_dict(surfaces, None, None, None))
         triangles = view_triangles(geometry_scene, surfaces, placement.view_intrinsics, placement.view_pose)
         write_exr(out_dir / "truth" / f"{condition.name}_view_triangle.exr", {"triangle": triangles})
+        if not layout.is_room:
+            extras["view_triangles"][condition.name] = triangles
+            extras["probe_triangles"][condition.name] = reflections["triangle"]
+            extras["sun"][condition.name] = sun_truth(geometry_scene, surfaces, condition, placement, layout, hdri_dir)
 
-    say("room: writing the USD layers, truth.json and preview.png")
-    write_contact_sheet(out_dir / "preview.png", [(photos[c.name]) for c in CONDITIONS])
+    say(f"{label}: writing the USD layers, truth.json and preview.png")
+    write_contact_sheet(out_dir / "preview.png", [(photos[c.name]) for c in layout.conditions])
     write_geometry_layer(out_dir / "geometry.usda", surfaces)
-    write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed)
-    write_lighting_layer(out_dir / "lighting.usda", hdri_dir)
+    write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed, layout)
+    write_lighting_layer(out_dir / "lighting.usda", hdri_dir, layout)
     write_root_layer(out_dir / "stage.usda")
-    write_virtual_objects_layer(out_dir / VIRTUAL_OBJECTS_LAYER, placements["relight"].view_pose)
+    relight = next(c.name for c in layout.conditions if c.usage == "relight")
+    write_virtual_objects_layer(out_dir / VIRTUAL_OBJECTS_LAYER, placements[relight].view_pose, layout)
     truth = truth_document(surfaces, placements, hdri_dir, quality, seed,
-                           {name: len(pairs[0]) for name, pairs in correspondences.items()})
+                           {name: len(pairs[0]) for name, pairs in correspondences.items()}, layout, extras)
     (out_dir / "truth" / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
-    say(f"room: done: {out_dir / 'stage.usda'}")
+    say(f"{label}: done: {out_dir / 'stage.usda'}")
     return out_dir / "stage.usda"

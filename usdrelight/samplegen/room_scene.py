@@ -47,6 +47,9 @@ SPHERE_SURFACE_DISTANCE = (0.3, 0.6)
 PROBE_CAMERA_DISTANCE = (0.6, 1.4)
 #: Sphere outline height as a fraction of the probe image height.
 PROBE_FILL = (0.62, 0.72)
+#: Largest extent of the sphere outline from the image centre (fraction of the half-height): fill
+#: plus aim offset stay below it, so the outline never touches the border.
+PROBE_OUTLINE_EXTENT = 0.9
 #: Film size of the input views (mm, 4:3) and of the square probe camera.
 VIEW_FOCAL_LENGTH = 20.0
 VIEW_APERTURE = (36.0, 27.0)
@@ -137,6 +140,7 @@ class Surface:
     triangles: np.ndarray
     is_light: bool = False
     pattern: StripePattern | None = None
+    lamp_index: int = 0  # which of the layout's lamps this light mesh is (Condition.lamp_radiances order)
 
     def mean_albedo(self) -> tuple[float, float, float]:
         """The area-weighted mean albedo (``albedo`` without a pattern; else by 64 samples per triangle)."""
@@ -205,36 +209,56 @@ def _merge(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.n
 X, Y, Z = np.eye(3)
 
 
-def build_room_surfaces(*, patterned: bool = False) -> list[Surface]:
+def build_room_surfaces(*, patterned: bool = False, layout: "Layout | None" = None) -> list[Surface]:
     """The room's meshes in stage order (which defines the global triangle ids); ``patterned``: the
-    red wall in :data:`RED_WALL_STRIPES` (the geometry is the same)."""
-    size = ROOM_MAX - ROOM_MIN
-    lo, hi = ROOM_MIN, ROOM_MAX
-    window_u = (WINDOW_Y[0] - lo[1], WINDOW_Y[1] - lo[1])
-    window_v = (WINDOW_X[0] - lo[0], WINDOW_X[1] - lo[0])
+    red wall in :data:`RED_WALL_STRIPES` (the geometry is the same).
+
+    layout : the room's dimensions, window, box, lamps and roles (default :data:`ROOM_LAYOUT`, the
+        committed sample); a layout without a window gives a closed front wall; its ``roles``
+        override the role of the named clusters. Lamps after the first are named ``CeilingLight1``, ...
+    """
+    layout = layout or ROOM_LAYOUT
+    size = layout.room_max - layout.room_min
+    lo, hi = layout.room_min, layout.room_max
 
     def room_quad(corner, u_axis, v_axis, u_len, v_len, hole=None, u_extra=(), v_extra=()):
         return grid_quad(corner, u_axis, v_axis, _breaks(u_len, u_extra), _breaks(v_len, v_extra), hole)
 
+    if layout.window_x is not None:
+        window_u = (layout.window_y[0] - lo[1], layout.window_y[1] - lo[1])
+        window_v = (layout.window_x[0] - lo[0], layout.window_x[1] - lo[0])
+        front = room_quad([lo[0], lo[1], hi[2]], Y, X, size[1], size[0], hole=(window_u, window_v),
+                          u_extra=window_u, v_extra=window_v)
+    else:
+        front = room_quad([lo[0], lo[1], hi[2]], Y, X, size[1], size[0])
+    role = lambda cluster, default: layout.roles.get(cluster, default)  # noqa: E731
     surfaces = [
-        Surface("Floor", "floor", "neutral", (0.45, 0.40, 0.35), *room_quad(lo, Z, X, size[2], size[0])),
-        Surface("Ceiling", "ceiling", "neutral", (0.75, 0.75, 0.75),
+        Surface("Floor", "floor", role("floor", "neutral"), (0.45, 0.40, 0.35), *room_quad(lo, Z, X, size[2], size[0])),
+        Surface("Ceiling", "ceiling", role("ceiling", "neutral"), (0.75, 0.75, 0.75),
                 *room_quad([lo[0], hi[1], lo[2]], X, Z, size[0], size[2])),
-        Surface("WallLeft", "red_wall", "estimate", (0.60, 0.10, 0.08), *room_quad(lo, Y, Z, size[1], size[2])),
-        Surface("WallRight", "green_wall", "neutral", (0.12, 0.50, 0.15),
+        Surface("WallLeft", "red_wall", role("red_wall", "estimate"), (0.60, 0.10, 0.08),
+                *room_quad(lo, Y, Z, size[1], size[2])),
+        Surface("WallRight", "green_wall", role("green_wall", "neutral"), (0.12, 0.50, 0.15),
                 *room_quad([hi[0], lo[1], lo[2]], Z, Y, size[2], size[1])),
-        Surface("WallBack", "blue_wall", "estimate", (0.05, 0.10, 0.60), *room_quad(lo, X, Y, size[0], size[1])),
-        Surface("WallFront", "orange_wall", "neutral", (0.80, 0.40, 0.10),
-                *room_quad([lo[0], lo[1], hi[2]], Y, X, size[1], size[0], hole=(window_u, window_v),
-                           u_extra=window_u, v_extra=window_v)),
-        Surface("Box", "white_box", "estimate", (0.80, 0.80, 0.80), *_box_mesh(BOX_MIN, BOX_MAX)),
-        Surface("CeilingLight", "ceiling_light", "neutral", (0.0, 0.0, 0.0),
-                *grid_quad([CEILING_LIGHT_X[0], CEILING_LIGHT_Y, CEILING_LIGHT_Z[0]], X, Z,
-                           np.array([0.0, 0.4, 0.8]), np.array([0.0, 0.5])), is_light=True),
+        Surface("WallBack", "blue_wall", role("blue_wall", "estimate"), (0.05, 0.10, 0.60),
+                *room_quad(lo, X, Y, size[0], size[1])),
+        Surface("WallFront", "orange_wall", role("orange_wall", "neutral"), (0.80, 0.40, 0.10), *front),
+        Surface("Box", "white_box", role("white_box", "estimate"), (0.80, 0.80, 0.80),
+                *_box_mesh(layout.box_min, layout.box_max)),
     ]
+    for index, lamp in enumerate(layout.lamps):
+        surfaces.append(Surface(
+            "CeilingLight" if index == 0 else f"CeilingLight{index}", "ceiling_light", "neutral", (0.0, 0.0, 0.0),
+            *grid_quad([lamp.x[0], lamp.y, lamp.z[0]], X, Z, _lamp_breaks(lamp.x[1] - lamp.x[0]),
+                       np.array([0.0, lamp.z[1] - lamp.z[0]])), is_light=True, lamp_index=index))
     if patterned:
         next(s for s in surfaces if s.name == "WallLeft").pattern = RED_WALL_STRIPES
     return surfaces
+
+
+def _lamp_breaks(length: float) -> np.ndarray:
+    """Two cells along a lamp's x (the room's 0.8 m lamp: [0, 0.4, 0.8])."""
+    return np.array([0.0, 0.5 * length, length])
 
 
 def _box_mesh(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -267,19 +291,38 @@ def triangle_offsets(surfaces: list[Surface]) -> dict[str, int]:
 
 @dataclass(frozen=True)
 class Condition:
-    """One lighting condition: an HDRI seen through the window, and the ceiling light.
+    """One lighting condition: an HDRI seen through the window, and the ceiling lamps.
 
+    hdri : file name in the HDRI folder, or None: no environment at all (no distant radiance);
     hdri_rotation_y : degrees about +Y (Mitsuba ``envmap`` to_world = rotate(+Y, angle));
-    ceiling_radiance : (3,) emitted radiance, W / (m^2 sr) per channel (0 = off).
+    ceiling_radiance : (3,) emitted radiance of every lamp, W / (m^2 sr) per channel (0 = off);
+    lamp_radiance : per lamp of the layout, (3,) radiance each (0 = switched off), replacing
+        ``ceiling_radiance``; None: every lamp emits ``ceiling_radiance``;
+    probe_material : the probe sphere as a Mitsuba ``conductor`` of this named material (e.g. "Cr"),
+        a Fresnel conductor whose reflectance rises with the incidence angle; None: the layout's
+        ideal mirror of constant reflectance;
+    probe_in_shadow : the sphere is placed where the HDRI's sun (its brightest pixel) cannot reach
+        it through the window.
     """
 
     name: str
     usage: str
-    hdri: str
+    hdri: str | None
     hdri_scale: float
     hdri_rotation_y: float
     ceiling_radiance: tuple[float, float, float]
     anchor: tuple[float, float, float]  # where its sphere goes (jittered by the seed)
+    lamp_radiance: tuple[tuple[float, float, float], ...] | None = None
+    probe_material: str | None = None
+    probe_in_shadow: bool = False
+
+    def lamp_radiances(self, count: int) -> list[tuple[float, float, float]]:
+        """(count,) per-lamp (3,) radiances, W / (m^2 sr)."""
+        if self.lamp_radiance is None:
+            return [tuple(self.ceiling_radiance)] * count
+        if len(self.lamp_radiance) != count:
+            raise ValueError(f"condition {self.name!r}: {len(self.lamp_radiance)} lamp radiances for {count} lamps")
+        return [tuple(r) for r in self.lamp_radiance]
 
 
 CONDITIONS = (
@@ -292,6 +335,78 @@ CONDITIONS = (
     # (-8 to +34 degrees). A sphere near the floor saw only 20-45 degrees, and the extrapolated sky
     # made the relit walls ~100 % too bright (measured): a single probe cannot know sky it never saw.
     Condition("relight", "relight", "forest.exr", 1.0, 35.0, (4.0, 5.0, 7.0), (-0.8, 1.05, -0.6)),
+)
+
+
+@dataclass(frozen=True)
+class Lamp:
+    """A rectangular ceiling lamp: x and z ranges (metres) at height y, emitting downwards."""
+
+    x: tuple[float, float]
+    z: tuple[float, float]
+    y: float
+
+
+@dataclass(frozen=True, eq=False)
+class Layout:
+    """Everything one generated room is made of, apart from the seed's placements.
+
+    The module constants are the committed sample's values (:data:`ROOM_LAYOUT`);
+    :mod:`usdrelight.samplegen.family` draws other layouts from a seed.
+
+    room_min, room_max : (3,) float64 metres, the room's axis-aligned inner box (Y up)
+    window_x, window_y : the window's x and y ranges in the front wall (z = room_max.z), or None:
+        a closed front wall
+    box_min, box_max : (3,) float64 metres, the white box standing on the floor
+    lamps : ceiling lamps, in the order of :meth:`Condition.lamp_radiances`
+    conditions : the lighting conditions, in stage order
+    roles : cluster -> role overrides of :func:`build_room_surfaces`' defaults
+    sphere_radius : metres; sphere_reflectance : the ideal mirror's constant reflectance (probes
+        whose condition names no ``probe_material``)
+    probe_fill : range of the sphere outline's height as a fraction of the probe image height
+    probe_aim_offset : range of the probe camera's aim offset beside the sphere, as a fraction of
+        the image half-height (off-centre framing)
+    probe_camera_target : (3,) the point the probe cameras stand towards from their sphere
+    view_region : ((3,), (3,)) box the input-view cameras are drawn in (metres)
+    locked_off : one input-view pose shared by every condition (a locked-off camera)
+    view_faces_away_from : a cluster no input view may see: views are drawn until no pixel ray
+        points towards the front wall (z = room_max.z), where that cluster is; None: no constraint
+    name : the variant's name (``room``: the committed sample, whose truth.json is kept as it was)
+    """
+
+    room_min: np.ndarray
+    room_max: np.ndarray
+    window_x: tuple[float, float] | None
+    window_y: tuple[float, float] | None
+    box_min: np.ndarray
+    box_max: np.ndarray
+    lamps: tuple[Lamp, ...]
+    conditions: tuple[Condition, ...]
+    roles: dict = field(default_factory=dict)
+    sphere_radius: float = 0.05
+    sphere_reflectance: float = 0.9
+    probe_fill: tuple[float, float] = (0.62, 0.72)
+    probe_aim_offset: tuple[float, float] = (0.0, 0.08)
+    probe_camera_target: tuple[float, float, float] = (0.2, 1.35, 0.9)
+    view_region: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.8, 1.2, 0.7), (1.4, 1.8, 1.4))
+    locked_off: bool = False
+    view_faces_away_from: str | None = None
+    name: str = "room"
+
+    @property
+    def is_room(self) -> bool:
+        """The committed sample's layout (its outputs must stay byte for byte as they are)."""
+        return self.name == "room"
+
+    def condition(self, name: str) -> Condition:
+        return next(c for c in self.conditions if c.name == name)
+
+
+#: The committed sample: the module constants above.
+ROOM_LAYOUT = Layout(
+    room_min=ROOM_MIN, room_max=ROOM_MAX, window_x=WINDOW_X, window_y=WINDOW_Y, box_min=BOX_MIN, box_max=BOX_MAX,
+    lamps=(Lamp(CEILING_LIGHT_X, CEILING_LIGHT_Z, CEILING_LIGHT_Y),), conditions=CONDITIONS,
+    sphere_radius=SPHERE_RADIUS, sphere_reflectance=SPHERE_REFLECTANCE, probe_fill=PROBE_FILL,
 )
 
 
@@ -359,25 +474,28 @@ class Placement:
     notes: dict = field(default_factory=dict)
 
 
-def _distance_to_box(points: np.ndarray) -> np.ndarray:
-    outside = np.maximum(np.maximum(BOX_MIN - points, points - BOX_MAX), 0.0)
+def _distance_to_box(points: np.ndarray, layout: Layout | None = None) -> np.ndarray:
+    layout = layout or ROOM_LAYOUT
+    outside = np.maximum(np.maximum(layout.box_min - points, points - layout.box_max), 0.0)
     return np.linalg.norm(outside, axis=-1)
 
 
-def nearest_surface_distance(point: np.ndarray) -> float:
+def nearest_surface_distance(point: np.ndarray, layout: Layout | None = None) -> float:
     """Distance (m) from a point inside the room to the nearest wall, floor, ceiling or box."""
+    layout = layout or ROOM_LAYOUT
     point = np.asarray(point, dtype=np.float64)
-    walls = min(np.min(point - ROOM_MIN), np.min(ROOM_MAX - point))
-    return float(min(walls, _distance_to_box(point[None])[0]))
+    walls = min(np.min(point - layout.room_min), np.min(layout.room_max - point))
+    return float(min(walls, _distance_to_box(point[None], layout)[0]))
 
 
-def _segment_hits_box(a: np.ndarray, b: np.ndarray, margin: float = 0.05) -> bool:
+def _segment_hits_box(a: np.ndarray, b: np.ndarray, margin: float = 0.05, layout: Layout | None = None) -> bool:
     samples = a + np.linspace(0.0, 1.0, 200)[:, None] * (b - a)
-    return bool(np.any(_distance_to_box(samples) < margin))
+    return bool(np.any(_distance_to_box(samples, layout) < margin))
 
 
-def _inside_room(point: np.ndarray, margin: float) -> bool:
-    return bool(np.all(point > ROOM_MIN + margin) and np.all(point < ROOM_MAX - margin))
+def _inside_room(point: np.ndarray, margin: float, layout: Layout | None = None) -> bool:
+    layout = layout or ROOM_LAYOUT
+    return bool(np.all(point > layout.room_min + margin) and np.all(point < layout.room_max - margin))
 
 
 def _random_unit(rng: np.random.Generator) -> np.ndarray:
@@ -385,36 +503,83 @@ def _random_unit(rng: np.random.Generator) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
-def place_sphere(anchor, rng: np.random.Generator) -> np.ndarray:
-    """A sphere centre near ``anchor`` whose nearest room surface is 0.3-0.6 m away."""
+def hdri_sun_pixel(hdri_path: Path) -> tuple[int, int]:
+    """(x, y) integer pixel of an HDRI's brightest texel by Rec. 709 luminance (its sun, if it has one)."""
+    from usdrelight.images.exr import read_exr
+
+    rgb = read_exr(hdri_path).rgb().astype(np.float64)
+    luminance = rgb @ np.array([0.2126, 0.7152, 0.0722])
+    y, x = np.unravel_index(int(np.argmax(luminance)), luminance.shape)
+    return int(x), int(y)
+
+
+def envmap_direction(pixel: tuple[float, float], size: tuple[int, int], rotation_y_degrees: float) -> np.ndarray:
+    """(3,) unit world direction towards the HDRI texel centre ``pixel`` = (x, y) of an image of
+    ``size`` = (width, height), under the envmap's rotation (the inverse of :data:`ENVMAP_CONVENTION`)."""
+    width, height = size
+    phi = 2.0 * math.pi * (pixel[0] + 0.5) / width
+    theta = math.pi * (pixel[1] + 0.5) / height
+    local = np.array([math.sin(theta) * math.sin(phi), math.cos(theta), -math.sin(theta) * math.cos(phi)])
+    return _envmap_to_world(rotation_y_degrees)[:3, :3] @ local
+
+
+def sun_reaches(points: np.ndarray, sun_direction: np.ndarray, layout: Layout, margin: float = 0.0) -> np.ndarray:
+    """(n,) bool: the ray from each of the (n, 3) points inside the room towards ``sun_direction``
+    leaves the room through the window (enlarged by ``margin`` metres on every side).
+
+    The room is convex, so the ray leaves through the front wall iff it meets the plane
+    z = room_max.z inside the wall's rectangle; the box is ignored (a point the box shadows counts
+    as reached: the answer errs towards "reached").
+    """
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if layout.window_x is None or sun_direction[2] <= 0.0:
+        return np.zeros(len(points), dtype=bool)
+    t = (layout.room_max[2] - points[:, 2]) / sun_direction[2]
+    exit_point = points + t[:, None] * sun_direction
+    (x0, x1), (y0, y1) = layout.window_x, layout.window_y
+    return ((exit_point[:, 0] > x0 - margin) & (exit_point[:, 0] < x1 + margin)
+            & (exit_point[:, 1] > y0 - margin) & (exit_point[:, 1] < y1 + margin))
+
+
+def place_sphere(anchor, rng: np.random.Generator, layout: Layout | None = None, accept=None) -> np.ndarray:
+    """A sphere centre near ``anchor`` whose nearest room surface is 0.3-0.6 m away.
+
+    accept : optional predicate on a candidate centre (3,) -> bool (e.g. out of the sun's beam)
+    """
+    layout = layout or ROOM_LAYOUT
     for _ in range(1000):
         center = np.asarray(anchor, dtype=np.float64) + rng.uniform(-0.08, 0.08, size=3)
-        if SPHERE_SURFACE_DISTANCE[0] <= nearest_surface_distance(center) <= SPHERE_SURFACE_DISTANCE[1]:
+        distance = nearest_surface_distance(center, layout)
+        if SPHERE_SURFACE_DISTANCE[0] <= distance <= SPHERE_SURFACE_DISTANCE[1] and (accept is None or accept(center)):
             return center
     raise RuntimeError(f"no sphere position found near {anchor}")  # pragma: no cover - constants
 
 
-def place_probe_camera(sphere_center: np.ndarray, size: int, rng: np.random.Generator) -> tuple[Pose, Intrinsics, dict]:
-    """A telephoto pinhole 0.6-1.4 m from the sphere, slightly off-axis, sphere filling ~2/3 of the height."""
-    towards_room = np.array([0.2, 1.35, 0.9]) - sphere_center
+def place_probe_camera(
+    sphere_center: np.ndarray, size: int, rng: np.random.Generator, layout: Layout | None = None
+) -> tuple[Pose, Intrinsics, dict]:
+    """A telephoto pinhole 0.6-1.4 m from the sphere, off-axis by the layout's aim offset, the
+    sphere outline filling the layout's ``probe_fill`` of the image height."""
+    layout = layout or ROOM_LAYOUT
+    towards_room = np.array(layout.probe_camera_target) - sphere_center
     towards_room /= np.linalg.norm(towards_room)
     for _ in range(1000):
         direction = towards_room + 0.35 * _random_unit(rng)
         direction /= np.linalg.norm(direction)
         distance = rng.uniform(*PROBE_CAMERA_DISTANCE)
         center = sphere_center + distance * direction
-        if _inside_room(center, 0.15) and _distance_to_box(center[None])[0] > 0.15 and not _segment_hits_box(
-            center, sphere_center
+        if _inside_room(center, 0.15, layout) and _distance_to_box(center[None], layout)[0] > 0.15 and not _segment_hits_box(
+            center, sphere_center, layout=layout
         ):
             break
     else:  # pragma: no cover - constants
         raise RuntimeError(f"no probe camera position found for the sphere at {sphere_center}")
-    fill = rng.uniform(*PROBE_FILL)
-    tan_alpha = SPHERE_RADIUS / math.sqrt(distance**2 - SPHERE_RADIUS**2)
+    fill = rng.uniform(*layout.probe_fill)
+    tan_alpha = layout.sphere_radius / math.sqrt(distance**2 - layout.sphere_radius**2)
     tan_half_fov = tan_alpha / fill
     focal_length = 0.5 * PROBE_APERTURE / tan_half_fov
-    # Off-axis: aim a little beside the sphere, up to 8% of the half-height.
-    shift = rng.uniform(0.0, 0.08) * tan_half_fov * distance
+    # Off-axis: aim beside the sphere by a fraction of the half-height, the outline kept inside the image.
+    shift = min(rng.uniform(*layout.probe_aim_offset), PROBE_OUTLINE_EXTENT - fill) * tan_half_fov * distance
     side = np.cross(direction, _random_unit(rng))
     target = sphere_center + shift * side / np.linalg.norm(side)
     pose = Pose(look_at_rotation(center, target), center)
@@ -422,29 +587,77 @@ def place_probe_camera(sphere_center: np.ndarray, size: int, rng: np.random.Gene
     return pose, intrinsics, {"fill": float(fill), "aim_offset_m": float(shift)}
 
 
-def place_input_view(sphere_center: np.ndarray, size: tuple[int, int], rng: np.random.Generator) -> tuple[Pose, Intrinsics]:
-    """A camera in the front half of the room looking past the sphere's position at its surfaces."""
+def _frustum_corner_directions(pose: Pose, intrinsics: Intrinsics) -> np.ndarray:
+    """(4, 3) world directions of the rays through the image corners (pinhole, USD camera frame)."""
+    half_w = 0.5 * intrinsics.horizontal_aperture / intrinsics.focal_length
+    half_h = 0.5 * intrinsics.vertical_aperture / intrinsics.focal_length
+    local = np.array([[sx * half_w, sy * half_h, -1.0] for sx in (-1, 1) for sy in (-1, 1)])
+    return local @ pose.rotation.T
+
+
+def place_input_view(
+    sphere_center: np.ndarray, size: tuple[int, int], rng: np.random.Generator, layout: Layout | None = None
+) -> tuple[Pose, Intrinsics]:
+    """A camera in the layout's view region looking past the sphere's position at its surfaces
+    (for a layout with ``view_faces_away_from``: every pixel ray points away from the front wall)."""
+    layout = layout or ROOM_LAYOUT
+    (x0, y0, z0), (x1, y1, z1) = layout.view_region
+    intrinsics = Intrinsics(VIEW_FOCAL_LENGTH, VIEW_APERTURE[0], VIEW_APERTURE[1], size[0], size[1])
     for _ in range(1000):
-        center = np.array([rng.uniform(-0.8, 1.4), rng.uniform(1.2, 1.8), rng.uniform(0.7, 1.4)])
+        center = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(z0, z1)])
         target = sphere_center + rng.uniform(-0.15, 0.15, size=3)
-        if np.linalg.norm(target - center) > 1.2 and not _segment_hits_box(center, target, margin=0.0):
-            break
+        if np.linalg.norm(target - center) > 1.2 and not _segment_hits_box(center, target, margin=0.0, layout=layout):
+            if layout.view_faces_away_from is None or np.all(
+                    _frustum_corner_directions(Pose(look_at_rotation(center, target), center), intrinsics)[:, 2] < -0.05):
+                break
     else:  # pragma: no cover - constants
         raise RuntimeError(f"no input view position found for the sphere at {sphere_center}")
+    return Pose(look_at_rotation(center, target), center), intrinsics
+
+
+def place_locked_off_view(size: tuple[int, int], rng: np.random.Generator, layout: Layout) -> tuple[Pose, Intrinsics]:
+    """The one input-view camera of a locked-off layout: in the front right corner, looking across
+    the room at its back left (the red and blue walls, the box, the floor), jittered by the seed."""
+    lo, hi = layout.room_min, layout.room_max
+    size_m = hi - lo
+    center = np.array([hi[0] - 0.5, min(1.6, hi[1] - 0.5), hi[2] - 0.4]) + rng.uniform(-0.1, 0.1, size=3)
+    target = np.array([lo[0] + 0.35 * size_m[0], 0.8, lo[2] + 0.35 * size_m[2]]) + rng.uniform(-0.2, 0.2, size=3)
     intrinsics = Intrinsics(VIEW_FOCAL_LENGTH, VIEW_APERTURE[0], VIEW_APERTURE[1], size[0], size[1])
     return Pose(look_at_rotation(center, target), center), intrinsics
 
 
-def place_all(quality: Quality, seed: int) -> dict[str, Placement]:
-    """Placements for every condition, drawn from ``numpy.random.default_rng(seed)``."""
+def place_all(quality: Quality, seed, layout: Layout | None = None, hdri_dir: Path | None = None) -> dict[str, Placement]:
+    """Placements for every condition, drawn from ``numpy.random.default_rng(seed)`` (seed: an int
+    or a sequence of ints).
+
+    hdri_dir : where the HDRIs are; needed only by conditions with ``probe_in_shadow`` (their
+        sun's direction is read from the HDRI)
+    """
+    layout = layout or ROOM_LAYOUT
     rng = np.random.default_rng(seed)
     placements = {}
-    for condition in CONDITIONS:
-        sphere_center = place_sphere(condition.anchor, rng)
-        probe_pose, probe_intrinsics, notes = place_probe_camera(sphere_center, quality.probe_size, rng)
-        view_pose, view_intrinsics = place_input_view(sphere_center, quality.view_size, rng)
+    locked = place_locked_off_view(quality.view_size, rng, layout) if layout.locked_off else None
+    for condition in layout.conditions:
+        accept = None
+        if condition.probe_in_shadow:
+            sun = condition_sun_direction(condition, hdri_dir or hdri_directory())
+            # Clear of the beam by 3 radii: no point of the sphere's surface sees the sun either.
+            accept = lambda c, sun=sun: not sun_reaches(c[None], sun, layout, margin=3 * layout.sphere_radius)[0]  # noqa: E731
+        sphere_center = place_sphere(condition.anchor, rng, layout, accept)
+        probe_pose, probe_intrinsics, notes = place_probe_camera(sphere_center, quality.probe_size, rng, layout)
+        view_pose, view_intrinsics = locked or place_input_view(sphere_center, quality.view_size, rng, layout)
         placements[condition.name] = Placement(sphere_center, probe_pose, probe_intrinsics, view_pose, view_intrinsics, notes)
     return placements
+
+
+def condition_sun_direction(condition: Condition, hdri_dir: Path) -> np.ndarray | None:
+    """(3,) unit world direction towards the condition's HDRI's brightest texel, or None without an HDRI."""
+    if condition.hdri is None:
+        return None
+    from usdrelight.images.exr import exr_size
+
+    path = Path(hdri_dir) / condition.hdri
+    return envmap_direction(hdri_sun_pixel(path), exr_size(path), condition.hdri_rotation_y)
 
 
 # =============================================================================================
@@ -484,15 +697,24 @@ def mitsuba_scene_dict(
     *,
     sphere_center: np.ndarray | None = None,
     integrator: dict | None = None,
+    layout: Layout | None = None,
 ) -> dict:
-    """The Mitsuba scene of one condition (``condition=None``: geometry only, no light)."""
+    """The Mitsuba scene of one condition (``condition=None``: geometry only, no light).
+
+    layout : the sphere's radius and mirror reflectance (default :data:`ROOM_LAYOUT`); a condition
+    with ``probe_material`` makes the sphere that Mitsuba ``conductor``, with no ``hdri`` no
+    environment emitter is added.
+    """
+    layout = layout or ROOM_LAYOUT
     scene: dict = {"type": "scene", "integrator": integrator or {"type": "path", "max_depth": MAX_DEPTH}}
+    lamp_count = sum(1 for s in surfaces if s.is_light)
+    radiances = condition.lamp_radiances(lamp_count) if condition is not None else []
     for surface in surfaces:
         radiance = None
-        if surface.is_light and condition is not None and any(condition.ceiling_radiance):
-            radiance = condition.ceiling_radiance
+        if surface.is_light and condition is not None and any(radiances[surface.lamp_index]):
+            radiance = radiances[surface.lamp_index]
         scene[surface.name] = _mitsuba_mesh(surface, radiance)
-    if condition is not None:
+    if condition is not None and condition.hdri is not None:
         mi = raytrace.mitsuba()
         scene["environment"] = {
             "type": "envmap",
@@ -504,13 +726,21 @@ def mitsuba_scene_dict(
         scene["mirror_sphere"] = {
             "type": "sphere",
             "center": [float(c) for c in sphere_center],
-            "radius": SPHERE_RADIUS,
-            "bsdf": {"type": "conductor", "material": "none",
-                     "specular_reflectance": {"type": "rgb", "value": [SPHERE_REFLECTANCE] * 3}},
+            "radius": layout.sphere_radius,
+            "bsdf": probe_bsdf_dict(condition, layout),
         }
     if sensor is not None:
         scene["sensor"] = sensor
     return scene
+
+
+def probe_bsdf_dict(condition: Condition | None, layout: Layout | None = None) -> dict:
+    """The probe sphere's Mitsuba BSDF: a named ``conductor`` (Fresnel) or the ideal mirror."""
+    layout = layout or ROOM_LAYOUT
+    if condition is not None and condition.probe_material is not None:
+        return {"type": "conductor", "material": condition.probe_material}
+    return {"type": "conductor", "material": "none",
+            "specular_reflectance": {"type": "rgb", "value": [layout.sphere_reflectance] * 3}}
 
 
 def render(scene_dict: dict, spp: int, seed: int) -> np.ndarray:

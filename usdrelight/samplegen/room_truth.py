@@ -7,6 +7,7 @@ per input-view pixel: the triangle seen; and ``truth.json`` (everything the pipe
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,9 @@ from usdrelight.optics.camera import Intrinsics, pixel_rays_world
 from usdrelight.samplegen import raytrace
 from usdrelight.samplegen.ellipse import sphere_outline_ellipse
 from usdrelight.samplegen.room_scene import (
-    BOX_MAX, BOX_MIN, CONDITIONS, CORRESPONDENCE_COUNT, CORRESPONDENCE_MAX_IMPACT, ENVMAP_CONVENTION, MAX_DEPTH,
-    ROOM_MAX, ROOM_MIN, SPHERE_RADIUS, SPHERE_REFLECTANCE, TRUTH_FORMAT_VERSION, WINDOW_X, WINDOW_Y, Placement, Pose,
-    Quality, Surface, _envmap_to_world, nearest_surface_distance, triangle_lookup, triangle_offsets,
+    CORRESPONDENCE_COUNT, CORRESPONDENCE_MAX_IMPACT, ENVMAP_CONVENTION, MAX_DEPTH, ROOM_LAYOUT, TRUTH_FORMAT_VERSION,
+    Condition, Layout, Placement, Pose, Quality, Surface, _envmap_to_world, condition_sun_direction, hdri_sun_pixel,
+    nearest_surface_distance, triangle_lookup, triangle_offsets,
 )
 
 # =============================================================================================
@@ -26,7 +27,8 @@ from usdrelight.samplegen.room_scene import (
 
 
 
-def probe_reflections(scene, surfaces: list[Surface], placement: Placement) -> dict[str, np.ndarray]:
+def probe_reflections(scene, surfaces: list[Surface], placement: Placement, sphere_radius: float = ROOM_LAYOUT.sphere_radius
+                      ) -> dict[str, np.ndarray]:
     """For every probe pixel centre: the room point its ray reaches after the mirror sphere.
 
     Traced by Mitsuba: camera ray -> sphere hit -> mirror reflection about the shape normal ->
@@ -37,7 +39,7 @@ def probe_reflections(scene, surfaces: list[Surface], placement: Placement) -> d
     """
     intr = placement.probe_intrinsics
     pixels = raytrace.pixel_centres(intr.width, intr.height)
-    reflection = trace_through_sphere(scene, surfaces, placement, pixels)
+    reflection = trace_through_sphere(scene, surfaces, placement, pixels, sphere_radius)
     shape = (intr.height, intr.width)
     out = {key: reflection[key].reshape(shape).astype(np.float32) for key in ("sphere", "hit", "distant", "triangle", "impact")}
     point = np.where(reflection["hit"][:, None] > 0, reflection["point"], 0.0)
@@ -46,8 +48,9 @@ def probe_reflections(scene, surfaces: list[Surface], placement: Placement) -> d
     return out
 
 
-def trace_through_sphere(scene, surfaces: list[Surface], placement: Placement, pixels: np.ndarray) -> dict[str, np.ndarray]:
-    """Trace probe pixels (n, 2) via the sphere into the room; see :func:`probe_reflections`."""
+def trace_through_sphere(scene, surfaces: list[Surface], placement: Placement, pixels: np.ndarray,
+                         sphere_radius: float = ROOM_LAYOUT.sphere_radius) -> dict[str, np.ndarray]:
+    """Trace probe pixels (n, 2) via the sphere (radius in metres) into the room; see :func:`probe_reflections`."""
     pose, intr = placement.probe_pose, placement.probe_intrinsics
     origins, directions = pixel_rays_world(pixels, intr, pose.rotation, pose.center)
     lookup = triangle_lookup(scene, surfaces)
@@ -59,7 +62,7 @@ def trace_through_sphere(scene, surfaces: list[Surface], placement: Placement, p
     triangle = np.where(on_room, lookup[second["registry_id"]] + second["prim_index"], -1)
     to_center = placement.sphere_center - origins
     along = np.sum(to_center * directions, axis=1)
-    impact = np.linalg.norm(to_center - along[:, None] * directions, axis=1) / SPHERE_RADIUS
+    impact = np.linalg.norm(to_center - along[:, None] * directions, axis=1) / sphere_radius
     return {
         "sphere": on_sphere.astype(np.float64),
         "hit": on_room.astype(np.float64),
@@ -71,7 +74,8 @@ def trace_through_sphere(scene, surfaces: list[Surface], placement: Placement, p
 
 
 def pick_correspondences(
-    scene, surfaces: list[Surface], placement: Placement, reflections: dict[str, np.ndarray], rng: np.random.Generator
+    scene, surfaces: list[Surface], placement: Placement, reflections: dict[str, np.ndarray], rng: np.random.Generator,
+    sphere_radius: float = ROOM_LAYOUT.sphere_radius,
 ) -> tuple[np.ndarray, np.ndarray]:
     """>= 20 (scene point, probe pixel) pairs spread over the sphere's disc, by ray tracing.
 
@@ -85,7 +89,7 @@ def pick_correspondences(
     candidates = np.stack([cols + 0.5, rows + 0.5], axis=1)
     chosen = _farthest_points(candidates, CORRESPONDENCE_COUNT, rng)
     pixels = candidates[chosen] + rng.uniform(-0.45, 0.45, size=(len(chosen), 2))
-    traced = trace_through_sphere(scene, surfaces, placement, pixels)
+    traced = trace_through_sphere(scene, surfaces, placement, pixels, sphere_radius)
     keep = (traced["hit"] > 0) & (traced["impact"] < CORRESPONDENCE_MAX_IMPACT)
     return traced["point"][keep], pixels[keep]
 
@@ -142,29 +146,184 @@ def _material_json(surface: Surface) -> dict:
     return entry
 
 
+# =============================================================================================
+# Truth of the family's variants: conductor probes, the sun, what the views see
+# =============================================================================================
+
+#: Incidence angles (degrees, on the sphere: camera ray to surface normal) of the reflectance table.
+REFLECTANCE_TABLE_DEGREES = tuple(range(0, 90, 5)) + (87.5, 89.0)
+#: Barycentric sample points per triangle for its sunlit fraction (a 4-level subdivision: 16 points).
+SUN_SAMPLE_LEVELS = 4
+#: Ray origins are lifted off the surface by this much (metres) against self-intersection.
+RAY_OFFSET = 1e-4
+
+
+def conductor_ior(material: str) -> tuple[np.ndarray, np.ndarray]:
+    """(eta, k): (3,) float64 per RGB channel, the complex index of refraction eta + i k of a named
+    Mitsuba conductor as Mitsuba's RGB variant uses it (its ``conductor`` BSDF's ``eta``/``k``)."""
+    mi = raytrace.mitsuba()
+    params = mi.traverse(mi.load_dict({"type": "conductor", "material": material}))
+    return (np.asarray(params["eta.value"], dtype=np.float64).reshape(3),
+            np.asarray(params["k.value"], dtype=np.float64).reshape(3))
+
+
+def conductor_fresnel(eta: np.ndarray, k: np.ndarray, cos_theta: np.ndarray) -> np.ndarray:
+    """Unpolarised Fresnel reflectance of a conductor, exact (complex Fresnel equations).
+
+    eta, k : (3,) float per channel (IOR eta + i k relative to the outside, air = 1)
+    cos_theta : (n,) cosine of the incidence angle
+    returns (n, 3) float64: R = (|r_s|^2 + |r_p|^2) / 2 with
+    r_s = (cos θ − w) / (cos θ + w), r_p = (n^2 cos θ − w) / (n^2 cos θ + w), w = sqrt(n^2 − sin^2 θ),
+    n = eta + i k (the principal square root, Im w ≥ 0)
+    """
+    n = (np.asarray(eta, dtype=np.float64) + 1j * np.asarray(k, dtype=np.float64))[None, :]
+    cos_i = np.clip(np.asarray(cos_theta, dtype=np.float64), 0.0, 1.0)[:, None]
+    w = np.sqrt(n * n - (1.0 - cos_i * cos_i))
+    r_s = (cos_i - w) / (cos_i + w)
+    r_p = (n * n * cos_i - w) / (n * n * cos_i + w)
+    return 0.5 * (np.abs(r_s) ** 2 + np.abs(r_p) ** 2)
+
+
+def probe_reflectance_model(condition: Condition, layout: Layout) -> dict:
+    """The true reflectance of a condition's probe sphere: a named conductor or the ideal mirror,
+    with a table of the per-channel reflectance against the incidence angle."""
+    angles = np.asarray(REFLECTANCE_TABLE_DEGREES, dtype=np.float64)
+    if condition.probe_material is None:
+        return {"type": "mirror", "reflectance": [layout.sphere_reflectance] * 3,
+                "table": {"incidence_degrees": angles.tolist(),
+                          "reflectance": [[layout.sphere_reflectance] * 3 for _ in angles]}}
+    eta, k = conductor_ior(condition.probe_material)
+    table = conductor_fresnel(eta, k, np.cos(np.radians(angles)))
+    return {
+        "type": "conductor", "material": condition.probe_material, "eta": eta.tolist(), "k": k.tolist(),
+        "formula": "unpolarised Fresnel of a conductor, n = eta + i k per RGB channel: R = (|r_s|^2 + |r_p|^2) / 2, "
+                   "r_s = (cos t - w) / (cos t + w), r_p = (n^2 cos t - w) / (n^2 cos t + w), w = sqrt(n^2 - sin^2 t); "
+                   "t = incidence angle on the sphere (camera ray to normal)",
+        "table": {"incidence_degrees": angles.tolist(), "reflectance": table.tolist()},
+    }
+
+
+def _subdivision_barycentrics(levels: int) -> np.ndarray:
+    """(levels^2, 3) barycentrics of the centroids of a triangle split into levels^2 equal triangles."""
+    points = []
+    for i in range(levels):
+        for j in range(levels - i):
+            points.append(((i + 1 / 3) / levels, (j + 1 / 3) / levels))
+            if i + j < levels - 1:
+                points.append(((i + 2 / 3) / levels, (j + 2 / 3) / levels))
+    ab = np.asarray(points)
+    return np.column_stack([1.0 - ab.sum(axis=1), ab])
+
+
+def sun_truth(geometry_scene, surfaces: list[Surface], condition: Condition, placement: Placement, layout: Layout,
+              hdri_dir: Path) -> dict | None:
+    """Which triangles the condition's sun (its HDRI's brightest texel) lights directly, and whether
+    the probe sphere sees it, by ray casting in the geometry-only Mitsuba scene.
+
+    A triangle's ``sunlit_fraction`` is the share of its :data:`SUN_SAMPLE_LEVELS`^2 sample points
+    that face the sun and whose ray towards it leaves the room unblocked. The probe sees the sun
+    if the ray from its centre, or from a point one radius beside it across the sun direction,
+    leaves unblocked. None for a condition without an HDRI.
+    """
+    sun = condition_sun_direction(condition, hdri_dir)
+    if sun is None:
+        return None
+    offsets = triangle_offsets(surfaces)
+    barycentric = _subdivision_barycentrics(SUN_SAMPLE_LEVELS)
+    ids, fractions = [], []
+    for surface in surfaces:
+        corners = surface.vertices[surface.triangles]  # (m, 3, 3)
+        points = np.einsum("sk,mkd->msd", barycentric, corners).reshape(-1, 3)
+        normals = np.repeat(surface.normals, len(barycentric), axis=0)
+        facing = normals @ sun > 0.0
+        hits = raytrace.cast_rays(geometry_scene, points + RAY_OFFSET * normals, np.broadcast_to(sun, points.shape))
+        lit = (facing & ~hits["valid"]).reshape(len(surface.triangles), len(barycentric)).mean(axis=1)
+        for index in np.flatnonzero(lit > 0):
+            ids.append(offsets[surface.name] + int(index))
+            fractions.append(float(lit[index]))
+    role_of = {}
+    for surface in surfaces:
+        role_of.update({offsets[surface.name] + i: surface.role for i in range(len(surface.triangles))})
+    across = np.linalg.svd(sun[None])[2][1:]  # (2, 3) unit vectors perpendicular to the sun
+    origins = placement.sphere_center + layout.sphere_radius * np.concatenate([[[0.0, 0.0, 0.0]], across, -across])
+    probe_hits = raytrace.cast_rays(geometry_scene, origins, np.broadcast_to(sun, origins.shape))
+    from usdrelight.images.exr import exr_size
+
+    return {
+        "hdri_pixel": list(hdri_sun_pixel(Path(hdri_dir) / condition.hdri)),
+        "hdri_size": list(exr_size(Path(hdri_dir) / condition.hdri)),
+        "direction": sun.tolist(),
+        "elevation_degrees": float(np.degrees(np.arcsin(np.clip(sun[1], -1.0, 1.0)))),
+        "sunlit_triangles": ids,
+        "sunlit_fraction": fractions,
+        "sunlit_estimated_triangles": [i for i in ids if role_of[i] == "estimate"],
+        "probe_center_sees_sun": bool(not probe_hits["valid"][0]),
+        "probe_sees_sun": bool(not probe_hits["valid"].all()),
+        "rule": "sun = world direction towards the HDRI's brightest texel (Rec. 709 luminance) under the envmap's "
+                "rotation; a triangle is sunlit where its sample points face the sun and their ray towards it "
+                "leaves the room unblocked (fraction of 16 points); the probe sees the sun if the ray from its "
+                "centre or from a point one radius beside it across the sun leaves unblocked",
+    }
+
+
+def cluster_pixel_counts(surfaces: list[Surface], triangle_images: list[np.ndarray]) -> dict[str, int]:
+    """{cluster: number of pixels whose triangle id (in any of the (H, W) images) belongs to it}."""
+    offsets = triangle_offsets(surfaces)
+    total = sum(len(s.triangles) for s in surfaces)
+    counts = np.zeros(total + 1, dtype=np.int64)
+    for image in triangle_images:
+        ids = image.astype(np.int64).ravel()
+        counts += np.bincount(np.where(ids >= 0, ids, total), minlength=total + 1)
+    result: dict[str, int] = {}
+    for surface in surfaces:
+        start = offsets[surface.name]
+        result[surface.cluster] = result.get(surface.cluster, 0) + int(counts[start:start + len(surface.triangles)].sum())
+    return result
+
+
+def _materials_json(surfaces: list[Surface]) -> dict:
+    """Per cluster its truth; a cluster of several meshes (the lamps) lists them all."""
+    materials: dict[str, dict] = {}
+    for surface in surfaces:
+        if surface.cluster in materials:
+            materials[surface.cluster]["meshes"].append(surface.name)
+        else:
+            materials[surface.cluster] = _material_json(surface)
+    return materials
+
+
 def truth_document(
     surfaces: list[Surface], placements: dict[str, Placement], hdri_dir: Path, quality: Quality, seed: int,
-    correspondence_counts: dict[str, int],
+    correspondence_counts: dict[str, int], layout: Layout | None = None, extras: dict | None = None,
 ) -> dict:
-    """Everything the pipeline estimates, as JSON-ready data (see the module docstring)."""
+    """Everything the pipeline estimates, as JSON-ready data (see the module docstring).
+
+    layout : default :data:`ROOM_LAYOUT` (the committed sample: its document is left exactly as it
+        was); other layouts add the fields of the family (``variant``, ``layout``, per probe
+        ``reflectance_model``, per condition ``sun``, per material ``view_pixel_count``, ...)
+    extras : for other layouts: ``view_triangles`` {condition: (H, W)}, ``probe_triangles``
+        {condition: (H, W)}, ``sun`` {condition: :func:`sun_truth` or None}
+    """
+    layout = layout or ROOM_LAYOUT
     offsets = triangle_offsets(surfaces)
-    light = next(s for s in surfaces if s.is_light)
+    lights = [s for s in surfaces if s.is_light]
     probes, views, conditions = {}, {}, {}
-    for condition in CONDITIONS:
+    for condition in layout.conditions:
         placement = placements[condition.name]
         ellipse = sphere_outline_ellipse(
             placement.probe_intrinsics, placement.probe_pose.rotation, placement.probe_pose.center,
-            placement.sphere_center, SPHERE_RADIUS,
+            placement.sphere_center, layout.sphere_radius,
         )
+        model = probe_reflectance_model(condition, layout)
         probes[condition.name] = {
             "prim": f"/Room/Capture/Probes/{condition.name}",
             "usage": condition.usage,
             "image": f"images/{condition.name}_probe.exr",
             "reflections": f"truth/{condition.name}_probe_reflections.exr",
             "sphere_center": placement.sphere_center.tolist(),
-            "sphere_radius": SPHERE_RADIUS,
-            "reflectance": [SPHERE_REFLECTANCE] * 3,
-            "nearest_surface_distance": nearest_surface_distance(placement.sphere_center),
+            "sphere_radius": layout.sphere_radius,
+            "reflectance": list(model["table"]["reflectance"][0]),
+            "nearest_surface_distance": nearest_surface_distance(placement.sphere_center, layout),
             "camera": _pose_json(placement.probe_pose),
             "intrinsics": _intrinsics_json(placement.probe_intrinsics),
             "camera_distance": float(np.linalg.norm(placement.probe_pose.center - placement.sphere_center)),
@@ -173,6 +332,10 @@ def truth_document(
             "correspondence_count": correspondence_counts[condition.name],
             **placement.notes,
         }
+        if not layout.is_room:
+            probes[condition.name]["reflectance_model"] = model
+            probes[condition.name]["reflectance_authored"] = condition.probe_material is None
+            probes[condition.name]["outline_radius_px"] = float(math.sqrt(ellipse.axes[0] * ellipse.axes[1]))
         views[condition.name] = {
             "prim": f"/Room/Capture/Views/{condition.name}",
             "image": f"images/{condition.name}_view.exr",
@@ -181,30 +344,40 @@ def truth_document(
             "camera": _pose_json(placement.view_pose),
             "intrinsics": _intrinsics_json(placement.view_intrinsics),
         }
-        conditions[condition.name] = {
-            "usage": condition.usage,
-            "lights": [
+        condition_lights = []
+        if condition.hdri is not None:
+            condition_lights.append(
                 {"type": "envmap", "seen_through": "window", "hdri": condition.hdri,
                  "hdri_sha256": _sha256(hdri_dir / condition.hdri), "scale": condition.hdri_scale,
                  "rotation_y_degrees": condition.hdri_rotation_y,
                  "to_world": _envmap_to_world(condition.hdri_rotation_y).tolist(),
-                 "convention": ENVMAP_CONVENTION},
-                {"type": "area", "mesh": light.name, "radiance": list(condition.ceiling_radiance),
-                 "on": bool(any(condition.ceiling_radiance)),
+                 "convention": ENVMAP_CONVENTION})
+        radiances = condition.lamp_radiances(len(lights))
+        for light in lights:
+            radiance = radiances[light.lamp_index]
+            condition_lights.append(
+                {"type": "area", "mesh": light.name, "radiance": list(radiance),
+                 "on": bool(any(radiance)),
                  "vertices": light.vertices.tolist(), "triangles": light.triangles.tolist(),
-                 "normal": [0.0, -1.0, 0.0], "one_sided": True},
-            ],
-        }
-    return {
+                 "normal": [0.0, -1.0, 0.0], "one_sided": True})
+        conditions[condition.name] = {"usage": condition.usage, "lights": condition_lights}
+        if not layout.is_room:
+            conditions[condition.name]["sun"] = extras["sun"][condition.name]
+            conditions[condition.name]["distant_radiance"] = condition.hdri is not None and layout.window_x is not None
+    window = None
+    if layout.window_x is not None:
+        window = {"wall": "WallFront", "x": list(layout.window_x), "y": list(layout.window_y),
+                  "z": float(layout.room_max[2])}
+    document = {
         "format_version": TRUTH_FORMAT_VERSION,
         "generator": "usdrelight.samplegen.room",
         "seed": int(seed),
         "units": "metres, Y up; pixels: origin top-left, y down, centres at +0.5; cameras: USD (look -Z, +Y up)",
         "quality": {"view_size": list(quality.view_size), "probe_size": quality.probe_size,
                     "view_spp": quality.view_spp, "probe_spp": quality.probe_spp, "max_depth": MAX_DEPTH},
-        "room": {"min": ROOM_MIN.tolist(), "max": ROOM_MAX.tolist(),
-                 "window": {"wall": "WallFront", "x": list(WINDOW_X), "y": list(WINDOW_Y), "z": float(ROOM_MAX[2])},
-                 "box": {"min": BOX_MIN.tolist(), "max": BOX_MAX.tolist()}},
+        "room": {"min": layout.room_min.tolist(), "max": layout.room_max.tolist(),
+                 "window": window,
+                 "box": {"min": layout.box_min.tolist(), "max": layout.box_max.tolist()}},
         "meshes": [{"name": s.name, "prim": f"/Room/Geometry/{s.name}", "cluster": s.cluster, "role": s.role,
                     "triangle_offset": offsets[s.name], "triangle_count": int(len(s.triangles))} for s in surfaces],
         "triangle_count": int(sum(len(s.triangles) for s in surfaces)),
@@ -216,8 +389,40 @@ def truth_document(
             "view_albedo": "RGB float32: true albedo (Mitsuba aov 'albedo', box filter, averaged over the pixel)",
             "view_triangle": "triangle float32: global id seen through the pixel centre (-1: window)",
         },
-        "materials": {s.cluster: _material_json(s) for s in surfaces},
+        "materials": _materials_json(surfaces),
         "conditions": conditions,
         "probes": probes,
         "views": views,
     }
+    if not layout.is_room:
+        _add_family_fields(document, surfaces, layout, extras)
+    return document
+
+
+def _add_family_fields(document: dict, surfaces: list[Surface], layout: Layout, extras: dict) -> None:
+    """The fields only the family's variants carry (see :func:`truth_document`)."""
+    document["variant"] = layout.name
+    document["room"]["lamps"] = [{"x": list(l.x), "z": list(l.z), "y": l.y} for l in layout.lamps]  # noqa: E741
+    document["layout"] = {
+        "locked_off": layout.locked_off,
+        "window": layout.window_x is not None,
+        "environment": any(c.hdri is not None for c in layout.conditions) and layout.window_x is not None,
+        "lamp_count": len(layout.lamps),
+    }
+    view_pixels = cluster_pixel_counts(surfaces, list(extras["view_triangles"].values()))
+    probe_pixels = cluster_pixel_counts(surfaces, list(extras["probe_triangles"].values()))
+    unobserved = []
+    for cluster, entry in document["materials"].items():
+        entry["view_pixel_count"] = view_pixels[cluster]
+        entry["probe_pixel_count"] = probe_pixels[cluster]
+        entry["seen_by_views"] = view_pixels[cluster] > 0
+        if entry["role"] == "estimate":
+            entry["expected_status"] = "estimated" if view_pixels[cluster] > 0 else "unobserved"
+            if view_pixels[cluster] == 0:
+                unobserved.append(cluster)
+    document["unobserved_clusters"] = unobserved
+    sunlit_estimate = {name: c["sun"]["sunlit_estimated_triangles"] for name, c in document["conditions"].items()
+                       if c.get("sun")}
+    document["sun_patch_conditions"] = [name for name, ids in sunlit_estimate.items() if ids]
+    document["uncaptured_sun_conditions"] = [
+        name for name in document["sun_patch_conditions"] if not document["conditions"][name]["sun"]["probe_sees_sun"]]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
-from usdrelight.samplegen.room_scene import CONDITIONS, hdri_directory
+from usdrelight.samplegen.room_scene import hdri_directory
 from usdrelight.usd import tokens
 
 TRUTH_DIR = "truth"
@@ -88,5 +88,6 @@ def write_truth_stage(sample_dir, condition: str) -> Path:
 
 
 def write_all_truth_stages(sample_dir) -> list[Path]:
-    """One truth layer per condition of the sample."""
-    return [write_truth_stage(sample_dir, c.name) for c in CONDITIONS]
+    """One truth layer per condition of the sample (the conditions truth.json lists)."""
+    truth = json.loads((Path(sample_dir) / TRUTH_DIR / "truth.json").read_text())
+    return [write_truth_stage(sample_dir, name) for name in truth["conditions"]]

@@ -9,10 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from usdrelight.optics.camera import Intrinsics
-from usdrelight.samplegen.room_scene import (
-    BOX_MAX, BOX_MIN, CLIPPING_RANGE, CONDITIONS, ROOM_MAX, ROOM_MIN, SPHERE_RADIUS, SPHERE_REFLECTANCE, Placement, Pose,
-    Surface,
-)
+from usdrelight.samplegen.room_scene import CLIPPING_RANGE, ROOM_LAYOUT, Layout, Placement, Pose, Surface
 
 
 def write_geometry_layer(path: Path, surfaces: list[Surface]) -> None:
@@ -66,10 +63,16 @@ def _define_camera(stage, path: str, intrinsics: Intrinsics, pose: Pose | None):
     return camera
 
 
-def write_capture_layer(path: Path, placements: dict[str, Placement], correspondences: dict, seed: int) -> None:
+def write_capture_layer(path: Path, placements: dict[str, Placement], correspondences: dict, seed: int,
+                        layout: Layout | None = None) -> None:
     """capture.usda: per condition an input-view Camera (pose, RelightCaptureAPI), a probe Camera
     (intrinsics only: its pose is estimated by calibration) and a RelightLightProbe (image, radius,
-    correspondences, usage, reflectance; no transform, no outline: both are estimated)."""
+    correspondences, usage, reflectance; no transform, no outline: both are estimated).
+
+    layout : default :data:`ROOM_LAYOUT`; a condition whose probe is a named conductor
+    (``probe_material``) leaves ``relight:reflectance`` unauthored (the user does not know it).
+    """
+    layout = layout or ROOM_LAYOUT
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     from usdrelight.usd import tokens
@@ -79,7 +82,7 @@ def write_capture_layer(path: Path, placements: dict[str, Placement], correspond
     stage.OverridePrim("/Room")
     for scope in ("/Room/Capture", "/Room/Capture/Views", "/Room/Capture/ProbeCameras", "/Room/Capture/Probes"):
         UsdGeom.Scope.Define(stage, scope)
-    for condition in CONDITIONS:
+    for condition in layout.conditions:
         placement = placements[condition.name]
         view = _define_camera(stage, f"/Room/Capture/Views/{condition.name}", placement.view_intrinsics, placement.view_pose)
         view_prim = view.GetPrim()
@@ -92,11 +95,13 @@ def write_capture_layer(path: Path, placements: dict[str, Placement], correspond
         probe = stage.DefinePrim(f"/Room/Capture/Probes/{condition.name}", tokens.LIGHT_PROBE)
         probe.CreateAttribute(tokens.IMAGE, Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(f"images/{condition.name}_probe.exr"))
         probe.CreateAttribute(tokens.COLOR_SPACE, Sdf.ValueTypeNames.Token).Set(tokens.COLOR_SPACE_AUTO)
-        probe.CreateAttribute(tokens.SPHERE_RADIUS, Sdf.ValueTypeNames.Double).Set(SPHERE_RADIUS)
+        probe.CreateAttribute(tokens.SPHERE_RADIUS, Sdf.ValueTypeNames.Double).Set(layout.sphere_radius)
         probe.CreateRelationship(tokens.CAMERA_REL).SetTargets([probe_camera.GetPath()])
         probe.CreateRelationship(tokens.INPUT_VIEW_REL).SetTargets([view.GetPath()])
         probe.CreateAttribute(tokens.USAGE, Sdf.ValueTypeNames.Token, variability=Sdf.VariabilityUniform).Set(condition.usage)
-        probe.CreateAttribute(tokens.REFLECTANCE, Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*[SPHERE_REFLECTANCE] * 3))
+        if condition.probe_material is None:
+            probe.CreateAttribute(tokens.REFLECTANCE, Sdf.ValueTypeNames.Color3f).Set(
+                Gf.Vec3f(*[layout.sphere_reflectance] * 3))
         scene_points, image_points = correspondences[condition.name]
         probe.CreateAttribute(tokens.SCENE_POINTS, Sdf.ValueTypeNames.Point3fArray).Set(
             Vt.Vec3fArray.FromNumpy(scene_points.astype(np.float32))
@@ -106,7 +111,10 @@ def write_capture_layer(path: Path, placements: dict[str, Placement], correspond
         )
     layer = stage.GetRootLayer()
     layer.GetPrimAtPath("/Room").specifier = Sdf.SpecifierOver  # the geometry layer defines /Room
-    layer.customLayerData = {tokens.PROVENANCE_KEY: {"generator": "usdrelight.samplegen.room", "seed": int(seed)}}
+    provenance = {"generator": "usdrelight.samplegen.room", "seed": int(seed)}
+    if not layout.is_room:
+        provenance["variant"] = layout.name
+    layer.customLayerData = {tokens.PROVENANCE_KEY: provenance}
     stage.WriteFallbackPrimTypes()
     layer.Save()
 
@@ -118,11 +126,17 @@ RIG_HDRI = "courtyard.exr"
 RIG_SOFTBOX = {"intensity": 12.0, "color": (1.0, 0.9, 0.8), "size": 0.8, "center": (0.0, 2.9, 0.0)}
 
 
-def write_lighting_layer(path: Path, hdri_dir: Path) -> None:
+def write_lighting_layer(path: Path, hdri_dir: Path, layout: Layout | None = None) -> None:
     """lighting.usda: /Room/Lighting/StudioRig (RelightLightingRigAPI) with a RectLight and a DomeLight.
 
     The DomeLight's HDRI is copied to ``images/`` beside the layer and referenced relatively.
+    layout : default :data:`ROOM_LAYOUT`; in others the soft box hangs 0.1 m under the ceiling's
+    centre (the room's is :data:`RIG_SOFTBOX`'s centre).
     """
+    layout = layout or ROOM_LAYOUT
+    center = RIG_SOFTBOX["center"] if layout.is_room else (
+        float(0.5 * (layout.room_min[0] + layout.room_max[0])), float(layout.room_max[1] - 0.1),
+        float(0.5 * (layout.room_min[2] + layout.room_max[2])))
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
     from usdrelight.usd import tokens
@@ -137,7 +151,7 @@ def write_lighting_layer(path: Path, hdri_dir: Path) -> None:
     softbox.CreateColorAttr(Gf.Vec3f(*RIG_SOFTBOX["color"]))
     softbox.CreateWidthAttr(RIG_SOFTBOX["size"])
     softbox.CreateHeightAttr(RIG_SOFTBOX["size"])
-    softbox.AddTranslateOp().Set(Gf.Vec3d(*RIG_SOFTBOX["center"]))
+    softbox.AddTranslateOp().Set(Gf.Vec3d(*center))
     softbox.AddRotateXOp().Set(-90.0)  # RectLight emits along its local -Z: turned to face the floor
     dome = UsdLux.DomeLight.Define(stage, rig.GetPath().AppendChild("Sky"))
     # A copy beside the layer keeps the sample self-contained (the HDRIs are CC0, samples/hdri).
@@ -170,11 +184,13 @@ CHROME = {"diffuseColor": (0.95, 0.95, 0.95), "metallic": 1.0, "roughness": 0.05
 CLAY = {"diffuseColor": (0.72, 0.55, 0.45), "roughness": 1.0, "specularColor": (0.0, 0.0, 0.0), "useSpecularWorkflow": 1}
 
 
-def floor_spots(view: Pose, radii: tuple[float, ...], margin: float = 0.08) -> list[np.ndarray]:
+def floor_spots(view: Pose, radii: tuple[float, ...], margin: float = 0.08, layout: Layout | None = None
+                ) -> list[np.ndarray]:
     """Centres on the floor for objects of the given radii, side by side between the box and the
     ``view`` (the relight view looks at the sphere above the box), clear of the box and the walls:
     moved out from the box towards the camera until every object fits."""
-    box_center = 0.5 * (BOX_MIN + BOX_MAX)
+    layout = layout or ROOM_LAYOUT
+    box_center = 0.5 * (layout.box_min + layout.box_max)
     towards_camera = np.array([view.center[0] - box_center[0], 0.0, view.center[2] - box_center[2]])
     towards_camera /= np.linalg.norm(towards_camera)
     side = np.cross(towards_camera, [0.0, 1.0, 0.0])
@@ -183,18 +199,19 @@ def floor_spots(view: Pose, radii: tuple[float, ...], margin: float = 0.08) -> l
         base = box_center + distance * towards_camera
         spots = [base + (index - (len(radii) - 1) / 2) * spacing * side for index in range(len(radii))]
         spots = [np.array([p[0], r, p[2]]) for p, r in zip(spots, radii)]
-        if all(_clear(p, r + margin) for p, r in zip(spots, radii)):
+        if all(_clear(p, r + margin, layout) for p, r in zip(spots, radii)):
             return spots
     raise RuntimeError("no free floor spot in front of the box")  # pragma: no cover - constants
 
 
-def _clear(center: np.ndarray, radius: float) -> bool:
-    inside = np.all(center[[0, 2]] - radius > ROOM_MIN[[0, 2]]) and np.all(center[[0, 2]] + radius < ROOM_MAX[[0, 2]])
-    nearest = np.clip(center, BOX_MIN, BOX_MAX)
+def _clear(center: np.ndarray, radius: float, layout: Layout) -> bool:
+    lo, hi = layout.room_min, layout.room_max
+    inside = np.all(center[[0, 2]] - radius > lo[[0, 2]]) and np.all(center[[0, 2]] + radius < hi[[0, 2]])
+    nearest = np.clip(center, layout.box_min, layout.box_max)
     return bool(inside and np.linalg.norm((center - nearest)[[0, 2]]) > radius)
 
 
-def write_virtual_objects_layer(path: Path, view: Pose) -> None:
+def write_virtual_objects_layer(path: Path, view: Pose, layout: Layout | None = None) -> None:
     """virtual_objects.usda over ``stage.usdrelight/result.usda``: a chrome ball (UsdGeomSphere) and
     a clay blob (a Mesh with ``relight:role = "virtual"``) on the floor in front of the relight
     view, and the estimated box re-bound to clay (a material edit in a stronger layer)."""
@@ -221,7 +238,7 @@ def write_virtual_objects_layer(path: Path, view: Pose) -> None:
             shader.CreateInput(key, kind).Set(Gf.Vec3f(*value) if isinstance(value, tuple) else value)
         material.CreateSurfaceOutput().ConnectToSource(shader.ConnectableAPI(), "surface")
         materials[name] = material
-    ball_center, blob_center = floor_spots(view, (CHROME_BALL_RADIUS, CLAY_BLOB_RADIUS))
+    ball_center, blob_center = floor_spots(view, (CHROME_BALL_RADIUS, CLAY_BLOB_RADIUS), layout=layout)
     UsdGeom.Xform.Define(stage, "/Room/Virtual")
     ball = UsdGeom.Sphere.Define(stage, "/Room/Virtual/ChromeBall")
     ball.CreateRadiusAttr(CHROME_BALL_RADIUS)
