@@ -10,7 +10,8 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from usdrelight.samplegen import scoring
-from usdrelight.stages.materials import (EXTRAPOLATED_SHARE_SCALE, coherent_albedo, coherence_weights,
+from usdrelight.stages.materials import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
+                                        cluster_status, coherent_albedo, coherence_weights, explained_estimates,
                                         illumination_cluster_weights, rendered_albedo, weighted_median)
 from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
@@ -61,6 +62,45 @@ def test_estimated_clusters_match_the_true_albedos(processed_room):
     assert Sdf.Layer.FindOrOpen(os.fspath(layer)).customLayerData[tokens.WORKING_COLOR_SPACE_KEY] == "lin_rec709"
     assert [f for f in validate(layer) if f.severity == "error"] == []
     assert [f for f in validate(processed_room / "stage.usdrelight" / "result.usda") if f.severity == "error"] == []
+
+
+def test_light_the_probe_never_captured_is_told_from_noise_by_the_other_views():
+    """explained_estimates: three conditions see 200 triangles of true albedo 0.6 (locked-off: all
+    three views show every triangle) with 4 % log-normal noise; in the second condition a sun patch
+    the probe did not see adds 1.5x to 5x the light of 30 of them, and 10 triangles seen only by that
+    view read 1.3 (impossible). Unexplained exactly where the patch is (no false alarm beyond the 3
+    sigma rate) and the spread measured from the capture's own pairs, near 4 % x sqrt(2)."""
+    rng = np.random.default_rng(4)
+    views, triangles = 3, 210
+    estimates = np.full((views, triangles, 3), 0.6) * np.exp(rng.normal(0.0, 0.04, (views, triangles, 1)))
+    candidates = np.ones((views, triangles), dtype=bool)
+    candidates[[0, 2], 200:] = False  # seen by the sunny view only
+    sunlit = np.zeros((views, triangles), dtype=bool)
+    sunlit[1, :30] = True
+    estimates[1, :30] *= rng.uniform(1.5, 5.0, (30, 1))
+    estimates[1, 200:] = 1.3
+    explained, spread = explained_estimates(estimates, candidates)
+    assert 0.04 < spread < 0.09  # √2 · 4 % ≈ 0.057, measured from the triangles seen twice
+    assert not explained[1, :30].any() and not explained[1, 200:].any()
+    false_alarms = (candidates & ~sunlit & ~explained)[:, :200].sum()
+    assert false_alarms <= 0.01 * 3 * 170, false_alarms
+    # alone and possible, a triangle is explained: the floor of the tolerance is MIN_LOG_SPREAD
+    single = np.full((1, 2, 3), 0.95)
+    single[0, 1] = np.exp(OUTLIER_SIGMAS * MIN_LOG_SPREAD / np.sqrt(2)) * 1.01
+    assert explained_estimates(single, np.ones((1, 2), bool))[0].tolist() == [[True, False]]
+
+
+def test_a_triangle_is_estimated_from_a_view_that_explains_it_and_ties_go_to_the_least_guessed_light():
+    counts = np.array([[50, 50, 80, 10], [50, 50, 20, 10], [50, 60, 20, 0]])
+    extrapolated = np.array([[0.3, 0.0, 0.0, 0.0], [0.1, 0.0, 0.0, 0.0], [0.2, 0.5, 0.0, 0.0]])
+    explained = np.array([[True, True, False, False], [True, True, True, False], [True, True, True, False]])
+    # tie -> least guessed (1); most pixels wins over less guess (2); the most pixels only if explained
+    # (view 0 sees triangle 2 best, but its estimate is unexplained); no view explains triangle 3
+    assert choose_views(counts, extrapolated, explained).tolist() == [1, 2, 1, -1]
+    clusters = {"seen": np.array([0, 1]), "sunlit": np.array([2, 3]), "hidden": np.array([4])}
+    status = cluster_status(clusters, np.array([True, True, False, False, False]),
+                            np.array([True, True, True, True, False]), np.array([False, False, True, True, False]))
+    assert status == {"seen": "estimated", "sunlit": "unexplained", "hidden": "unobserved"}
 
 
 def test_coherent_estimate_is_the_weighted_mean_without_outliers():

@@ -182,10 +182,41 @@ def run(context: StageContext) -> StageReport:
     observations = [_observe(context, scene, caster, probe, view, photos[view.path], lineage)
                     for probe, view in pairs]
     min_pixels = int(context.parameters["min_pixels"])
-    assignment = _assign(observations, estimated, min_pixels)
     clusters = _clusters(capture, scene, estimated)
 
-    # ---- initial estimate per triangle (eq. 2) --------------------------------------------------
+    # ---- initial estimate (eq. 2) from every view that shows a triangle, then the view it is
+    # estimated from: one whose captured light explains it (section 5.1's illumination clusters) ----
+    counts = np.stack([o["count"] for o in observations])  # (views, T) usable pixels
+    candidates = estimated[None, :] & (counts >= min_pixels)
+    per_view = np.full((len(observations), scene.triangle_count, 3), np.nan)
+    per_view_extrapolated = np.ones((len(observations), scene.triangle_count))
+    for index, observation in enumerate(observations):
+        triangles = np.flatnonzero(candidates[index])
+        observation.setdefault("extrapolated", np.zeros(scene.triangle_count))
+        if not triangles.size:
+            continue
+        context.progress(f"initial estimate (eq. 2) of {triangles.size} triangles seen by {observation['view'].path}")
+        per_view[index, triangles] = _initial_estimate(context, scene, observation, triangles)
+        per_view_extrapolated[index, triangles] = observation["extrapolated"][triangles]
+    explained, spread = explained_estimates(per_view, candidates)
+    assignment = choose_views(counts, per_view_extrapolated, explained)
+    for index, observation in enumerate(observations):
+        # triangles this view shows lit by light its probe never captured: rendered as what the view
+        # measured (emitters) in this view's renders, never estimated from it
+        observation["unexplained"] = np.flatnonzero(candidates[index] & ~explained[index])
+    unexplained = candidates.any(axis=0) & ~explained.any(axis=0)
+    report.figures["explained_spread"] = spread
+    for index, observation in enumerate(observations):
+        lost = observation["unexplained"]
+        if lost.size:
+            names = sorted({name for name, members in clusters.items() if np.isin(members, lost).any()})
+            line = (f"input view {observation['view'].path}: {lost.size} estimated triangle(s) ({', '.join(names)}) "
+                    f"lit by light its probe {observation['probe'].path} did not capture (eq. 2 above the "
+                    f"physical bound or {OUTLIER_SIGMAS:g} robust sigmas above another view's): not estimated "
+                    f"from this view")
+            context.progress(line)
+            report.lines.append(line)
+
     albedo = np.full((scene.triangle_count, 3), np.nan)
     variation = np.full(scene.triangle_count, np.nan)
     pattern_variation = np.full(scene.triangle_count, np.nan)
@@ -195,8 +226,9 @@ def run(context: StageContext) -> StageReport:
         triangles = np.flatnonzero(assignment == index)
         if not triangles.size:
             continue
-        context.progress(f"initial estimate of {triangles.size} triangles seen by {observation['view'].path}")
-        albedo[triangles] = _initial_estimate(context, scene, observation, triangles)
+        context.progress(f"{triangles.size} triangles estimated from {observation['view'].path}")
+        start = context.parameters["initial_albedo"]
+        albedo[triangles] = per_view[index, triangles] if start == "eq2" else float(start)
         extrapolated[triangles] = observation["extrapolated"][triangles]
         variation[triangles] = observation["variation"][triangles]
         pattern_variation[triangles] = observation["pattern_variation"][triangles]
@@ -221,11 +253,14 @@ def run(context: StageContext) -> StageReport:
 
     patterned = pattern_variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
+    status = cluster_status(clusters, np.isfinite(albedo).all(axis=1), candidates.any(axis=0), unexplained)
+    report.figures["cluster_status"] = status
     for name, triangles in clusters.items():
         usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
-        if not usable.size:
-            context.logger.warning("materials: cluster '%s' has no triangle visible in any input view: left "
-                                   "unestimated", name)
+        if status[name] != tokens.ESTIMATE_STATUS_ESTIMATED:
+            line = f"cluster {name}: {status[name]}: {STATUS_REASONS[status[name]]}"
+            context.logger.warning("materials: %s", line)
+            report.lines.append(line)
             continue
         weights = coherence_weights(context.parameters["weighting"], distance[usable], extrapolated[usable],
                                     variation[usable], assignment[usable])
@@ -278,7 +313,7 @@ def run(context: StageContext) -> StageReport:
         report.figures[name]["diffuse_map"] = maps[name].summary
         report.lines.append(f"cluster {name}: diffuse map {maps[name].summary['size']} texels, "
                             f"{maps[name].summary['measured_share']:.0%} of its texels measured in the views")
-    _author(context, scene, clusters, coherent, albedo, history, lineage, maps)
+    _author(context, scene, clusters, coherent, albedo, history, lineage, maps, status)
     if context.parameters["preview"]:
         report.previews += _convergence_plots(context, history)
     return report
@@ -333,7 +368,8 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
     errors: dict = {}
     last_renders: dict = {}
     for iteration in range(iterations):
-        shown = rendered_albedo(albedo, clusters, {name: values[-1] for name, values in history.items()}, measured)
+        shown = np.clip(rendered_albedo(albedo, clusters, {name: values[-1] for name, values in history.items()},
+                                        measured), 0.0, 1.0)
         ratio = np.full((scene.triangle_count, 3), np.nan)
         errors, last_renders = {}, {}
         for index, observation in enumerate(observations):
@@ -341,8 +377,10 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             if not triangles.size:
                 continue
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
+            # what the view shows lit by light its probe never captured renders as the view measured it
+            emitters = np.union1d(neutral, observation["unexplained"])
             rendered, ids, photo, photo_usable = _render_view(context, scene, observation,
-                                                              lineage.filled(shown, scene.areas), neutral, bridge)
+                                                              lineage.filled(shown, scene.areas), emitters, bridge)
             ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
             last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
@@ -653,12 +691,100 @@ def unusable_observations(observations: list[dict], clusters: dict, assignment: 
     return found
 
 
-def _assign(observations: list[dict], estimated: np.ndarray, min_pixels: int) -> np.ndarray:
-    """Index of the observation (view) each estimated triangle is estimated from, or -1."""
-    counts = np.stack([o["count"] for o in observations])  # (views, T)
-    best = np.argmax(counts, axis=0)
-    enough = counts.max(axis=0) >= min_pixels
-    return np.where(estimated & enough, best, -1)
+#: Robust spread (1.4826 MAD) of the log ratio of two views' eq. 2 estimates of one triangle below
+#: which the estimates are not told apart: the floor of :func:`explained_estimates`' tolerance
+#: where few triangles are seen twice (eq. 2's hemisphere sampling alone is a few % per triangle).
+MIN_LOG_SPREAD = 0.03
+#: Pairs of estimates needed to measure that spread from the capture itself; with fewer the floor
+#: above is the spread.
+MIN_SPREAD_PAIRS = 8
+
+
+#: Why a cluster is not estimated, and what to do (the report's line; the Material's status).
+STATUS_REASONS = {
+    tokens.ESTIMATE_STATUS_UNOBSERVED: "no input view shows it with enough usable pixels (materials.min_pixels), so "
+                                       "no albedo is estimated and no diffuseColor authored -- frame it in an input "
+                                       "view, or mark it relight:role = \"neutral\"",
+    tokens.ESTIMATE_STATUS_UNEXPLAINED: "every view that shows it shows light its probe never captured (a sun patch "
+                                        "or a lamp the sphere did not see, or less than half of its hemisphere "
+                                        "known), so no albedo is estimated and no diffuseColor authored -- shoot a "
+                                        "condition whose probe sees what lights it, or mark it neutral",
+}
+
+
+def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray, unexplained: np.ndarray) -> dict:
+    """{cluster: status}: ``estimated`` when some triangle of it has an estimate (``estimated`` (T,)
+    bool), else ``unobserved`` when no view shows any of its triangles (``shown`` (T,) bool: some view
+    has enough usable pixels of it), else ``unexplained`` (``unexplained`` (T,) bool, or no estimate
+    for want of known light)."""
+    status = {}
+    for name, triangles in clusters.items():
+        if estimated[triangles].any():
+            status[name] = tokens.ESTIMATE_STATUS_ESTIMATED
+        elif not shown[triangles].any():
+            status[name] = tokens.ESTIMATE_STATUS_UNOBSERVED
+        else:
+            status[name] = tokens.ESTIMATE_STATUS_UNEXPLAINED
+    return status
+
+
+def explained_estimates(estimates: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, float]:
+    """Which views' eq. 2 estimates a triangle's captured light explains.
+
+    Light the capture never measured (a sun patch the probe did not see, a lamp behind it) adds
+    to a triangle's radiance L_r and not to the irradiance E gathered from the probe and the view,
+    so it can only make eq. 2's ρ = π L_r / E too *high*. Two tests follow, both on the log of the
+    estimate, whose error is relative:
+
+    * across views: a triangle seen by several views has one albedo; an estimate more than
+      :data:`OUTLIER_SIGMAS` robust standard deviations above the triangle's lowest one is
+      unexplained. The standard deviation is that of the log ratio of two views' estimates,
+      measured over every triangle seen twice (1.4826 × the median of |log ρ_v − log ρ_min|), at
+      least :data:`MIN_LOG_SPREAD`: the capture calibrates its own noise;
+    * the physical bound: an albedo above 1 in any channel by more than the same number of
+      single-estimate standard deviations (the pair's over √2) is impossible for a passive surface.
+
+    estimates : (V, T, 3) eq. 2 albedo per view and triangle (NaN: none)
+    candidates : (V, T) bool, the views that show each triangle with enough usable pixels
+    returns : explained (V, T) bool (a candidate with a finite estimate that passes both tests), and
+        the log-ratio spread used
+    """
+    estimates = np.asarray(estimates, dtype=np.float64)
+    finite = candidates & np.all(np.isfinite(estimates), axis=2) & np.all(estimates > 0, axis=2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_luminance = np.where(finite, np.log(np.where(finite, estimates @ LUMINANCE, 1.0)), np.inf)
+        lowest = log_luminance.min(axis=0)  # (T,) inf where no estimate
+        above = np.where(finite, log_luminance - lowest[None], np.nan)
+    seen_twice = finite.sum(axis=0) >= 2
+    pairs = above[:, seen_twice][finite[:, seen_twice] & (above[:, seen_twice] > 0)]
+    spread = MIN_LOG_SPREAD
+    if pairs.size >= MIN_SPREAD_PAIRS:
+        spread = max(MIN_LOG_SPREAD, 1.4826 * float(np.median(pairs)))
+    with np.errstate(invalid="ignore"):
+        consistent = above <= OUTLIER_SIGMAS * spread
+        possible = np.log(np.where(finite[..., None], estimates, 1.0)).max(axis=2) <= \
+            OUTLIER_SIGMAS * spread / np.sqrt(2.0)
+    return finite & consistent & possible, float(spread)
+
+
+def choose_views(counts: np.ndarray, extrapolated: np.ndarray, explained: np.ndarray) -> np.ndarray:
+    """(T,) index of the view each triangle is estimated from, -1 for none (section 5.1: the input
+    view I_i, and so the probe LP_i, of its illumination cluster).
+
+    Among the views whose estimate is explained (:func:`explained_estimates`), the one that shows the
+    triangle with the most usable pixels; between views that show it equally (one camera for every
+    condition, as a locked-off set is shot), the one whose light was least guessed (the smallest
+    share of extrapolated sky).
+
+    counts : (V, T) usable pixels; extrapolated : (V, T) share of the irradiance from sky the probe
+    did not see; explained : (V, T) bool
+    """
+    counts = np.where(explained, np.asarray(counts, dtype=np.float64), -np.inf)
+    most = counts.max(axis=0)
+    tied = explained & (counts == most[None])
+    guessed = np.where(tied, np.nan_to_num(np.asarray(extrapolated, dtype=np.float64), nan=1.0), np.inf)
+    best = np.argmin(guessed, axis=0)
+    return np.where(explained.any(axis=0), best, -1)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1069,12 +1195,13 @@ def _facing_normals(scene: SceneMesh, observation: dict, triangles: np.ndarray) 
 
 
 def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
-    """ρ_d = L_r / E per triangle (eq. 2), or the configured constant.
+    """(n, 3) albedo π L_r / E per triangle (eq. 2) from one view, NaN where less than half the
+    hemisphere's light is known.
 
-    The irradiance is gathered either way, with the same samples: its extrapolated-sky share sets
-    the coherence weights (:func:`_weights`), and a cheaper, noisier gather for a constant start
-    made the cluster values depend on the start (measured: the box 0.820 from grey against 0.810
-    from eq. 2 with the same per-triangle albedos, its outlier face weighted differently).
+    Computed whatever ``initial_albedo`` says: the estimate decides which views explain a triangle
+    (:func:`explained_estimates`), and its extrapolated-sky share (stored in
+    ``observation["extrapolated"]``) sets the coherence weights (:func:`_weights`); a constant start
+    replaces the values only afterwards.
     """
     normals = _facing_normals(scene, observation, triangles)
     offset = 1e-4 * max(scene.scale, 1.0)
@@ -1083,9 +1210,6 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
                                                           samples=int(context.parameters["hemisphere_samples"]),
                                                           seed=int(context.parameters["seed"]))
     observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
-    initial = context.parameters["initial_albedo"]
-    if initial != "eq2":
-        return np.full((triangles.size, 3), float(initial))
     # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
     # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -1224,7 +1348,10 @@ def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
     kept = np.all(np.abs(albedo - median) <= OUTLIER_SIGMAS * spread, axis=1)
     if kept.sum() == 0:
         kept[:] = True
-    return (weights[kept, None] * albedo[kept]).sum(axis=0) / weights[kept].sum(), kept
+    # a passive surface reflects at most what it receives: the mean of explained estimates can
+    # still exceed 1 by their noise (a white surface), never by more (explained_estimates)
+    value = (weights[kept, None] * albedo[kept]).sum(axis=0) / weights[kept].sum()
+    return np.clip(value, 0.0, 1.0), kept
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1352,15 +1479,27 @@ def _author_albedo_st(prim: Usd.Prim, global_ids: np.ndarray, diffuse_map: _Diff
 # ------------------------------------------------------------------------------------------------
 
 def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray,
-            history: dict, lineage: _Lineage, maps: dict | None = None) -> None:
+            history: dict, lineage: _Lineage, maps: dict | None = None, status: dict | None = None) -> None:
     stage = context.stage
-    face_albedo = lineage.filled(albedo, scene.areas)
+    face_albedo = np.clip(lineage.filled(albedo, scene.areas), 0.0, 1.0)
     default = stage.GetDefaultPrim()
     scope_path = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(MATERIALS_SCOPE)
     UsdGeom.Scope.Define(stage, scope_path)
     capture = context.capture
+    for name in [n for n in clusters if n not in coherent]:
+        # a cluster with no estimate: its Material says why, carries no diffuseColor and is bound to
+        # nothing (its meshes keep whatever material they had)
+        material = UsdShade.Material.Define(stage, scope_path.AppendChild(_identifier(name)))
+        prim = material.GetPrim()
+        prim.ApplyAPI(tokens.MATERIAL_ESTIMATE_API)
+        prim.CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token, custom=False).Set(name)
+        prim.CreateAttribute(tokens.ESTIMATE_STATUS, Sdf.ValueTypeNames.Token, custom=False).Set(
+            (status or {}).get(name, tokens.ESTIMATE_STATUS_UNOBSERVED))
+        prim.CreateAttribute(tokens.ESTIMATE_TRIANGLES, Sdf.ValueTypeNames.Int, custom=False).Set(0)
     for name, value in coherent.items():
         material = UsdShade.Material.Define(stage, scope_path.AppendChild(_identifier(name)))
+        material.GetPrim().CreateAttribute(tokens.ESTIMATE_STATUS, Sdf.ValueTypeNames.Token, custom=False).Set(
+            tokens.ESTIMATE_STATUS_ESTIMATED)
         surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("PreviewSurface"))
         surface.CreateIdAttr("UsdPreviewSurface")
         surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(*map(float, value)))
@@ -1387,7 +1526,7 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
             mesh_prim = stage.GetPrimAtPath(mesh.path)
             UsdShade.MaterialBindingAPI.Apply(mesh_prim).Bind(material)
             ids = np.arange(scene.mesh_offsets[index], scene.mesh_offsets[index + 1])
-            _author_face_albedo(mesh_prim, mesh, face_albedo[ids])
+            _author_face_albedo(mesh_prim, mesh, face_albedo[ids], value)
             if diffuse_map is not None:
                 _author_albedo_st(mesh_prim, ids, diffuse_map)
 
@@ -1399,8 +1538,9 @@ def _identifier(name: str) -> str:
     return identifier if identifier and not identifier[0].isdigit() else f"_{identifier}"
 
 
-def _author_face_albedo(prim, mesh, triangle_albedo: np.ndarray) -> None:
-    """Per authored face: the mean of its triangles' estimates (NaN where none)."""
+def _author_face_albedo(prim, mesh, triangle_albedo: np.ndarray, coherent: np.ndarray) -> None:
+    """Per authored face: the mean of its triangles' estimates; a face with none (no view estimated
+    it) takes its cluster's ``coherent`` value (3,), so the primvar holds no NaN."""
     faces = mesh.triangle_faces
     face_count = int(faces.max()) + 1 if faces.size else 0
     finite = np.all(np.isfinite(triangle_albedo), axis=1)
@@ -1408,7 +1548,8 @@ def _author_face_albedo(prim, mesh, triangle_albedo: np.ndarray) -> None:
     np.add.at(sums, faces[finite], triangle_albedo[finite])
     counts = np.bincount(faces[finite], minlength=face_count)
     with np.errstate(invalid="ignore", divide="ignore"):
-        face_albedo = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], np.nan)
+        face_albedo = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None],
+                               np.asarray(coherent, dtype=np.float64)[None])
     primvar = UsdGeom.PrimvarsAPI(prim).CreatePrimvar("relight:albedo", Sdf.ValueTypeNames.Color3fArray,
                                                        UsdGeom.Tokens.uniform)
     primvar.Set(Vt.Vec3fArray.FromNumpy(face_albedo.astype(np.float32)))

@@ -77,6 +77,10 @@ ESTIMATE_HISTORY = "relight:estimate:history"
 ESTIMATE_TRIANGLES = "relight:estimate:triangles"
 ESTIMATE_CONVERGENCE_PLOT = "relight:estimate:convergencePlot"
 ESTIMATE_ERROR_IMAGE = "relight:estimate:errorImage"
+ESTIMATE_STATUS = "relight:estimate:status"
+ESTIMATE_STATUS_ESTIMATED = "estimated"
+ESTIMATE_STATUS_UNOBSERVED = "unobserved"
+ESTIMATE_STATUS_UNEXPLAINED = "unexplained"
 ALBEDO_PRIMVAR = "primvars:relight:albedo"
 
 # --- relighting (RelightLightingRigAPI by the user; the rest authored by relight) ----------------
@@ -110,3 +114,17 @@ REFINED_MESH_API = "RelightRefinedMeshAPI"
 PARENT_FACE_PRIMVAR = "relight:parentFace"  # uniform int: the authored face of the source mesh
 PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"  # uniform int: its fan triangle (the proxies' k)
 PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"  # faceVarying float3: weights of its corners
+
+# --- RelightLightProbe: the sphere's reflectance as the radiance stage applied it ----------------
+# (optics/probe_reflectance.py; schemas/usdRelight/schema.usda documents each)
+RADIANCE_REFLECTANCE = "relight:radiance:reflectance"  # color3f: F(0°) per channel
+RADIANCE_REFLECTANCE_ETA = "relight:radiance:reflectanceEta"  # float3: fitted η per channel
+RADIANCE_REFLECTANCE_KAPPA = "relight:radiance:reflectanceK"  # float3: fitted κ per channel
+RADIANCE_REFLECTANCE_SOURCE = "relight:radiance:reflectanceSource"
+REFLECTANCE_SOURCE_AUTHORED = "authored"  # relight:reflectance, constant
+REFLECTANCE_SOURCE_ESTIMATED = "estimated"  # fitted to this probe and its input view
+REFLECTANCE_SOURCE_POOLED = "pooled"  # fitted to all capture probes and their views
+REFLECTANCE_SOURCE_ASSUMED = "assumed"  # nothing to estimate from: 1, with a warning
+RADIANCE_REFLECTANCE_SAMPLES = "relight:radiance:reflectanceSamples"  # int: samples in the fit
+RADIANCE_REFLECTANCE_ANGLE_RANGE = "relight:radiance:reflectanceAngleRange"  # float2: degrees fitted
+RADIANCE_REFLECTANCE_PLOT = "relight:radiance:reflectancePlot"  # asset: PNG, ratios and curve
