@@ -254,7 +254,7 @@ def build_daylight(rng: np.random.Generator, locked_off: bool, hdri_dir: Path) -
     sun_rotation = _rotation_for_sun(Path(hdri_dir) / SUN_HDRI, azimuth)
     from usdrelight.samplegen.room_scene import condition_sun_direction
 
-    sun_condition = Condition("morning_sun", "estimate", SUN_HDRI, 0.5, sun_rotation, (0.0, 0.0, 0.0),
+    sun_condition = Condition("morning_sun", "estimate", SUN_HDRI, 0.5, sun_rotation, (1.5, 1.3, 1.1),
                               (0.0, 0.0, 0.0), probe_in_shadow=True)
     sun = condition_sun_direction(sun_condition, hdri_dir)
     shaded = lambda point: not sun_reaches(point[None], sun, layout, margin=SUN_BEAM_CLEARANCE)[0]  # noqa: E731

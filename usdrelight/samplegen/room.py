@@ -20,8 +20,19 @@ Layout of ``out_dir``::
                      <condition>_view_triangle.exr
     preview.png      contact sheet: one row per condition, input view | probe (auto-exposed)
 
+Every variant of the family (:mod:`family`) is this room under another :class:`room_scene.Layout`:
+other dimensions, no window, several lamps, conductor probes, one locked-off camera, an estimated
+wall no view sees. Their truth.json adds fields (the room's keeps exactly its own): ``variant``,
+``layout``, ``room.lamps``, ``unobserved_clusters``, ``sun_patch_conditions``,
+``uncaptured_sun_conditions``; per probe ``reflectance_model`` (mirror or conductor: eta, k and a
+reflectance table against the incidence angle), ``reflectance_authored``, ``outline_radius_px``;
+per condition ``sun`` (the HDRI's brightest texel's direction, the triangles it lights directly,
+whether the probe sees it) and ``distant_radiance``; per material ``view_pixel_count``,
+``probe_pixel_count``, ``seen_by_views`` and, for estimated clusters, ``expected_status``.
+
 Modules: :mod:`room_scene` (the scene model and its Mitsuba view), :mod:`room_truth` (ray-traced
-truth and truth.json), :mod:`room_usd` (the layers); this module orchestrates.
+truth and truth.json), :mod:`room_usd` (the layers), :mod:`family` (the variants' layouts); this
+module orchestrates.
 """
 
 from __future__ import annotations

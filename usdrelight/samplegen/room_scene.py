@@ -1,8 +1,11 @@
-"""The synthetic room's scene model: constants, meshes, lighting conditions, placements.
+"""The synthetic room's scene model: constants, layout, meshes, lighting conditions, placements.
 
 Renderer-free numpy arrays (metres, Y up) that USD (:mod:`room_usd`) and Mitsuba (the last section
-here, :func:`mitsuba_scene_dict`) both consume unchanged. Placements are the only part that depends
-on the seed.
+here, :func:`mitsuba_scene_dict`) both consume unchanged. A :class:`Layout` holds everything a room
+is made of (dimensions, window, box, lamps, conditions, probe framing, camera rules); the module
+constants are the committed sample's, gathered in :data:`ROOM_LAYOUT`, the default of every
+function here. :mod:`usdrelight.samplegen.family` draws the other variants' layouts. Placements are
+the only part that depends on the seed within a layout.
 """
 
 from __future__ import annotations
@@ -22,28 +25,36 @@ from usdrelight.samplegen import raytrace
 # Constants of the scene (metres, Y up)
 # =============================================================================================
 
+#: The sample room's inner box (metres): 4 m wide (x), 3 m high (y), 3.5 m deep (z), paper section 5.3.1's size.
 ROOM_MIN = np.array([-2.0, 0.0, -1.75])
 ROOM_MAX = np.array([2.0, 3.0, 1.75])
-#: Window in the front wall (z = ROOM_MAX.z): x range, y range.
+#: Window in the front wall (z = ROOM_MAX.z): x range, y range (the sky it shows is the distant light).
 WINDOW_X = (-0.75, 0.75)
 WINDOW_Y = (1.0, 2.0)
+#: The white box on the floor (metres): an estimated object that shadows and is seen from several sides.
 BOX_MIN = np.array([-1.2, 0.0, -1.0])
 BOX_MAX = np.array([-0.6, 0.6, -0.4])
+#: The ceiling lamp: x and z ranges and height (metres), 1 cm under the ceiling so it does not coincide with it.
 CEILING_LIGHT_X = (-0.4, 0.4)
 CEILING_LIGHT_Z = (-0.25, 0.25)
 CEILING_LIGHT_Y = 2.99
 #: Target edge length of the triangulation of walls, floor and ceiling.
 CELL_SIZE = 0.5
 
+#: Probe sphere radius (metres): a 10 cm ball, as the paper's.
 SPHERE_RADIUS = 0.05
+#: The sample's ideal mirror reflectance (all channels, every angle), authored on its probes.
 SPHERE_REFLECTANCE = 0.9
+#: Path length of the renders: enough bounces for a closed diffuse room to converge.
 MAX_DEPTH = 8
 #: Correspondences are picked inside this fraction of the sphere's radius (grazing reflections
 #: near the rim are ill-conditioned).
 CORRESPONDENCE_MAX_IMPACT = 0.9
+#: Clicked correspondences per probe before the rim cut (>= 20 survive: calibration needs >= 6).
 CORRESPONDENCE_COUNT = 32
 #: Distances from the sphere centre to the nearest room surface (metres).
 SPHERE_SURFACE_DISTANCE = (0.3, 0.6)
+#: Probe camera to sphere centre distance range (metres): a telephoto shot from across a small room.
 PROBE_CAMERA_DISTANCE = (0.6, 1.4)
 #: Sphere outline height as a fraction of the probe image height.
 PROBE_FILL = (0.62, 0.72)
@@ -54,9 +65,12 @@ PROBE_OUTLINE_EXTENT = 0.9
 VIEW_FOCAL_LENGTH = 20.0
 VIEW_APERTURE = (36.0, 27.0)
 PROBE_APERTURE = 24.0
+#: Near and far clipping of the authored cameras (metres), around any room of the family.
 CLIPPING_RANGE = (0.01, 100.0)
 
+#: Environment variable naming the folder of the HDRIs (default: samples/hdri).
 HDRI_DIR_ENV = "USDRELIGHT_HDRI_DIR"
+#: Version of truth.json's format: fields are only ever added (readers ignore what they do not know).
 TRUTH_FORMAT_VERSION = 1
 
 
