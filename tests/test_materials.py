@@ -69,7 +69,7 @@ def test_light_the_probe_never_captured_is_told_from_noise_by_the_other_views():
     three views show every triangle) with 4 % log-normal noise; in the second condition a sun patch
     the probe did not see adds 1.5x to 5x the light of 30 of them, and 10 triangles seen only by that
     view read 1.3 (impossible). Unexplained exactly where the patch is (no false alarm beyond the 3
-    sigma rate) and the spread measured from the capture's own pairs, near 4 % x sqrt(2)."""
+    sigma rate) and sigma measured from the capture's own pairs, near 4 %."""
     rng = np.random.default_rng(4)
     views, triangles = 3, 210
     estimates = np.full((views, triangles, 3), 0.6) * np.exp(rng.normal(0.0, 0.04, (views, triangles, 1)))
@@ -79,14 +79,27 @@ def test_light_the_probe_never_captured_is_told_from_noise_by_the_other_views():
     sunlit[1, :30] = True
     estimates[1, :30] *= rng.uniform(1.5, 5.0, (30, 1))
     estimates[1, 200:] = 1.3
-    explained, spread = explained_estimates(estimates, candidates)
-    assert 0.04 < spread < 0.09  # √2 · 4 % ≈ 0.057, measured from the triangles seen twice
+    explained, sigma = explained_estimates(estimates, candidates)
+    assert 0.03 < sigma < 0.05, sigma
     assert not explained[1, :30].any() and not explained[1, 200:].any()
     false_alarms = (candidates & ~sunlit & ~explained)[:, :200].sum()
-    assert false_alarms <= 0.01 * 3 * 170, false_alarms
+    assert false_alarms <= 0.02 * 3 * 170, false_alarms
+    # a whole lighting off (a lamp its probe did not resolve: every estimate of view 2 doubled) is
+    # unexplained everywhere, and does not inflate sigma
+    shifted = estimates.copy()
+    shifted[2] *= 2.0
+    explained, sigma = explained_estimates(shifted, candidates)
+    assert 0.03 < sigma < 0.05 and not explained[2, :200].any() and explained[0, 30:200].mean() > 0.95
+    # a view whose light was mostly guessed (x = 0.5: five times x0) flags no other view 30 % above it
+    guessed = np.zeros((views, triangles))
+    guessed[0] = 0.5
+    low = estimates.copy()
+    low[0] *= 0.77
+    assert explained_estimates(low, candidates, guessed)[0][1:, 30:200].mean() > 0.95
+    assert explained_estimates(low, candidates)[0][1:, 30:200].mean() < 0.2
     # alone and possible, a triangle is explained: the floor of the tolerance is MIN_LOG_SPREAD
     single = np.full((1, 2, 3), 0.95)
-    single[0, 1] = np.exp(OUTLIER_SIGMAS * MIN_LOG_SPREAD / np.sqrt(2)) * 1.01
+    single[0, 1] = np.exp(OUTLIER_SIGMAS * MIN_LOG_SPREAD) * 1.01
     assert explained_estimates(single, np.ones((1, 2), bool))[0].tolist() == [[True, False]]
 
 
@@ -99,7 +112,7 @@ def test_a_triangle_is_estimated_from_a_view_that_explains_it_and_ties_go_to_the
     assert choose_views(counts, extrapolated, explained).tolist() == [1, 2, 1, -1]
     clusters = {"seen": np.array([0, 1]), "sunlit": np.array([2, 3]), "hidden": np.array([4])}
     status = cluster_status(clusters, np.array([True, True, False, False, False]),
-                            np.array([True, True, True, True, False]), np.array([False, False, True, True, False]))
+                            np.array([True, True, True, True, False]))
     assert status == {"seen": "estimated", "sunlit": "unexplained", "hidden": "unobserved"}
 
 

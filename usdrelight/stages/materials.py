@@ -198,14 +198,22 @@ def run(context: StageContext) -> StageReport:
         context.progress(f"initial estimate (eq. 2) of {triangles.size} triangles seen by {observation['view'].path}")
         per_view[index, triangles] = _initial_estimate(context, scene, observation, triangles)
         per_view_extrapolated[index, triangles] = observation["extrapolated"][triangles]
-    explained, spread = explained_estimates(per_view, candidates)
+    explained, spread = explained_estimates(per_view, candidates, per_view_extrapolated)
     assignment = choose_views(counts, per_view_extrapolated, explained)
     for index, observation in enumerate(observations):
         # triangles this view shows lit by light its probe never captured: rendered as what the view
         # measured (emitters) in this view's renders, never estimated from it
         observation["unexplained"] = np.flatnonzero(candidates[index] & ~explained[index])
-    unexplained = candidates.any(axis=0) & ~explained.any(axis=0)
     report.figures["explained_spread"] = spread
+    report.figures["views"] = {
+        observation["view"].path: {
+            "candidates": int(candidates[index].sum()), "explained": int(explained[index].sum()),
+            "estimated": int(np.sum(assignment == index)),
+            "median_estimate": np.nanmedian(per_view[index, candidates[index]], axis=0).tolist()
+            if candidates[index].any() else None,
+            "median_guessed_share": float(np.median(per_view_extrapolated[index, candidates[index]]))
+            if candidates[index].any() else None}
+        for index, observation in enumerate(observations)}
     for index, observation in enumerate(observations):
         lost = observation["unexplained"]
         if lost.size:
@@ -253,7 +261,7 @@ def run(context: StageContext) -> StageReport:
 
     patterned = pattern_variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
-    status = cluster_status(clusters, np.isfinite(albedo).all(axis=1), candidates.any(axis=0), unexplained)
+    status = cluster_status(clusters, np.isfinite(albedo).all(axis=1), candidates.any(axis=0))
     report.figures["cluster_status"] = status
     for name, triangles in clusters.items():
         usable = triangles[np.all(np.isfinite(albedo[triangles]), axis=1)]
@@ -691,15 +699,6 @@ def unusable_observations(observations: list[dict], clusters: dict, assignment: 
     return found
 
 
-#: Robust spread (1.4826 MAD) of the log ratio of two views' eq. 2 estimates of one triangle below
-#: which the estimates are not told apart: the floor of :func:`explained_estimates`' tolerance
-#: where few triangles are seen twice (eq. 2's hemisphere sampling alone is a few % per triangle).
-MIN_LOG_SPREAD = 0.03
-#: Pairs of estimates needed to measure that spread from the capture itself; with fewer the floor
-#: above is the spread.
-MIN_SPREAD_PAIRS = 8
-
-
 #: Why a cluster is not estimated, and what to do (the report's line; the Material's status).
 STATUS_REASONS = {
     tokens.ESTIMATE_STATUS_UNOBSERVED: "no input view shows it with enough usable pixels (materials.min_pixels), so "
@@ -712,11 +711,11 @@ STATUS_REASONS = {
 }
 
 
-def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray, unexplained: np.ndarray) -> dict:
+def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray) -> dict:
     """{cluster: status}: ``estimated`` when some triangle of it has an estimate (``estimated`` (T,)
     bool), else ``unobserved`` when no view shows any of its triangles (``shown`` (T,) bool: some view
-    has enough usable pixels of it), else ``unexplained`` (``unexplained`` (T,) bool, or no estimate
-    for want of known light)."""
+    has enough usable pixels of it), else ``unexplained`` (every view that shows it shows light its
+    probe did not capture, :func:`explained_estimates`, or too little of its light is known)."""
     status = {}
     for name, triangles in clusters.items():
         if estimated[triangles].any():
@@ -728,43 +727,67 @@ def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray, une
     return status
 
 
-def explained_estimates(estimates: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, float]:
+#: Robust standard deviation (1.4826 MAD) of one eq. 2 estimate's log below which estimates are not
+#: told apart: the floor of :func:`explained_estimates`' tolerance, and its value where too few
+#: triangles are seen twice to measure it (eq. 2's hemisphere sampling alone is a few % per triangle).
+MIN_LOG_SPREAD = 0.02
+#: Pairs of estimates needed to measure that spread from the capture itself.
+MIN_SPREAD_PAIRS = 8
+
+
+def explained_estimates(estimates: np.ndarray, candidates: np.ndarray,
+                        extrapolated: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """Which views' eq. 2 estimates a triangle's captured light explains.
 
-    Light the capture never measured (a sun patch the probe did not see, a lamp behind it) adds
-    to a triangle's radiance L_r and not to the irradiance E gathered from the probe and the view,
-    so it can only make eq. 2's ρ = π L_r / E too *high*. Two tests follow, both on the log of the
-    estimate, whose error is relative:
+    Light the capture never measured (a sun patch the probe did not see, a lamp it did not
+    resolve) adds to a triangle's radiance L_r and not to the irradiance E gathered from the probe
+    and the view, so it can only make eq. 2's ρ = π L_r / E too *high*. Both tests are on the log
+    of the estimate, whose error is relative, with the error model of the coherence weights
+    (:func:`_weights`): σ_vt = σ √(1 + (x_vt / x₀)²), x_vt the share of the triangle's light that
+    view v's probe did not see (guessed):
 
-    * across views: a triangle seen by several views has one albedo; an estimate more than
-      :data:`OUTLIER_SIGMAS` robust standard deviations above the triangle's lowest one is
-      unexplained. The standard deviation is that of the log ratio of two views' estimates,
-      measured over every triangle seen twice (1.4826 × the median of |log ρ_v − log ρ_min|), at
-      least :data:`MIN_LOG_SPREAD`: the capture calibrates its own noise;
-    * the physical bound: an albedo above 1 in any channel by more than the same number of
-      single-estimate standard deviations (the pair's over √2) is impossible for a passive surface.
+    * across views: a triangle has one albedo; view v's estimate is unexplained when it lies more
+      than :data:`OUTLIER_SIGMAS` · √(σ_vt² + σ_wt²) above another view w's;
+    * the physical bound: an albedo above 1 in any channel by more than :data:`OUTLIER_SIGMAS` σ_vt
+      is impossible for a passive surface.
+
+    σ is measured from the capture: for every pair of views, the log ratios of their estimates of
+    the triangles both show, less the pair's median (a whole lighting may be off: a lamp its probe
+    did not resolve shifts every estimate of that view), pooled, 1.4826 × their median absolute
+    value / √2 -- at least :data:`MIN_LOG_SPREAD`.
 
     estimates : (V, T, 3) eq. 2 albedo per view and triangle (NaN: none)
     candidates : (V, T) bool, the views that show each triangle with enough usable pixels
-    returns : explained (V, T) bool (a candidate with a finite estimate that passes both tests), and
-        the log-ratio spread used
+    extrapolated : (V, T) guessed share x_vt (default 0)
+    returns : explained (V, T) bool (a candidate with a finite estimate that passes both tests), and σ
     """
     estimates = np.asarray(estimates, dtype=np.float64)
+    views = estimates.shape[0]
     finite = candidates & np.all(np.isfinite(estimates), axis=2) & np.all(estimates > 0, axis=2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_luminance = np.where(finite, np.log(np.where(finite, estimates @ LUMINANCE, 1.0)), np.inf)
-        lowest = log_luminance.min(axis=0)  # (T,) inf where no estimate
-        above = np.where(finite, log_luminance - lowest[None], np.nan)
-    seen_twice = finite.sum(axis=0) >= 2
-    pairs = above[:, seen_twice][finite[:, seen_twice] & (above[:, seen_twice] > 0)]
-    spread = MIN_LOG_SPREAD
-    if pairs.size >= MIN_SPREAD_PAIRS:
-        spread = max(MIN_LOG_SPREAD, 1.4826 * float(np.median(pairs)))
-    with np.errstate(invalid="ignore"):
-        consistent = above <= OUTLIER_SIGMAS * spread
-        possible = np.log(np.where(finite[..., None], estimates, 1.0)).max(axis=2) <= \
-            OUTLIER_SIGMAS * spread / np.sqrt(2.0)
-    return finite & consistent & possible, float(spread)
+    log_luminance = np.log(np.where(finite, estimates @ LUMINANCE, 1.0))
+    deviations = []
+    for v in range(views):
+        for w in range(v + 1, views):
+            both = finite[v] & finite[w]
+            if both.sum() >= 2:
+                ratio = log_luminance[v, both] - log_luminance[w, both]
+                deviations.append(np.abs(ratio - np.median(ratio)))
+    deviations = np.concatenate(deviations) if deviations else np.zeros(0)
+    sigma = MIN_LOG_SPREAD
+    if deviations.size >= MIN_SPREAD_PAIRS:
+        sigma = max(MIN_LOG_SPREAD, 1.4826 * float(np.median(deviations)) / np.sqrt(2.0))
+    guessed = np.zeros(finite.shape) if extrapolated is None else np.clip(
+        np.nan_to_num(np.asarray(extrapolated, dtype=np.float64), nan=1.0), 0.0, 1.0)
+    variance = sigma**2 * (1.0 + (guessed / EXTRAPOLATED_SHARE_SCALE) ** 2)  # (V, T)
+    consistent = finite.copy()
+    for w in range(views):
+        excess = log_luminance - log_luminance[w][None]
+        too_high = finite & finite[w][None] & (excess > OUTLIER_SIGMAS * np.sqrt(variance + variance[w][None]))
+        consistent &= ~too_high
+    with np.errstate(divide="ignore"):
+        brightest = np.log(np.where(finite[..., None], estimates, 1.0)).max(axis=2)
+    possible = brightest <= OUTLIER_SIGMAS * np.sqrt(variance)
+    return finite & consistent & possible, float(sigma)
 
 
 def choose_views(counts: np.ndarray, extrapolated: np.ndarray, explained: np.ndarray) -> np.ndarray:
