@@ -107,16 +107,7 @@ def texel_world_sizes(scene: SceneMesh, sphere_center: np.ndarray, outline_radiu
 
 def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: ViewImage | None, *,
                 texel_scale: float = 1.0) -> Backprojection:
-    corners = scene.triangle_vertices
-    edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2)
-    sizes = atlas_layout.cell_sizes(edges, texel_world_sizes(scene, probe.sphere_center, probe.outline_radius, texel_scale))
-    atlas = atlas_layout.pack(sizes)
-    texel_index = np.flatnonzero(atlas.texel_triangle.ravel() >= 0)
-    triangle = atlas.texel_triangle.ravel()[texel_index]
-    uv = atlas.texel_barycentric.reshape(-1, 2)[texel_index]
-    points = (corners[triangle, 0] * (1.0 - uv[:, :1] - uv[:, 1:]) + corners[triangle, 1] * uv[:, :1]
-              + corners[triangle, 2] * uv[:, 1:])
-
+    atlas, texel_index, triangle, points = _texel_points(scene, probe, texel_scale)
     values = np.zeros((texel_index.size, 3), dtype=np.float32)
     source = np.zeros(texel_index.size, dtype=np.uint8)
     remaining = np.arange(texel_index.size)
@@ -146,6 +137,61 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
                                            triangle_radiance, grow=view is not None)
     return Backprojection(atlas, radiance, source_image.reshape(atlas.height, atlas.width), triangle_radiance,
                           triangle_source, float(known.mean()) if known.size else 0.0, filled, filled_valid)
+
+
+def _texel_points(scene: SceneMesh, probe: ProbeView, texel_scale: float
+                  ) -> tuple[atlas_layout.Atlas, np.ndarray, np.ndarray, np.ndarray]:
+    """The probe's atlas and its texels: flat texel ids (n,), their triangles (n,) and world points (n, 3)."""
+    corners = scene.triangle_vertices
+    edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2)
+    sizes = atlas_layout.cell_sizes(edges, texel_world_sizes(scene, probe.sphere_center, probe.outline_radius, texel_scale))
+    atlas = atlas_layout.pack(sizes)
+    texel_index = np.flatnonzero(atlas.texel_triangle.ravel() >= 0)
+    triangle = atlas.texel_triangle.ravel()[texel_index]
+    uv = atlas.texel_barycentric.reshape(-1, 2)[texel_index]
+    points = (corners[triangle, 0] * (1.0 - uv[:, :1] - uv[:, 1:]) + corners[triangle, 1] * uv[:, :1]
+              + corners[triangle, 2] * uv[:, 1:])
+    return atlas, texel_index, triangle, points
+
+
+@dataclass
+class PairedSamples:
+    """The scene points that both a probe and its input view see, each read from both photos.
+
+    points : (n, 3) float64 world, the atlas texels' points (all of them)
+    probe_radiance : (n, 3) float32, the probe photo as given (``ProbeView.radiance``), bilinear
+    view_radiance : (n, 3) float32, the view's radiance, bilinear
+    reflection_points : (n, 3) float64 world, the point on the sphere that reflects each point
+        into the probe camera (Alhazen; NaN where none)
+    valid : (n,) bool, both photos see the point unblocked and read it from four taps that are all
+        valid (not saturated, finite) and none mixed (:func:`mixed_pixels`)
+    """
+
+    points: np.ndarray
+    probe_radiance: np.ndarray
+    view_radiance: np.ndarray
+    reflection_points: np.ndarray
+    valid: np.ndarray
+
+
+def paired_samples(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: ViewImage, *,
+                   texel_scale: float = 1.0) -> PairedSamples:
+    """Each atlas texel (the layout :func:`backproject` uses) as the probe and the view see it.
+
+    The same look-ups as :func:`backproject` (Alhazen and the reflected segment's occlusion for the
+    probe, the straight segment for the view, the mixed pixels of both), but stricter: a sample
+    counts only where both see it and all four bilinear taps of each are clean, so that it is one
+    surface's radiance in both photos (the probe reflectance's measurement, optics/probe_reflectance.py).
+    """
+    _, _, _, points = _texel_points(scene, probe, texel_scale)
+    reflection, probe_pixels, probe_seen = _probe_lookup(caster, probe, points)
+    view_pixels, view_seen = _view_lookup(caster, view, points)
+    probe_values, probe_clean = bilinear_sample(probe.radiance, np.where(probe_seen[:, None], probe_pixels, np.nan),
+                                                probe.valid & ~_probe_mixed(caster, probe))
+    view_values, view_clean = bilinear_sample(view.radiance, np.where(view_seen[:, None], view_pixels, np.nan),
+                                              view.valid & ~_view_mixed(caster, view))
+    return PairedSamples(points, probe_values, view_values, reflection,
+                         probe_seen & probe_clean & view_seen & view_clean)
 
 
 def atlas_values(channels, *, filled: bool = True) -> tuple[np.ndarray, np.ndarray]:
@@ -408,7 +454,10 @@ def mixed_pixels(mesh: np.ndarray, normal: np.ndarray, radius: int) -> np.ndarra
     return mixed
 
 
-def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _probe_lookup(caster: RayCaster, probe: ProbeView, points: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the probe photo shows each point: reflection points (n, 3), pixels (n, 2), seen (n,)
+    bool (a reflection point in front of the camera whose segment to the point is unblocked)."""
     reflection, valid = solve_reflection_points(points, probe.camera_center, probe.sphere_center, probe.sphere_radius)
     pixels, in_front = project_points(np.where(valid[:, None], reflection, probe.sphere_center), probe.intrinsics,
                                       probe.camera_rotation, probe.camera_center)
@@ -419,14 +468,17 @@ def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tupl
     blocked = caster.occluded(reflection[check], segment[check] / length[check, None],
                               length[check] * (1.0 - OCCLUSION_MARGIN), t_min=probe.sphere_radius * OCCLUSION_MARGIN)
     valid[check[blocked]] = False
-    mixed = mixed_pixels(*pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
-                                         probe.camera_center, (probe.sphere_center, probe.sphere_radius)),
-                         MIXED_PIXEL_RADIUS)
-    values, sampled = _sample_without(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid, mixed)
-    return valid & sampled, values
+    return reflection, pixels, valid
 
 
-def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _probe_mixed(caster: RayCaster, probe: ProbeView) -> np.ndarray:
+    return mixed_pixels(*pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
+                                        probe.camera_center, (probe.sphere_center, probe.sphere_radius)),
+                        MIXED_PIXEL_RADIUS)
+
+
+def _view_lookup(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where the view shows each point: pixels (n, 2), visible (n,) bool (in front, unblocked)."""
     pixels, in_front = project_points(points, view.intrinsics, view.camera_rotation, view.camera_center)
     segment = points - view.camera_center
     length = np.linalg.norm(segment, axis=1)
@@ -435,9 +487,25 @@ def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[
                               length[check] * (1.0 - OCCLUSION_MARGIN))
     visible = in_front.copy()
     visible[check[blocked]] = False
-    mixed = mixed_pixels(*pixel_surfaces(caster, view.valid.shape, view.intrinsics, view.camera_rotation,
-                                         view.camera_center), MIXED_PIXEL_RADIUS)
-    values, sampled = _sample_without(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid, mixed)
+    return pixels, visible
+
+
+def _view_mixed(caster: RayCaster, view: ViewImage) -> np.ndarray:
+    return mixed_pixels(*pixel_surfaces(caster, view.valid.shape, view.intrinsics, view.camera_rotation,
+                                        view.camera_center), MIXED_PIXEL_RADIUS)
+
+
+def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    _, pixels, valid = _probe_lookup(caster, probe, points)
+    values, sampled = _sample_without(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid,
+                                      _probe_mixed(caster, probe))
+    return valid & sampled, values
+
+
+def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pixels, visible = _view_lookup(caster, view, points)
+    values, sampled = _sample_without(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid,
+                                      _view_mixed(caster, view))
     return visible & sampled, values
 
 

@@ -15,12 +15,13 @@ Model (exact, unpolarised, from air onto a conductor of complex index of refract
 
 per colour channel (:func:`conductor_fresnel`). F(0) = ((η − 1)² + κ²) / ((η + 1)² + κ²), F(90°) = 1.
 
-Parametrisation of the fit: over the angles a capture measures (mostly 10-75°) many (η, κ) pairs
-give the same curve, so η and κ are not fitted directly but through Gulbrandsen's reflectivity r
-= F(0) and edge tint g, both in [0, 1] (O. Gulbrandsen, "Artist Friendly Metallic Fresnel",
-JCGT 3(4), 2014; :func:`gulbrandsen_ior`): a one-to-one, well-scaled map onto (η, κ) whose
-curve is still the exact formula above. r is what the data fix; g shapes the rise towards the
-rim, which few usable samples reach (a probe pixel there mixes surfaces: they are left out).
+Parametrisation of the fit: below the rim many (η, κ) pairs give nearly the same curve, so η and
+κ are not fitted directly but through Gulbrandsen's reflectivity r = F(0) and edge tint g, both in
+[0, 1] (O. Gulbrandsen, "Artist Friendly Metallic Fresnel", JCGT 3(4), 2014;
+:func:`gulbrandsen_ior`): a one-to-one, well-scaled map onto the conductors with
+η ≥ (1 − r) / (1 + r) (chromium, steel, tungsten, aluminium, silver), whose curve is still the
+exact formula above. r is what the data fix; g shapes the rise towards the rim, which few usable
+samples reach (a probe pixel there spans a long strip of the scene and mixes surfaces).
 
 Measurement (:func:`ratio_bins`, :func:`fit_conductor_fresnel`): a diffuse surface point seen by
 both the probe and the input view of the same lighting has one radiance L; the probe pixel reads
@@ -386,3 +387,36 @@ def fit_conductor_fresnel(bins: AngleBins) -> FresnelFit | None:
     return FresnelFit(eta=eta, kappa=kappa, reflectivity=reflectivity, edge_tint=edge_tint, rms=rms,
                       sample_count=int(counts.min()), angle_range_degrees=np.array([fitted.min(), fitted.max()]),
                       bins=bins)
+
+
+#: Two fitted curves are taken for the same ball when they agree within this (max over channels and
+#: over 0° to :data:`AGREEMENT_MAX_DEGREES`): above a single probe's estimation noise, well below the
+#: gap between a chromium and a steel ball (0.1-0.25 at normal incidence).
+SAME_BALL_TOLERANCE = 0.05
+#: Curves are compared up to this incidence angle (degrees): the range every probe measures well;
+#: beyond it each fit is mostly the model's extrapolation towards 1 at the rim.
+AGREEMENT_MAX_DEGREES = 70.0
+
+
+def largest_agreeing_group(fits: list[FresnelFit], weights: np.ndarray | None = None, *,
+                           tolerance: float = SAME_BALL_TOLERANCE) -> np.ndarray:
+    """The fits that describe one ball: the largest set agreeing with one of them.
+
+    For each fit i, the fits whose curves lie within ``tolerance`` of i's over 0° to
+    :data:`AGREEMENT_MAX_DEGREES` (max over channels; i included); the largest such set wins, ties
+    broken by the total of ``weights`` (e.g. sample counts; default 1 each). Several balls in one
+    capture (a chromium and a steel probe) give several sets: the majority is returned. With two
+    disagreeing fits the heavier one alone wins.
+    fits : p fitted curves; weights : (p,) float or None
+    returns : (k,) int64 sorted indices into ``fits`` (empty when ``fits`` is)
+    """
+    if not fits:
+        return np.zeros(0, dtype=np.int64)
+    cosine = np.cos(np.radians(np.linspace(0.0, AGREEMENT_MAX_DEGREES, 36)))
+    curves = np.stack([fit.reflectance(cosine) for fit in fits])  # (p, a, 3)
+    distance = np.abs(curves[:, None] - curves[None, :]).max(axis=(2, 3))  # (p, p)
+    agree = distance <= tolerance
+    weights = np.ones(len(fits)) if weights is None else np.asarray(weights, dtype=np.float64)
+    size, mass = agree.sum(axis=1), agree @ weights
+    best = np.lexsort((-mass, -size))[0]
+    return np.flatnonzero(agree[best])

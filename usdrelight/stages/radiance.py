@@ -12,6 +12,26 @@ geometry/backprojection.py do the work):
   replace), each bound to a preview material that shows the radiance as emission, so usdview shows
   what each probe saw on the set (and later stages use it as textured emitters).
 
+The sphere's reflectance (optics/probe_reflectance.py) is divided out of each probe photo first:
+``relight:reflectance`` where authored (one constant per channel, at every angle, as the user said),
+else a conductor Fresnel curve F(θ_i) fitted to the surfaces both the probe and its input view see,
+each probe pixel divided by F at its own incidence angle θ_i. Which fit a probe takes
+(``relight:radiance:reflectanceSource``):
+
+* a capture probe with an input view and enough usable samples: its own (``estimated``; probes may
+  be different balls, and each one's ratio also absorbs its photo's exposure relative to its view);
+* a relighting probe (its input view is the comparison photograph I_r and must not be used), or a
+  capture probe with too few usable samples: one fit to the samples of the capture probes pooled
+  (``pooled``: the same physical ball is assumed). The pool holds the capture probes whose own
+  curves agree (probe_reflectance.largest_agreeing_group: a capture with a chromium and a steel
+  ball pools the majority's, and says so in a warning); where no capture probe has enough samples
+  alone, all of them;
+* nothing to fit: 1, an ideal mirror, with a warning naming the probe (``assumed``).
+
+Each probe's own fit and the pooled one are reported (one report line each); the one applied is
+authored on the probe (``relight:radiance:reflectance*``) with a plot of the measured ratios and
+the curve.
+
 Lat-long resolution ("auto"): a probe whose outline has radius r pixels resolves about 2 / r rad
 (see backprojection.py); a lat-long map with that resolution at the equator has W = π r columns,
 rounded up to a power of two and clamped to [64, 4096]: finer maps would only interpolate.
@@ -20,18 +40,22 @@ rounded up to a power of two and clamped to [64, 4096]: finer maps would only in
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import StageOrderError
-from usdrelight.geometry.backprojection import FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject
+from usdrelight.geometry.backprojection import (FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject,
+                                               paired_samples)
 from usdrelight.geometry.probe_registration import LatlongMaps, ProbeView, register_probe
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images import preview
+from usdrelight.images import draw, ldr, preview
 from usdrelight.images.exr import write_exr
 from usdrelight.images.io import read_image
+from usdrelight.optics import probe_reflectance
+from usdrelight.optics.probe_reflectance import FresnelFit
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import CalibratedProbe, ProbeData, read_calibration
@@ -59,13 +83,21 @@ def run(context: StageContext) -> StageReport:
     views = {view.path: view for view in capture.views}
     context.progress(f"{scene.triangle_count} triangles, ray casting with {caster.backend}")
     results = []
-    for index, probe in enumerate(capture.probes):
-        calibration = read_calibration(context.stage, probe)
-        if calibration is None:
+    calibrations = {}
+    for probe in capture.probes:
+        calibrations[probe.path] = read_calibration(context.stage, probe)
+        if calibrations[probe.path] is None:
             raise StageOrderError("probe is not calibrated", where=probe.path,
                                   fix="run 'usdrelight process --stages calibrate,radiance'")
+    reflectances, pooled, members = _probe_reflectances(context, capture.probes, scene, caster, calibrations, views)
+    if pooled is not None:
+        report.lines.append(f"probe reflectance pooled over {', '.join(members)}: {_describe_fit(pooled)}")
+        report.figures["pooled_reflectance"] = {**_fit_figures(pooled), "probes": members}
+    for index, probe in enumerate(capture.probes):
+        calibration = calibrations[probe.path]
         context.progress(f"probe {index + 1}/{len(capture.probes)} {probe.path}")
-        probe_view, masked_fraction = _probe_view(probe, calibration)
+        reflectance = reflectances[probe.path]
+        probe_view, masked_fraction = _probe_view(probe, calibration, reflectance)
         width = _latlong_width(context.parameters["latlong_width"], probe_view.outline_radius)
         started = time.perf_counter()
         maps = register_probe(caster, scene.face_normals, probe_view, width, width // 2, up_axis=capture.up_axis)
@@ -80,6 +112,7 @@ def run(context: StageContext) -> StageReport:
         started = time.perf_counter()
         projected = backproject(scene, caster, probe_view, view, texel_scale=float(context.parameters["texel_scale"]))
         backprojection_seconds = time.perf_counter() - started
+        report.previews += _author_reflectance(context, probe, reflectance)
         report.previews += _author_maps(context, probe, maps, masked_fraction, inside)
         report.previews += _author_atlas(context, probe, projected)
         results.append((probe, projected))
@@ -88,12 +121,14 @@ def run(context: StageContext) -> StageReport:
             f"(distant {maps.distant.mean():.1%}, occluded {maps.occluded.mean():.1%}), "
             f"median distortion {_finite_median(maps.distortion):.3g}, "
             f"atlas {projected.atlas.width}x{projected.atlas.height} known {projected.known_fraction:.1%}; "
-            f"registration {registration_seconds:.2f} s, back-projection {backprojection_seconds:.2f} s")
+            f"registration {registration_seconds:.2f} s, back-projection {backprojection_seconds:.2f} s; "
+            f"{reflectance.describe()}")
         report.figures[probe.path] = {
             "latlong_size": [width, width // 2], "valid_fraction": float(maps.valid.mean()),
             "distant_fraction": float(maps.distant.mean()), "masked_photo_fraction": masked_fraction,
             "known_texel_fraction": projected.known_fraction,
             "registration_seconds": registration_seconds, "backprojection_seconds": backprojection_seconds,
+            "reflectance": reflectance.figures(),
         }
     _author_proxies(context, scene, results)
     return report
@@ -115,10 +150,23 @@ def _latlong_width(requested: int, outline_radius: float) -> int:
     return int(np.clip(width, MIN_LATLONG_WIDTH, MAX_LATLONG_WIDTH))
 
 
-def _probe_view(probe: ProbeData, calibration: CalibratedProbe) -> tuple[ProbeView, float]:
+def _probe_view(probe: ProbeData, calibration: CalibratedProbe, reflectance: ProbeReflectance | None = None, *,
+                raw: bool = False) -> tuple[ProbeView, float]:
+    """The probe photo as a ProbeView, divided by ``reflectance`` (None: the probe's
+    relight:reflectance value, authored or the schema's fallback; ``raw``: by nothing)."""
     image = read_image(probe.image, probe.color_space)
-    radiance = image.rgb / probe.reflectance.astype(np.float32)
     intrinsics = probe.intrinsics
+    if raw:
+        radiance = image.rgb
+    elif reflectance is None:
+        radiance = image.rgb / probe.reflectance.astype(np.float32)
+    elif reflectance.fit is None:  # authored or assumed: one constant per channel
+        radiance = image.rgb / reflectance.constant.astype(np.float32)
+    else:
+        cosine = probe_reflectance.incidence_cosine_image(intrinsics, calibration.camera_rotation,
+                                                          calibration.camera_center, calibration.sphere_center,
+                                                          probe.sphere_radius)
+        radiance = probe_reflectance.divide_reflectance(image.rgb, cosine, reflectance.fit)
     center, radius = calibration.sphere_center_pixel, calibration.sphere_radius_pixels
     if center is None or radius is None:  # calibrate always authors them; keep a sane fallback
         from usdrelight.optics.camera import project_points
@@ -161,6 +209,201 @@ def _check_sphere_center(context: StageContext, probe: ProbeData, scene: SceneMe
         maps.radiance[:] = 0.0
         return False
     return True
+
+
+# ------------------------------------------------------------------------------------------------
+# the sphere's reflectance (optics/probe_reflectance.py; the module docstring says which probe takes which)
+# ------------------------------------------------------------------------------------------------
+
+@dataclass
+class ProbeReflectance:
+    """What is divided out of one probe photo, and where it comes from.
+
+    source : tokens.REFLECTANCE_SOURCE_* (authored | estimated | pooled | assumed)
+    constant : (3,) float64, the per-channel constant (authored or assumed); None where fitted
+    fit : the conductor Fresnel curve applied (estimated or pooled); None where constant
+    """
+
+    source: str
+    constant: np.ndarray | None = None
+    fit: FresnelFit | None = None
+
+    @property
+    def normal_reflectance(self) -> np.ndarray:
+        """(3,) float64: F(0°) per channel (the constant where constant)."""
+        return self.constant if self.fit is None else self.fit.reflectivity
+
+    def describe(self) -> str:
+        if self.fit is None:
+            return f"reflectance {self.source} {_rgb(self.constant)}"
+        return f"reflectance {self.source}: {_describe_fit(self.fit)}"
+
+    def figures(self) -> dict:
+        figures = {"source": self.source, "normal_reflectance": self.normal_reflectance.tolist()}
+        if self.fit is not None:
+            figures.update(_fit_figures(self.fit))
+        return figures
+
+
+def _rgb(values) -> str:
+    return "(" + ", ".join(f"{v:.3f}" for v in np.asarray(values, dtype=np.float64)) + ")"
+
+
+#: Incidence angles (degrees) at which a fit's curve is reported: normal incidence, two typical
+#: mid-sphere angles and the edge of what most captures measure.
+REPORTED_ANGLES = (0.0, 45.0, 70.0)
+
+
+def _describe_fit(fit: FresnelFit) -> str:
+    values = fit.reflectance(np.cos(np.radians(REPORTED_ANGLES)))
+    curve = ", ".join(f"F({a:.0f}°) {_rgb(v)}" for a, v in zip(REPORTED_ANGLES, values))
+    return (f"conductor η {_rgb(fit.eta)} κ {_rgb(fit.kappa)}, {curve}, from {fit.sample_count} samples over "
+            f"{fit.angle_range_degrees[0]:.0f}-{fit.angle_range_degrees[1]:.0f}°, RMS {_rgb(fit.rms)} σ")
+
+
+def _fit_figures(fit: FresnelFit) -> dict:
+    return {"eta": fit.eta.tolist(), "kappa": fit.kappa.tolist(), "normal_reflectance": fit.reflectivity.tolist(),
+            "edge_tint": fit.edge_tint.tolist(), "rms": fit.rms.tolist(), "samples": fit.sample_count,
+            "angle_range_degrees": fit.angle_range_degrees.tolist()}
+
+
+@dataclass
+class _Samples:
+    """One capture probe's usable probe/view samples: cos θ_i (n,), probe and view radiance (n, 3)."""
+
+    cosine: np.ndarray
+    probe: np.ndarray
+    view: np.ndarray
+
+
+def _probe_reflectances(context: StageContext, probes: list[ProbeData], scene: SceneMesh, caster: RayCaster,
+                        calibrations: dict[str, CalibratedProbe], views: dict
+                        ) -> tuple[dict[str, ProbeReflectance], FresnelFit | None, list[str]]:
+    """Each probe's :class:`ProbeReflectance` (module docstring), the pooled fit (None: none) and
+    the probes pooled in it. With every reflectance authored nothing is measured (nor read)."""
+    result = {probe.path: ProbeReflectance(tokens.REFLECTANCE_SOURCE_AUTHORED, constant=probe.reflectance)
+              for probe in probes if probe.reflectance_authored}
+    if len(result) == len(probes):
+        return result, None, []  # every reflectance authored: nothing to measure
+    samples: dict[str, _Samples] = {}
+    for probe in probes:
+        if probe.reflectance_authored or probe.usage == tokens.USAGE_RELIGHT or views.get(probe.input_view) is None:
+            continue  # a relighting probe's view is the comparison photograph I_r: never used
+        context.progress(f"{probe.path}: measuring the sphere's reflectance against {probe.input_view}")
+        samples[probe.path] = _reflectance_samples(context, scene, caster, probe, calibrations[probe.path],
+                                                   views[probe.input_view])
+    own = {path: probe_reflectance.fit_conductor_fresnel(
+        probe_reflectance.ratio_bins(s.cosine, s.probe, s.view)) for path, s in samples.items()}
+    # the pool: the capture probes whose own curves agree (one ball; a probe of another ball stays
+    # out), or, where no probe could be fitted alone, all of them together
+    fitted = [path for path in samples if own[path] is not None]
+    members = [fitted[i] for i in probe_reflectance.largest_agreeing_group(
+        [own[path] for path in fitted], np.array([samples[path].cosine.size for path in fitted]))] if fitted \
+        else list(samples)
+    pooled = None
+    if members:
+        pooled = probe_reflectance.fit_conductor_fresnel(probe_reflectance.ratio_bins(
+            *(np.concatenate([getattr(samples[path], name) for path in members]) for name in ("cosine", "probe", "view"))))
+    others = [path for path in fitted if path not in members]
+    if others:
+        context.logger.warning(
+            "the capture probes' spheres differ: %s reflect(s) unlike %s (another ball?) and keep(s) its own fit; "
+            "the pooled reflectance, used by relighting probes and probes with too few samples, is fitted to %s "
+            "only: author %s on a relighting probe whose ball is another", ", ".join(others), ", ".join(members),
+            ", ".join(members), tokens.REFLECTANCE)
+    for probe in probes:
+        if probe.reflectance_authored:
+            continue
+        fit = own.get(probe.path)
+        if fit is not None:
+            result[probe.path] = ProbeReflectance(tokens.REFLECTANCE_SOURCE_ESTIMATED, fit=fit)
+            continue
+        why = ("a relighting probe's input view is its comparison photograph" if probe.usage == tokens.USAGE_RELIGHT
+               else "it has no input view" if probe.path not in samples
+               else f"too few usable samples ({samples[probe.path].cosine.size}) against its input view")
+        if pooled is not None:
+            result[probe.path] = ProbeReflectance(tokens.REFLECTANCE_SOURCE_POOLED, fit=pooled)
+            context.logger.info("%s: %s not authored and %s: the reflectance pooled over %s is used (the same "
+                                "sphere assumed)", probe.path, tokens.REFLECTANCE, why, ", ".join(members))
+        else:
+            result[probe.path] = ProbeReflectance(tokens.REFLECTANCE_SOURCE_ASSUMED, constant=np.ones(3))
+            context.logger.warning(
+                "%s: relight:reflectance is not authored and cannot be estimated (%s; no capture probe has enough "
+                "surfaces seen by both it and its input view): the sphere is taken as an ideal mirror (1, 1, 1), "
+                "which makes radiance and albedos too dark for a chrome ball (reflectance ~0.55-0.65); author "
+                "%s on the probe (measured, or from the ball's maker)", probe.path, why, tokens.REFLECTANCE)
+    return result, pooled, members
+
+
+def _reflectance_samples(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData,
+                         calibration: CalibratedProbe, view) -> _Samples:
+    """The raw probe photo and its input view at the surfaces both see (backprojection.paired_samples)."""
+    probe_view, _ = _probe_view(probe, calibration, raw=True)
+    paired = paired_samples(scene, caster, probe_view, _view_image(view),
+                            texel_scale=float(context.parameters["texel_scale"]))
+    cosine = probe_reflectance.incidence_cosines(paired.reflection_points, calibration.camera_center,
+                                                 calibration.sphere_center)
+    use = probe_reflectance.usable_samples(paired.probe_radiance, paired.view_radiance,
+                                           paired.valid & np.isfinite(cosine))
+    return _Samples(cosine[use], paired.probe_radiance[use].astype(np.float64),
+                    paired.view_radiance[use].astype(np.float64))
+
+
+def _author_reflectance(context: StageContext, probe: ProbeData, reflectance: ProbeReflectance) -> list:
+    prim = context.stage.GetPrimAtPath(probe.path)
+    names = Sdf.ValueTypeNames
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE, names.Color3f, custom=False).Set(
+        Gf.Vec3f(*map(float, reflectance.normal_reflectance)))
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_SOURCE, names.Token, custom=False).Set(reflectance.source)
+    fit = reflectance.fit
+    if fit is None:
+        return []
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_ETA, names.Float3, custom=False).Set(Gf.Vec3f(*map(float, fit.eta)))
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_KAPPA, names.Float3, custom=False).Set(
+        Gf.Vec3f(*map(float, fit.kappa)))
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_SAMPLES, names.Int, custom=False).Set(int(fit.sample_count))
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_ANGLE_RANGE, names.Float2, custom=False).Set(
+        Gf.Vec2f(*map(float, fit.angle_range_degrees)))
+    if not context.parameters["preview"]:
+        return []
+    path, asset = context.asset(f"{_asset_stem(probe)}_reflectance.png")
+    write_reflectance_plot(path, fit)
+    prim.CreateAttribute(tokens.RADIANCE_REFLECTANCE_PLOT, names.Asset, custom=False).Set(Sdf.AssetPath(asset))
+    return [context.asset_dir / path.name]
+
+
+#: The reflectance plot: size in pixels, margin around the axes, and its vertical range (F up to
+#: 1.2 leaves room for ratios a little above 1 near the rim).
+PLOT_SIZE, PLOT_MARGIN, PLOT_MAX = (540, 360), 24, 1.2
+#: Per channel colours (8-bit sRGB) of the plot's dots and curves.
+PLOT_COLORS = ((230, 60, 60), (60, 200, 60), (70, 110, 255))
+
+
+def write_reflectance_plot(path, fit: FresnelFit) -> None:
+    """A PNG of the fit: each bin's measured ratio (dots, per channel) and the fitted curve (lines)
+    against the incidence angle, 0-90° left to right, 0-:data:`PLOT_MAX` bottom to top, grid lines
+    every 10° and 0.2."""
+    width, height = PLOT_SIZE
+    image = np.full((height, width, 3), 24, dtype=np.uint8)
+
+    def to_pixels(angle, value):
+        x = PLOT_MARGIN + np.asarray(angle) / 90.0 * (width - 2 * PLOT_MARGIN)
+        y = height - PLOT_MARGIN - np.asarray(value) / PLOT_MAX * (height - 2 * PLOT_MARGIN)
+        return np.stack([x, y], axis=-1)
+
+    for angle in range(0, 91, 10):
+        draw.draw_polyline(image, to_pixels([angle, angle], [0.0, PLOT_MAX]), (70, 70, 70))
+    for value in np.arange(0.0, PLOT_MAX + 1e-9, 0.2):
+        draw.draw_polyline(image, to_pixels([0.0, 90.0], [value, value]), (110, 110, 110) if value in (0.0, 1.0)
+                           else (70, 70, 70))
+    angles = np.linspace(0.0, 90.0, 181)
+    curve = fit.reflectance(np.cos(np.radians(angles)))
+    usable = fit.bins.usable()
+    for c, color in enumerate(PLOT_COLORS):
+        draw.draw_polyline(image, to_pixels(angles, curve[:, c]), color)
+        dots = to_pixels(fit.bins.angle_degrees[usable[:, c]], np.minimum(fit.bins.ratio[usable[:, c], c], PLOT_MAX))
+        draw.draw_markers(image, dots, color, size=2, shape="square")
+    ldr.write_png(path, image)
 
 
 # ------------------------------------------------------------------------------------------------
