@@ -22,10 +22,10 @@ each probe pixel divided by F at its own incidence angle θ_i. Which fit a probe
   be different balls, and each one's ratio also absorbs its photo's exposure relative to its view);
 * a relighting probe (its input view is the comparison photograph I_r and must not be used), or a
   capture probe with too few usable samples: one fit to the samples of the capture probes pooled
-  (``pooled``: the same physical ball is assumed). The pool holds the capture probes whose own
-  curves agree (probe_reflectance.largest_agreeing_group: a capture with a chromium and a steel
-  ball pools the majority's, and says so in a warning); where no capture probe has enough samples
-  alone, all of them;
+  (``pooled``: the same physical ball is assumed). The pool holds those capture probes, of the
+  ones whose reflectance is not authored, whose own curves agree
+  (probe_reflectance.largest_agreeing_group: a capture with a chromium and a steel ball pools the
+  majority's, and says so in a warning); where no capture probe has enough samples alone, all;
 * nothing to fit: 1, an ideal mirror, with a warning naming the probe (``assumed``).
 
 Each probe's own fit and the pooled one are reported (one report line each); the one applied is
