@@ -69,6 +69,11 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--quick", action="store_true", help="small images, few samples (for tests)")
     sample.add_argument("--locked-off", action=argparse.BooleanOptionalAction, default=None,
                         help="one input-view camera pose for every condition (default: the variant's own)")
+    sample.add_argument("--centimetres", action="store_true",
+                        help="a stage in centimetres (metersPerUnit 0.01); the photographs do not change")
+    sample.add_argument("--z-up", action="store_true", help="a Z-up stage: the same room turned (x, y, z) -> (x, -z, y)")
+    sample.add_argument("--ldr-views", nargs="?", const="png", default=None, choices=("png", "jpeg"),
+                        help="input views as 8-bit sRGB photographs with clipped highlights (default format png)")
     return parser
 
 
@@ -164,6 +169,12 @@ def _cmd_sample(args: argparse.Namespace) -> int:
             raise InputError("the room sample has a camera per condition", where="usdrelight sample room --locked-off",
                              fix="use the locked-off variant (usdrelight sample locked-off OUT)")
         options["locked_off"] = args.locked_off
+    if args.centimetres:
+        options["units"] = "cm"
+    if args.z_up:
+        options["up_axis"] = "Z"
+    if args.ldr_views is not None:
+        options["ldr_views"] = args.ldr_views
     stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info, **options)
     print(f"sample stage: {stage_path}")
     return EXIT_OK

@@ -6,8 +6,11 @@ committed sample (:func:`generate_room`, a fixed layout: the seed moves only the
 cameras); the other names are the family of variants of :mod:`usdrelight.samplegen.family`
 (``chrome``, ``closed``, ``locked-off``, ``daylight``, ``hidden-surface``), whose seed also draws
 the room's size, box, window and probe framing, and whose generators take ``locked_off`` (one
-input-view pose for every condition; None: the variant's default). ``VARIANTS`` describes each
-name in one line (``usdrelight sample --list``).
+input-view pose for every condition; None: the variant's default). Every generator, ``room``'s
+included, takes the capture options ``units`` ("m" | "cm"), ``up_axis`` ("Y" | "Z") and
+``ldr_views`` (False | True | "png" | "jpeg"): the same room authored in centimetres, Z-up, or with
+8-bit input views (:func:`generate_room`). ``VARIANTS`` describes each name in one line
+(``usdrelight sample --list``).
 """
 
 from __future__ import annotations

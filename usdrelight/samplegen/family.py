@@ -20,7 +20,11 @@ Variants (:data:`VARIANTS`):
 * ``hidden-surface`` -- the front wall is an estimated cluster that no input view sees (only the
   probes do); truth.json lists it in ``unobserved_clusters``.
 
-``locked_off`` is an option of every generator: ``SAMPLES["chrome"](out, locked_off=True)``.
+``locked_off`` is an option of every generator: ``SAMPLES["chrome"](out, locked_off=True)``; so are
+the capture options of :func:`~usdrelight.samplegen.room.generate_room`, which change how the room
+is authored, not the room: ``units="cm"`` (metersPerUnit 0.01), ``up_axis="Z"`` (the room turned
+(x, y, z) -> (x, -z, y)) and ``ldr_views=True`` / ``"jpeg"`` (8-bit input views with clipped
+highlights), the room sample's included.
 In every variant but ``room`` the sun of each HDRI (its brightest texel) is turned away from the
 window unless the variant wants it through (``daylight``'s sun condition): no condition has light
 on an estimated surface that its probe did not see, apart from that one.
@@ -300,14 +304,17 @@ def variant_layout(name: str, seed: int, *, locked_off: bool | None = None, hdri
 
 
 def generate_variant(name: str, out_dir, *, seed: int = 0, scale: float = 1.0, spp: int | None = None,
-                     quick: bool = False, progress=None, hdri_dir=None, locked_off: bool | None = None) -> Path:
+                     quick: bool = False, progress=None, hdri_dir=None, locked_off: bool | None = None,
+                     units: str = "m", up_axis: str = "Y", ldr_views: bool | str = False) -> Path:
     """Generate variant ``name`` into ``out_dir`` (see :func:`usdrelight.samplegen.room.generate_room`);
-    returns the path of ``stage.usda``. locked_off : None keeps the variant's default."""
+    returns the path of ``stage.usda``. locked_off : None keeps the variant's default; units
+    ("m" | "cm"), up_axis ("Y" | "Z") and ldr_views (False | True | "png" | "jpeg") are the capture
+    options of generate_room, the same room and photographs authored otherwise."""
     from usdrelight.samplegen.room import generate_room
 
     layout = variant_layout(name, seed, locked_off=locked_off, hdri_dir=hdri_dir)
     return generate_room(out_dir, seed=seed, scale=scale, spp=spp, quick=quick, progress=progress, hdri_dir=hdri_dir,
-                         layout=layout)
+                         layout=layout, units=units, up_axis=up_axis, ldr_views=ldr_views)
 
 
 def variant_generators() -> dict[str, Callable[..., Path]]:

@@ -15,9 +15,11 @@ Layout of ``out_dir``::
     stage.usda       root: defaultPrim /Room, subLayers = [capture.usda, geometry.usda]
     geometry.usda    /Room/Geometry/<Mesh> with RelightMaterialAPI (no true albedo)
     capture.usda     /Room/Capture/{Views,ProbeCameras,Probes}/<condition>
-    images/          <condition>_view.exr, <condition>_probe.exr (half RGB, ZIP)
+    images/          <condition>_view.exr, <condition>_probe.exr (half RGB, ZIP); with ``ldr_views``
+                     <condition>_view.png (or .jpg) instead of the view's EXR
     truth/           truth.json, <condition>_probe_reflections.exr, <condition>_view_albedo.exr,
-                     <condition>_view_triangle.exr
+                     <condition>_view_triangle.exr; with ``ldr_views`` <condition>_view_hdr.exr
+                     (the view's HDR render, float RGB)
     preview.png      contact sheet: one row per condition, input view | probe (auto-exposed)
 
 Every variant of the family (:mod:`family`) is this room under another :class:`room_scene.Layout`:
@@ -29,6 +31,12 @@ reflectance table against the incidence angle), ``reflectance_authored``, ``outl
 per condition ``sun`` (the HDRI's brightest texel's direction, the triangles it lights directly,
 whether the probe sees it) and ``distant_radiance``; per material ``view_pixel_count``,
 ``probe_pixel_count``, ``seen_by_views`` and, for estimated clusters, ``expected_status``.
+
+The capture options (``units``, ``up_axis``, ``ldr_views`` of :func:`generate_room`) change how the
+same room is authored: in centimetres, Z-up (:mod:`stage_frame`), or with 8-bit input views
+(:mod:`ldr_views`). truth.json stays in metres, Y up, and adds ``stage_frame`` (the stage's
+``units`` = metersPerUnit, its up axis, and the scale and rotation that map truth into the
+stage) and, per 8-bit view, ``hdr_image`` and ``ldr`` (format, exposure, colour space, clipped share).
 
 Modules: :mod:`room_scene` (the scene model and its Mitsuba view), :mod:`room_truth` (ray-traced
 truth and truth.json), :mod:`room_usd` (the layers), :mod:`family` (the variants' layouts); this
@@ -48,6 +56,9 @@ import numpy as np
 from usdrelight.errors import InputError
 from usdrelight.images.exr import write_exr
 from usdrelight.samplegen import raytrace
+from usdrelight.samplegen.ldr_views import (
+    LDR_COLOR_SPACE, LDR_FORMATS, clipping_exposure, encode_view, ldr_format_name, write_ldr_view,
+)
 from usdrelight.samplegen.room_scene import (
     HDRI_DIR_ENV, ROOM_LAYOUT, Layout, Quality, build_room_surfaces, hdri_directory, mitsuba_scene_dict, place_all,
     render,
@@ -55,6 +66,7 @@ from usdrelight.samplegen.room_scene import (
 from usdrelight.samplegen.room_truth import (
     pick_correspondences, probe_reflections, sun_truth, truth_document, view_triangles,
 )
+from usdrelight.samplegen.stage_frame import StageFrame
 from usdrelight.samplegen.room_usd import (
     VIRTUAL_OBJECTS_LAYER, write_capture_layer, write_geometry_layer, write_lighting_layer, write_root_layer,
     write_virtual_objects_layer,
@@ -118,6 +130,23 @@ def _placements_seeing_every_cluster(quality, seed, layout: Layout, hdri_dir, su
     raise RuntimeError(f"{layout.name}: no input views seeing every estimated cluster in {PLACEMENT_ATTEMPTS} draws")
 
 
+def _write_ldr_view(out_dir: Path, name: str, radiance: np.ndarray, ldr_format: str) -> dict:
+    """Write one input view as an 8-bit photograph (and its HDR render into ``truth/``); returns
+    what the capture layer and truth.json say of it (image, colour space, exposure, clipped share).
+
+    radiance : (H, W, 3) float32 linear render
+    """
+    exposure = clipping_exposure(radiance)
+    codes = encode_view(radiance, exposure)
+    image = f"images/{name}_view{LDR_FORMATS[ldr_format]}"
+    write_ldr_view(out_dir / image, codes, ldr_format)
+    hdr = f"truth/{name}_view_hdr.exr"
+    write_exr(out_dir / hdr, {"RGB": np.ascontiguousarray(radiance, dtype=np.float32)})
+    clipped = np.any(np.asarray(radiance, dtype=np.float64) * 2.0 ** exposure >= 1.0, axis=-1)
+    return {"image": image, "color_space": LDR_COLOR_SPACE, "exposure": exposure, "format": ldr_format,
+            "hdr_image": hdr, "clipped_fraction": float(clipped.mean())}
+
+
 def generate_room(
     out_dir,
     *,
@@ -129,6 +158,9 @@ def generate_room(
     hdri_dir=None,
     patterned: bool = False,
     layout: Layout | None = None,
+    units: str = "m",
+    up_axis: str = "Y",
+    ldr_views: bool | str = False,
 ) -> Path:
     """Render the synthetic room capture into ``out_dir`` and return the path of ``stage.usda``.
 
@@ -142,8 +174,22 @@ def generate_room(
         is the per-pixel truth); False gives the committed sample, unchanged
     layout : the room, its lights and its probes (default :data:`room_scene.ROOM_LAYOUT`, the
         committed sample); :mod:`usdrelight.samplegen.family` builds the other variants' layouts
+    units : "m" (default) or "cm": the stage's ``metersPerUnit`` (1 or 0.01); every length authored
+        in the layers is in that unit, the photographs are the same (stage_frame.StageFrame)
+    up_axis : "Y" (default) or "Z": the stage's ``upAxis``; a Z-up stage is the same room turned by
+        (x, y, z) -> (x, -z, y) (points, poses, correspondences, the rig's lights)
+    ldr_views : False (default: half-float EXR views), True or "png" (8-bit sRGB PNG), "jpeg":
+        input views as a camera's 8-bit photographs whose brightest pixels clip, with the exposure
+        authored as ``relight:exposure`` (ldr_views.py); the HDR renders go to
+        ``truth/<condition>_view_hdr.exr``. Probes stay HDR EXR.
+
+    truth.json stays in metres and the generator's Y-up frame whatever ``units`` and ``up_axis``
+    are; it records the stage's frame as ``stage_frame`` (with ``units`` = metersPerUnit) when it
+    is not the default, and on every variant but the committed room.
     """
     layout = layout or ROOM_LAYOUT
+    frame = StageFrame(units=units, up_axis=up_axis)
+    ldr_format = ldr_format_name(ldr_views)
     started = time.perf_counter()
 
     def say(line: str) -> None:
@@ -165,7 +211,7 @@ def generate_room(
     if not layout.is_room:
         placements = _placements_seeing_every_cluster(quality, seed, layout, hdri_dir, surfaces, placements)
     rng = np.random.default_rng([seed, 1])  # correspondence picking: independent of placement draws
-    correspondences, photos = {}, {}
+    correspondences, photos, view_images = {}, {}, {}
     extras: dict = {"view_triangles": {}, "probe_triangles": {}, "sun": {}}
     label = layout.name
     for index, condition in enumerate(layout.conditions):
@@ -175,7 +221,10 @@ def generate_room(
         view_sensor = raytrace.sensor_dict(placement.view_intrinsics, placement.view_pose.rotation, placement.view_pose.center)
         view = render(mitsuba_scene_dict(surfaces, condition, hdri_dir, view_sensor, layout=layout), quality.view_spp,
                       render_seed)
-        write_exr(out_dir / "images" / f"{condition.name}_view.exr", {"RGB": view[..., :3]}, half=True)
+        if ldr_format is None:
+            write_exr(out_dir / "images" / f"{condition.name}_view.exr", {"RGB": view[..., :3]}, half=True)
+        else:
+            view_images[condition.name] = _write_ldr_view(out_dir, condition.name, view[..., :3], ldr_format)
 
         say(f"{label}: {condition.name}: probe {quality.probe_size}x{quality.probe_size} @ {quality.probe_spp} spp")
         probe_sensor = raytrace.sensor_dict(placement.probe_intrinsics, placement.probe_pose.rotation, placement.probe_pose.center)
@@ -206,14 +255,15 @@ def generate_room(
 
     say(f"{label}: writing the USD layers, truth.json and preview.png")
     write_contact_sheet(out_dir / "preview.png", [(photos[c.name]) for c in layout.conditions])
-    write_geometry_layer(out_dir / "geometry.usda", surfaces)
-    write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed, layout)
-    write_lighting_layer(out_dir / "lighting.usda", hdri_dir, layout)
-    write_root_layer(out_dir / "stage.usda")
+    write_geometry_layer(out_dir / "geometry.usda", surfaces, frame)
+    write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed, layout, frame, view_images)
+    write_lighting_layer(out_dir / "lighting.usda", hdri_dir, layout, frame)
+    write_root_layer(out_dir / "stage.usda", frame)
     relight = next(c.name for c in layout.conditions if c.usage == "relight")
-    write_virtual_objects_layer(out_dir / VIRTUAL_OBJECTS_LAYER, placements[relight].view_pose, layout)
+    write_virtual_objects_layer(out_dir / VIRTUAL_OBJECTS_LAYER, placements[relight].view_pose, layout, frame)
     truth = truth_document(surfaces, placements, hdri_dir, quality, seed,
-                           {name: len(pairs[0]) for name, pairs in correspondences.items()}, layout, extras)
+                           {name: len(pairs[0]) for name, pairs in correspondences.items()}, layout, extras,
+                           frame=frame, view_images=view_images)
     (out_dir / "truth" / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     say(f"{label}: done: {out_dir / 'stage.usda'}")
     return out_dir / "stage.usda"

@@ -15,6 +15,7 @@ import numpy as np
 from usdrelight.optics.camera import Intrinsics, pixel_rays_world
 from usdrelight.samplegen import raytrace
 from usdrelight.samplegen.ellipse import sphere_outline_ellipse
+from usdrelight.samplegen.stage_frame import DEFAULT_FRAME, StageFrame
 from usdrelight.samplegen.room_scene import (
     CORRESPONDENCE_COUNT, CORRESPONDENCE_MAX_IMPACT, ENVMAP_CONVENTION, MAX_DEPTH, ROOM_LAYOUT, TRUTH_FORMAT_VERSION,
     Condition, Layout, Placement, Pose, Quality, Surface, _envmap_to_world, condition_sun_direction, hdri_sun_pixel,
@@ -295,6 +296,7 @@ def _materials_json(surfaces: list[Surface]) -> dict:
 def truth_document(
     surfaces: list[Surface], placements: dict[str, Placement], hdri_dir: Path, quality: Quality, seed: int,
     correspondence_counts: dict[str, int], layout: Layout | None = None, extras: dict | None = None,
+    *, frame: StageFrame = DEFAULT_FRAME, view_images: dict[str, dict] | None = None,
 ) -> dict:
     """Everything the pipeline estimates, as JSON-ready data (see the module docstring).
 
@@ -303,7 +305,15 @@ def truth_document(
         ``reflectance_model``, per condition ``sun``, per material ``view_pixel_count``, ...)
     extras : for other layouts: ``view_triangles`` {condition: (H, W)}, ``probe_triangles``
         {condition: (H, W)}, ``sun`` {condition: :func:`sun_truth` or None}
+    frame : the stage's units and up axis. Every position, direction and pose here stays in
+        metres in the generator's Y-up frame; ``stage_frame`` (:meth:`StageFrame.to_json`: its
+        ``units`` = the stage's metersPerUnit, ``scale``, ``rotation``) maps them into the stage.
+        It is written unless the layout is the committed room in the default frame.
+    view_images : {condition: what room._write_ldr_view returned} for 8-bit input views: the
+        view's ``image`` is that photograph, ``hdr_image`` its HDR render, ``ldr`` the encoding
+        (format, exposure in stops, colour space, clipped share)
     """
+    view_images = view_images or {}
     layout = layout or ROOM_LAYOUT
     offsets = triangle_offsets(surfaces)
     lights = [s for s in surfaces if s.is_light]
@@ -338,12 +348,21 @@ def truth_document(
             probes[condition.name]["outline_radius_px"] = float(math.sqrt(ellipse.axes[0] * ellipse.axes[1]))
         views[condition.name] = {
             "prim": f"/Room/Capture/Views/{condition.name}",
-            "image": f"images/{condition.name}_view.exr",
+            "image": view_images.get(condition.name, {}).get("image", f"images/{condition.name}_view.exr"),
             "albedo": f"truth/{condition.name}_view_albedo.exr",
             "triangle": f"truth/{condition.name}_view_triangle.exr",
             "camera": _pose_json(placement.view_pose),
             "intrinsics": _intrinsics_json(placement.view_intrinsics),
         }
+        if condition.name in view_images:
+            ldr = view_images[condition.name]
+            views[condition.name]["hdr_image"] = ldr["hdr_image"]
+            views[condition.name]["ldr"] = {
+                "format": ldr["format"], "color_space": ldr["color_space"], "exposure": ldr["exposure"],
+                "clipped_fraction": ldr["clipped_fraction"],
+                "encoding": "code = round(255 * srgb_oetf(min(1, hdr * 2^exposure))) (IEC 61966-2-1); "
+                            "radiance = decoded linear * 2^-exposure where no channel clipped",
+            }
         condition_lights = []
         if condition.hdri is not None:
             condition_lights.append(
@@ -396,6 +415,11 @@ def truth_document(
     }
     if not layout.is_room:
         _add_family_fields(document, surfaces, layout, extras)
+    if not (layout.is_room and frame.is_default):
+        document["stage_frame"] = frame.to_json()
+    if not frame.is_default:
+        document["units"] = (f"metres, Y up (truth; the stage has metersPerUnit = {frame.meters_per_unit:g}, "
+                             f"upAxis = {frame.up_axis}: see stage_frame); " + document["units"].split("; ", 1)[1])
     return document
 
 

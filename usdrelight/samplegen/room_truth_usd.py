@@ -10,7 +10,8 @@ contain (truth.json is the source):
   one-sided along the mesh's winding like Mitsuba's ``area`` emitter);
 * the window HDRI as a ``DomeLight`` (latlong, ``intensity`` = the sample's envmap scale,
   ``xformOp:rotateY`` = its rotation: Mitsuba's ``rotate(+Y, angle)`` and USD's rotateY are the
-  same right-handed rotation).
+  same right-handed rotation), after the stage's frame rotation on a Z-up stage (truth.json's
+  ``stage_frame``: an ``xformOp:transform`` first, so that the dome turns with the room).
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade
 
 from usdrelight.samplegen.room_scene import hdri_directory
+from usdrelight.samplegen.stage_frame import frame_from_truth
 from usdrelight.usd import tokens
 
 TRUTH_DIR = "truth"
@@ -49,6 +52,8 @@ def write_truth_stage(sample_dir, condition: str) -> Path:
     if base is not None and base.pseudoRoot.HasInfo("metersPerUnit"):
         UsdGeom.SetStageMetersPerUnit(stage, base.pseudoRoot.GetInfo("metersPerUnit"))
     mesh_prims = {m["name"]: m["prim"] for m in truth["meshes"]}
+    _, rotation = frame_from_truth(truth)
+    rotation = None if np.array_equal(rotation, np.eye(3)) else rotation
 
     # --- materials -------------------------------------------------------------------------
     scope = UsdGeom.Scope.Define(stage, root.GetPath().AppendChild(MATERIALS_SCOPE))
@@ -82,6 +87,10 @@ def write_truth_stage(sample_dir, condition: str) -> Path:
             dome.CreateTextureFileAttr(Sdf.AssetPath(os.path.relpath(hdri, path.parent)))
             dome.CreateTextureFormatAttr(UsdLux.Tokens.latlong)
             dome.CreateIntensityAttr(float(light["scale"]))
+            if rotation is not None:
+                frame_matrix = np.eye(4)
+                frame_matrix[:3, :3] = rotation.T  # row-vector USD matrix of the frame's rotation
+                dome.AddTransformOp().Set(Gf.Matrix4d(frame_matrix.tolist()))
             dome.AddRotateYOp().Set(float(light["rotation_y_degrees"]))
     layer.Save()
     return path

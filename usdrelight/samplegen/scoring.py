@@ -2,6 +2,11 @@
 
 Used by the tests and by the README figures script; the truth comes from Mitsuba ray tracing
 through the true sphere (samplegen/room_truth.py), never from usdrelight's own mirror model.
+
+Truth is in metres in the generator's Y-up frame; a stage in centimetres or Z-up records its frame
+in truth.json's ``stage_frame`` (stage_frame.py). Stage outputs are mapped into the truth's frame
+before they are compared (scores stay in metres), and truth given to the product
+(:func:`true_probe_view`) is mapped into the stage's.
 """
 
 from __future__ import annotations
@@ -13,10 +18,24 @@ from pathlib import Path
 import numpy as np
 
 from usdrelight.images.exr import read_exr
+from usdrelight.samplegen.stage_frame import frame_from_truth
 
 
 def load_truth(sample_dir: Path) -> dict:
     return json.loads((Path(sample_dir) / "truth" / "truth.json").read_text())
+
+
+def stage_points_to_truth(truth: dict, points: np.ndarray) -> np.ndarray:
+    """(..., 3) float64 metres in the truth's Y-up frame of (..., 3) stage points:
+    p_truth = rotationᵀ p_stage / scale (truth.json's ``stage_frame``; none: unchanged)."""
+    scale, rotation = frame_from_truth(truth)
+    return (np.asarray(points, dtype=np.float64) @ rotation) / scale
+
+
+def truth_points_to_stage(truth: dict, points: np.ndarray) -> np.ndarray:
+    """(..., 3) float64 stage coordinates of (..., 3) truth points (metres, Y up): scale · rotation · p."""
+    scale, rotation = frame_from_truth(truth)
+    return scale * (np.asarray(points, dtype=np.float64) @ rotation.T)
 
 
 def probe_truth(truth: dict, probe_path: str) -> tuple[str, dict]:
@@ -64,12 +83,16 @@ class RegistrationScore:
 
 def score_registration(sample_dir: Path, entry: dict, position: np.ndarray, probe_pixel: np.ndarray,
                        valid: np.ndarray) -> RegistrationScore:
-    """For every valid lat-long pixel: distance between p and the point its chosen probe pixel
-    reflects in truth (the paper's warping accuracy, against ray tracing)."""
+    """For every valid lat-long pixel: distance (metres) between p and the point its chosen probe
+    pixel reflects in truth (the paper's warping accuracy, against ray tracing).
+
+    position : (..., 3) stage coordinates (the radiance stage's output, mapped into the truth's
+    frame here); probe_pixel : (..., 2) pixels; valid : (...) bool
+    """
     points, hit = true_reflections(sample_dir, entry)
     mask = valid & np.all(np.isfinite(probe_pixel), axis=-1) & np.all(np.isfinite(position), axis=-1)
     truth_points, truth_valid, spread = reflected_point_at(points, hit, probe_pixel[mask])
-    distance = np.linalg.norm(truth_points - position[mask], axis=1)
+    distance = np.linalg.norm(truth_points - stage_points_to_truth(load_truth(sample_dir), position[mask]), axis=1)
     local = np.linalg.norm(points[hit].std(axis=0))  # scene scale
     same_patch = truth_valid & (spread < 0.05 * local)
     distance = distance[same_patch]
@@ -79,7 +102,8 @@ def score_registration(sample_dir: Path, entry: dict, position: np.ndarray, prob
 
 def true_probe_view(sample_dir: Path, probe_name: str, size: int | None = None):
     """A sample probe with its TRUE calibration (truth.json), as registration takes it, and the
-    sample's scene: (ProbeView, SceneMesh). For benchmarks and tests that need no earlier stage.
+    sample's scene: (ProbeView, SceneMesh), both in the stage's units and axes (truth.json's
+    ``stage_frame``). For benchmarks and tests that need no earlier stage.
 
     size : resample the photo to size x size (same field of view, bilinear at the new pixel
     centres); None keeps the photo as it is
@@ -95,7 +119,9 @@ def true_probe_view(sample_dir: Path, probe_name: str, size: int | None = None):
     from usdrelight.usd.capture import read_capture
 
     sample_dir = Path(sample_dir)
-    entry = load_truth(sample_dir)["probes"][probe_name]
+    truth = load_truth(sample_dir)
+    frame_scale, rotation = frame_from_truth(truth)  # stage units per metre, (3, 3) truth-to-stage
+    entry = truth["probes"][probe_name]
     photo = read_image(sample_dir / entry["image"])
     width, height = (size, size) if size is not None else (photo.width, photo.height)
     scale = photo.width / width
@@ -107,8 +133,10 @@ def true_probe_view(sample_dir: Path, probe_name: str, size: int | None = None):
     probe = ProbeView(
         radiance=rgb.reshape(height, width, 3) / np.float32(entry["reflectance"][0]),
         valid=np.ones((height, width), bool), intrinsics=intrinsics,
-        camera_rotation=np.array(entry["camera"]["rotation"]), camera_center=np.array(entry["camera"]["center"]),
-        sphere_center=np.array(entry["sphere_center"]), sphere_radius=entry["sphere_radius"],
+        camera_rotation=rotation @ np.array(entry["camera"]["rotation"]),
+        camera_center=truth_points_to_stage(truth, np.array(entry["camera"]["center"])),
+        sphere_center=truth_points_to_stage(truth, np.array(entry["sphere_center"])),
+        sphere_radius=frame_scale * entry["sphere_radius"],
         outline_center=np.array(ellipse["center"]) / scale,
         outline_radius=float(np.sqrt(ellipse["axes"][0] * ellipse["axes"][1])) / scale)
     scene = SceneMesh.from_capture(read_capture(Usd.Stage.Open(str(sample_dir / "stage.usda"))))
