@@ -401,3 +401,22 @@ def test_false_color_png(tmp_path):
     scalar[3, 31] = 1000.0  # one outlier must not squash the colour range
     default_range = preview.write_false_color_png(path, scalar)
     assert 0.0 <= default_range[0] < 0.05 and 0.95 < default_range[1] <= 1.0
+
+
+def test_block_relative_error_is_the_mean_error_of_whole_blocks_inside_the_mask():
+    """compare.block_relative_error on a 16 x 24 image: blocks 8 x 8; the left block's render is 10 %
+    bright, the middle one exact, the right one only half inside the mask (not scored); per-pixel
+    noise of zero mean inside a block averages out."""
+    from usdrelight.images import compare
+
+    rng = np.random.default_rng(2)
+    photo = np.full((16, 24, 3), 0.5)
+    rendered = photo.copy()
+    rendered[:, :8] *= 1.1
+    noise = rng.normal(0.0, 0.05, (16, 24, 1))
+    noise -= noise.reshape(2, 8, 3, 8, 1).mean(axis=(1, 3), keepdims=True).repeat(8, 1).repeat(8, 3).reshape(16, 24, 1)
+    rendered[:, 8:16] += noise[:, 8:16]
+    mask = np.ones((16, 24), dtype=bool)
+    mask[:, 20:] = False
+    assert compare.block_relative_error(rendered, photo, mask) == pytest.approx((0.1 + 0.1 + 0.0 + 0.0) / 4)
+    assert np.isnan(compare.block_relative_error(rendered, photo, np.zeros((16, 24), bool)))

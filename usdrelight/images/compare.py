@@ -93,6 +93,27 @@ def triangle_relative_error(rendered: np.ndarray, photo: np.ndarray, mask: np.nd
     return (median, float(np.sum(error * pixels[seen]) / pixels[seen].sum())) if with_mean else median
 
 
+def block_relative_error(rendered: np.ndarray, photo: np.ndarray, mask: np.ndarray, block: int = 8) -> float:
+    """Mean over the ``block`` x ``block`` pixel blocks wholly inside ``mask`` (H, W) bool of
+    e_b = |Σ Î − Σ I| / Σ I (sums over the block's pixels and channels): the relative error of a
+    render at a scale where Monte Carlo noise has averaged out, independent of the triangulation
+    (a block is pixels, not triangles). NaN where no block is wholly inside the mask."""
+    rendered, photo = _checked(rendered, photo)
+    height, width = (photo.shape[0] // block) * block, (photo.shape[1] // block) * block
+    mask = np.asarray(mask, dtype=bool) & np.all(np.isfinite(photo), axis=-1) & np.all(np.isfinite(rendered), axis=-1)
+
+    def blocks(values: np.ndarray) -> np.ndarray:
+        return values[:height, :width].reshape(height // block, block, width // block, block, -1).sum(axis=(1, 3))
+
+    inside = blocks(mask[..., None].astype(np.float64))[..., 0] == block * block
+    photo_sum = blocks(np.where(mask[..., None], photo, 0.0)).sum(axis=-1)
+    render_sum = blocks(np.where(mask[..., None], rendered, 0.0)).sum(axis=-1)
+    scored = inside & (photo_sum > 0)
+    if not scored.any():
+        return float("nan")
+    return float(np.mean(np.abs(render_sum[scored] - photo_sum[scored]) / photo_sum[scored]))
+
+
 def _checked(rendered: np.ndarray, photo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rendered = np.asarray(rendered, dtype=np.float64)
     photo = np.asarray(photo, dtype=np.float64)

@@ -158,7 +158,9 @@ def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
 
 
 def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
-    """(n,) bool per global triangle id: its mesh has ``relight:role = "estimate"``.
+    """(n,) bool per global triangle id: its mesh has ``relight:role = "estimate"`` and its material
+    cluster was estimated -- not one whose Material's ``relight:estimate:status`` says
+    ``unobserved`` or ``unexplained`` (no albedo: the probes' radiance is all that is known of it).
 
     The others are *neutral*: under a probe's lighting they are black emitters (section 5.2.1).
     """
@@ -166,10 +168,16 @@ def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
     estimated = np.zeros(offsets[""], dtype=bool)
     meshes = scene_meshes(stage)
     ends = [offsets[str(p.GetPath())] for p in meshes[1:]] + [offsets[""]]
+    not_estimated = {prim.GetAttribute(tokens.MATERIAL_CLUSTER).Get() for prim in Usd.PrimRange(stage.GetPseudoRoot())
+                     if prim.HasAPI(tokens.MATERIAL_ESTIMATE_API) and prim.GetAttribute(tokens.ESTIMATE_STATUS)
+                     and prim.GetAttribute(tokens.ESTIMATE_STATUS).Get() != tokens.ESTIMATE_STATUS_ESTIMATED}
     for prim, end in zip(meshes, ends):
         role = prim.GetAttribute(tokens.ROLE)
         if prim.HasAPI(tokens.MATERIAL_API) and role and role.Get() == tokens.ROLE_ESTIMATE:
-            estimated[offsets[str(prim.GetPath())]:end] = True
+            cluster = prim.GetAttribute(tokens.MATERIAL_CLUSTER)
+            name = cluster.Get() if cluster and cluster.Get() else prim.GetName()
+            if name not in not_estimated:
+                estimated[offsets[str(prim.GetPath())]:end] = True
     return estimated
 
 

@@ -205,6 +205,8 @@ def run(context: StageContext) -> StageReport:
         # measured (emitters) in this view's renders, never estimated from it
         observation["unexplained"] = np.flatnonzero(candidates[index] & ~explained[index])
     report.figures["explained_spread"] = spread
+    report.figures["unexplained_triangles"] = {observation["view"].path: observation["unexplained"].tolist()
+                                               for observation in observations}
     report.figures["views"] = {
         observation["view"].path: {
             "candidates": int(candidates[index].sum()), "explained": int(explained[index].sum()),
@@ -369,7 +371,8 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
 
     parameters = context.parameters
     estimated = assignment >= 0
-    neutral = np.flatnonzero(~_estimated_triangles(context.capture, scene))
+    estimated_surface = _estimated_triangles(context.capture, scene)
+    neutral = np.flatnonzero(~estimated_surface)
     iterations = int(parameters["iterations"])
     best = {"albedo": albedo.copy(), "score": np.inf, "index": 0, "errors": {}, "renders": {}}
     stop = {"status": "limit", "reason": f"stopped at the iteration limit ({iterations})"}
@@ -385,10 +388,12 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             if not triangles.size:
                 continue
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
-            # what the view shows lit by light its probe never captured renders as the view measured it
-            emitters = np.union1d(neutral, observation["unexplained"])
-            rendered, ids, photo, photo_usable = _render_view(context, scene, observation,
-                                                              lineage.filled(shown, scene.areas), emitters, bridge)
+            # what the view shows lit by light its probe never captured, and estimated triangles no
+            # view estimated (an unobserved cluster), render as measured: emitters of their radiance
+            filled = lineage.filled(shown, scene.areas)
+            unestimated = np.flatnonzero(estimated_surface & ~np.all(np.isfinite(filled), axis=1))
+            emitters = np.union1d(np.union1d(neutral, observation["unexplained"]), unestimated)
+            rendered, ids, photo, photo_usable = _render_view(context, scene, observation, filled, emitters, bridge)
             ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
             last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
