@@ -420,3 +420,38 @@ def test_block_relative_error_is_the_mean_error_of_whole_blocks_inside_the_mask(
     mask[:, 20:] = False
     assert compare.block_relative_error(rendered, photo, mask) == pytest.approx((0.1 + 0.1 + 0.0 + 0.0) / 4)
     assert np.isnan(compare.block_relative_error(rendered, photo, np.zeros((16, 24), bool)))
+
+
+def test_clipped_disc_in_a_jpeg_is_masked_and_the_far_background_is_not(tmp_path):
+    """A warm highlight clipped in red (a disc), written as the JPEG views are (Mitsuba's Bitmap,
+    quality 95, 4:2:0 chroma): the reader masks every disc pixel, though JPEG decodes some of them
+    below SATURATION_CODE_VALUE, and no pixel farther than one 16 x 16 macroblock from the disc."""
+    import mitsuba as mi
+
+    from usdrelight.samplegen.ldr_views import JPEG_QUALITY
+
+    ys, xs = np.mgrid[0:64, 0:64]
+    distance = np.hypot(ys + 0.5 - 29.3, xs + 0.5 - 34.6)
+    disc = distance <= 11.0
+    pixels = np.empty((64, 64, 3), np.uint8)
+    pixels[:] = (120, 96, 80)
+    pixels[disc] = (255, 214, 170)
+    path = tmp_path / "highlight.jpg"
+    ldr._mitsuba()
+    mi.Bitmap(pixels, mi.Bitmap.PixelFormat.RGB).write(str(path), mi.Bitmap.FileFormat.JPEG, JPEG_QUALITY)
+    assert ldr.jpeg_chroma_footprint(path) == (2, 2)
+    decoded = ldr.read_bitmap_pixels(path)
+    assert (decoded[disc].max(axis=-1) < io.SATURATION_CODE_VALUE).any()  # the lossless rule would miss these
+    image = io.read_image(path)
+    assert not image.valid[disc].any()
+    assert image.valid[distance > 11.0 + 16].all()
+
+
+def test_jpeg_chroma_footprint_of_a_grey_jpeg_is_one_pixel(tmp_path):
+    import mitsuba as mi
+
+    path = tmp_path / "grey.jpg"
+    ldr._mitsuba()
+    mi.Bitmap(np.full((8, 8, 1), 200, np.uint8), mi.Bitmap.PixelFormat.Y).write(str(path), mi.Bitmap.FileFormat.JPEG, 95)
+    assert ldr.jpeg_chroma_footprint(path) == (1, 1)
+    assert io.image_size(path) == (8, 8)

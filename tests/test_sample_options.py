@@ -348,8 +348,8 @@ def test_ldr_jpeg_views_decode_near_the_hdr_render(captures):
         assert np.median(error[~clipped]) <= JPEG_MEDIAN_CODE_TOLERANCE, name
 
 
-@pytest.mark.xfail(strict=True, reason="product limit (images/io.py _saturated_pixels): JPEG's lossy blocks pull "
-                                       "clipped highlights below SATURATION_CODE_VALUE, so most stay valid")
+@pytest.mark.xfail(strict=True, reason="product limit (images/io.py _saturated_jpeg_pixels): 4:2:0 chroma averages a "
+                                       "clipped one-pixel firefly's colour with its neighbours': only masking most of the view would catch it")
 def test_ldr_jpeg_clipped_pixels_are_masked(captures):
     folder = captures("ldr_jpeg")
     for entry in _truth(folder)["views"].values():

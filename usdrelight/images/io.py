@@ -6,6 +6,13 @@ Rules
 - PNG and JPEG hold 8-bit (or 16-bit PNG) code values: ``"auto"`` means ``srgb_tx`` (the sRGB
   transfer function, Rec.709 primaries), linearised through OCIO. Pixels with any colour channel at
   or above :data:`SATURATION_CODE_VALUE` / 255 are clipped by the camera: they are masked out.
+- JPEG is lossy, so a clipped channel decodes below full scale: its 8x8 DCT blocks are quantised,
+  and its chroma is stored once per chroma sample (2x2 pixels in 4:2:0), so a clipped pixel's colour
+  is averaged with its neighbours'. A JPEG pixel is masked where the brightest channel of
+  max(decoded, luma x the mean chromaticity of its chroma sample) is at or above
+  :data:`JPEG_SATURATION_CODE_VALUE` (see :func:`_saturated_jpeg_pixels`). A clipped pixel whose
+  hue differs from the rest of its chroma sample cannot be told apart from an unclipped one, and
+  stays valid.
 - NaN/Inf pixels are masked out in every format (and set to 0), with a warning.
 - Pixels with alpha exactly 0 are masked out (nothing was measured there).
 """
@@ -26,9 +33,15 @@ logger = logging.getLogger(__name__)
 
 AUTO_COLOR_SPACE = "auto"
 SATURATION_CODE_VALUE = 250  # of 255: at or above, a camera channel is treated as clipped
+#: of 255, JPEG: SATURATION_CODE_VALUE less three standard deviations of a channel's 8x8-DCT
+#: quantisation error at quality 95 (the error of quality 90 or lower is larger and not covered).
+JPEG_SATURATION_CODE_VALUE = 240
+#: JFIF luma weights of R, G, B (ITU-R BT.601): the channel JPEG stores at full resolution.
+JPEG_LUMA_WEIGHTS = (0.299, 0.587, 0.114)
 EXR_EXTENSIONS = (".exr",)
 HDR_EXTENSIONS = (".hdr",)
-LDR_EXTENSIONS = (".png", ".jpg", ".jpeg")
+JPEG_EXTENSIONS = (".jpg", ".jpeg")
+LDR_EXTENSIONS = (".png",) + JPEG_EXTENSIONS
 SUPPORTED_EXTENSIONS = EXR_EXTENSIONS + HDR_EXTENSIONS + LDR_EXTENSIONS
 
 
@@ -69,7 +82,12 @@ def read_image(path: str | os.PathLike, color_space: str = AUTO_COLOR_SPACE) -> 
     extension = _extension(path)
     source_space = _source_color_space(path, extension, color_space)
     stored_rgb, alpha, is_integer = _read_stored_pixels(path, extension)
-    saturated = _saturated_pixels(stored_rgb) if is_integer else np.zeros(stored_rgb.shape[:2], bool)
+    if not is_integer:
+        saturated = np.zeros(stored_rgb.shape[:2], bool)
+    elif extension in JPEG_EXTENSIONS:
+        saturated = _saturated_jpeg_pixels(stored_rgb, ldr.jpeg_chroma_footprint(path))
+    else:
+        saturated = _saturated_pixels(stored_rgb)
     rgb_source = ldr.code_values_to_unit(stored_rgb)
     nonfinite = ~np.isfinite(rgb_source).all(axis=-1)
     if nonfinite.any():
@@ -177,3 +195,38 @@ def _saturated_pixels(code_values: np.ndarray) -> np.ndarray:
     full_scale = np.iinfo(code_values.dtype).max
     threshold = SATURATION_CODE_VALUE / 255 * full_scale
     return (code_values >= threshold).any(axis=-1)
+
+
+def _saturated_jpeg_pixels(code_values: np.ndarray, chroma_footprint: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: pixels of an 8-bit JPEG whose brightest channel may have been clipped.
+
+    JPEG keeps each pixel's luma Y = JPEG_LUMA_WEIGHTS . (R, G, B) but only the mean colour of each
+    ``chroma_footprint`` (rows, columns) block of the JPEG grid. Assuming the chromaticity
+    c / Y is constant inside a footprint F, a pixel's channel c is estimated as
+
+        ĉ = Y · mean_F(c) / mean_F(Y),
+
+    which gives back the peak of a bright pixel whose colour the subsampling spread over darker
+    neighbours. Saturated where max(c, ĉ) >= JPEG_SATURATION_CODE_VALUE / 255 of full scale in any
+    channel.
+    """
+    c = code_values.astype(np.float64)
+    luma = c @ np.asarray(JPEG_LUMA_WEIGHTS)
+    footprint_c = _footprint_mean(c, chroma_footprint)
+    footprint_luma = _footprint_mean(luma[..., np.newaxis], chroma_footprint)
+    chromaticity = np.divide(footprint_c, footprint_luma, out=np.zeros_like(footprint_c), where=footprint_luma > 0)
+    estimate = np.maximum(c, luma[..., np.newaxis] * chromaticity)
+    threshold = JPEG_SATURATION_CODE_VALUE / 255 * np.iinfo(code_values.dtype).max
+    return (estimate >= threshold).any(axis=-1)
+
+
+def _footprint_mean(values: np.ndarray, footprint: tuple[int, int]) -> np.ndarray:
+    """(H, W, C) mean of (H, W, C) values over the (rows, columns) blocks of the grid from the top
+    left, each pixel given its block's mean; edge blocks are padded by replicating the last
+    row/column, as a JPEG encoder does."""
+    rows, columns = footprint
+    height, width, channels = values.shape
+    padded = np.pad(values, ((0, -height % rows), (0, -width % columns), (0, 0)), mode="edge")
+    blocks = padded.reshape(padded.shape[0] // rows, rows, padded.shape[1] // columns, columns, channels)
+    means = blocks.mean(axis=(1, 3))
+    return np.repeat(np.repeat(means, rows, axis=0), columns, axis=1)[:height, :width]

@@ -123,6 +123,24 @@ def png_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def jpeg_size(path: str | os.PathLike) -> tuple[int, int]:
     """(width, height) from the JPEG start-of-frame segment, without decoding."""
+    width, height, _ = _jpeg_frame(path)
+    return width, height
+
+
+def jpeg_chroma_footprint(path: str | os.PathLike) -> tuple[int, int]:
+    """(rows, columns) of full-resolution pixels that share one stored chroma sample, from the
+    start-of-frame sampling factors: (2, 2) for 4:2:0, (1, 2) for 4:2:2, (1, 1) for 4:4:4 and grey."""
+    _, _, sampling = _jpeg_frame(path)
+    if len(sampling) < 3:
+        return 1, 1
+    horizontal = max(h for h, _ in sampling)
+    vertical = max(v for _, v in sampling)
+    chroma_h, chroma_v = sampling[1]
+    return max(vertical // chroma_v, 1), max(horizontal // chroma_h, 1)
+
+
+def _jpeg_frame(path: str | os.PathLike) -> tuple[int, int, list[tuple[int, int]]]:
+    """(width, height, [(horizontal, vertical) sampling factor per component]) of the JPEG frame."""
     path = os.fspath(path)
     data = _read_head(path, None)
     position = 2
@@ -137,7 +155,11 @@ def jpeg_size(path: str | os.PathLike) -> tuple[int, int]:
             (segment_length,) = struct.unpack(">H", data[position + 2 : position + 4])
             if marker in JPEG_SOF_MARKERS:
                 height, width = struct.unpack(">HH", data[position + 5 : position + 9])
-                return width, height
+                components = data[position + 10 : position + 10 + 3 * data[position + 9]]
+                sampling = [(byte >> 4, byte & 0x0F) for byte in components[1::3]]
+                if not sampling or min(min(pair) for pair in sampling) < 1:
+                    break
+                return width, height, sampling
             position += 2 + segment_length
     raise ImageError("not a JPEG file, or no frame header found", where=path, fix="re-export it as JPEG")
 
