@@ -407,8 +407,9 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
     ceiling. Read for both, the lamp loses power to a halo on the ceiling (on the sample's night
     probe the lamp emitted 6 % too little). Ray-traced probe photo, a 1 x 0.6 m lamp of radiance 50
     just below a ceiling of 1: the lamp's texels, filled where unknown, emit its true power within
-    0.5 %, and no ceiling texel reads more than the ceiling; without the margin the lamp loses 10 %
-    of its power and the ceiling beside it reads up to 3x its radiance."""
+    0.5 %, and no ceiling texel reads more than the ceiling; without the margin the lamp loses 3 %
+    of its power (10 % before a texel's taps had to see its own surface) and the ceiling beside it
+    reads up to 3x its radiance."""
     from usdrelight.geometry import backprojection
 
     room = _window_room()
@@ -445,7 +446,7 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
           f"{ceiling_max:.3f} ({ceiling_max_mixed:.2f})")
     assert abs(power / truth - 1.0) < 0.005
     assert ceiling_max < 1.0 + 1e-3
-    assert power_mixed / truth < 0.95
+    assert power_mixed / truth < 0.98
     assert ceiling_max_mixed > 2.0
 
 

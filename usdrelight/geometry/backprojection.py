@@ -111,14 +111,23 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     values = np.zeros((texel_index.size, 3), dtype=np.float32)
     source = np.zeros(texel_index.size, dtype=np.uint8)
     remaining = np.arange(texel_index.size)
+    mesh = scene.mesh_of_triangle[triangle]
     if view is not None:
-        from_view, view_values = _from_view(caster, view, points)
+        from_view, view_values = _from_view(caster, view, points, mesh)
         values[from_view] = view_values[from_view]
         source[from_view] = SOURCE_VIEW
         remaining = np.flatnonzero(~from_view)
-    from_probe, probe_values = _from_probe(caster, probe, points[remaining])
+    from_probe, probe_values = _from_probe(caster, probe, points[remaining], mesh[remaining])
     values[remaining[from_probe]] = probe_values[from_probe]
     source[remaining[from_probe]] = SOURCE_PROBE
+    # a surface the probe shows only in mixed pixels (a small lamp, a thin strip): unmixed from its
+    # surround rather than lost (unmixed_probe_values)
+    resolved = np.bincount(triangle[source > 0], minlength=scene.triangle_count) > 0
+    unresolved = np.flatnonzero(~resolved[triangle])
+    if unresolved.size:
+        unmixed, ok = unmixed_probe_values(caster, probe, points[unresolved], mesh[unresolved])
+        values[unresolved[ok]] = unmixed[ok]
+        source[unresolved[ok]] = SOURCE_PROBE
 
     radiance = np.zeros((atlas.height * atlas.width, 3), dtype=np.float32)
     radiance[texel_index] = values
@@ -495,31 +504,139 @@ def _view_mixed(caster: RayCaster, view: ViewImage) -> np.ndarray:
                                         view.camera_center), MIXED_PIXEL_RADIUS)
 
 
-def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+#: Sub-pixel rays per side that measure a mixed pixel's coverage by each surface (16 per pixel:
+#: coverage to 1/16, finer than the photo's own noise on a pixel that mixes a lamp and a ceiling).
+COVERAGE_SUBPIXELS = 4
+#: Below this coverage of its surface a mixed pixel is not unmixed (the division by the coverage
+#: would amplify the surround's error more than 5-fold).
+MIN_COVERAGE = 0.2
+#: Half-size (pixels) of the window whose clean pixels of other surfaces give a mixed pixel's surround.
+SURROUND_RADIUS = 2
+
+
+def unmixed_probe_values(caster: RayCaster, probe: ProbeView, points: np.ndarray, mesh: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The radiance of surface points that the probe shows only in mixed pixels, unmixed.
+
+    A pixel that sees a surface s over a share a of its footprint and other surfaces over the rest
+    reads L_p = a L_s + (1 − a) L_surround, so L_s = (L_p − (1 − a) L_surround) / a. The coverage a
+    is ray traced (:data:`COVERAGE_SUBPIXELS`² reflected sub-pixel rays of the pixel that shows the
+    point, nearest pixel); L_surround is the mean of the clean pixels of other surfaces within
+    :data:`SURROUND_RADIUS` pixels (none: 0, e.g. a lamp against the dark). Without it a lamp that
+    the sphere shows only a few pixels wide -- all of them beside the ceiling, so all mixed
+    (:func:`mixed_pixels`) -- would be unknown, and whatever it lights would seem lit by nothing.
+    Limits: the surround is taken as uniform; where it is not (a lamp between a bright and a dark
+    surface) the estimate is off by the surround's spread times (1 − a) / a.
+
+    points : (n, 3) world points; mesh : (n,) int the mesh index of each point's surface
+    returns values (n, 3) float32 (≥ 0), ok (n,) bool (seen, in a valid pixel, coverage ≥ MIN_COVERAGE)
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    mesh = np.asarray(mesh, dtype=np.int64).reshape(-1)
+    height, width = probe.valid.shape
+    _, pixels, seen = _probe_lookup(caster, probe, points)
+    column = np.floor(np.where(seen, pixels[:, 0], -1.0)).astype(np.int64)
+    row = np.floor(np.where(seen, pixels[:, 1], -1.0)).astype(np.int64)
+    inside = seen & (column >= 0) & (column < width) & (row >= 0) & (row < height)
+    flat = np.where(inside, row * width + column, 0)
+    inside &= probe.valid.ravel()[flat]
+    values = np.zeros((len(points), 3), dtype=np.float32)
+    if not inside.any():
+        return values, inside
+    pairs, inverse = np.unique(np.stack([flat[inside], mesh[inside]], axis=1), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    # coverage of each (pixel, mesh) pair by sub-pixel rays
+    count = COVERAGE_SUBPIXELS
+    offsets = (np.arange(count) + 0.5) / count
+    sub_x, sub_y = np.meshgrid(offsets, offsets)
+    pair_row, pair_column = np.divmod(pairs[:, 0], width)
+    sub_pixels = np.stack([(pair_column[:, None] + sub_x.ravel()[None]).ravel(),
+                           (pair_row[:, None] + sub_y.ravel()[None]).ravel()], axis=1)
+    origins, directions, on = reflect_pixels(sub_pixels, probe.intrinsics, probe.camera_rotation, probe.camera_center,
+                                             probe.sphere_center, probe.sphere_radius)
+    sub_mesh = np.full(len(sub_pixels), LABEL_OFF, dtype=np.int64)
+    index = np.flatnonzero(on)
+    hits = caster.intersect(origins[index], directions[index], t_min=probe.sphere_radius * OCCLUSION_MARGIN,
+                            refine=False)
+    sub_mesh[index] = np.where(hits.hit, caster.scene_mesh.mesh_of_triangle[np.maximum(hits.triangle, 0)], LABEL_SKY)
+    coverage = (sub_mesh.reshape(len(pairs), count * count) == pairs[:, 1:2]).mean(axis=1)
+    # the surround: clean pixels of other surfaces (or of the sky) around the pixel
+    labels, normals = pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
+                                     probe.camera_center, (probe.sphere_center, probe.sphere_radius))
+    clean = ~mixed_pixels(labels, normals, MIXED_PIXEL_RADIUS) & probe.valid & (labels != LABEL_OFF)
+    radius = SURROUND_RADIUS
+    dy, dx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    window_row = np.clip(pair_row[:, None] + dy.ravel()[None], 0, height - 1)
+    window_column = np.clip(pair_column[:, None] + dx.ravel()[None], 0, width - 1)
+    window = window_row * width + window_column
+    usable = clean.ravel()[window] & (labels.ravel()[window] != pairs[:, 1:2])
+    around = probe.radiance.reshape(-1, 3)[window].astype(np.float64)  # (pairs, window, 3)
+    surround = (around * usable[..., None]).sum(axis=1) / np.maximum(usable.sum(axis=1), 1)[:, None]
+    reading = probe.radiance.reshape(-1, 3)[pairs[:, 0]].astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unmixed = (reading - (1.0 - coverage[:, None]) * surround) / coverage[:, None]
+    pair_ok = coverage >= MIN_COVERAGE
+    ok = inside.copy()
+    ok[inside] = pair_ok[inverse]
+    values[inside] = np.where(pair_ok[inverse, None], np.maximum(np.nan_to_num(unmixed[inverse]), 0.0),
+                              0.0).astype(np.float32)
+    return values, ok
+
+
+def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray, mesh: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     _, pixels, valid = _probe_lookup(caster, probe, points)
+    labels, normals = pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
+                                     probe.camera_center, (probe.sphere_center, probe.sphere_radius))
     values, sampled = _sample_without(probe.radiance, np.where(valid[:, None], pixels, np.nan), probe.valid,
-                                      _probe_mixed(caster, probe))
+                                      mixed_pixels(labels, normals, MIXED_PIXEL_RADIUS), labels, mesh)
     return valid & sampled, values
 
 
-def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _from_view(caster: RayCaster, view: ViewImage, points: np.ndarray, mesh: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     pixels, visible = _view_lookup(caster, view, points)
+    labels, normals = pixel_surfaces(caster, view.valid.shape, view.intrinsics, view.camera_rotation,
+                                     view.camera_center)
     values, sampled = _sample_without(view.radiance, np.where(visible[:, None], pixels, np.nan), view.valid,
-                                      _view_mixed(caster, view))
+                                      mixed_pixels(labels, normals, MIXED_PIXEL_RADIUS), labels, mesh)
     return visible & sampled, values
 
 
-def _sample_without(image: np.ndarray, pixels: np.ndarray, valid: np.ndarray, mixed: np.ndarray
+def _sample_without(image: np.ndarray, pixels: np.ndarray, valid: np.ndarray, mixed: np.ndarray,
+                    labels: np.ndarray | None = None, mesh: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinear samples (n, 3) of ``image`` over its taps that are not ``mixed``, renormalised:
-    Σ w_k c_k L_k / Σ w_k c_k with c = 1 - mixed (the four taps must be ``valid``, as in
-    bilinear_sample). A sample beside a window reads the clean pixels of its own surface; one whose
-    four taps are all mixed is not sampled. returns values (n, 3) float32, sampled (n,) bool"""
-    clean = (~mixed).astype(np.float32)[..., None]
-    weighted, sampled = bilinear_sample(np.concatenate([image * clean, clean], axis=2), pixels, valid)
-    weight = weighted[:, 3]
-    sampled &= weight > 1e-6
-    values = np.where(sampled[:, None], weighted[:, :3] / np.maximum(weight, 1e-6)[:, None], 0.0)
+    """Bilinear samples (n, 3) of ``image`` over its taps that are clean, renormalised:
+    Σ w_k c_k L_k / Σ w_k c_k with c_k = 1 for a tap that is not ``mixed`` and (given ``labels``
+    (H, W), what each pixel sees, and ``mesh`` (n,), each sample's surface) sees the sample's own
+    surface; the four taps must be ``valid``, as in bilinear_sample. A sample beside a window reads
+    the clean pixels of its own surface; one with no clean tap of its own surface (a lamp the photo
+    shows a pixel or two wide, whose neighbour taps are clean ceiling) is not sampled.
+    returns values (n, 3) float32, sampled (n,) bool"""
+    height, width = valid.shape
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    x, y = pixels[:, 0] - 0.5, pixels[:, 1] - 0.5
+    inside = np.isfinite(x) & np.isfinite(y) & (x >= -0.5) & (x <= width - 0.5) & (y >= -0.5) & (y <= height - 0.5)
+    x, y = np.clip(np.where(inside, x, 0.0), 0.0, width - 1.0), np.clip(np.where(inside, y, 0.0), 0.0, height - 1.0)
+    x0, y0 = np.minimum(np.floor(x).astype(np.int64), max(width - 2, 0)), np.minimum(np.floor(y).astype(np.int64),
+                                                                                     max(height - 2, 0))
+    fx, fy = x - x0, y - y0
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    flat_image, flat_valid = image.reshape(-1, image.shape[-1]), valid.ravel()
+    clean = ~mixed.ravel()
+    total = np.zeros((len(pixels), 3))
+    weight = np.zeros(len(pixels))
+    all_valid = inside.copy()
+    for tap_x, tap_y, w in ((x0, y0, (1 - fx) * (1 - fy)), (x1, y0, fx * (1 - fy)), (x0, y1, (1 - fx) * fy),
+                            (x1, y1, fx * fy)):
+        tap = tap_y * width + tap_x
+        all_valid &= flat_valid[tap]
+        own = clean[tap] if labels is None or mesh is None else clean[tap] & (labels.ravel()[tap] == mesh)
+        w = w * own
+        weight += w
+        total += w[:, None] * flat_image[tap]
+    sampled = all_valid & (weight > 1e-6)
+    values = np.where(sampled[:, None], total / np.maximum(weight, 1e-6)[:, None], 0.0)
     return values.astype(np.float32), sampled
 
 
