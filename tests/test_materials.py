@@ -356,9 +356,10 @@ def test_iteration_decision():
 def test_a_diverging_iteration_stops_keeps_the_best_iterate_and_says_so(sample_copy, caplog):
     """A real unstable configuration: every surface but the lamp estimated, all started at albedo 1.
     The first render is far too bright (a white room inter-reflects), so ρ ← E ρ overshoots far
-    below the truth and the next render is ~20x too dark on the worst cluster (the ceiling, lit
-    only by the other surfaces): the error grows (max |E - 1| 0.97 -> 19.7, measured) and the
-    refinement stops with the best iterate (here the start). Without the guard this run recovers
+    below the truth and the next render is several times too dark on the worst cluster (the
+    ceiling, lit only by the other surfaces): the error grows (max |E - 1| 0.97 -> 4.4, measured;
+    19.7 before the triangles whose light a view cannot explain rendered as what it measured) and
+    the refinement stops with the best iterate (here the start). Without the guard this run recovers
     in damped oscillations (0.40, 0.66, 0.57, 0.59 over iterations 3-6): the guard is conservative."""
     import logging
 
@@ -377,7 +378,7 @@ def test_a_diverging_iteration_stops_keeps_the_best_iterate_and_says_so(sample_c
     stop = report.figures["iteration_stop"]
     print(stop)
     assert stop["status"] == "diverged" and stop["iteration"] == 2 and stop["best_iterate"] == 0
-    assert stop["score"] > 5 * stop["best_score"]
+    assert stop["score"] > 3 * stop["best_score"]  # well past the guard's DIVERGENCE_FACTOR (1.5)
     assert any("stopped because the error diverged at iteration 2" in line and "kept iterate 0" in line
                for line in report.lines), report.lines
     assert any("diverged" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
