@@ -47,18 +47,10 @@ def test_exact_correspondences_give_millimetre_poses(placement_sample, tmp_path)
 
 
 def _perturb(stage_path, rng, *, noise_px=1.0, outliers=(3, 11), outlier_px=40.0):
-    layer = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / "capture.usda"))
-    stage = Usd.Stage.Open(layer)
-    for prim in stage.TraverseAll():  # the capture layer alone holds the probes under an over
-        if prim.GetTypeName() != tokens.LIGHT_PROBE:
-            continue
-        attribute = prim.GetAttribute(tokens.IMAGE_POINTS)
-        points = np.asarray(attribute.Get(), dtype=np.float64)
-        points += rng.normal(0.0, noise_px, points.shape)
-        for index in outliers:
-            points[index] += rng.choice([-1, 1], 2) * outlier_px
-        attribute.Set(Vt.Vec2fArray.FromNumpy(points.astype(np.float32)))
-    layer.Save()
+    from usdrelight.samplegen.matrix import perturb_clicks
+
+    perturb_clicks(stage_path.parent / "capture.usda", rng, noise_px=noise_px, misclicks=outliers,
+                   misclick_px=outlier_px)
 
 
 def _author_outline(stage_path, truth, rng, noise_px=0.3):

@@ -263,6 +263,28 @@ CLICK_NOISE_PX = 1.0
 MISCLICK_PX = 40.0
 
 
+def perturb_clicks(capture_layer, rng: np.random.Generator, *, noise_px: float = CLICK_NOISE_PX,
+                   misclicks: tuple[int, ...] = (3, 11), misclick_px: float = MISCLICK_PX) -> None:
+    """Add Gaussian noise (``noise_px`` per axis) to every probe's clicks
+    (``relight:correspondences:imagePoints``) in the capture layer file ``capture_layer``, and move
+    the clicks ``misclicks`` by ``misclick_px`` along both axes (random signs); saves the layer."""
+    from pxr import Sdf, Usd, Vt
+
+    from usdrelight.usd import tokens
+
+    layer = Sdf.Layer.FindOrOpen(os.fspath(capture_layer))
+    stage = Usd.Stage.Open(layer)
+    for prim in stage.TraverseAll():  # the capture layer alone holds the probes under an over
+        if prim.GetTypeName() == tokens.LIGHT_PROBE:
+            attribute = prim.GetAttribute(tokens.IMAGE_POINTS)
+            points = np.asarray(attribute.Get(), dtype=np.float64)
+            points += rng.normal(0.0, noise_px, points.shape)
+            for index in misclicks:
+                points[index] += rng.choice([-1, 1], 2) * misclick_px
+            attribute.Set(Vt.Vec2fArray.FromNumpy(points.astype(np.float32)))
+    layer.Save()
+
+
 def noisy_click_calibration(sample_dir, out_dir, *, seed: int) -> dict:
     """Calibrate a copy of a capture whose clicks have :data:`CLICK_NOISE_PX` of noise and two
     mis-clicks (the 4th and the 12th of each probe) and score it: per probe name, the sphere-centre
@@ -272,7 +294,7 @@ def noisy_click_calibration(sample_dir, out_dir, *, seed: int) -> dict:
     its outputs) into ``out_dir``."""
     import shutil
 
-    from pxr import Sdf, Usd, Vt
+    from pxr import Usd
 
     import usdrelight  # noqa: F401  (registers the schemas)
     from usdrelight.optics.camera import Intrinsics
@@ -284,19 +306,8 @@ def noisy_click_calibration(sample_dir, out_dir, *, seed: int) -> dict:
 
     out_dir = Path(out_dir)
     shutil.copytree(sample_dir, out_dir, ignore=shutil.ignore_patterns("*.usdrelight"))
-    rng = np.random.default_rng(seed)
     misclicks = (3, 11)
-    layer = Sdf.Layer.FindOrOpen(os.fspath(out_dir / "capture.usda"))
-    edited = Usd.Stage.Open(layer)
-    for prim in edited.TraverseAll():
-        if prim.GetTypeName() == tokens.LIGHT_PROBE:
-            attribute = prim.GetAttribute(tokens.IMAGE_POINTS)
-            points = np.asarray(attribute.Get(), dtype=np.float64)
-            points += rng.normal(0.0, CLICK_NOISE_PX, points.shape)
-            for index in misclicks:
-                points[index] += rng.choice([-1.0, 1.0], 2) * MISCLICK_PX
-            attribute.Set(Vt.Vec2fArray.FromNumpy(points.astype(np.float32)))
-    layer.Save()
+    perturb_clicks(out_dir / "capture.usda", np.random.default_rng(seed), misclicks=misclicks)
     result = process(out_dir / "stage.usda", stages=["calibrate"], parameters={"calibrate.preview": False})
     stage = Usd.Stage.Open(os.fspath(result.result_path))
     truth = scoring.load_truth(out_dir)
