@@ -20,9 +20,13 @@ For every surface marked ``relight:role = "estimate"``:
    0.1, 16 pixels, 3 levels) refined the box too and made its estimate worse (0.040 against
    0.025): fewer pixels per triangle, noisier E.
    ``refine_max_depth = 0`` turns it off.
-1. **Illumination clusters** (5.1): each estimated triangle is assigned to the input view I_i (and
-   so to the probe LP_i shot under the same light) that sees it with the most pixels; a material
-   cluster's triangles seen by the same view form an illumination cluster. A triangle whose radiance
+1. **Illumination clusters** (5.1): each estimated triangle is assigned to an input view I_i (and
+   so to the probe LP_i shot under the same light) whose captured light explains its eq. 2
+   estimate (:func:`explained_estimates`: light the capture never measured only makes it too
+   high), among those the one that sees it with the most pixels, ties to the least guessed light
+   (:func:`choose_views`); a material cluster's triangles seen by the same view form an
+   illumination cluster. A cluster with no estimate is ``unobserved`` or ``unexplained``
+   (:func:`cluster_status`): its Material carries the status and no diffuseColor. A triangle whose radiance
    still varies strongly after refinement (relative standard deviation above ``patterned_threshold``,
    with the photo's pixel noise removed as in the refinement: path-tracing or sensor noise alone does
    not make a uniform wall patterned) is *patterned*; a cluster is patterned when more than
