@@ -74,6 +74,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--z-up", action="store_true", help="a Z-up stage: the same room turned (x, y, z) -> (x, -z, y)")
     sample.add_argument("--ldr-views", nargs="?", const="png", default=None, choices=("png", "jpeg"),
                         help="input views as 8-bit sRGB photographs with clipped highlights (default format png)")
+    sample.add_argument("--tessellate", type=int, default=0, metavar="K",
+                        help="re-tessellate the meshes like a scan: 4^K irregular triangles per modelled one")
     return parser
 
 
@@ -175,6 +177,8 @@ def _cmd_sample(args: argparse.Namespace) -> int:
         options["up_axis"] = "Z"
     if args.ldr_views is not None:
         options["ldr_views"] = args.ldr_views
+    if args.tessellate:
+        options["tessellate"] = args.tessellate
     stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info, **options)
     print(f"sample stage: {stage_path}")
     return EXIT_OK

@@ -67,6 +67,7 @@ from usdrelight.samplegen.room_truth import (
     pick_correspondences, probe_reflections, sun_truth, truth_document, view_triangles,
 )
 from usdrelight.samplegen.stage_frame import StageFrame
+from usdrelight.samplegen.tessellation import tessellate_geometry_layer
 from usdrelight.samplegen.room_usd import (
     VIRTUAL_OBJECTS_LAYER, write_capture_layer, write_geometry_layer, write_lighting_layer, write_root_layer,
     write_virtual_objects_layer,
@@ -161,6 +162,7 @@ def generate_room(
     units: str = "m",
     up_axis: str = "Y",
     ldr_views: bool | str = False,
+    tessellate: int = 0,
 ) -> Path:
     """Render the synthetic room capture into ``out_dir`` and return the path of ``stage.usda``.
 
@@ -182,6 +184,10 @@ def generate_room(
         input views as a camera's 8-bit photographs whose brightest pixels clip, with the exposure
         authored as ``relight:exposure`` (ldr_views.py); the HDR renders go to
         ``truth/<condition>_view_hdr.exr``. Probes stay HDR EXR.
+    tessellate : 0 (default) or k: every mesh re-tessellated like a scan, each modelled triangle
+        split into 4^k irregular ones (tessellation.py); the photographs and probes are those of the
+        modelled room, truth.json's triangle ids and ``truth/*_triangle.exr`` stay the modelled
+        ones and it records ``tessellation`` = {"levels": k} (``tessellation.modelled_triangle``)
 
     truth.json stays in metres and the generator's Y-up frame whatever ``units`` and ``up_axis``
     are; it records the stage's frame as ``stage_frame`` (with ``units`` = metersPerUnit) when it
@@ -256,6 +262,9 @@ def generate_room(
     say(f"{label}: writing the USD layers, truth.json and preview.png")
     write_contact_sheet(out_dir / "preview.png", [(photos[c.name]) for c in layout.conditions])
     write_geometry_layer(out_dir / "geometry.usda", surfaces, frame)
+    if tessellate:
+        written = tessellate_geometry_layer(out_dir / "geometry.usda", int(tessellate), seed=seed)
+        say(f"{label}: geometry re-tessellated: {written} triangles (4^{int(tessellate)} per modelled triangle)")
     write_capture_layer(out_dir / "capture.usda", placements, correspondences, seed, layout, frame, view_images)
     write_lighting_layer(out_dir / "lighting.usda", hdri_dir, layout, frame)
     write_root_layer(out_dir / "stage.usda", frame)
@@ -264,6 +273,8 @@ def generate_room(
     truth = truth_document(surfaces, placements, hdri_dir, quality, seed,
                            {name: len(pairs[0]) for name, pairs in correspondences.items()}, layout, extras,
                            frame=frame, view_images=view_images)
+    if tessellate:
+        truth["tessellation"] = {"levels": int(tessellate)}
     (out_dir / "truth" / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
     say(f"{label}: done: {out_dir / 'stage.usda'}")
     return out_dir / "stage.usda"
