@@ -165,9 +165,57 @@ def _referenced_asset_folders(layer_path: Path, stage_name: str) -> set[Path]:
     if not layer_path.is_file():
         return set()
     layer = Sdf.Layer.FindOrOpen(os.fspath(layer_path))
-    text = layer.ExportToString()
+    text = "\n".join(_layer_strings(layer))
     root = layer_path.parent / stage_name
     return {folder for folder in root.glob("*") if folder.is_dir() and f"./{stage_name}/{folder.name}/" in text}
+
+
+#: Attribute value types whose values can name an asset folder (the others, e.g. a proxy mesh's
+#: millions of points, are never decoded: exporting a scanned set's layer as text took 7 s).
+_TEXT_VALUE_TYPES = {str(t) for t in (Sdf.ValueTypeNames.Asset, Sdf.ValueTypeNames.AssetArray, Sdf.ValueTypeNames.String,
+                                      Sdf.ValueTypeNames.StringArray, Sdf.ValueTypeNames.Token,
+                                      Sdf.ValueTypeNames.TokenArray)}
+
+
+def _layer_strings(layer: Sdf.Layer) -> list[str]:
+    """Every string a layer holds where an asset path can be: sublayers, references and payloads,
+    text-valued attributes (defaults and time samples), and metadata dictionaries."""
+    found = list(layer.subLayerPaths)
+
+    def add(value) -> None:
+        if value is None:
+            return
+        if isinstance(value, (str, Sdf.AssetPath)):
+            found.append(value.path if isinstance(value, Sdf.AssetPath) else value)
+        elif isinstance(value, dict):
+            for item in value.values():
+                add(item)
+        elif isinstance(value, (list, tuple)) or hasattr(value, "__len__") and not hasattr(value, "shape"):
+            try:
+                for item in value:
+                    add(item)
+            except TypeError:
+                pass
+
+    def visit(path: Sdf.Path) -> None:
+        spec = layer.GetObjectAtPath(path)
+        if spec is None:
+            return
+        for key in ("customData", "assetInfo"):
+            if spec.HasInfo(key):
+                add(dict(spec.GetInfo(key)))
+        if isinstance(spec, Sdf.PrimSpec):
+            for arcs in (spec.referenceList, spec.payloadList):
+                for item in arcs.GetAddedOrExplicitItems():
+                    found.append(item.assetPath)
+        elif isinstance(spec, Sdf.AttributeSpec) and str(spec.typeName) in _TEXT_VALUE_TYPES:
+            add(spec.default)
+            for time in layer.ListTimeSamplesForPath(path):
+                add(layer.QueryTimeSample(path, time))
+
+    add(dict(layer.customLayerData))
+    layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+    return found
 
 
 def write_result_layer(out_dir: Path, user_stage_path: Path, stage_layers: list[Path]) -> Path:
