@@ -121,9 +121,13 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
     values[remaining[from_probe]] = probe_values[from_probe]
     source[remaining[from_probe]] = SOURCE_PROBE
     # a surface the probe shows only in mixed pixels (a small lamp, a thin strip): unmixed from its
-    # surround rather than lost (unmixed_probe_values)
-    resolved = np.bincount(triangle[source > 0], minlength=scene.triangle_count) > 0
-    unresolved = np.flatnonzero(~resolved[triangle])
+    # surround rather than lost (unmixed_probe_values). "Surface" is the plane (scene_mesh.planes),
+    # not the triangle: a scan's small triangles mostly have no clean texel of their own, and
+    # unmixing them (a division by coverages down to MIN_COVERAGE) amplified every bright neighbour
+    # into them; on a plane the probe resolves elsewhere fill_unknown continues its clean texels.
+    plane = planes(scene)
+    resolved = np.bincount(plane[triangle[source > 0]], minlength=int(plane.max()) + 1) > 0
+    unresolved = np.flatnonzero(~resolved[plane[triangle]])
     if unresolved.size:
         unmixed, ok = unmixed_probe_values(caster, probe, points[unresolved], mesh[unresolved])
         values[unresolved[ok]] = unmixed[ok]
