@@ -164,3 +164,23 @@ def test_identity_patches_are_the_triangles():
     patches = Patches.identity(scene)
     assert patches.is_identity and patches.count == scene.triangle_count
     np.testing.assert_array_equal(patches.triangles_of([3, 1]), [1, 3])
+
+
+def test_unframed_triangles_are_grouped_apart_from_the_framed_ones():
+    """Half of a finely split square outside the frame: its triangles are grouped too (the renders
+    and the sky fit take them patch by patch), in patches of their own -- none mixes triangles a view
+    frames with triangles none does -- with no expected pixels."""
+    fine = _plane(5)
+    intrinsics, _, _ = _camera()
+    eye = np.array([0.2, 0.5, 1.2])
+    cameras = [(intrinsics, look_at_rotation(eye, np.array([0.2, 0.5, 0.0]), np.array([0.0, 1.0, 0.0])), eye)]
+    footprint = pixel_footprint_areas(fine, cameras)
+    framed = np.isfinite(footprint)
+    assert 0.2 < framed.mean() < 0.9
+    patches = estimation_patches(fine, np.zeros(fine.triangle_count, np.int64), footprint, 8)
+    mixed = np.bincount(patches.of_triangle, framed, patches.count)
+    size = np.bincount(patches.of_triangle, minlength=patches.count)
+    assert np.all((mixed == 0) | (mixed == size))
+    unframed = np.unique(patches.of_triangle[~framed])
+    assert unframed.size < (~framed).sum() / 8
+    assert np.all(patches.expected_pixels[unframed] == 0)

@@ -15,7 +15,10 @@ instead: the reverse of section 5.1's refinement, which still splits large trian
   that holds ``PATCH_PIXEL_FACTOR · min_pixels`` pixels of the triangle's footprint face-on.
   Cells split a surface at the footprint's scale whatever its triangles; a fragment a cell's
   border leaves with fewer than ``min_pixels`` expected pixels joins its best-covered admissible
-  neighbour.
+  neighbour (framed into framed).
+* Triangles no view frames are grouped alike at the coarsest footprint of their group's framed
+  triangles: no view estimates them, but the renders and the relight stage's sky fit take them
+  patch by patch, so a scan's unframed millions do not become millions of units.
 
 Everything is vectorised over triangles (numpy and scipy.sparse.csgraph): no per-triangle
 Python objects, so millions of triangles are grouped in seconds. Radiance similarity is not a
@@ -152,7 +155,15 @@ def estimation_patches(scene: SceneMesh, group: np.ndarray, footprint_area: np.n
     areas = scene.areas.astype(np.float64)
     framed = np.isfinite(footprint_area) & (footprint_area > 0)
     expected = np.where(framed, areas / np.where(framed, footprint_area, 1.0), 0.0)
-    small = (group >= 0) & framed & (expected < min_pixels)
+    # unframed triangles: the coarsest footprint of their group's framed ones (of any, if none)
+    coarsest = float(footprint_area[framed].max()) if framed.any() else np.inf
+    grouped = group >= 0
+    by_group = np.full(int(group.max()) + 1 if grouped.any() else 0, -np.inf)
+    np.maximum.at(by_group, group[grouped & framed], footprint_area[grouped & framed])
+    by_group[~np.isfinite(by_group)] = coarsest
+    footprint_area = np.where(framed | ~grouped, footprint_area, by_group[np.maximum(group, 0)])
+    reachable = np.isfinite(footprint_area) & (footprint_area > 0)
+    small = grouped & reachable & (areas < min_pixels * np.where(reachable, footprint_area, 1.0))
     if not small.any():
         patches = Patches.identity(scene)
         return Patches(patches.of_triangle, patches.representative, patches.areas, expected)
@@ -163,7 +174,7 @@ def estimation_patches(scene: SceneMesh, group: np.ndarray, footprint_area: np.n
     level[small] = np.maximum(np.ceil(np.log2(side[small] / finest) - 1e-9), 0).astype(np.int64)
     cell_size = finest * 2.0 ** level
     cell = np.floor(scene.centroids / cell_size[:, None]).astype(np.int64)
-    _, cell_id = np.unique(np.column_stack([level, cell]), axis=0, return_inverse=True)
+    _, cell_id = np.unique(np.column_stack([framed, level, cell]), axis=0, return_inverse=True)
     cell_id = cell_id.reshape(-1)
 
     pairs = _adjacent_pairs(scene)
@@ -180,7 +191,10 @@ def estimation_patches(scene: SceneMesh, group: np.ndarray, footprint_area: np.n
     la, lb = label[a[across]], label[b[across]]
     source = np.concatenate([la, lb])
     neighbour = np.concatenate([lb, la])
-    fragment = component_pixels[source] < min_pixels
+    # (framed fragments into framed neighbours: an unframed cell has no pixels to gain, and merged
+    # into a framed patch it would move that patch's representative point off what the view shows)
+    fragment = (component_pixels[source] > 0) & (component_pixels[source] < min_pixels) & (
+        component_pixels[neighbour] > 0)
     source, neighbour = source[fragment], neighbour[fragment]
     if source.size:
         order = np.lexsort((-component_pixels[neighbour], source))

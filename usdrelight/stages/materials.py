@@ -20,6 +20,13 @@ For every surface marked ``relight:role = "estimate"``:
    0.1, 16 pixels, 3 levels) refined the box too and made its estimate worse (0.040 against
    0.025): fewer pixels per triangle, noisier E.
    ``refine_max_depth = 0`` turns it off.
+0b. **Estimation patches** (the reverse of the refinement, for scanned sets): an estimated triangle
+   that every view can expect fewer than ``min_pixels`` pixels of is grouped with its small
+   neighbours of the same cluster and normal into a *patch* at the views' pixel footprint
+   (usdrelight/geometry/patches.py). Below, "triangle" reads "patch": patches get the eq. 2
+   estimate, the E update, the outlier tests and the coherence weights, and their triangles take
+   their value (renders, ``primvars:relight:albedo``); a modelled set's triangles are their own
+   patches. ``primvars:relight:estimatePatch`` records the grouping for the relight stage.
 1. **Illumination clusters** (5.1): each estimated triangle is assigned to an input view I_i (and
    so to the probe LP_i shot under the same light) whose captured light explains its eq. 2
    estimate (:func:`explained_estimates`: light the capture never measured only makes it too
@@ -48,7 +55,8 @@ For every surface marked ``relight:role = "estimate"``:
    the triangle's estimate after the iterations (E stays per triangle) -- see
    usdrelight/geometry/texel_albedo.py; texels its view does not see take ρ_t.
 5. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
-   w_t ∝ 1/d_t (d_t: distance to the probe that lit it) times a factor for the share of its light
+   w_t ∝ 1/d_t (d_t: distance to the probe that lit it) times its usable pixels (per surface
+   shown, not per triangle: a cluster tessellated finer does not weigh more) times a factor for the share of its light
    that was guessed, each illumination cluster's total weight set by the guess it shares
    (:func:`illumination_cluster_weights`), optionally times 1/(1 + cv_t²) (cv_t:
    the triangle's relative radiance variation, the variance term the paper suggests); ``equal``
@@ -98,6 +106,7 @@ from usdrelight.errors import InputError, StageOrderError
 from usdrelight.geometry import atlas as texel_atlas
 from usdrelight.geometry import texel_albedo
 from usdrelight.geometry.backprojection import ViewImage, atlas_values
+from usdrelight.geometry.patches import Patches, estimation_patches, pixel_footprint_areas
 from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
@@ -183,24 +192,37 @@ def run(context: StageContext) -> StageReport:
         scene = lineage.check(SceneMesh.from_capture(capture))
         caster = RayCaster(scene)
         estimated = _estimated_triangles(capture, scene)
-    observations = [_observe(context, scene, caster, probe, view, photos[view.path], lineage)
-                    for probe, view in pairs]
     min_pixels = int(context.parameters["min_pixels"])
     clusters = _clusters(capture, scene, estimated)
+    # ---- estimation units: a scan's small triangles grouped at the views' pixel footprint -------
+    patches = _patches(capture, scene, clusters, [view for _, view in pairs], min_pixels)
+    if not patches.is_identity:
+        line = (f"estimation patches: {int(estimated.sum())} estimated triangles in {int(patches.of(np.flatnonzero(estimated)).size)} "
+                f"patches (triangles a view can expect fewer than {min_pixels} pixels of grouped at its pixel footprint)")
+        context.progress(line)
+        report.lines.append(line)
+    report.figures["patches"] = {"triangles": int(estimated.sum()),
+                                 "patches": int(patches.of(np.flatnonzero(estimated)).size)}
+    observations = [_observe(context, scene, caster, probe, view, photos[view.path], lineage, patches)
+                    for probe, view in pairs]
+    # below, arrays of length P and the clusters' members are patches; clusters_t: their triangles
+    clusters_t, clusters = clusters, {name: patches.of(members) for name, members in clusters.items()}
+    estimated_t, estimated = estimated, np.bincount(patches.of_triangle, estimated, patches.count) > 0
+    unit_count = patches.count
 
     # ---- initial estimate (eq. 2) from every view that shows a triangle, then the view it is
     # estimated from: one whose captured light explains it (section 5.1's illumination clusters) ----
     counts = np.stack([o["count"] for o in observations])  # (views, T) usable pixels
     candidates = estimated[None, :] & (counts >= min_pixels)
-    per_view = np.full((len(observations), scene.triangle_count, 3), np.nan)
-    per_view_extrapolated = np.ones((len(observations), scene.triangle_count))
+    per_view = np.full((len(observations), unit_count, 3), np.nan)
+    per_view_extrapolated = np.ones((len(observations), unit_count))
     for index, observation in enumerate(observations):
         triangles = np.flatnonzero(candidates[index])
-        observation.setdefault("extrapolated", np.zeros(scene.triangle_count))
+        observation.setdefault("extrapolated", np.zeros(unit_count))
         if not triangles.size:
             continue
-        context.progress(f"initial estimate (eq. 2) of {triangles.size} triangles seen by {observation['view'].path}")
-        per_view[index, triangles] = _initial_estimate(context, scene, observation, triangles)
+        context.progress(f"initial estimate (eq. 2) of {triangles.size} patches seen by {observation['view'].path}")
+        per_view[index, triangles] = _initial_estimate(context, scene, observation, triangles, patches)
         per_view_extrapolated[index, triangles] = observation["extrapolated"][triangles]
     explained, spread = explained_estimates(per_view, candidates, per_view_extrapolated)
     assignment = choose_views(counts, per_view_extrapolated, explained)
@@ -209,7 +231,8 @@ def run(context: StageContext) -> StageReport:
         # measured (emitters) in this view's renders, never estimated from it
         observation["unexplained"] = np.flatnonzero(candidates[index] & ~explained[index])
     report.figures["explained_spread"] = spread
-    report.figures["unexplained_triangles"] = {observation["view"].path: observation["unexplained"].tolist()
+    report.figures["unexplained_triangles"] = {observation["view"].path:
+                                               patches.triangles_of(observation["unexplained"]).tolist()
                                                for observation in observations}
     report.figures["views"] = {
         observation["view"].path: {
@@ -224,33 +247,35 @@ def run(context: StageContext) -> StageReport:
         lost = observation["unexplained"]
         if lost.size:
             names = sorted({name for name, members in clusters.items() if np.isin(members, lost).any()})
-            line = (f"input view {observation['view'].path}: {lost.size} estimated triangle(s) ({', '.join(names)}) "
+            line = (f"input view {observation['view'].path}: {lost.size} estimated patch(es) ({', '.join(names)}) "
                     f"lit by light its probe {observation['probe'].path} did not capture (eq. 2 above the "
                     f"physical bound or {OUTLIER_SIGMAS:g} robust sigmas above another view's): not estimated "
                     f"from this view")
             context.progress(line)
             report.lines.append(line)
 
-    albedo = np.full((scene.triangle_count, 3), np.nan)
-    variation = np.full(scene.triangle_count, np.nan)
-    pattern_variation = np.full(scene.triangle_count, np.nan)
-    distance = np.full(scene.triangle_count, np.nan)
-    extrapolated = np.zeros(scene.triangle_count)
+    albedo = np.full((unit_count, 3), np.nan)
+    variation = np.full(unit_count, np.nan)
+    pattern_variation = np.full(unit_count, np.nan)
+    distance = np.full(unit_count, np.nan)
+    extrapolated = np.zeros(unit_count)
     for index, observation in enumerate(observations):
         triangles = np.flatnonzero(assignment == index)
         if not triangles.size:
             continue
-        context.progress(f"{triangles.size} triangles estimated from {observation['view'].path}")
+        context.progress(f"{triangles.size} patches estimated from {observation['view'].path}")
         start = context.parameters["initial_albedo"]
         albedo[triangles] = per_view[index, triangles] if start == "eq2" else float(start)
         extrapolated[triangles] = observation["extrapolated"][triangles]
         variation[triangles] = observation["variation"][triangles]
         pattern_variation[triangles] = observation["pattern_variation"][triangles]
-        distance[triangles] = np.linalg.norm(scene.centroids[triangles] - observation["sphere_center"], axis=1)
+        distance[triangles] = np.linalg.norm(scene.centroids[patches.representative[triangles]]
+                                             - observation["sphere_center"], axis=1)
     # a refined triangle that no view shows well enough takes the estimate of the rest of its source
     # triangle (as the source triangle would have had): rendering and the per-face primvar use it,
     # the coherent estimate does not (it is no measurement of its own)
-    covered = np.all(np.isfinite(lineage.filled(albedo, scene.areas)), axis=1)
+    covered = np.bincount(patches.of_triangle, np.all(np.isfinite(lineage.filled(patches.expand(albedo), scene.areas)),
+                                                         axis=1), unit_count) > 0
     unusable = unusable_observations(observations, clusters, assignment, min_pixels, covered)
     for entry in unusable:
         through = (f", {entry['from_source_triangle']} of them through the rest of their modelled triangle"
@@ -265,6 +290,8 @@ def run(context: StageContext) -> StageReport:
         report.lines.append(message)
     report.figures["unusable_views"] = unusable
 
+    # each unit's usable pixels in the view it is estimated from: the coherence weights' area measure
+    pixels = np.where(assignment >= 0, counts[np.maximum(assignment, 0), np.arange(unit_count)], 0)
     patterned = pattern_variation > float(context.parameters["patterned_threshold"])
     coherent, weights_used = {}, {}
     status = cluster_status(clusters, np.isfinite(albedo).all(axis=1), candidates.any(axis=0))
@@ -277,14 +304,15 @@ def run(context: StageContext) -> StageReport:
             report.lines.append(line)
             continue
         weights = coherence_weights(context.parameters["weighting"], distance[usable], extrapolated[usable],
-                                    variation[usable], assignment[usable])
+                                    variation[usable], assignment[usable], pixels[usable])
         coherent[name], kept = coherent_albedo(albedo[usable], weights)
         weights_used[name] = int(kept.sum())
         report.lines.append(f"cluster {name}: albedo {np.round(coherent[name], 4).tolist()} from {int(kept.sum())} "
                             f"of {usable.size} triangles ({usable.size - int(kept.sum())} rejected as outliers, "
                             f"{int(patterned[usable].sum())} patterned)")
-        share = patterned_share(patterned[usable], scene.areas[usable])
-        report.figures[name] = {"albedo": coherent[name].tolist(), "triangles": int(usable.size),
+        share = patterned_share(patterned[usable], patches.areas[usable])
+        report.figures[name] = {"albedo": coherent[name].tolist(), "patches": int(usable.size),
+                                "triangles": int(patches.triangles_of(usable).size),
                                 "history": [coherent[name].tolist()], "patterned_share": share,
                                 "patterned": share > PATTERNED_CLUSTER_SHARE}
         if share > PATTERNED_CLUSTER_SHARE:
@@ -293,7 +321,8 @@ def run(context: StageContext) -> StageReport:
                                 f"a per-texel diffuse map")
     # the same weighting in the rendered iterations as in the initial coherent estimate
     weights_of = {name: coherence_weights(context.parameters["weighting"], distance[triangles],
-                                          extrapolated[triangles], variation[triangles], assignment[triangles])
+                                          extrapolated[triangles], variation[triangles], assignment[triangles],
+                                          pixels[triangles])
                   for name, triangles in clusters.items()}
     history = {name: [value] for name, value in coherent.items()}
     iterations = int(context.parameters["iterations"])
@@ -301,7 +330,7 @@ def run(context: StageContext) -> StageReport:
         measured = {name: measured_light_share(extrapolated[triangles])
                     for name, triangles in clusters.items() if not report.figures.get(name, {}).get("patterned")}
         albedo, history, stop, errors, error_previews = _iterate(
-            context, scene, observations, assignment, albedo, clusters, weights_of, history, lineage, measured)
+            context, scene, observations, assignment, albedo, clusters, weights_of, history, lineage, measured, patches)
         report.previews += error_previews
         coherent = {name: values[-1] for name, values in history.items()}
         report.lines.append(f"{len(history[next(iter(history))]) - 1} rendered iteration(s) kept, {stop['reason']}"
@@ -322,12 +351,13 @@ def run(context: StageContext) -> StageReport:
     maps = {}
     for name in [n for n in coherent if report.figures[n]["patterned"]]:
         context.progress(f"diffuse map of the patterned cluster '{name}'")
-        maps[name] = _diffuse_map(scene, caster, observations, assignment,
-                                  lineage.filled(albedo, scene.areas), clusters[name], coherent[name])
+        maps[name] = _diffuse_map(scene, caster, observations, patches.expand(assignment),
+                                  lineage.filled(patches.expand(albedo), scene.areas), clusters_t[name], coherent[name],
+                                  patches)
         report.figures[name]["diffuse_map"] = maps[name].summary
         report.lines.append(f"cluster {name}: diffuse map {maps[name].summary['size']} texels, "
                             f"{maps[name].summary['measured_share']:.0%} of its texels measured in the views")
-    _author(context, scene, clusters, coherent, albedo, history, lineage, maps, status)
+    _author(context, scene, clusters_t, coherent, patches.expand(albedo), history, lineage, maps, status, patches)
     if context.parameters["preview"]:
         report.previews += _convergence_plots(context, history)
     return report
@@ -357,13 +387,16 @@ def iteration_decision(score: float, best_score: float, tolerance: float) -> str
 
 
 def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, albedo, clusters, weights_of, history,
-             lineage: _Lineage, measured: dict):
+             lineage: _Lineage, measured: dict, patches: Patches):
     """ρ ← E ρ̂ per triangle with E = mean(I_i) / mean(Î_i), Î_i rendered with Mitsuba with the
     albedos ρ̂ (:func:`rendered_albedo`: each triangle's estimate, drawn towards its cluster's
     coherent value as far as its light was guessed; ``measured`` {cluster: (n,) share}, patterned
-    clusters absent: their triangles differ by design).
+    clusters absent: their triangles differ by design). The estimation units are ``patches``
+    (assignment, albedo, ratio and the clusters' members per patch; a patch's triangles render with
+    its albedo and E compares its pixels together).
 
-    Estimated triangles render as diffuse surfaces with their current albedo; every other triangle
+    Estimated triangles render as diffuse surfaces with their current albedo (those of an estimated
+    cluster that no view estimated with the cluster's coherent value); every other triangle
     is a 'black emitter' with its back-projected radiance (section 5.2.1), and the probe's distant
     radiance is the environment. Stops when the clusters' E are all within ``tolerance`` of 1, at
     the iteration limit, or when the error grows (:func:`iteration_decision`): then the best
@@ -385,7 +418,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
     for iteration in range(iterations):
         shown = np.clip(rendered_albedo(albedo, clusters, {name: values[-1] for name, values in history.items()},
                                         measured), 0.0, 1.0)
-        ratio = np.full((scene.triangle_count, 3), np.nan)
+        ratio = np.full((patches.count, 3), np.nan)
         errors, last_renders = {}, {}
         for index, observation in enumerate(observations):
             triangles = np.flatnonzero(assignment == index)
@@ -394,11 +427,21 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
             # what the view shows lit by light its probe never captured, and estimated triangles no
             # view estimated (an unobserved cluster), render as measured: emitters of their radiance
-            filled = lineage.filled(shown, scene.areas)
+            filled = lineage.filled(patches.expand(shown), scene.areas)
+            # a triangle of an estimated cluster that no view estimated (outside every frame: most of
+            # a scan's) renders with its cluster's coherent value, as the relight stage renders it;
+            # as an emitter of its back-projected radiance it lit the estimated ones differently
+            # from its modelled triangle, whose framed part carried it
+            for name, members in clusters.items():
+                if name in history and np.all(np.isfinite(history[name][-1])):
+                    triangles_of_cluster = patches.triangles_of(members)
+                    missing = triangles_of_cluster[~np.all(np.isfinite(filled[triangles_of_cluster]), axis=1)]
+                    filled[missing] = np.clip(history[name][-1], 0.0, 1.0)
             unestimated = np.flatnonzero(estimated_surface & ~np.all(np.isfinite(filled), axis=1))
-            emitters = np.union1d(np.union1d(neutral, observation["unexplained"]), unestimated)
+            emitters = np.union1d(np.union1d(neutral, patches.triangles_of(observation["unexplained"])), unestimated)
             rendered, ids, photo, photo_usable = _render_view(context, scene, observation, filled, emitters, bridge)
-            ratio_view, error = _compare(photo, rendered, ids, triangles, scene.triangle_count, photo_usable)
+            ids = np.where(ids >= 0, patches.of_triangle[np.maximum(ids, 0)], -1)  # pixels -> patches
+            ratio_view, error = _compare(photo, rendered, ids, triangles, patches.count, photo_usable)
             last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
             errors[observation["view"].path] = error
@@ -603,6 +646,18 @@ def _clusters(capture, scene: SceneMesh, estimated: np.ndarray) -> dict[str, np.
     return {name: np.concatenate(parts) for name, parts in clusters.items()}
 
 
+def _patches(capture, scene: SceneMesh, clusters: dict, views, min_pixels: int) -> Patches:
+    """The estimation units (usdrelight/geometry/patches.py): every estimated triangle its own patch
+    unless the finest view can expect fewer than ``min_pixels`` pixels of it; neutral triangles
+    stay single."""
+    group = np.full(scene.triangle_count, -1, dtype=np.int64)
+    for index, members in enumerate(clusters.values()):
+        group[members] = index
+    cameras = [(view.camera.intrinsics(*view.image_size), view.camera.camera_rotation, view.camera.camera_center)
+               for view in {view.path: view for view in views}.values()]
+    return estimation_patches(scene, group, pixel_footprint_areas(scene, cameras), min_pixels)
+
+
 def _photo(view):
     """(image, radiance (h, w, 3) float32: the photograph with its exposure undone)."""
     image = read_image(view.image, view.color_space)
@@ -620,8 +675,9 @@ def _pixel_hits(caster: RayCaster, view):
 
 
 def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData, view, photo,
-             lineage: _Lineage) -> dict:
-    """Per-triangle statistics of one input view, and the radiance field of its lighting."""
+             lineage: _Lineage, patches: Patches) -> dict:
+    """Per-patch statistics of one input view (``patches``: the estimation units; arrays of length P,
+    ``pixel_unit`` the patch each pixel shows), and the radiance field of its lighting."""
     calibration = read_calibration(context.stage, probe)
     if calibration is None:
         raise StageOrderError("probe is not calibrated", where=probe.path, fix="run the calibrate stage first")
@@ -636,24 +692,26 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     # noise, and dropping them would bias the mean up. Masked pixels are used neither for the
     # estimate, nor for the comparison with the renders, nor as light in eq. 2.
     hit_valid = hits.hit & image.valid.ravel()
-    seen = np.bincount(hits.triangle[hits.hit], minlength=scene.triangle_count)
-    saturated = seen - np.bincount(hits.triangle[hit_valid], minlength=scene.triangle_count)
-    black_triangle = black_triangles(radiance.reshape(-1, 3)[hit_valid], hits.triangle[hit_valid],
-                                     scene.triangle_count, radiance[image.valid])
-    dark = np.where(black_triangle, seen - saturated, 0)
-    valid = hit_valid & ~black_triangle[np.where(hits.hit, hits.triangle, 0)]
+    units = patches.count
+    unit = np.where(hits.hit, patches.of_triangle[np.where(hits.hit, hits.triangle, 0)], -1)  # patch per pixel
+    seen = np.bincount(unit[hits.hit], minlength=units)
+    saturated = seen - np.bincount(unit[hit_valid], minlength=units)
+    black_unit = black_triangles(radiance.reshape(-1, 3)[hit_valid], unit[hit_valid], units, radiance[image.valid])
+    dark = np.where(black_unit, seen - saturated, 0)
+    valid = hit_valid & ~black_unit[np.maximum(unit, 0)]
     usable = valid.reshape(image.valid.shape) | (image.valid & ~hits.hit.reshape(image.valid.shape))
-    triangle = hits.triangle[valid]
+    triangle = unit[valid]
     values = radiance.reshape(-1, 3)[valid].astype(np.float64)
-    total = np.stack([np.bincount(triangle, values[:, c], scene.triangle_count) for c in range(3)], axis=1)
-    count, variation = radiance_variation(triangle, values @ LUMINANCE, scene.triangle_count)
+    total = np.stack([np.bincount(triangle, values[:, c], units) for c in range(3)], axis=1)
+    count, variation = radiance_variation(triangle, values @ LUMINANCE, units)
     # the same statistic with the photo's pixel noise removed (as the refinement measures it): what
-    # labels a triangle patterned
-    label = np.where(valid, hits.triangle, -1).reshape(image.valid.shape)
+    # labels a patch patterned
+    label = np.where(valid, unit, -1).reshape(image.valid.shape)
     luminance = radiance.reshape(-1, 3).astype(np.float64) @ LUMINANCE
     noise = pixel_noise_variance(luminance.reshape(label.shape), label).ravel()
-    _, pattern_variation = radiance_variation(triangle, luminance[valid], scene.triangle_count, noise[valid])
+    _, pattern_variation = radiance_variation(triangle, luminance[valid], units, noise[valid])
     mean = total / np.maximum(count, 1)[:, None]
+    sample_pixels = _sample_pixels(triangle, np.flatnonzero(valid), units, int(context.parameters["seed"]))
     atlas = _atlas(context, lineage, probe)
     field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
                                                    view.camera.camera_center),
@@ -661,13 +719,37 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
     # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar; a
     # refined triangle takes its parent's), else the atlas's fill for a triangle nothing saw
-    radiance_mean = np.where((count >= 1)[:, None], mean, atlas.triangle_values(
+    radiance_mean = np.where((count >= 1)[patches.of_triangle, None], patches.expand(mean), atlas.triangle_values(
         _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent]))
     power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
     return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation,
-            "pattern_variation": pattern_variation, "pixel_triangle": label, "field": field,
+            "pattern_variation": pattern_variation, "pixel_unit": label, "field": field,
             "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
-            "seen": seen, "saturated": saturated, "black": dark}
+            "seen": seen, "saturated": saturated, "black": dark,
+            "sample_points": np.where(sample_pixels[..., None] >= 0, hits.points[np.maximum(sample_pixels, 0)], np.nan),
+            "sample_triangles": np.where(sample_pixels >= 0, hits.triangle[np.maximum(sample_pixels, 0)], -1)}
+
+
+#: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
+#: (:func:`_initial_estimate`), the hemisphere samples shared among them.
+IRRADIANCE_POINTS = 4
+
+
+def _sample_pixels(unit: np.ndarray, pixel: np.ndarray, units: int, seed: int) -> np.ndarray:
+    """(units, IRRADIANCE_POINTS) pixel indices: per unit, that many of its usable pixels drawn at
+    random without repetition (seeded), repeated cyclically where it has fewer; -1 without any.
+
+    unit : (n,) the unit each usable pixel shows; pixel : (n,) those pixels' flat indices"""
+    rng = np.random.default_rng([seed, 23])
+    order = rng.permutation(len(unit))
+    order = order[np.argsort(unit[order], kind="stable")]  # per unit, its pixels in random order
+    counts = np.bincount(unit, minlength=units)
+    starts = np.cumsum(counts) - counts
+    slot = np.arange(IRRADIANCE_POINTS)[None, :]
+    index = starts[:, None] + slot % np.maximum(counts, 1)[:, None]
+    chosen = np.where(counts[:, None] > 0, pixel[order][np.minimum(index, max(len(order) - 1, 0))] if len(order)
+                      else -1, -1)
+    return chosen.astype(np.int64)
 
 
 def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: int,
@@ -1219,29 +1301,37 @@ def _distant(context: StageContext, probe: ProbeData, up_axis: str) -> DistantRa
 # estimation (5.2)
 # ------------------------------------------------------------------------------------------------
 
-def _facing_normals(scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
-    normals = scene.face_normals[triangles].copy()
-    towards_view = observation["view"].camera.camera_center - scene.centroids[triangles]
-    normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
-    return normals
-
-
-def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray) -> np.ndarray:
-    """(n, 3) albedo π L_r / E per triangle (eq. 2) from one view, NaN where less than half the
-    hemisphere's light is known.
+def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray,
+                      patches: Patches) -> np.ndarray:
+    """(n, 3) albedo π L_r / E per patch (eq. 2) from one view, NaN where less than half the
+    hemisphere's light is known. ``triangles``: the patches (of ``patches``); L_r is the mean over
+    a patch's usable pixels and E the mean irradiance at the surface points of
+    :data:`IRRADIANCE_POINTS` of those very pixels (the hemisphere samples shared among them): with
+    L = ρ E / π at every point, ρ = π ΣL / ΣE over what the view shows -- not E at the centroid,
+    which a large triangle seen in part, or lit unevenly by a near lamp, does not represent.
 
     Computed whatever ``initial_albedo`` says: the estimate decides which views explain a triangle
     (:func:`explained_estimates`), and its extrapolated-sky share (stored in
     ``observation["extrapolated"]``) sets the coherence weights (:func:`_weights`); a constant start
     replaces the values only afterwards.
     """
-    normals = _facing_normals(scene, observation, triangles)
+    surface = observation["sample_triangles"][triangles].ravel()  # (n · q,) the sampled pixels' triangles
+    normals = scene.face_normals[surface].copy()
+    towards_view = observation["view"].camera.camera_center - observation["sample_points"][triangles].reshape(-1, 3)
+    normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
     offset = 1e-4 * max(scene.scale, 1.0)
-    points = scene.centroids[triangles] + offset * normals
+    points = observation["sample_points"][triangles].reshape(-1, 3) + offset * normals
+    per_point = max(1, int(context.parameters["hemisphere_samples"]) // IRRADIANCE_POINTS)
     incoming, known, extrapolated = irradiance_importance(observation["field"], points, normals, observation["power"],
-                                                          samples=int(context.parameters["hemisphere_samples"]),
-                                                          seed=int(context.parameters["seed"]))
-    observation.setdefault("extrapolated", np.zeros(scene.triangle_count))[triangles] = extrapolated
+                                                          samples=per_point, seed=int(context.parameters["seed"]))
+    point_luminance = (incoming @ LUMINANCE).reshape(len(triangles), IRRADIANCE_POINTS)
+    incoming = incoming.reshape(len(triangles), IRRADIANCE_POINTS, 3).mean(axis=1)
+    known = known.reshape(len(triangles), IRRADIANCE_POINTS).mean(axis=1)
+    # the guessed share of the summed irradiance: Σ x_i E_i / Σ E_i over the points
+    guessed = extrapolated.reshape(len(triangles), IRRADIANCE_POINTS) * point_luminance
+    with np.errstate(invalid="ignore", divide="ignore"):
+        extrapolated = np.nan_to_num(guessed.sum(axis=1) / point_luminance.sum(axis=1))
+    observation.setdefault("extrapolated", np.zeros(patches.count))[triangles] = extrapolated
     # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
     # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -1269,12 +1359,16 @@ def _check_parameters(parameters: dict) -> None:
 
 
 def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.ndarray,
-                      variation: np.ndarray, group: np.ndarray | None = None) -> np.ndarray:
-    """Per-triangle weights of the coherent estimate (section 5.2.2) for one of WEIGHTINGS.
+                      variation: np.ndarray, group: np.ndarray | None = None,
+                      pixels: np.ndarray | None = None) -> np.ndarray:
+    """Per-unit (triangle or patch) weights of the coherent estimate (section 5.2.2) for one of
+    WEIGHTINGS.
 
     ``distance``: the paper's w_t ∝ 1/d_t times the extrapolated-sky factor (:func:`_weights`),
-    each illumination cluster's total then set by :func:`illumination_cluster_weights` (``group``:
-    the index of the view each triangle was estimated from, -1 for none); ``distance+variance``:
+    times the unit's usable ``pixels`` in the view it is estimated from when given (weights per
+    surface shown, not per triangle: a surface tessellated finer does not weigh more), each
+    illumination cluster's total then set by :func:`illumination_cluster_weights` (``group``:
+    the index of the view each unit was estimated from, -1 for none); ``distance+variance``:
     also 1/(1 + cv_t²), cv_t the triangle's relative radiance variation (the paper: "the per
     triangle BRDF estimate is less accurate for triangles with a large texture variance");
     ``equal``: 1 (the plain mean, the baseline).
@@ -1282,11 +1376,13 @@ def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.nda
     if weighting == "equal":
         return np.ones(len(distance))
     weights = _weights(distance, extrapolated)
+    if pixels is not None:
+        weights = weights * np.maximum(np.nan_to_num(np.asarray(pixels, dtype=np.float64)), 1.0)
     if weighting == "distance+variance":
         spread = np.clip(np.nan_to_num(variation, nan=0.0, posinf=1e3), 0.0, 1e3)
         weights = weights / (1.0 + spread**2)
     if group is not None:
-        weights = illumination_cluster_weights(weights, distance, extrapolated, group)
+        weights = illumination_cluster_weights(weights, distance, extrapolated, group, pixels)
     return weights
 
 
@@ -1310,15 +1406,18 @@ def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
 
 
 def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extrapolated: np.ndarray,
-                                 group: np.ndarray) -> np.ndarray:
-    """``weights`` rescaled so that the triangles of each illumination cluster v (section 5.1: a
-    material's triangles estimated from the same view) weigh, together,
+                                 group: np.ndarray, pixels: np.ndarray | None = None) -> np.ndarray:
+    """``weights`` rescaled so that the units of each illumination cluster v (section 5.1: a
+    material's triangles or patches estimated from the same view) weigh, together,
 
         W_v = mean_v(1/d_t) / (1/n_v + (x̄_v / x₀)²),    x̄_v = Σ_v w_t x_t / Σ_v w_t,
 
-    the inverse variance of the cluster's mean when each triangle has an independent error σ and
+    the inverse variance of the cluster's mean when each unit has an independent error σ and
     all share one of x̄_v σ_sky: the guessed sky of a view is *one* guess, and its error does not
-    average out over that view's triangles. Per-triangle inverse variances alone let a view's many
+    average out over that view's units. With ``pixels`` (each unit's usable pixels), n_v counts
+    footprint patches, Σ_v pixels / :data:`INDEPENDENT_PIXELS`, and the mean of 1/d is over
+    pixels: what a surface shows, whatever its tessellation (n_v as a count of triangles let a
+    view whose surfaces were split finer outweigh the others). Per-triangle inverse variances alone let a view's many
     triangles outvote a few well-lit ones (on ``sample room --seed 5`` the evening view's 124
     blue-wall triangles, 42 % guessed light, 3 % high, against the night view's 37, 1 % guessed:
     the coherent value was 0.019 off with them, 0.007 with these). Triangles with ``group`` < 0 keep
@@ -1342,16 +1441,25 @@ def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extr
     weights = weights.copy()
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
     share = np.clip(np.nan_to_num(extrapolated, nan=1.0), 0.0, 1.0)
+    area = None if pixels is None else np.maximum(np.nan_to_num(np.asarray(pixels, dtype=np.float64)), 1.0)
     for view in np.unique(group[group >= 0]):
         members = group == view
         total = weights[members].sum()
         mean_share = float(np.sum(weights[members] * share[members]) / total)
-        cluster_weight = inverse_distance[members].mean() / (
-            1.0 / members.sum() + (mean_share / EXTRAPOLATED_SHARE_SCALE) ** 2)
+        if area is None:
+            units, mean_inverse = float(members.sum()), inverse_distance[members].mean()
+        else:
+            units = float(area[members].sum()) / INDEPENDENT_PIXELS
+            mean_inverse = float(np.sum(area[members] * inverse_distance[members]) / area[members].sum())
+        cluster_weight = mean_inverse / (1.0 / units + (mean_share / EXTRAPOLATED_SHARE_SCALE) ** 2)
         weights[members] *= cluster_weight / total
     return weights
 
 
+#: Pixels of one independent eq. 2 measurement in :func:`illumination_cluster_weights`: a footprint
+#: patch (patches.PATCH_PIXEL_FACTOR x the default min_pixels), the unit a scan's surfaces are
+#: estimated in.
+INDEPENDENT_PIXELS = 16.0
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
 #: from the cluster's weighted median are left out of the coherent estimate.
 OUTLIER_SIGMAS = 3.0
@@ -1407,14 +1515,16 @@ class _DiffuseMap:
 
 
 def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
-                 assignment: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, fallback: np.ndarray) -> _DiffuseMap:
+                 assignment: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, fallback: np.ndarray,
+                 patches: Patches) -> _DiffuseMap:
     """The diffuse map of one patterned cluster (section 5.2.1; usdrelight/geometry/texel_albedo.py).
 
     Each triangle's cell is sized at the pixel footprint of the view it is estimated from; its
     texels look that view's photo up (bilinear) where the view sees them -- nothing in between, all
     four pixels around the texel's centre usable and on this cluster -- and become
     ρ_t · L_texel / L̄_t. ρ_t: ``albedo`` (T, 3), the triangle's estimate after the rendered
-    iterations, ``fallback`` (3,) (the coherent value) where it has none.
+    iterations, ``fallback`` (3,) (the coherent value) where it has none; ``assignment`` (T,) per
+    triangle, the views' pixel labels per patch (``patches``).
     """
     view_of = assignment[triangles]
     rho_t = albedo[triangles]
@@ -1447,9 +1557,9 @@ def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
         length = np.linalg.norm(offset, axis=1)
         origins = np.broadcast_to(camera.camera_center, offset.shape)
         visible = in_front & ~caster.occluded(origins, offset / length[:, None], length * (1.0 - VISIBILITY_MARGIN))
-        label = observation["pixel_triangle"]
+        label = observation["pixel_unit"]
         # measured: all four pixels around the texel's centre usable and on this cluster
-        own = np.isin(label, triangles) & observation["usable"]
+        own = np.isin(label, patches.of(triangles)) & observation["usable"]
         values, taps_own = bilinear_sample(observation["field"].view.radiance, pixels, own)
         radiance[here] = values
         measured[here] = visible & taps_own
@@ -1511,8 +1621,11 @@ def _author_albedo_st(prim: Usd.Prim, global_ids: np.ndarray, diffuse_map: _Diff
 # ------------------------------------------------------------------------------------------------
 
 def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: dict, albedo: np.ndarray,
-            history: dict, lineage: _Lineage, maps: dict | None = None, status: dict | None = None) -> None:
+            history: dict, lineage: _Lineage, maps: dict | None = None, status: dict | None = None,
+            patches: Patches | None = None) -> None:
     stage = context.stage
+    if patches is not None and not patches.is_identity:
+        _author_patches(context, scene, patches)
     face_albedo = np.clip(lineage.filled(albedo, scene.areas), 0.0, 1.0)
     default = stage.GetDefaultPrim()
     scope_path = (default.GetPath() if default else Sdf.Path.absoluteRootPath).AppendChild(MATERIALS_SCOPE)
@@ -1561,6 +1674,24 @@ def _author(context: StageContext, scene: SceneMesh, clusters: dict, coherent: d
             _author_face_albedo(mesh_prim, mesh, face_albedo[ids], value)
             if diffuse_map is not None:
                 _author_albedo_st(mesh_prim, ids, diffuse_map)
+
+
+def _author_patches(context: StageContext, scene: SceneMesh, patches: Patches) -> None:
+    """``primvars:relight:estimatePatch`` (uniform int, the global patch id of each authored face's
+    first triangle) on every estimated mesh whose triangles are not each their own patch: the
+    relight stage's sky fit observes the surfaces patch by patch (render/relight.py)."""
+    own = patches.of_triangle == np.arange(scene.triangle_count)
+    own &= np.bincount(patches.of_triangle, minlength=patches.count)[patches.of_triangle] == 1
+    for index, mesh in enumerate(context.capture.meshes):
+        start, end = scene.mesh_offsets[index], scene.mesh_offsets[index + 1]
+        if mesh.role != tokens.ROLE_ESTIMATE or own[start:end].all():
+            continue
+        faces = mesh.triangle_faces
+        first = np.full(int(faces.max()) + 1, -1, dtype=np.int64)
+        first[faces[::-1]] = np.arange(end - start)[::-1]  # each face's first triangle
+        UsdGeom.PrimvarsAPI(context.stage.GetPrimAtPath(mesh.path)).CreatePrimvar(
+            tokens.ESTIMATE_PATCH_PRIMVAR.removeprefix("primvars:"), Sdf.ValueTypeNames.IntArray,
+            UsdGeom.Tokens.uniform).Set(Vt.IntArray.FromNumpy(patches.of_triangle[start + first].astype(np.int32)))
 
 
 def _identifier(name: str) -> str:

@@ -82,6 +82,9 @@ ESTIMATE_STATUS_ESTIMATED = "estimated"
 ESTIMATE_STATUS_UNOBSERVED = "unobserved"
 ESTIMATE_STATUS_UNEXPLAINED = "unexplained"
 ALBEDO_PRIMVAR = "primvars:relight:albedo"
+#: uniform int on estimated meshes of a scan: the estimation patch of each face (geometry/patches.py);
+#: absent where every triangle is its own patch
+ESTIMATE_PATCH_PRIMVAR = "primvars:relight:estimatePatch"
 
 # --- relighting (RelightLightingRigAPI by the user; the rest authored by relight) ----------------
 LIGHTING_RIG_API = "RelightLightingRigAPI"
