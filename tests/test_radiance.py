@@ -723,6 +723,39 @@ def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
     np.testing.assert_allclose(quarters.points[:, :2].mean(axis=0), [2 / 3, 1 / 6], atol=1e-9)  # its centroid
 
 
+def test_a_scans_small_triangles_are_observed_by_the_sky_fit_patch_by_patch():
+    """radiance_field.surface_observations with ``units``: the same right triangle as above split
+    into 64 (samplegen.tessellation, 4^3), its triangles grouped into the four quarters of its first
+    split. Only the quarter at corner 1 lies where the atlas knows the radiance (2): it is the one
+    observation, with that radiance, its points inside it, its triangle one of its own; which
+    patches are observed does not depend on the points' density (the sky-source quadrature)."""
+    from usdrelight.geometry.radiance_field import Atlas, surface_observations
+    from usdrelight.samplegen.tessellation import subdivide
+
+    corners = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    vertices, triangles = subdivide(corners, np.array([[0, 1, 2]]), 3, seed=4)
+    scene = SceneMesh.from_arrays([("/Square", vertices, triangles)])
+    size = 64
+    s_of_column = (np.arange(size) + 0.5) / size
+    known = np.broadcast_to(s_of_column > 0.45, (size, size)).copy()
+    atlas = Atlas(np.repeat(np.where(known[..., None], 2.0, 0.0), 3, axis=2).astype(np.float32), known,
+                  vertices[triangles][..., :2])  # st = (x, y) on this triangle
+    quarter = np.arange(scene.triangle_count) // 16  # the quarters of the first split, in order
+    viewpoint = np.array([0.2, 0.2, 1.0])
+    everything = np.arange(scene.triangle_count)
+    grouped = surface_observations(scene, atlas, everything, viewpoint, units=quarter, subdivision=2)
+    dense = surface_observations(scene, atlas, everything, viewpoint, units=quarter, subdivision=4)
+    assert grouped.radiance.shape == (1, 3) and quarter[grouped.triangle[0]] == 1
+    np.testing.assert_array_equal(dense.triangle, grouped.triangle)
+    np.testing.assert_allclose(grouped.radiance, [[2.0, 2.0, 2.0]], rtol=1e-6)
+    assert grouped.points.shape == (4, 3) and np.all(grouped.points[:, 0] > 0.5 - 1e-9)
+    np.testing.assert_allclose(grouped.normals, np.tile([0.0, 0.0, 1.0], (4, 1)))
+    np.testing.assert_allclose(dense.points[:, :2].mean(axis=0), [2 / 3, 1 / 6], atol=0.05)
+    # without units the 64 triangles are 256 quarter cells: per triangle, not per surface area
+    per_triangle = surface_observations(scene, atlas, everything, viewpoint)
+    assert per_triangle.radiance.shape[0] > 16 * grouped.radiance.shape[0]
+
+
 def test_an_unmeasured_face_reads_the_light_of_its_own_side():
     """radiance_field.unmeasured_radiance and SidedAtlas: a 1 m square (two triangles, normal +z) alone
     under a uniform sky of radiance 1 and a sun of E⊥ = 2 at 60° from its normal. A diffuse face of

@@ -1009,7 +1009,8 @@ def subdivision_triangles(n: int) -> np.ndarray:
 
 def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, viewpoint: np.ndarray, *,
                          lookups: int = OBSERVATION_LOOKUPS, subdivision: int = OBSERVATION_SUBDIVISION,
-                         patches: int = OBSERVATION_PATCHES, seed: int = 0) -> SurfaceObservations:
+                         patches: int = OBSERVATION_PATCHES, seed: int = 0,
+                         units: np.ndarray | None = None) -> SurfaceObservations:
     """One patch per sub-triangle of each triangle's ``patches``-fold subdivision that ``atlas``
     measured (almost) all over: its radiance the mean of ``lookups`` uniform look-ups, its geometry
     the centroids of its own ``subdivision``² sub-triangles.
@@ -1018,9 +1019,93 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     viewpoint : (3,) where the measurement was taken from (the sphere centre), or (len(triangles), 3)
         one per triangle (a capture probe's texels measured by its input view were taken from the
         camera); normals face it
+    units : (T,) optional labels of the materials stage's estimation patches (render/bridge.
+        estimation_patches): the triangles of ``triangles`` that share a label with others are one
+        observed patch together (a scan's small triangles: observations per surface area, not per
+        triangle), its look-ups and ``subdivision``² points spread over its triangles by area
+        (:func:`_grouped_observations`); the others are subdivided as above.
     """
-    rng = np.random.default_rng(seed)
     triangles = np.asarray(triangles, dtype=np.int64)
+    viewpoint = np.asarray(viewpoint, dtype=np.float64)
+    if units is not None and triangles.size:
+        label = np.asarray(units)[triangles]
+        _, inverse, counts = np.unique(label, return_inverse=True, return_counts=True)
+        grouped = counts[inverse.reshape(-1)] > 1
+        if grouped.any():
+            rng = np.random.default_rng(seed)
+            single = _triangle_observations(scene, atlas, triangles[~grouped],
+                                            viewpoint[~grouped] if viewpoint.ndim == 2 else viewpoint,
+                                            lookups, subdivision, patches, rng)
+            together = _grouped_observations(scene, atlas, triangles[grouped], inverse.reshape(-1)[grouped],
+                                             viewpoint[grouped] if viewpoint.ndim == 2 else viewpoint,
+                                             lookups, subdivision, rng, np.random.default_rng([seed, 1]))
+            return SurfaceObservations(np.concatenate([single.points, together.points]),
+                                       np.concatenate([single.normals, together.normals]),
+                                       np.concatenate([single.group, together.group + len(single.radiance)]),
+                                       np.concatenate([single.radiance, together.radiance]),
+                                       np.concatenate([single.triangle, together.triangle]))
+    return _triangle_observations(scene, atlas, triangles, viewpoint, lookups, subdivision, patches,
+                                  np.random.default_rng(seed))
+
+
+def _grouped_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, unit: np.ndarray,
+                          viewpoint: np.ndarray, lookups: int, subdivision: int, rng: np.random.Generator,
+                          point_rng: np.random.Generator) -> SurfaceObservations:
+    """One candidate patch per unit (``unit`` (n,): the unit of each of ``triangles``): ``lookups``
+    uniform look-ups over its surface (a triangle drawn by area, then a uniform point on it),
+    observed when OBSERVATION_MIN_MEASURED of them were measured; its geometry ``subdivision``²
+    points drawn alike (stratified over the patch's cumulative area, ``point_rng``, so the look-ups
+    -- and so which patches are observed -- do not depend on ``subdivision``); its triangle, for
+    its albedo and its plane, is its largest."""
+    _, unit = np.unique(unit, return_inverse=True)
+    unit = unit.reshape(-1)
+    count = int(unit.max()) + 1
+    order = np.argsort(unit, kind="stable")
+    triangles, unit = triangles[order], unit[order]
+    viewpoint = viewpoint[order] if viewpoint.ndim == 2 else viewpoint
+    areas = scene.areas[triangles].astype(np.float64)
+    total = np.bincount(unit, areas, count)
+    # each unit spans [u, u + 1) of a line: its triangles in turn, each as long as its area share
+    unit_start = np.cumsum(total) - total
+    position = unit + (np.cumsum(areas) - unit_start[unit]) / np.maximum(total[unit], 1e-300)  # each one's end
+
+    def draw(per_unit: int, generator: np.random.Generator, stratified: bool) -> tuple[np.ndarray, np.ndarray]:
+        offsets = generator.random((count, per_unit))
+        if stratified:
+            offsets = (np.arange(per_unit)[None] + offsets) / per_unit
+        member = np.searchsorted(position, (np.arange(count)[:, None] + offsets).ravel(), side="right")
+        member = np.minimum(member, len(triangles) - 1)
+        return member, _uniform_barycentrics(member.size, generator)
+
+    member, barycentric = draw(lookups, rng, False)
+    values, known = atlas.lookup(triangles[member], barycentric)
+    candidate = np.repeat(np.arange(count), lookups)
+    measured = np.bincount(candidate[known], minlength=count)
+    observed = measured >= OBSERVATION_MIN_MEASURED * lookups
+    mean = np.stack([np.bincount(candidate[known], values[known, c], count) for c in range(3)], axis=1).astype(np.float64)
+    mean /= np.maximum(measured, 1)[:, None]
+    points_per_unit = subdivision * subdivision
+    member, barycentric = draw(points_per_unit, point_rng, True)
+    kept = np.repeat(observed, points_per_unit)
+    member, barycentric = member[kept], barycentric[kept]
+    points = _interpolate(scene.triangle_vertices[triangles[member]], barycentric)
+    normals = scene.face_normals[triangles[member]].copy()
+    toward = (viewpoint[member] if viewpoint.ndim == 2 else viewpoint[None]) - points
+    normals[np.einsum("ij,ij->i", normals, toward) < 0] *= -1.0
+    offset = 1e-4 * max(scene.scale, 1.0)
+    largest = np.lexsort((-areas, unit))
+    first = np.concatenate([[True], unit[largest][1:] != unit[largest][:-1]])
+    representative = np.empty(count, dtype=np.int64)
+    representative[unit[largest][first]] = triangles[largest][first]
+    renumber = np.cumsum(observed) - 1
+    return SurfaceObservations(points + offset * normals, normals, renumber[np.repeat(np.arange(count), points_per_unit)[kept]],
+                               mean[observed], representative[observed])
+
+
+def _triangle_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, viewpoint: np.ndarray,
+                           lookups: int, subdivision: int, patches: int,
+                           rng: np.random.Generator) -> SurfaceObservations:
+    """:func:`surface_observations` of triangles each on its own (its docstring's first paragraph)."""
     cells = subdivision_triangles(patches)  # (c, 3, 2) in the triangle's barycentrics
     # every (triangle, cell) pair is a candidate patch, triangle by triangle
     candidate_triangle = np.repeat(triangles, len(cells))
@@ -1033,7 +1118,7 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     count = np.bincount(candidate[known], minlength=candidate_triangle.size)
     observed = count >= OBSERVATION_MIN_MEASURED * lookups
     mean = np.stack([np.bincount(candidate[known], values[known, c], candidate_triangle.size) for c in range(3)],
-                    axis=1)
+                    axis=1).astype(np.float64)  # (an empty bincount is int)
     mean /= np.maximum(count, 1)[:, None]
     chosen, chosen_cell = candidate_triangle[observed], candidate_cell[observed]
     quadrature = subdivision_centroids(subdivision)  # within each patch
@@ -1041,7 +1126,6 @@ def surface_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray, 
     point_barycentric = _interpolate(cells[chosen_cell][patch_of_point], np.tile(quadrature, (chosen.size, 1)))
     points = _interpolate(scene.triangle_vertices[chosen][patch_of_point], point_barycentric)
     normals = scene.face_normals[chosen][patch_of_point].copy()
-    viewpoint = np.asarray(viewpoint, dtype=np.float64)
     if viewpoint.ndim == 2:
         viewpoint = np.repeat(viewpoint, len(cells), axis=0)[observed][patch_of_point]
     normals[np.einsum("ij,ij->i", normals, viewpoint - points) < 0] *= -1.0

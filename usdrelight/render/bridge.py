@@ -181,6 +181,29 @@ def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
     return estimated
 
 
+def estimation_patches(stage: Usd.Stage) -> np.ndarray:
+    """(T,) int64 per global triangle id: a label shared by the triangles of one estimation patch
+    (the materials stage's ``primvars:relight:estimatePatch``, geometry/patches.py), the triangle's
+    own id where none is authored -- only equality of labels means anything."""
+    offsets = mesh_offsets(stage)
+    count = offsets[""]
+    label = np.arange(count, dtype=np.int64)
+    for prim in scene_meshes(stage):
+        primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(tokens.ESTIMATE_PATCH_PRIMVAR.removeprefix("primvars:"))
+        values = primvar.Get() if primvar else None
+        if values is None or not len(values):
+            continue
+        data = _read_mesh(prim, [])
+        if data is None:
+            continue
+        faces = np.asarray(data.triangle_faces)
+        values = np.asarray(values, dtype=np.int64)
+        if faces.size and faces.max() < len(values):
+            first = offsets[str(prim.GetPath())]
+            label[first:first + faces.size] = count + values[faces]  # above every triangle id
+    return label
+
+
 def mesh_offsets(stage: Usd.Stage) -> dict[str, int]:
     """{mesh path: global id of its first triangle} (the SceneMesh numbering)."""
     offsets, total = {}, 0

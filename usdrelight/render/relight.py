@@ -71,7 +71,8 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
     the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
 
-    Observations: the patches of estimated triangles (quarters, radiance_field.OBSERVATION_PATCHES)
+    Observations: the patches of estimated triangles (quarters, radiance_field.OBSERVATION_PATCHES;
+    on a scan the materials stage's estimation patches, whatever their triangles: per surface area)
     whose radiance the lighting's atlas measured, their albedo as rendered (the materials stage's
     coherent estimate). For a capture probe (``relight:usage = estimate``) that is its input view's
     texels and, where the view did not see the surface, the sphere's (geometry/backprojection.py):
@@ -103,12 +104,23 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     measured_only = Atlas(atlas.radiance, np.isin(measured.source, observed_sources), atlas.corner_st)
     estimated = np.flatnonzero(bridge.estimated_triangles(stage))
     quadrature = subdivision_centroids(OBSERVATION_PATCHES * OBSERVATION_SUBDIVISION)  # the fit's points
+    # a scan's small triangles are observed patch by patch (the materials stage's estimation patches)
+    units = bridge.estimation_patches(stage)
+    _, unit_index, unit_size = np.unique(units[estimated], return_inverse=True, return_counts=True)
+    in_patch = unit_size[unit_index.reshape(-1)] > 1
 
     def estimated_share(texels: np.ndarray) -> np.ndarray:
-        """(len(estimated),) the share of each estimated triangle's quadrature on ``texels`` (h, w) bool."""
+        """(len(estimated),) the share of each estimated triangle's quadrature on ``texels`` (h, w)
+        bool; a triangle of a patch (far below a texel) by its centroid."""
         indicator = Atlas(texels.astype(np.float32)[..., None], np.ones(texels.shape, dtype=bool), atlas.corner_st)
-        share, _ = indicator.lookup(np.repeat(estimated, len(quadrature)), np.tile(quadrature, (estimated.size, 1)))
-        return share[:, 0].reshape(estimated.size, len(quadrature)).mean(axis=1)
+        share = np.empty(estimated.size)
+        whole = np.flatnonzero(~in_patch)
+        values, _ = indicator.lookup(np.repeat(estimated[whole], len(quadrature)), np.tile(quadrature, (whole.size, 1)))
+        share[whole] = values[:, 0].reshape(whole.size, len(quadrature)).mean(axis=1)
+        small = np.flatnonzero(in_patch)
+        values, _ = indicator.lookup(estimated[small], np.full((small.size, 2), 1.0 / 3.0))
+        share[small] = values[:, 0]
+        return share
 
     viewpoint = np.tile(world_pose(stage.GetPrimAtPath(probe_path))[1], (estimated.size, 1))
     if capture_probe:
@@ -117,11 +129,11 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
         view = next(v for v in capture.views if v.path == probe.input_view)
         mostly_view = estimated_share(measured.source == SOURCE_PROBE) < 0.5
         viewpoint[mostly_view] = view.camera.camera_center
-    observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed)
+    observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed, units=units)
     # the same patches (same seed, same look-ups) on a denser quadrature, for the compact source's
     # sharp window patch (radiance_field.SKY_SOURCE_SUBDIVISION)
     dense = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed,
-                                 subdivision=SKY_SOURCE_SUBDIVISION)
+                                 subdivision=SKY_SOURCE_SUBDIVISION, units=units)
     if not np.array_equal(dense.triangle, observations.triangle):  # the groups must be the same patches
         raise RuntimeError("unseen_sky: the dense quadrature observed other triangles than the fit's")
     power = np.maximum(np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas, 0.0)
@@ -150,12 +162,18 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
         if unmeasured.size == 0:
             break
         lit = DistantRadiance(sky.radiance, np.ones(sky.seen.shape, dtype=bool), seen_distant.up_axis)
-        front, back = unmeasured_radiance(RadianceField(scene, caster, None, surfaces, lit), unmeasured,
-                                          albedo[unmeasured], power, source_direction=sky.source_direction,
+        # one triangle per patch carries its patch (a scan's small triangles share their light)
+        _, first, share_of = np.unique(units[unmeasured], return_index=True, return_inverse=True)
+        carrier = unmeasured[first]
+        front, back = unmeasured_radiance(RadianceField(scene, caster, None, surfaces, lit), carrier,
+                                          albedo[carrier], power, source_direction=sky.source_direction,
                                           source_irradiance=sky.source_irradiance, seed=seed)
         front_all = np.full((scene.triangle_count, 3), np.nan)
         back_all = np.full((scene.triangle_count, 3), np.nan)
-        front_all[unmeasured], back_all[unmeasured] = front, back
+        share_of = share_of.reshape(-1)
+        same_side = np.einsum("ij,ij->i", scene.face_normals[unmeasured], scene.face_normals[carrier][share_of]) >= 0
+        front_all[unmeasured] = np.where(same_side[:, None], front[share_of], back[share_of])
+        back_all[unmeasured] = np.where(same_side[:, None], back[share_of], front[share_of])
         surfaces = SidedAtlas(atlas, measured_texels, front_all, back_all)
         sky = fit(surfaces)
     return sky
