@@ -40,6 +40,14 @@ for name in stages:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # kB on Linux
     print("BENCH " + json.dumps({"stage": name, "triangles": triangles, "seconds": seconds, "peak_mb": peak}),
           flush=True)
+if "materials" in stages:
+    from pathlib import Path
+    from usdrelight.samplegen import matrix
+    row = matrix.score(Path(stage_path).parent, Path(out_dir) / "result.usda", variant="bench", seed=0)
+    print("SCORE " + json.dumps({"clusters": {n: c["albedo"] for n, c in row.clusters.items()},
+                                 "errors": {n: c["error"] for n, c in row.clusters.items()},
+                                 "relit_triangle_median": row.relit_triangle_median,
+                                 "relit_block_mean": row.relit_block_mean}), flush=True)
 """
 
 
@@ -49,14 +57,36 @@ def generate(variant: str, out: Path, level: int, seed: int) -> Path:
     return out / "stage.usda"
 
 
-def measure(stage: Path, stages: list[str]) -> list[dict]:
-    """The child's per-stage rows (a failing stage ends the level with what it measured so far)."""
+def measure(stage: Path, stages: list[str]) -> tuple[list[dict], dict | None]:
+    """The child's per-stage rows (a failing stage ends the level with what it measured so far) and,
+    with the materials stage, its scores against the truth (albedos; relit errors with relight)."""
     done = subprocess.run([sys.executable, "-c", CHILD, str(stage), str(stage.parent / "out"), ",".join(stages)],
                           capture_output=True, text=True)
     rows = [json.loads(line[6:]) for line in done.stdout.splitlines() if line.startswith("BENCH ")]
+    scores = [json.loads(line[6:]) for line in done.stdout.splitlines() if line.startswith("SCORE ")]
     if done.returncode:
         print(f"{stage}: the child failed (exit {done.returncode}):\n{done.stderr[-2000:]}", file=sys.stderr)
-    return rows
+    return rows, (scores[0] if scores else None)
+
+
+def score_table(scores: dict[int, dict]) -> str:
+    """Per level: the worst albedo error against the truth, the largest difference from the
+    smallest level's albedos (issue 23: tessellation must not change them), the relit errors."""
+    levels = [level for level in sorted(scores) if scores[level]]
+    if not levels:
+        return ""
+    base = scores[levels[0]]["clusters"]
+    lines = [f"| K | worst albedo error | max |albedo − K={levels[0]}| | relit median | relit blocks |",
+             "|---|---:|---:|---:|---:|"]
+    for level in levels:
+        entry = scores[level]
+        errors = [e for e in entry["errors"].values() if e is not None and e == e]
+        differences = [max(abs(a - b) for a, b in zip(entry["clusters"][n], base[n])) for n in base
+                       if base[n] is not None and entry["clusters"].get(n) is not None]
+        lines.append(f"| {level} | {max(errors, default=float('nan')):.4f} | "
+                     f"{max(differences, default=float('nan')):.4f} | {entry['relit_triangle_median']:.4f} | "
+                     f"{entry['relit_block_mean']:.4f} |")
+    return "\n".join(lines)
 
 
 def table(results: dict[int, list[dict]]) -> str:
@@ -81,17 +111,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="keep the captures here (default: a temporary folder)")
     args = parser.parse_args(argv)
     results: dict[int, list[dict]] = {}
+    scores: dict[int, dict] = {}
     with tempfile.TemporaryDirectory() as scratch:
         root = args.out or Path(scratch)
         for level in args.levels:
             started = time.perf_counter()
             stage = generate(args.variant, root / f"{args.variant}-K{level}", level, args.seed)
             generated = time.perf_counter() - started
-            results[level] = measure(stage, args.stages)
+            results[level], scores[level] = measure(stage, args.stages)
             total = sum(row["seconds"] for row in results[level])
             print(f"K={level}: generated in {generated:.0f} s, {' + '.join(args.stages)} in {total:.1f} s", flush=True)
     print(f"\n{args.variant} --quick, stages {', '.join(args.stages)}\n")
     print(table(results))
+    if any(scores.values()):
+        print("\n" + score_table(scores))
     return 0
 
 

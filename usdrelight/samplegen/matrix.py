@@ -214,6 +214,7 @@ def _unexplained(sample_dir: Path, result_path: Path, report) -> tuple[int, floa
     from pxr import Usd
 
     from usdrelight.samplegen import scoring
+    from usdrelight.samplegen.tessellation import modelled_triangle
 
     truth = scoring.load_truth(sample_dir)
     lost = report.figures.get("unexplained_triangles") or {}
@@ -221,11 +222,12 @@ def _unexplained(sample_dir: Path, result_path: Path, report) -> tuple[int, floa
         return 0, float("nan")
     stage = Usd.Stage.Open(os.fspath(result_path))
     parents = _modelled_parents(stage)
+    levels = (truth.get("tessellation") or {}).get("levels", 0)  # a scan-like capture: truth's ids are modelled
     total, confirmed = 0, 0
     for view_path, refined_ids in lost.items():
         condition = view_path.rsplit("/", 1)[-1]
         sunlit = (truth["conditions"].get(condition, {}).get("sun") or {}).get("sunlit_triangles", [])
-        modelled = np.unique(parents[np.asarray(refined_ids, dtype=np.int64)])
+        modelled = np.unique(modelled_triangle(parents[np.asarray(refined_ids, dtype=np.int64)], levels))
         total += modelled.size
         confirmed += int(np.isin(modelled, np.asarray(sunlit, dtype=np.int64)).sum())
     return total, confirmed / max(total, 1)
