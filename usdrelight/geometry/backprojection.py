@@ -64,7 +64,7 @@ import numpy as np
 from usdrelight.geometry import atlas as atlas_layout
 from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN, ProbeView
 from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh, planes
+from usdrelight.geometry.scene_mesh import SceneMesh, edge_neighbours, planes, welded_corners
 from usdrelight.optics.alhazen import solve_reflection_points
 from usdrelight.optics.camera import Intrinsics, pixel_rays_world, project_points
 from usdrelight.optics.mirror_sphere import reflect_pixels
@@ -246,7 +246,7 @@ def fill_unknown(scene: SceneMesh, texel_triangle: np.ndarray, texel_barycentric
     where there is one)
     """
     values = np.asarray(triangle_radiance, dtype=np.float64).copy()
-    first, second = _edge_neighbours(scene)
+    first, second = edge_neighbours(scene)
     coplanar = np.abs(np.einsum("ij,ij->i", scene.face_normals[first], scene.face_normals[second])) >= FILL_COPLANAR_COSINE
     for keep in (coplanar, np.ones_like(coplanar)):
         _spread(values, np.concatenate([first[keep], second[keep]]), np.concatenate([second[keep], first[keep]]),
@@ -336,20 +336,11 @@ def _same_triangle_neighbours(texels: np.ndarray, owner: np.ndarray, height: int
     return neighbours
 
 
-def _welded_corners(scene: SceneMesh) -> np.ndarray:
-    """(T, 3) int64 vertex id of each triangle corner, vertices welded by position (a mesh split at
-    normal or uv seams still connects there)."""
-    scale = max(scene.scale, 1e-12)
-    _, welded = np.unique(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64),
-                          axis=0, return_inverse=True)
-    return welded.reshape(-1, 3)
-
-
 def _corner_values(scene: SceneMesh, values: np.ndarray) -> np.ndarray:
     """(T, 3, k): at each triangle corner, the area-weighted mean of ``values`` (T, k) over the
     triangles of the same plane (scene_mesh.planes) around that vertex whose values are finite (the
     triangle's own value where none is)."""
-    corners = _welded_corners(scene)
+    corners = welded_corners(scene)
     plane = planes(scene)
     _, group = np.unique(np.column_stack([corners.ravel(), np.repeat(plane, 3)]), axis=0, return_inverse=True)
     group = group.ravel()
@@ -363,21 +354,6 @@ def _corner_values(scene: SceneMesh, values: np.ndarray) -> np.ndarray:
         with np.errstate(invalid="ignore", divide="ignore"):
             result[:, c] = np.where(total_weight[group] > 0, total[group] / total_weight[group], values[owner, c])
     return result.reshape(scene.triangle_count, 3, values.shape[1])
-
-
-def _edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
-    """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh (welded vertices)."""
-    corners = _welded_corners(scene)
-    edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
-    keys = np.column_stack([np.repeat(scene.mesh_of_triangle, 3), edges.reshape(-1, 2)])
-    _, group = np.unique(keys, axis=0, return_inverse=True)
-    group = group.ravel()
-    order = np.argsort(group, kind="stable")
-    triangle = np.repeat(np.arange(scene.triangle_count), 3)[order]
-    same = group[order][1:] == group[order][:-1]  # consecutive entries of one edge (2 on a manifold edge)
-    first, second = triangle[:-1][same], triangle[1:][same]
-    distinct = first != second
-    return first[distinct], second[distinct]
 
 
 def _spread(values: np.ndarray, source: np.ndarray, target: np.ndarray, areas: np.ndarray) -> None:

@@ -9,7 +9,8 @@ instead: the reverse of section 5.1's refinement, which still splits large trian
 * A triangle a view can expect at least ``min_pixels`` pixels of (its area over the pixel
   footprint of the view that frames it at the finest scale, :func:`pixel_footprint_areas`) is its
   own patch: a modelled set's large faces are estimated exactly as before.
-* Smaller triangles are grouped: connected across shared edges (vertices welded by position), in
+* Smaller triangles are grouped: connected across shared edges of one mesh (vertices welded by
+  position, scene_mesh.edge_neighbours), in
   the same group (a material cluster), with normals within :data:`MAX_NORMAL_ANGLE_DEGREES`, and in
   the same cell of a grid whose cell side is the smallest power of two (times the finest cell)
   that holds ``PATCH_PIXEL_FACTOR · min_pixels`` pixels of the triangle's footprint face-on.
@@ -35,22 +36,19 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.geometry.scene_mesh import SceneMesh, edge_neighbours
 from usdrelight.optics.camera import project_points
 
 #: A patch of small triangles aims at this many times ``min_pixels`` pixels (its grid cell holds
 #: 1-4 times that face-on): enough that border fragments rarely fall below ``min_pixels``, small
 #: enough that a patch stays a few pixels across (well inside one surface's lighting).
-PATCH_PIXEL_FACTOR = 2
+PATCH_PIXEL_FACTOR = 2  # chosen a priori, not tuned; checked only on the quick room and closed seed 2 at 4^3
 #: Adjacent small triangles whose normals differ by more than this are not grouped: a box's edge
 #: or a wall's corner separates patches, a scan's noise (a few degrees) does not.
-MAX_NORMAL_ANGLE_DEGREES = 30.0
-#: Vertices closer than this fraction of the scene's size are one vertex for adjacency (meshes
-#: authored as triangle soups, or split per material, still connect).
-WELD_RELATIVE = 1e-7
+MAX_NORMAL_ANGLE_DEGREES = 30.0  # not tuned: backprojection.CREASE_DEGREES, the crease the radiance stage uses
 #: Cosine of the incidence below which the footprint stops growing (a grazing triangle's pixels are
 #: few; the bound keeps the footprint finite exactly edge-on).
-MIN_FOOTPRINT_COSINE = 1e-3
+MIN_FOOTPRINT_COSINE = 1e-3  # a numerical guard, not tuned (edge-on only)
 
 
 @dataclass(frozen=True)
@@ -123,24 +121,6 @@ def pixel_footprint_areas(scene: SceneMesh, cameras) -> np.ndarray:
     return best
 
 
-def _adjacent_pairs(scene: SceneMesh) -> np.ndarray:
-    """(E, 2) int64 pairs of triangles sharing an edge (vertices welded by position)."""
-    if scene.triangle_count == 0:
-        return np.zeros((0, 2), dtype=np.int64)
-    tolerance = WELD_RELATIVE * max(scene.scale, 1e-300)
-    quantised = np.round(scene.vertices / tolerance).astype(np.int64)
-    _, welded = np.unique(quantised, axis=0, return_inverse=True)
-    corners = welded.reshape(-1)[scene.triangles]  # (T, 3)
-    edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
-    edges = edges.reshape(-1, 2)
-    owner = np.repeat(np.arange(scene.triangle_count, dtype=np.int64), 3)
-    order = np.lexsort((edges[:, 1], edges[:, 0]))
-    edges, owner = edges[order], owner[order]
-    same = np.all(edges[1:] == edges[:-1], axis=1)  # consecutive equal edges: a shared edge
-    pairs = np.stack([owner[:-1][same], owner[1:][same]], axis=1)
-    return pairs[pairs[:, 0] != pairs[:, 1]]
-
-
 def estimation_patches(scene: SceneMesh, group: np.ndarray, footprint_area: np.ndarray, min_pixels: int) -> Patches:
     """Group the scene's small triangles into patches (module docstring).
 
@@ -177,8 +157,7 @@ def estimation_patches(scene: SceneMesh, group: np.ndarray, footprint_area: np.n
     _, cell_id = np.unique(np.column_stack([framed, level, cell]), axis=0, return_inverse=True)
     cell_id = cell_id.reshape(-1)
 
-    pairs = _adjacent_pairs(scene)
-    a, b = pairs.T if len(pairs) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    a, b = edge_neighbours(scene)
     normals = scene.face_normals
     admissible = (small[a] & small[b] & (group[a] == group[b])
                   & (np.einsum("ij,ij->i", normals[a], normals[b]) >= np.cos(np.radians(MAX_NORMAL_ANGLE_DEGREES))))

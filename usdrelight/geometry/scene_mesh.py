@@ -222,3 +222,28 @@ def planes(scene: "SceneMesh") -> np.ndarray:
     keys = np.column_stack([scene.mesh_of_triangle, np.rint(normals / PLANE_NORMAL_STEP),
                             np.rint(offsets / PLANE_OFFSET_STEP)])
     return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def welded_corners(scene: SceneMesh) -> np.ndarray:
+    """(T, 3) int64 vertex id of each triangle corner, vertices welded by position (a mesh split at
+    normal or uv seams still connects there)."""
+    scale = max(scene.scale, 1e-12)
+    _, welded = np.unique(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64),
+                          axis=0, return_inverse=True)
+    return welded.reshape(-1, 3)
+
+
+def edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
+    """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh (welded vertices:
+    backprojection.fill_unknown's neighbours, patches.estimation_patches' adjacency)."""
+    corners = welded_corners(scene)
+    edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
+    keys = np.column_stack([np.repeat(scene.mesh_of_triangle, 3), edges.reshape(-1, 2)])
+    _, group = np.unique(keys, axis=0, return_inverse=True)
+    group = group.ravel()
+    order = np.argsort(group, kind="stable")
+    triangle = np.repeat(np.arange(scene.triangle_count), 3)[order]
+    same = group[order][1:] == group[order][:-1]  # consecutive entries of one edge (2 on a manifold edge)
+    first, second = triangle[:-1][same], triangle[1:][same]
+    distinct = first != second
+    return first[distinct], second[distinct]

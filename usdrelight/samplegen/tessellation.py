@@ -23,7 +23,7 @@ import numpy as np
 #: subdivided triangles around them: at most 0.15 keeps every triangle's orientation (a sub-triangle's
 #: altitudes are at least ~0.4 of its shortest edge on the room's right-angled faces) and makes the
 #: triangles visibly irregular.
-JITTER = 0.15
+JITTER = 0.15  # a generator's geometric bound (orientation kept), not a pipeline constant
 
 
 def subdivide(vertices: np.ndarray, triangles: np.ndarray, levels: int, *, seed: int = 0,

@@ -732,7 +732,7 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
 
 #: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
 #: (:func:`_initial_estimate`), the hemisphere samples shared among them.
-IRRADIANCE_POINTS = 4
+IRRADIANCE_POINTS = 4  # not tuned (same sample budget, spread); checked on closed seed 2 only, not across the family
 
 
 def _sample_pixels(unit: np.ndarray, pixel: np.ndarray, units: int, seed: int) -> np.ndarray:
@@ -744,12 +744,12 @@ def _sample_pixels(unit: np.ndarray, pixel: np.ndarray, units: int, seed: int) -
     order = rng.permutation(len(unit))
     order = order[np.argsort(unit[order], kind="stable")]  # per unit, its pixels in random order
     counts = np.bincount(unit, minlength=units)
-    starts = np.cumsum(counts) - counts
-    slot = np.arange(IRRADIANCE_POINTS)[None, :]
-    index = starts[:, None] + slot % np.maximum(counts, 1)[:, None]
-    chosen = np.where(counts[:, None] > 0, pixel[order][np.minimum(index, max(len(order) - 1, 0))] if len(order)
-                      else -1, -1)
-    return chosen.astype(np.int64)
+    chosen = np.full((units, IRRADIANCE_POINTS), -1, dtype=np.int64)
+    seen = counts > 0
+    starts = (np.cumsum(counts) - counts)[seen]
+    slot = np.arange(IRRADIANCE_POINTS)[None, :] % counts[seen][:, None]  # cyclic where fewer pixels
+    chosen[seen] = pixel[order][starts[:, None] + slot]
+    return chosen
 
 
 def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: int,
@@ -1459,7 +1459,7 @@ def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extr
 #: Pixels of one independent eq. 2 measurement in :func:`illumination_cluster_weights`: a footprint
 #: patch (patches.PATCH_PIXEL_FACTOR x the default min_pixels), the unit a scan's surfaces are
 #: estimated in.
-INDEPENDENT_PIXELS = 16.0
+INDEPENDENT_PIXELS = 16.0  # derived, not tuned; count vs pixels compared on the quick room and closed seed 2 only
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
 #: from the cluster's weighted median are left out of the coherent estimate.
 OUTLIER_SIGMAS = 3.0
@@ -1680,11 +1680,10 @@ def _author_patches(context: StageContext, scene: SceneMesh, patches: Patches) -
     """``primvars:relight:estimatePatch`` (uniform int, the global patch id of each authored face's
     first triangle) on every estimated mesh whose triangles are not each their own patch: the
     relight stage's sky fit observes the surfaces patch by patch (render/relight.py)."""
-    own = patches.of_triangle == np.arange(scene.triangle_count)
-    own &= np.bincount(patches.of_triangle, minlength=patches.count)[patches.of_triangle] == 1
+    alone = np.bincount(patches.of_triangle, minlength=patches.count)[patches.of_triangle] == 1
     for index, mesh in enumerate(context.capture.meshes):
         start, end = scene.mesh_offsets[index], scene.mesh_offsets[index + 1]
-        if mesh.role != tokens.ROLE_ESTIMATE or own[start:end].all():
+        if mesh.role != tokens.ROLE_ESTIMATE or alone[start:end].all():
             continue
         faces = mesh.triangle_faces
         first = np.full(int(faces.max()) + 1, -1, dtype=np.int64)
