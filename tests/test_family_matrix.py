@@ -119,8 +119,9 @@ def test_noisy_clicks_reach_the_cramer_rao_bound_and_every_misclick_is_flagged(r
 TESSELLATION_LEVELS = 3
 #: Its albedos against the untessellated capture's. Issue 23 asks 0.01; measured on closed seed 2 at
 #: this quality: red wall 0.004, blue wall 0.005, box 0.035 -- the modelled and the scanned box sit
-#: 0.012 and 0.015 either side of the truth (README, known limits). The bound is the matrix's own
-#: albedo bound until that is fixed: a tessellation-dependent estimate (what the per-triangle
+#: 0.012 and 0.015 either side of the truth, and with another render seed the gap reverses: it is the
+#: 64-spp renders' noise on the box's ~100-pixel faces, ±3 % per face (docs/notes, 2026-12-22). The
+#: bound is the matrix's own albedo bound: a tessellation-dependent estimate (what the per-triangle
 #: estimate gave: "nothing estimated" at 4^5) is far outside it.
 TESSELLATED_ALBEDO = ALBEDO_CI
 
