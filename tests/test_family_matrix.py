@@ -21,7 +21,7 @@ from usdrelight.usd import tokens
 pytestmark = pytest.mark.slow
 
 #: The variants and the seed each runs with in CI (not seeds any constant was chosen on).
-CASES = [("closed", 2), ("chrome", 2), ("locked-off", 2), ("daylight", 2), ("hidden-surface", 2)]
+CASES = [("closed", 2), ("chrome", 2), ("locked-off", 2), ("daylight", 2), ("hidden-surface", 2), ("curved", 2)]
 #: The variant CI also relights: a room lit by lamps only (no sky to fit: the relight stage's case
 #: that crashed). The window-lit variants' relit views are tests/bench/bench_matrix.py's: at this
 #: quality (64 spp photos and renders, a few dozen pixels per triangle) their per-triangle error is

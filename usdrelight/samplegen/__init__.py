@@ -4,7 +4,7 @@
 quick=False, progress=None) -> Path`` (the path of the generated ``stage.usda``). ``room`` is the
 committed sample (:func:`generate_room`, a fixed layout: the seed moves only the spheres and
 cameras); the other names are the family of variants of :mod:`usdrelight.samplegen.family`
-(``chrome``, ``closed``, ``locked-off``, ``daylight``, ``hidden-surface``), whose seed also draws
+(``chrome``, ``closed``, ``locked-off``, ``daylight``, ``hidden-surface``, ``curved``), whose seed also draws
 the room's size, box, window and probe framing, and whose generators take ``locked_off`` (one
 input-view pose for every condition; None: the variant's default). Every generator, ``room``'s
 included, takes the capture options ``units`` ("m" | "cm"), ``up_axis`` ("Y" | "Z") and

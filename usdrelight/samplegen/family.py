@@ -18,7 +18,9 @@ Variants (:data:`VARIANTS`):
   estimated surface) in one estimate condition only, whose probe hangs out of the sun's beam;
   locked-off by default; ``conditions.<name>.sun`` in truth.json lists the sunlit triangles;
 * ``hidden-surface`` -- the front wall is an estimated cluster that no input view sees (only the
-  probes do); truth.json lists it in ``unobserved_clusters``.
+  probes do); truth.json lists it in ``unobserved_clusters``;
+* ``curved`` -- the box is a faceted column (room_scene.CYLINDER_SEGMENTS sides and a top): a
+  curved estimated surface, where no two faces share a plane.
 
 ``locked_off`` is an option of every generator: ``SAMPLES["chrome"](out, locked_off=True)``; so are
 the capture options of :func:`~usdrelight.samplegen.room.generate_room`, which change how the room
@@ -271,6 +273,15 @@ def build_daylight(rng: np.random.Generator, locked_off: bool, hdri_dir: Path) -
     return replace(layout, conditions=tuple(conditions))
 
 
+def build_curved(rng: np.random.Generator, locked_off: bool, hdri_dir: Path) -> Layout:
+    """The drawn room with the sample's four conditions, its box replaced by a faceted column (a
+    curved estimated surface: no two sides coplanar, normals varying across the view)."""
+    geometry = _draw_geometry(rng, window=True)
+    layout = _base_layout(rng, "curved", geometry, _centre_lamp(geometry), locked_off=locked_off,
+                          object_shape="cylinder")
+    return replace(layout, conditions=_window_conditions(rng, layout, hdri_dir))
+
+
 def build_hidden_surface(rng: np.random.Generator, locked_off: bool, hdri_dir: Path) -> Layout:
     """The front wall (``orange_wall``) estimated but behind every input view: only probes see it."""
     geometry = _draw_geometry(rng, window=True)
@@ -288,6 +299,7 @@ VARIANTS: dict[str, Variant] = {v.name: v for v in (
     Variant("daylight", "low sun through the window on an estimated wall in one condition, its probe in the shade; "
             "locked-off", build_daylight, locked_off=True),
     Variant("hidden-surface", "an estimated cluster (the front wall) that no input view sees", build_hidden_surface),
+    Variant("curved", "the box replaced by a faceted column: a curved estimated surface", build_curved),
 )}
 
 

@@ -258,7 +258,7 @@ def build_room_surfaces(*, patterned: bool = False, layout: "Layout | None" = No
                 *room_quad(lo, X, Y, size[0], size[1])),
         Surface("WallFront", "orange_wall", role("orange_wall", "neutral"), (0.80, 0.40, 0.10), *front),
         Surface("Box", "white_box", role("white_box", "estimate"), (0.80, 0.80, 0.80),
-                *_box_mesh(layout.box_min, layout.box_max)),
+                *(_cylinder_mesh if layout.object_shape == "cylinder" else _box_mesh)(layout.box_min, layout.box_max)),
     ]
     for index, lamp in enumerate(layout.lamps):
         surfaces.append(Surface(
@@ -287,6 +287,46 @@ def _box_mesh(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.
         grid_quad([x0, y0, z1], X, Y, two(w), two(h)),  # +Z
         grid_quad([x0, y0, z0], Y, X, two(h), two(w)),  # -Z
     ])
+
+
+#: Sides of the cylinder variant's column: 10 degrees apart, a curved surface at the views' scale
+#: (each side a few pixels to tens of pixels wide), far finer than the radiance stage's crease angle.
+CYLINDER_SEGMENTS = 36
+
+
+def _cylinder_mesh(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A vertical column standing in the box's footprint: an elliptic cylinder of CYLINDER_SEGMENTS
+    flat sides (each split into 3 rows) and a top fan, outward normals, no bottom."""
+    (x0, y0, z0), (x1, y1, z1) = box_min, box_max
+    centre = np.array([(x0 + x1) / 2, (z0 + z1) / 2])
+    radius = np.array([(x1 - x0) / 2, (z1 - z0) / 2])
+    angle = np.linspace(0.0, 2.0 * np.pi, CYLINDER_SEGMENTS, endpoint=False)
+    ring = centre + radius * np.stack([np.cos(angle), np.sin(angle)], axis=1)  # (s, 2) x, z
+    rows = np.linspace(y0, y1, 4)
+    side = np.array([[x, y, z] for y in rows for x, z in ring])  # (4 s, 3)
+    s = CYLINDER_SEGMENTS
+    triangles = []
+    for r in range(len(rows) - 1):
+        for k in range(s):
+            a, b = r * s + k, r * s + (k + 1) % s
+            c, d = a + s, b + s
+            # counter-clockwise seen from outside (normal away from the axis)
+            triangles += [(a, c, b), (b, c, d)]
+    top_centre = len(side)
+    vertices = np.vstack([side, [centre[0], y1, centre[1]]])
+    top = (len(rows) - 1) * s
+    triangles += [(top + k, top_centre, top + (k + 1) % s) for k in range(s)]
+    vertices, triangles = np.asarray(vertices, dtype=np.float64), np.asarray(triangles, dtype=np.int64)
+    # orient every triangle outwards (away from the axis on the sides, up on the top)
+    v = vertices[triangles]
+    normal = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    middle = v.mean(axis=1)
+    on_top = np.abs(middle[:, 1] - y1) < 1e-9
+    outward = np.where(on_top[:, None], np.array([0.0, 1.0, 0.0]),
+                       np.column_stack([middle[:, 0] - centre[0], np.zeros(len(v)), middle[:, 2] - centre[1]]))
+    flip = np.einsum("ij,ij->i", normal, outward) < 0
+    triangles[flip] = triangles[flip][:, ::-1]
+    return vertices, triangles
 
 
 def triangle_offsets(surfaces: list[Surface]) -> dict[str, int]:
@@ -385,6 +425,8 @@ class Layout:
     locked_off : one input-view pose shared by every condition (a locked-off camera)
     view_faces_away_from : a cluster no input view may see: views are drawn until no pixel ray
         points towards the front wall (z = room_max.z), where that cluster is; None: no constraint
+    object_shape : ``"box"`` (five faces) or ``"cylinder"`` (a faceted column inscribed in the box's
+        footprint, :data:`CYLINDER_SEGMENTS` sides and a top: a curved estimated surface)
     name : the variant's name (``room``: the committed sample, whose truth.json is kept as it was)
     """
 
@@ -406,6 +448,7 @@ class Layout:
     locked_off: bool = False
     view_faces_away_from: str | None = None
     name: str = "room"
+    object_shape: str = "box"
 
     @property
     def is_room(self) -> bool:
