@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from usdrelight import cli
 from usdrelight.errors import CaptureError, ImageError
@@ -163,3 +163,64 @@ def test_degenerate_meshes_and_triangles_are_named_in_a_warning(minimal_capture,
     assert not any("/Set/Geometry/Room" in w for w in warnings)
     findings = [f for f in validate(minimal_capture) if "Collapsed" in str(f) or "Sliver" in str(f)]
     assert findings and all(f.severity == "warning" for f in findings)
+
+
+def instance_mesh(stage_path: Path, layer: str, mesh_path: str, *, translate=(0.0, 0.0, 0.0)) -> str:
+    """Move the mesh ``mesh_path`` of ``layer`` into an asset layer (props.usda) and put an
+    instanceable Xform referencing it in its place, translated by ``translate`` with the asset's
+    mesh moved back by as much (the world geometry is unchanged); returns the instance proxy's path."""
+    source = Sdf.Layer.FindOrOpen(os.fspath(stage_path.parent / layer))
+    name = Sdf.Path(mesh_path).name
+    props = Sdf.Layer.CreateNew(os.fspath(stage_path.parent / "props.usda"))
+    Usd.Stage.Open(props).DefinePrim("/Prop", "Xform")
+    Sdf.CopySpec(source, mesh_path, props, f"/Prop/{name}")
+    props.defaultPrim = "Prop"
+    if any(translate):
+        asset = Usd.Stage.Open(props)
+        mesh = UsdGeom.Mesh(asset.GetPrimAtPath(f"/Prop/{name}"))
+        points = np.asarray(mesh.GetPointsAttr().Get(), dtype=np.float64) - np.asarray(translate)
+        mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(points.astype(np.float32)))
+    props.Save()
+    parent = source.GetPrimAtPath(Sdf.Path(mesh_path).GetParentPath())
+    del parent.nameChildren[name]
+    source.Save()
+    stage = Usd.Stage.Open(source)
+    instance = UsdGeom.Xform.Define(stage, Sdf.Path(mesh_path).GetParentPath().AppendChild(f"{name}Instance"))
+    instance.AddTranslateOp().Set(Gf.Vec3d(*translate))
+    instance.GetPrim().GetReferences().AddReference("./props.usda", "/Prop")
+    instance.GetPrim().SetInstanceable(True)
+    source.Save()
+    return str(instance.GetPath().AppendChild(name))
+
+
+def test_a_mesh_inside_an_instance_is_scene_geometry_with_its_world_transform(minimal_capture):
+    """Set dressing is instanced in production: a mesh inside an instanceable reference (an
+    instance proxy) is read like any other, at its world position -- not skipped (it was: the
+    photographs showed a surface the scene did not have)."""
+    before = read_capture(Usd.Stage.Open(os.fspath(minimal_capture))).meshes[0]
+    path = instance_mesh(minimal_capture, "geometry.usda", before.path, translate=(0.3, -0.2, 0.5))
+    stage = Usd.Stage.Open(os.fspath(minimal_capture))
+    assert stage.GetPrimAtPath(path).IsInstanceProxy()
+    meshes = read_capture(stage).meshes
+    assert [m.path for m in meshes] == [path]
+    np.testing.assert_allclose(meshes[0].points_world[meshes[0].triangles], before.points_world[before.triangles],
+                               atol=1e-6)
+
+
+def test_an_estimated_mesh_inside_an_instance_is_an_input_error(minimal_capture, capsys):
+    """Its Material binding and per-face primvars cannot be authored on an instance proxy: exit 2,
+    naming the mesh and its instance, nothing written."""
+    def estimate(stage):
+        prim = stage.GetPrimAtPath("/Set/Geometry/Room")
+        prim.ApplyAPI(tokens.MATERIAL_API)
+        prim.CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token).Set(tokens.ROLE_ESTIMATE)
+        prim.CreateAttribute(tokens.MATERIAL_CLUSTER, Sdf.ValueTypeNames.Token).Set("walls")
+    _edit(minimal_capture, "geometry.usda", estimate)
+    path = instance_mesh(minimal_capture, "geometry.usda", "/Set/Geometry/Room")
+    with pytest.raises(CaptureError) as raised:
+        read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    assert path in str(raised.value) and "/Set/Geometry/RoomInstance" in str(raised.value)
+    out_dir = minimal_capture.parent / "out"
+    assert cli.main(["process", os.fspath(minimal_capture), "-o", os.fspath(out_dir)]) == 2
+    assert "instanceable = false" in capsys.readouterr().err
+    assert not out_dir.exists()

@@ -156,6 +156,36 @@ def test_radiance_needs_calibration(sample_copy, capsys):
     assert not (sample_copy.parent / "stage.usdrelight" / "radiance.usdc").exists()
 
 
+def test_an_instanced_floor_registers_and_hides_like_the_modelled_one(sample_copy, tmp_path):
+    """The quick room with its floor moved into an instanceable reference (an instance proxy, at
+    the same world position): the probes' corrected lat-long maps and distant shares are those of
+    the plain room, and selecting a probe's radiance variant hides the instance (its proxy shows)."""
+    from test_capture_contract import instance_mesh
+
+    from usdrelight.pipeline import process
+
+    instanced = tmp_path / "instanced"
+    shutil.copytree(sample_copy.parent, instanced)
+    floor = instance_mesh(instanced / sample_copy.name, "geometry.usda", "/Room/Geometry/Floor", translate=(0.5, 0, -0.25))
+    plain_result = process(sample_copy, stages=["calibrate", "radiance"]).result_path
+    instanced_result = process(instanced / sample_copy.name, stages=["calibrate", "radiance"]).result_path
+    plain, inst = Usd.Stage.Open(os.fspath(plain_result)), Usd.Stage.Open(os.fspath(instanced_result))
+    assert floor in [m.path for m in read_capture(inst).meshes]
+    for probe in read_capture(plain).probes:
+        a, b = plain.GetPrimAtPath(probe.path), inst.GetPrimAtPath(probe.path)
+        assert b.GetAttribute(tokens.RADIANCE_DISTANT_FRACTION).Get() == pytest.approx(
+            a.GetAttribute(tokens.RADIANCE_DISTANT_FRACTION).Get(), abs=1e-6)
+        np.testing.assert_allclose(_asset(b, tokens.RADIANCE_LATLONG).rgb(), _asset(a, tokens.RADIANCE_LATLONG).rgb(),
+                                   rtol=1e-4, atol=1e-5)
+    from usdrelight.usd import radiance_variants
+
+    probe_path = read_capture(inst).probes[0].path
+    with radiance_variants.probe_selected(inst, probe_path) as selected:
+        assert selected
+        assert UsdGeom.Imageable(inst.GetPrimAtPath(floor)).ComputeVisibility() == UsdGeom.Tokens.invisible
+    assert UsdGeom.Imageable(inst.GetPrimAtPath(floor)).ComputeVisibility() == UsdGeom.Tokens.inherited
+
+
 def test_masked_probe_pixels_are_reported_and_a_misplaced_sphere_is_invalid_not_a_crash(sample_copy, caplog):
     from usdrelight.pipeline import process
 

@@ -66,7 +66,7 @@ from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 from usdrelight.errors import InputError, UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
-from usdrelight.usd.capture import Problem, _read_mesh, is_virtual, triangle_corner_indices, world_pose
+from usdrelight.usd.capture import Problem, _read_mesh, is_virtual, scene_prims, triangle_corner_indices, world_pose
 
 logger = logging.getLogger(__name__)
 
@@ -153,7 +153,7 @@ def _is_radiance_proxy(prim: Usd.Prim) -> bool:
 def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
     """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies, no
     virtual objects: the numbering is the capture's, :class:`~usdrelight.geometry.scene_mesh.SceneMesh`)."""
-    return [p for p in Usd.PrimRange(stage.GetPseudoRoot())
+    return [p for p in scene_prims(stage.GetPseudoRoot())
             if p.IsA(UsdGeom.Mesh) and not _is_radiance_proxy(p) and not is_virtual(p)]
 
 
@@ -1086,7 +1086,7 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
             build.shapes[key] = meta["shapes"][key]
         build.add("distant_environment", distant_environment(stage, build.lights, fill_unseen=fill_unseen_sky,
                                                              radiance=environment))
-    for prim in Usd.PrimRange(stage.GetPseudoRoot()):
+    for prim in scene_prims(stage.GetPseudoRoot()):
         if prim.IsA(UsdGeom.Imageable) and prim.HasAttribute("visibility") and \
                 UsdGeom.Imageable(prim).ComputeVisibility() == UsdGeom.Tokens.invisible:
             continue

@@ -50,7 +50,9 @@ def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
     else:
         from pxr import UsdLux
 
-        lights = [p for p in Usd.PrimRange(prim) if p.HasAPI(UsdLux.LightAPI)]
+        from usdrelight.usd.capture import scene_prims
+
+        lights = [p for p in scene_prims(prim) if p.HasAPI(UsdLux.LightAPI)]
         if not lights:
             raise InputError(f"lighting rig '{lighting.name}' has no UsdLux light under it", where=lighting.source,
                              fix="add lights under the rig prim, or remove RelightLightingRigAPI")

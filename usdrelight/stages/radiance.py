@@ -58,7 +58,7 @@ from usdrelight.optics import probe_reflectance
 from usdrelight.optics.probe_reflectance import FresnelFit
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
-from usdrelight.usd.capture import CalibratedProbe, ProbeData, read_calibration
+from usdrelight.usd.capture import CalibratedProbe, ProbeData, instance_root, read_calibration
 
 NAME = "radiance"
 LAYER = "radiance.usdc"  # proxy meshes hold large arrays: crate, not text
@@ -503,7 +503,9 @@ def _author_proxies(context: StageContext, scene: SceneMesh, results: list[tuple
         with variant_set.GetVariantEditContext():
             _author_probe_proxies(context, scene, root_path.AppendChild(name), probe, projected)
             for mesh_path in scene.mesh_paths:  # the proxies coincide with them
-                UsdGeom.Imageable(stage.GetPrimAtPath(mesh_path)).CreateVisibilityAttr().Set(UsdGeom.Tokens.invisible)
+                # an instance proxy cannot be edited: its instance is hidden (all of whose meshes have proxies)
+                prim = stage.GetPrimAtPath(mesh_path)
+                UsdGeom.Imageable(instance_root(prim) or prim).CreateVisibilityAttr().Set(UsdGeom.Tokens.invisible)
     # The set as modelled by default: select a probe in usdview to see what it saw on the set.
     variant_set.SetVariantSelection(tokens.RADIANCE_VARIANT_NONE)
 

@@ -372,6 +372,14 @@ def _read_mesh(prim: Usd.Prim, problems: list[Problem]) -> MeshData | None:
     cluster = _authored(prim, tokens.MATERIAL_CLUSTER) if prim.HasAPI(tokens.MATERIAL_API) else None
     role_attribute = prim.GetAttribute(tokens.ROLE)
     role = role_attribute.Get() if prim.HasAPI(tokens.MATERIAL_API) and role_attribute else tokens.ROLE_NEUTRAL
+    instance = instance_root(prim)
+    if instance is not None and role == tokens.ROLE_ESTIMATE:
+        problems.append(Problem(where, f"mesh has {tokens.ROLE} '{tokens.ROLE_ESTIMATE}' but lies inside the "
+                                       f"instance {instance.GetPath()}: its estimated material and per-face primvars "
+                                       "cannot be authored on an instance proxy (every instance shares them)",
+                                f"set instanceable = false on {instance.GetPath()}, or give the mesh "
+                                f"{tokens.ROLE} '{tokens.ROLE_NEUTRAL}'"))
+        return None
     return MeshData(where, points_world, triangles, faces, cluster, role)
 
 
@@ -427,7 +435,7 @@ def _check_roles(root: Usd.Prim, meshes: list[MeshData], problems: list[Problem]
     schema), a GeomSubset whose role or cluster differs from its mesh's (roles are per mesh), and a
     material cluster with both 'estimate' and 'neutral' meshes (one material, two contradicting
     instructions: estimate it, or treat it as known emitted radiance)."""
-    for prim in Usd.PrimRange(root):
+    for prim in scene_prims(root):
         is_subset = prim.IsA(UsdGeom.Subset)
         if not (prim.IsA(UsdGeom.Mesh) or is_subset) or prim.HasAPI(tokens.RADIANCE_PROXY_API):
             continue
@@ -467,6 +475,22 @@ def _check_roles(root: Usd.Prim, meshes: list[MeshData], problems: list[Problem]
                 f"{tokens.MATERIAL_CLUSTER}"))
 
 
+def scene_prims(root: Usd.Prim):
+    """Every prim under ``root`` in stage order, the prims inside instances included (as instance
+    proxies): an instanced prop is geometry the photographs show like any other."""
+    return Usd.PrimRange(root, Usd.TraverseInstanceProxies())
+
+
+def instance_root(prim: Usd.Prim) -> Usd.Prim | None:
+    """The instance (the instanceable prim) that ``prim`` is an instance proxy inside, or None."""
+    if not prim.IsInstanceProxy():
+        return None
+    ancestor = prim.GetParent()
+    while ancestor and not ancestor.IsInstance():
+        ancestor = ancestor.GetParent()
+    return ancestor if ancestor and ancestor.IsInstance() else None
+
+
 def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     problems: list[Problem] = []
     capture = Capture(stage, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
@@ -474,7 +498,7 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     if not stage.HasAuthoredMetadata("metersPerUnit"):
         problems.append(Problem(stage.GetRootLayer().identifier, "metersPerUnit is not authored (USD assumes 0.01)",
                                 "author metersPerUnit in the root layer", severity="warning"))
-    for prim in Usd.PrimRange(root):
+    for prim in scene_prims(root):
         if prim.HasAPI(tokens.RADIANCE_PROXY_API):
             continue  # the radiance stage's proxies carry radiance; they are not scene geometry
         if prim.IsA(UsdGeom.Mesh) and is_virtual(prim):
@@ -495,7 +519,7 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     if not capture.meshes:
         problems.append(Problem(str(stage.GetRootLayer().identifier), "the stage has no UsdGeomMesh with faces",
                                 "sublayer the scene geometry into the stage"))
-    if not any(p.GetTypeName() == tokens.LIGHT_PROBE for p in Usd.PrimRange(root)):
+    if not any(p.GetTypeName() == tokens.LIGHT_PROBE for p in scene_prims(root)):
         problems.append(Problem(str(stage.GetRootLayer().identifier), f"the stage has no {tokens.LIGHT_PROBE} prim",
                                 "add one probe per mirror-sphere photograph (see README)"))
     return capture, problems
