@@ -77,7 +77,21 @@ def _empty_mesh(stage_path):
     _edit(stage_path, "geometry.usda", _set("/Set/Geometry/Room.faceVertexIndices", Vt.IntArray(), Sdf.ValueTypeNames.IntArray))
 
 
+def _time_sampled_pose(stage_path, default=False):
+    """The input view's translate only as a time sample (a DCC export at the photo's frame), or
+    with ``default`` as a default and samples."""
+    def edit(stage):
+        attribute = UsdGeom.Xformable(stage.GetPrimAtPath("/Set/Capture/View")).GetOrderedXformOps()[0].GetAttr()
+        value = attribute.Get()
+        if not default:
+            attribute.Clear()
+        attribute.Set(value, 1.0)
+        attribute.Set(value + Gf.Vec3d(0.1, 0, 0), 2.0)
+    _edit(stage_path, "capture.usda", edit)
+
+
 INVALID = {
+    "pose only time-sampled": (_time_sampled_pose, CaptureError, "no default value"),
     "missing image file": (_missing_image, ImageError, "not found"),
     "unreadable EXR": (_unreadable_exr, ImageError, "probe.exr"),
     "wrong channel count": (_wrong_channels, ImageError, "channel"),
@@ -224,3 +238,15 @@ def test_an_estimated_mesh_inside_an_instance_is_an_input_error(minimal_capture,
     assert cli.main(["process", os.fspath(minimal_capture), "-o", os.fspath(out_dir)]) == 2
     assert "instanceable = false" in capsys.readouterr().err
     assert not out_dir.exists()
+
+
+def test_time_samples_beside_a_default_are_a_warning_naming_the_attribute(minimal_capture, caplog):
+    """A capture is read at the default time: samples beside a default are ignored, and said so."""
+    import logging
+
+    _time_sampled_pose(minimal_capture, default=True)
+    with caplog.at_level(logging.WARNING, logger="usdrelight"):
+        capture = read_capture(Usd.Stage.Open(os.fspath(minimal_capture)))
+    np.testing.assert_allclose(capture.views[0].camera.camera_center, [0.0, 1.5, 1.5])
+    assert any("/Set/Capture/View.xformOp:translate" in r.getMessage() and "time sample" in r.getMessage()
+               for r in caplog.records)

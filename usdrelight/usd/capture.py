@@ -491,6 +491,34 @@ def instance_root(prim: Usd.Prim) -> Usd.Prim | None:
     return ancestor if ancestor and ancestor.IsInstance() else None
 
 
+def _check_time_samples(prim: Usd.Prim, checked: set, problems: list[Problem]) -> None:
+    """A capture is a still, read at the default time: an attribute of ``prim`` or of an ancestor
+    (its transform) that has time samples but no default value would read as unauthored there (a
+    camera exported at the photographs' frame would stand at the origin) -- an error; one with both
+    is read at its default, the samples ignored -- a warning. ``checked``: prim paths already seen."""
+    while prim and not prim.IsPseudoRoot():
+        path = prim.GetPath()
+        if path in checked:
+            return
+        checked.add(path)
+        for attribute in prim.GetAttributes():
+            samples = attribute.GetNumTimeSamples()
+            if not samples or attribute.GetName().startswith("primvars:"):  # display data, not the capture's
+                continue
+            where = str(attribute.GetPath())
+            if attribute.Get(Usd.TimeCode.Default()) is None:
+                problems.append(Problem(where, f"has {samples} time sample(s) and no default value: a capture is "
+                                               "read at the default time, where it has none",
+                                        "author its value at the photographs' frame as the default "
+                                        "(attribute.Set(attribute.Get(frame))), e.g. when exporting the set"))
+            else:
+                problems.append(Problem(where, f"has {samples} time sample(s) beside its default: the default is "
+                                               "read, the samples are ignored",
+                                        "make the default the value at the photographs' frame, or remove the "
+                                        "samples", severity="warning"))
+        prim = prim.GetParent()
+
+
 def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     problems: list[Problem] = []
     capture = Capture(stage, float(UsdGeom.GetStageMetersPerUnit(stage)), str(UsdGeom.GetStageUpAxis(stage)))
@@ -498,9 +526,13 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
     if not stage.HasAuthoredMetadata("metersPerUnit"):
         problems.append(Problem(stage.GetRootLayer().identifier, "metersPerUnit is not authored (USD assumes 0.01)",
                                 "author metersPerUnit in the root layer", severity="warning"))
+    checked: set = set()
     for prim in scene_prims(root):
         if prim.HasAPI(tokens.RADIANCE_PROXY_API):
             continue  # the radiance stage's proxies carry radiance; they are not scene geometry
+        if prim.IsA(UsdGeom.Mesh) or prim.GetTypeName() == tokens.LIGHT_PROBE or (
+                prim.IsA(UsdGeom.Camera) and prim.HasAPI(tokens.CAPTURE_API)):
+            _check_time_samples(prim, checked, problems)
         if prim.IsA(UsdGeom.Mesh) and is_virtual(prim):
             continue  # not in the photographs: only relight and render see it
         if prim.IsA(UsdGeom.Mesh):
