@@ -432,6 +432,18 @@ def test_a_texel_the_input_view_sees_reads_the_view_not_the_blurrier_probe():
     assert np.mean(probe_only < 0.05) < 0.3 and np.median(probe_only) > 0.2
 
 
+def _window_room_with_lamp(corner_xz, size_xz):
+    """The window room plus a downward-facing ceiling lamp ``/Room/Lamp`` 1 cm below the ceiling,
+    spanning corner_xz + [0, size_xz] (metres, x and z)."""
+    room = _window_room()
+    lamp = _quad((corner_xz[0], ROOM_MAX[1] - 0.01, corner_xz[1]), (size_xz[0], 0, 0), (0, 0, size_xz[1]))[:, ::-1]
+    return SceneMesh.from_arrays(
+        [(path, room.vertices[room.triangles[room.mesh_of_triangle == k]].reshape(-1, 3),
+          np.arange(int((room.mesh_of_triangle == k).sum()) * 3).reshape(-1, 3))
+         for k, path in enumerate(room.mesh_paths)]
+        + [("/Room/Lamp", lamp.reshape(-1, 3), np.arange(lamp.shape[0] * 3).reshape(-1, 3))])
+
+
 def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(monkeypatch):
     """Every surface edge blurs like a window's: a pixel at a ceiling lamp's edge mixes lamp and
     ceiling. Read for both, the lamp loses power to a halo on the ceiling (on the sample's night
@@ -442,13 +454,7 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
     reads up to 3x its radiance."""
     from usdrelight.geometry import backprojection
 
-    room = _window_room()
-    lamp = _quad((-0.5, ROOM_MAX[1] - 0.01, -0.3), (1.0, 0, 0), (0, 0, 0.6))[:, ::-1]  # facing down
-    scene = SceneMesh.from_arrays(
-        [(path, room.vertices[room.triangles[room.mesh_of_triangle == k]].reshape(-1, 3),
-          np.arange(int((room.mesh_of_triangle == k).sum()) * 3).reshape(-1, 3))
-         for k, path in enumerate(room.mesh_paths)]
-        + [("/Room/Lamp", lamp.reshape(-1, 3), np.arange(lamp.shape[0] * 3).reshape(-1, 3))])
+    scene = _window_room_with_lamp((-0.5, -0.3), (1.0, 0.6))
     caster = RayCaster(scene)
     lamp_radiance, lamp_area = 50.0, 0.6
     probe = _window_probe(scene, caster, sky_radiance=1.0, mesh_radiance={"/Room/Lamp": lamp_radiance})
@@ -492,14 +498,8 @@ def test_a_lamp_the_probe_shows_only_in_mixed_pixels_emits_its_power(blur):
 
     from usdrelight.geometry.scene_mesh import planes
 
-    room = _window_room()
-    size, height = 0.12, ROOM_MAX[1] - 0.01
-    lamp = _quad((0.05, height, -0.35), (size, 0, 0), (0, 0, size))[:, ::-1]  # facing down
-    scene = SceneMesh.from_arrays(
-        [(path, room.vertices[room.triangles[room.mesh_of_triangle == k]].reshape(-1, 3),
-          np.arange(int((room.mesh_of_triangle == k).sum()) * 3).reshape(-1, 3))
-         for k, path in enumerate(room.mesh_paths)]
-        + [("/Room/Lamp", lamp.reshape(-1, 3), np.arange(lamp.shape[0] * 3).reshape(-1, 3))])
+    size = 0.12
+    scene = _window_room_with_lamp((0.05, -0.35), (size, size))
     caster = RayCaster(scene)
     lamp_radiance = 50.0
     probe = _window_probe(scene, caster, sky_radiance=1.0, supersampling=8, mesh_radiance={"/Room/Lamp": lamp_radiance})
