@@ -77,7 +77,7 @@ def test_no_impossible_albedo_and_every_cluster_has_the_status_the_truth_expects
 
 @pytest.mark.parametrize("variant, seed", [
     case if case[0] != "chrome" else pytest.param(*case, marks=pytest.mark.xfail(
-        strict=True, reason="known: on chrome seed 2 the blue wall (0.047, 0.090, 0.512 for 0.05, 0.1, 0.6) faces "
+        strict=True, reason="known: on chrome seed 2 the blue wall (blue 0.53 for 0.60) faces "
                             "the window and sees its sky in directions its probe did not; the materials stage "
                             "extrapolates the nearest seen sky there, and with the true albedos its view then "
                             "renders that wall 11/20/33 % too bright (R/G/B; 2.5 % with the true sky). The "

@@ -486,41 +486,6 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
     assert ceiling_max_mixed > 2.0
 
 
-@pytest.mark.parametrize("blur", [0.0, 0.5])
-def test_a_lamp_the_probe_shows_only_in_mixed_pixels_emits_its_power(blur):
-    """A ceiling lamp 12 cm square, 1.5 m above the sphere, is 3-4 probe pixels across: every pixel
-    of it lies beside the ceiling, so it is known only by unmixing its mixed pixels. Ray-traced
-    probe photo (8 x 8 sub-pixel rays per pixel), with and without a lens's spread (Gaussian, sigma
-    0.5 px, which conserves flux): every lamp texel is known, and they emit the lamp's true power
-    within 3 %. Unmixed pixel by pixel (reading / coverage, 16 sub-pixel rays) the lamp lost
-    texels to MIN_COVERAGE and emitted 4 % (sharp) and 15 % (blurred) too little."""
-    from scipy.ndimage import gaussian_filter
-
-    from usdrelight.geometry.scene_mesh import planes
-
-    size = 0.12
-    scene = _window_room_with_lamp((0.05, -0.35), (size, size))
-    caster = RayCaster(scene)
-    lamp_radiance = 50.0
-    probe = _window_probe(scene, caster, sky_radiance=1.0, supersampling=8, mesh_radiance={"/Room/Lamp": lamp_radiance})
-    if blur:
-        probe.radiance[:] = gaussian_filter(probe.radiance, sigma=(blur, blur, 0))
-    lamp_mesh = scene.mesh_paths.index("/Room/Lamp")
-    projected = backproject(scene, caster, probe, None)
-    texel_triangle = projected.atlas.texel_triangle.ravel()
-    on_lamp = np.flatnonzero(np.isin(texel_triangle, np.flatnonzero(scene.mesh_of_triangle == lamp_mesh)))
-    assert np.all(projected.source.ravel()[on_lamp] == SOURCE_PROBE)  # every lamp texel unmixed, none lost
-    plane = planes(scene)
-    assert len(np.unique(plane[scene.mesh_of_triangle == lamp_mesh])) == 1
-    triangle = texel_triangle[on_lamp]
-    texels = np.bincount(triangle, minlength=scene.triangle_count)
-    value = projected.radiance.reshape(-1, 3)[on_lamp, 0]
-    power = np.sum(value * scene.areas[triangle] / texels[triangle])
-    truth = lamp_radiance * size * size
-    print(f"blur {blur}: lamp power {power:.4f}, true {truth:.4f} ({power / truth - 1:+.1%})")
-    assert abs(power / truth - 1.0) < 0.03
-
-
 def test_mixed_pixels_are_the_ones_beside_another_surface_a_crease_or_the_sky_not_a_smooth_curve():
     """A box's edge (one mesh, normals 90° apart) mixes like a mesh boundary or the sky; a tessellated
     cylinder (normals turning 3° a pixel) is one surface; pixels off the sphere are no surface."""

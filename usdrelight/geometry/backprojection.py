@@ -484,49 +484,32 @@ def _view_mixed(caster: RayCaster, view: ViewImage) -> np.ndarray:
                                         view.camera_center), MIXED_PIXEL_RADIUS)
 
 
-#: Sub-pixel rays per side that measure a pixel's coverage by each surface (64 per pixel, coverage
-#: to 1/64): converged -- 16 per side moves the closed family's mixed-pixel lamps by < 0.3 %, 4 by 2 %.
-COVERAGE_SUBPIXELS = 8
-#: Below this summed coverage of its surface a window is not unmixed (the division by the coverage
+#: Sub-pixel rays per side that measure a mixed pixel's coverage by each surface (16 per pixel:
+#: coverage to 1/16, finer than the photo's own noise on a pixel that mixes a lamp and a ceiling).
+COVERAGE_SUBPIXELS = 4
+#: Below this coverage of its surface a mixed pixel is not unmixed (the division by the coverage
 #: would amplify the surround's error more than 5-fold).
 MIN_COVERAGE = 0.2
 #: Half-size (pixels) of the window whose clean pixels of other surfaces give a mixed pixel's surround.
 SURROUND_RADIUS = 2
-#: Half-size (pixels) of the window whose flux is unmixed together. A surface that the probe shows
-#: only in mixed pixels is at most 2 MIXED_PIXEL_RADIUS + 1 = 3 pixels across (every pixel lies
-#: within MIXED_PIXEL_RADIUS of another surface), so a 5 x 5 window spans its whole cross-section.
-FLUX_RADIUS = 2
 
 
 def unmixed_probe_values(caster: RayCaster, probe: ProbeView, points: np.ndarray, mesh: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray]:
-    """The radiance of surface points that the probe shows only in mixed pixels, unmixed by flux.
+    """The radiance of surface points that the probe shows only in mixed pixels, unmixed.
 
-    A pixel q that sees a surface s over a share a_q of its footprint and other surfaces over the
-    rest reads L_q = a_q L_s + (1 − a_q) S_q. The coverage a_q is ray traced
-    (:data:`COVERAGE_SUBPIXELS`² reflected sub-pixel rays); the surround S_q is the mean of the
-    clean pixels of other surfaces within :data:`SURROUND_RADIUS` pixels (none: 0, e.g. a lamp
-    against the dark). Over the window W of :data:`FLUX_RADIUS` around the pixel that shows a
-    point, the surface's flux is conserved:
-
-        L_s = Σ_{q∈W} (L_q − (1 − a_q) S_q) / Σ_{q∈W} a_q      (q with a_q > 0)
-
-    This is the estimate for a surface a few pixels wide. Dividing pixel by pixel,
-    (L_q − (1 − a_q) S_q) / a_q, is not: a photo's pixel does not integrate its footprint exactly
-    as the traced coverage says (lens spread, demosaicing, a renderer's finite samples, a
-    sub-pixel error in the calibrated pose), and the division amplifies that difference by 1 / a_q,
-    upwards on average (the mean of a ratio exceeds the ratio of the means). The window's sums
-    carry the same errors once, not divided by small coverages, and a sub-pixel shift moves
-    coverage between pixels of the window, not out of it. Without any unmixing a lamp that the
-    sphere shows only a few pixels wide -- all of them beside the ceiling, so all mixed
+    A pixel that sees a surface s over a share a of its footprint and other surfaces over the rest
+    reads L_p = a L_s + (1 − a) L_surround, so L_s = (L_p − (1 − a) L_surround) / a. The coverage a
+    is ray traced (:data:`COVERAGE_SUBPIXELS`² reflected sub-pixel rays of the pixel that shows the
+    point, nearest pixel); L_surround is the mean of the clean pixels of other surfaces within
+    :data:`SURROUND_RADIUS` pixels (none: 0, e.g. a lamp against the dark). Without it a lamp that
+    the sphere shows only a few pixels wide -- all of them beside the ceiling, so all mixed
     (:func:`mixed_pixels`) -- would be unknown, and whatever it lights would seem lit by nothing.
-    Limits: the surface is taken as uniform over the window (its texture below 5 probe pixels is
-    lost), and the surround as uniform around each pixel; where it is not (a lamp between a bright
-    and a dark surface) the estimate is off by the surround's spread times Σ(1 − a_q) / Σ a_q.
+    Limits: the surround is taken as uniform; where it is not (a lamp between a bright and a dark
+    surface) the estimate is off by the surround's spread times (1 − a) / a.
 
     points : (n, 3) world points; mesh : (n,) int the mesh index of each point's surface
-    returns values (n, 3) float32 (≥ 0), ok (n,) bool (seen, in a valid pixel, the window's summed
-    coverage ≥ MIN_COVERAGE)
+    returns values (n, 3) float32 (≥ 0), ok (n,) bool (seen, in a valid pixel, coverage ≥ MIN_COVERAGE)
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     mesh = np.asarray(mesh, dtype=np.int64).reshape(-1)
@@ -542,43 +525,13 @@ def unmixed_probe_values(caster: RayCaster, probe: ProbeView, points: np.ndarray
         return values, inside
     pairs, inverse = np.unique(np.stack([flat[inside], mesh[inside]], axis=1), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    # every (pixel, mesh) cell of the pairs' flux windows
-    pair_row, pair_column = np.divmod(pairs[:, 0], width)
-    dy, dx = np.mgrid[-FLUX_RADIUS:FLUX_RADIUS + 1, -FLUX_RADIUS:FLUX_RADIUS + 1]
-    window_row, window_column = pair_row[:, None] + dy.ravel()[None], pair_column[:, None] + dx.ravel()[None]
-    in_image = (window_row >= 0) & (window_row < height) & (window_column >= 0) & (window_column < width)
-    window_pixel = np.clip(window_row, 0, height - 1) * width + np.clip(window_column, 0, width - 1)
-    in_image &= probe.valid.ravel()[window_pixel]
-    cell_keys = window_pixel * (int(mesh.max()) + 1) + pairs[:, 1:2]  # (pairs, window) one int per cell
-    cells, cell_of_window = np.unique(cell_keys, return_inverse=True)
-    cell_of_window = cell_of_window.reshape(cell_keys.shape)
-    cell_pixel, cell_mesh = np.divmod(cells, int(mesh.max()) + 1)
-    coverage = _coverage(caster, probe, cell_pixel, cell_mesh)
-    surround = _surround(caster, probe, cell_pixel, cell_mesh)
-    reading = probe.radiance.reshape(-1, 3)[cell_pixel].astype(np.float64)
-    excess = reading - (1.0 - coverage[:, None]) * surround
-    use = in_image.astype(np.float64)
-    flux = np.einsum("pw,pwc->pc", use, excess[cell_of_window])
-    covered = (use * coverage[cell_of_window]).sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        unmixed = flux / covered[:, None]
-    pair_ok = covered >= MIN_COVERAGE
-    ok = inside.copy()
-    ok[inside] = pair_ok[inverse]
-    values[inside] = np.where(pair_ok[inverse, None], np.maximum(np.nan_to_num(unmixed[inverse]), 0.0),
-                              0.0).astype(np.float32)
-    return values, ok
-
-
-def _coverage(caster: RayCaster, probe: ProbeView, pixel: np.ndarray, mesh: np.ndarray) -> np.ndarray:
-    """(n,) share of each flat probe pixel's sub-pixel reflected rays that reach its mesh."""
-    width = probe.valid.shape[1]
+    # coverage of each (pixel, mesh) pair by sub-pixel rays
     count = COVERAGE_SUBPIXELS
     offsets = (np.arange(count) + 0.5) / count
     sub_x, sub_y = np.meshgrid(offsets, offsets)
-    row, column = np.divmod(pixel, width)
-    sub_pixels = np.stack([(column[:, None] + sub_x.ravel()[None]).ravel(),
-                           (row[:, None] + sub_y.ravel()[None]).ravel()], axis=1)
+    pair_row, pair_column = np.divmod(pairs[:, 0], width)
+    sub_pixels = np.stack([(pair_column[:, None] + sub_x.ravel()[None]).ravel(),
+                           (pair_row[:, None] + sub_y.ravel()[None]).ravel()], axis=1)
     origins, directions, on = reflect_pixels(sub_pixels, probe.intrinsics, probe.camera_rotation, probe.camera_center,
                                              probe.sphere_center, probe.sphere_radius)
     sub_mesh = np.full(len(sub_pixels), LABEL_OFF, dtype=np.int64)
@@ -586,23 +539,28 @@ def _coverage(caster: RayCaster, probe: ProbeView, pixel: np.ndarray, mesh: np.n
     hits = caster.intersect(origins[index], directions[index], t_min=probe.sphere_radius * OCCLUSION_MARGIN,
                             refine=False)
     sub_mesh[index] = np.where(hits.hit, caster.scene_mesh.mesh_of_triangle[np.maximum(hits.triangle, 0)], LABEL_SKY)
-    return (sub_mesh.reshape(len(pixel), count * count) == mesh[:, None]).mean(axis=1)
-
-
-def _surround(caster: RayCaster, probe: ProbeView, pixel: np.ndarray, mesh: np.ndarray) -> np.ndarray:
-    """(n, 3) mean of the clean probe pixels of other surfaces (or of the sky) within
-    :data:`SURROUND_RADIUS` of each flat pixel (0 where there is none)."""
-    height, width = probe.valid.shape
+    coverage = (sub_mesh.reshape(len(pairs), count * count) == pairs[:, 1:2]).mean(axis=1)
+    # the surround: clean pixels of other surfaces (or of the sky) around the pixel
     labels, normals = pixel_surfaces(caster, probe.valid.shape, probe.intrinsics, probe.camera_rotation,
                                      probe.camera_center, (probe.sphere_center, probe.sphere_radius))
     clean = ~mixed_pixels(labels, normals, MIXED_PIXEL_RADIUS) & probe.valid & (labels != LABEL_OFF)
-    row, column = np.divmod(pixel, width)
-    dy, dx = np.mgrid[-SURROUND_RADIUS:SURROUND_RADIUS + 1, -SURROUND_RADIUS:SURROUND_RADIUS + 1]
-    window = (np.clip(row[:, None] + dy.ravel()[None], 0, height - 1) * width
-              + np.clip(column[:, None] + dx.ravel()[None], 0, width - 1))
-    usable = clean.ravel()[window] & (labels.ravel()[window] != mesh[:, None])
-    around = probe.radiance.reshape(-1, 3)[window].astype(np.float64)  # (n, window, 3)
-    return (around * usable[..., None]).sum(axis=1) / np.maximum(usable.sum(axis=1), 1)[:, None]
+    radius = SURROUND_RADIUS
+    dy, dx = np.mgrid[-radius:radius + 1, -radius:radius + 1]
+    window_row = np.clip(pair_row[:, None] + dy.ravel()[None], 0, height - 1)
+    window_column = np.clip(pair_column[:, None] + dx.ravel()[None], 0, width - 1)
+    window = window_row * width + window_column
+    usable = clean.ravel()[window] & (labels.ravel()[window] != pairs[:, 1:2])
+    around = probe.radiance.reshape(-1, 3)[window].astype(np.float64)  # (pairs, window, 3)
+    surround = (around * usable[..., None]).sum(axis=1) / np.maximum(usable.sum(axis=1), 1)[:, None]
+    reading = probe.radiance.reshape(-1, 3)[pairs[:, 0]].astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unmixed = (reading - (1.0 - coverage[:, None]) * surround) / coverage[:, None]
+    pair_ok = coverage >= MIN_COVERAGE
+    ok = inside.copy()
+    ok[inside] = pair_ok[inverse]
+    values[inside] = np.where(pair_ok[inverse, None], np.maximum(np.nan_to_num(unmixed[inverse]), 0.0),
+                              0.0).astype(np.float32)
+    return values, ok
 
 
 def _from_probe(caster: RayCaster, probe: ProbeView, points: np.ndarray, mesh: np.ndarray | None = None
