@@ -291,6 +291,7 @@ def _box_mesh(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.
 
 #: Sides of the cylinder variant's column: 10 degrees apart, a curved surface at the views' scale
 #: (each side a few pixels to tens of pixels wide), far finer than the radiance stage's crease angle.
+#: A generator choice (test geometry), not a pipeline constant: nothing was tuned on it.
 CYLINDER_SEGMENTS = 36
 
 
