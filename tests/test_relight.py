@@ -234,6 +234,75 @@ def test_a_relighting_probe_that_is_not_calibrated_is_reported(processed_room, t
     assert "/Room/Capture/Probes/relight" in err and "not calibrated" in err
 
 
+def test_render_reads_the_distant_radiance_the_relight_stage_authored(processed_room):
+    """The unseen sky is the relight stage's estimate, authored in each probe variant (an EXR and,
+    for a kept sun, a UsdLux DistantLight); ``usdrelight render`` reads it and fits nothing: its
+    render equals one under the stage's own estimate made again (same seed, same spp)."""
+    from usdrelight.render import relight
+
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    for name in LIGHTINGS - {"StudioRig"}:
+        with lighting_usd.lighting_selected(stage, name) as lighting:
+            authored = relight.authored_environment(stage, lighting)
+            scope = stage.GetPrimAtPath(lighting_usd.lighting_scope(stage))
+            assert scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() == "fit"
+            height, width, channels = authored.radiance.shape
+            assert (width, channels) == (2 * height, 3)
+            assert np.all(np.isfinite(authored.radiance)) and authored.radiance.min() >= 0.0
+    with lighting_usd.lighting_selected(stage, "relight") as lighting:
+        estimated, sky = relight.lighting_environment(stage, lighting)
+        authored = relight.authored_environment(stage, lighting)
+        np.testing.assert_array_equal(authored.radiance, estimated.radiance)
+        assert (authored.source is None) == (estimated.source is None) == (sky.source_direction is None)
+        renders = [relight.render_lighting(stage, lighting, "/Room/Capture/Views/relight", 48, 36, 8, seed=3,
+                                           environment=environment)[0] for environment in (authored, estimated)]
+    np.testing.assert_allclose(renders[0], renders[1], rtol=1e-4, atol=1e-6)
+    with lighting_usd.lighting_selected(stage, "StudioRig") as lighting:
+        assert relight.authored_environment(stage, lighting) is None
+
+
+def test_an_authored_unseen_source_round_trips_as_the_directional_light_it_was(tmp_path):
+    """author_environment's DistantLight, under a rotated and scaled parent on a Z-up stage, reads
+    back (bridge.distant_light, the generic UsdLux path) as the direction and irradiance it was given."""
+    from pxr import Gf
+
+    from usdrelight.render import relight
+
+    stage = Usd.Stage.CreateNew(os.fspath(tmp_path / "lighting.usda"))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    parent = UsdGeom.Xform.Define(stage, "/World")
+    parent.AddTransformOp().Set(Gf.Matrix4d().SetScale(Gf.Vec3d(2.0, 0.5, 3.0)) *
+                                Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(1, 2, 3), 40.0)))
+    scope = UsdGeom.Scope.Define(stage, "/World/RelightLighting").GetPrim()
+    towards_sun = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    irradiance = np.array([7.0, 5.5, 3.25])
+    environment = relight.DistantLighting(np.zeros((4, 8, 3), np.float32), "fit",
+                                          bridge.directional_light(towards_sun, irradiance))
+    relight.author_environment(stage, scope, environment, "sky.exr")
+    light = stage.GetPrimAtPath("/World/RelightLighting/" + tokens.LIGHTING_UNSEEN_SOURCE)
+    from pxr import UsdLux
+
+    read = bridge.distant_light(UsdLux.DistantLight(light))
+    np.testing.assert_allclose(read["direction"], -towards_sun, atol=1e-6)
+    np.testing.assert_allclose(read["irradiance"]["value"], irradiance, rtol=1e-6)
+    assert scope.GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE).Get().path == "sky.exr"
+
+
+def test_a_result_relit_without_its_distant_radiance_asks_for_the_relight_stage(processed_room, tmp_path, capsys):
+    layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "old.usda"))
+    layer.subLayerPaths = [os.fspath(_result(processed_room))]
+    layer.Save()
+    stage = Usd.Stage.Open(layer)
+    with lighting_usd.lighting_selected(stage, "relight"):
+        stage.GetPrimAtPath(lighting_usd.lighting_scope(stage)).GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE).Block()
+    stage.Save()
+    out = tmp_path / "out.exr"
+    assert _render(tmp_path / "old.usda", out, "--lighting", "relight") == 2
+    err = capsys.readouterr().err
+    assert tokens.LIGHTING_DISTANT_RADIANCE in err and "relight stage" in err
+    assert not out.exists()
+
+
 def test_lightings_need_unique_names(tmp_path):
     stage = Usd.Stage.CreateInMemory()
     stage.DefinePrim("/World/Probes/key", tokens.LIGHT_PROBE)

@@ -8,8 +8,8 @@ materials; a few minutes). Then, in the same run:
 * a 640 x 480 render of the relight input view under the lighting at the relight stage's default
   spp, timed end to end (scene build + render + triangle ids) and in samples per second (issue
   target: < 30 s here), with the distant radiance the stage renders with (a probe lighting's
-  fitted unseen sky and sun, relight.lighting_environment, timed apart: it is made once per
-  lighting);
+  fitted unseen sky and sun, relight.lighting_environment, timed apart: the relight stage makes it
+  once per lighting and authors it; ``usdrelight render`` reads it);
 * noise against spp: 320 x 240 renders at 4 ... 256 spp against a 1024-spp reference of the same
   scene; the relative RMS error over the estimated surfaces should fall as 1 / sqrt(spp).
 
@@ -63,7 +63,7 @@ def main() -> None:
     # the distant radiance as the relight stage and `usdrelight render` use it: the fitted unseen sky
     # (and sun) of a probe lighting, computed once per lighting (None for a rig)
     started = time.perf_counter()
-    environment = relight.lighting_environment(stage, lighting)
+    environment, _ = relight.lighting_environment(stage, lighting)
     if environment is not None:
         print(f"unseen-sky fit: {time.perf_counter() - started:.1f} s (once per lighting, not per render)")
     relight.render_lighting(stage, lighting, VIEW, 64, 48, 4, environment=environment)  # JIT warm-up, not timed

@@ -521,17 +521,23 @@ def _(light: UsdLux.SphereLight, build: _Build) -> None:
                                      "emitter": {"type": "area", "radiance": _rgb(L)}})
 
 
-@convert.register
-def _(light: UsdLux.DistantLight, build: _Build) -> None:
-    if _skip_light(light, build):
-        return
+def distant_light(light: UsdLux.DistantLight) -> dict:
+    """A UsdLux DistantLight as Mitsuba's ``directional`` emitter: it shines along its world -Z
+    with irradiance E = π sin²(angle / 2) L on a plane facing it (E = L with ``normalize``)."""
     matrix = _world_matrix(light.GetPrim())
     direction = matrix[:3, :3] @ np.array([0.0, 0.0, -1.0])
     L = light_radiance(light)
     half_angle = math.radians(float(light.GetAngleAttr().Get())) / 2
     irradiance = L if _normalized(light) else math.pi * math.sin(half_angle) ** 2 * L
-    build.add(str(light.GetPath()), {"type": "directional", "direction": (direction / np.linalg.norm(direction)).tolist(),
-                                     "irradiance": _rgb(irradiance)})
+    return {"type": "directional", "direction": (direction / np.linalg.norm(direction)).tolist(),
+            "irradiance": _rgb(irradiance)}
+
+
+@convert.register
+def _(light: UsdLux.DistantLight, build: _Build) -> None:
+    if _skip_light(light, build):
+        return
+    build.add(str(light.GetPath()), distant_light(light))
 
 
 def _dome(light, build: _Build, pole: str) -> None:
@@ -1019,12 +1025,7 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
     """
     stage = _open(stage)
     if radiance is None:
-        distant = seen_distant_radiance(stage, probe_path)
-        rgb = distant.radiance
-        if fill_unseen and distant.valid.any():
-            from usdrelight.geometry.radiance_field import filled_distant_map
-
-            rgb = filled_distant_map(distant, width=rgb.shape[1])[0].astype(np.float32)
+        rgb = distant_radiance_map(stage, probe_path, fill_unseen=fill_unseen)
     else:
         _probe_prim(stage, str(probe_path))
         rgb = np.asarray(radiance, dtype=np.float32)
@@ -1035,6 +1036,19 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
     to_world = Y_POLE_TO_Z_UP if str(UsdGeom.GetStageUpAxis(stage)) == "Z" else np.eye(4)
     return {"type": "envmap", "bitmap": _mi().Bitmap(np.ascontiguousarray(rgb)), "to_world": _transform(to_world),
             "sampling_weight": float(sampling_weight)}
+
+
+def distant_radiance_map(stage, probe_path, *, fill_unseen: bool = False) -> np.ndarray:
+    """(H, 2H, 3) float32 the probe's lat-long distant radiance (stage axes, the probe's convention):
+    0 where the sphere did not see the distant scene, or, with ``fill_unseen``, the nearest seen
+    radiance there (radiance_field.filled_distant_map)."""
+    distant = seen_distant_radiance(_open(stage), probe_path)
+    rgb = distant.radiance
+    if fill_unseen and distant.valid.any():
+        from usdrelight.geometry.radiance_field import filled_distant_map
+
+        rgb = filled_distant_map(distant, width=rgb.shape[1])[0]
+    return np.asarray(rgb, dtype=np.float32)
 
 
 def directional_light(direction_to_light, irradiance) -> dict:

@@ -21,6 +21,7 @@ reports progress. The result is deterministic for a fixed (seed, spp).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -181,29 +182,41 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     return sky
 
 
+@dataclass(frozen=True)
+class DistantLighting:
+    """A probe lighting's distant radiance in every direction: what the relight stage estimates
+    once (:func:`lighting_environment`), authors in ``relight.usda`` (:func:`author_environment`)
+    and every render under the lighting reads (:func:`authored_environment`).
+
+    radiance : (H, 2H, 3) float32 lat-long radiance (stage axes, the probe's convention,
+        bridge.distant_environment): the directions the sphere saw as distant as it saw them, the
+        others filled by ``method``
+    method : "fit" (:func:`unseen_sky`) or "nearest" (radiance_field.filled_distant_map)
+    source : the compact source the sphere did not see (a sun), a Mitsuba ``directional`` dict
+        (bridge.directional_light); None where the fit kept none
+    """
+
+    radiance: np.ndarray
+    method: str
+    source: dict | None = None
+
+
 def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
-                   environment=None) -> dict:
+                   environment: DistantLighting | None = None) -> dict:
     """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``.
 
-    environment : a probe lighting's distant radiance: :func:`unseen_sky`'s SkyFit (its map, and its
-        compact source, if it kept one, as a directional light), or an (H, W, 3) lat-long map; None:
-        the nearest-seen extrapolation (radiance_field.filled_distant_map)
+    environment : a probe lighting's distant radiance (its map, and its compact source as a
+        directional light); None: the nearest-seen extrapolation (radiance_field.filled_distant_map)
     """
-    from usdrelight.geometry.radiance_field import SkyFit
-
     bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
     if lighting.kind == tokens.LIGHTING_KIND_PROBE:
-        source = None
-        if isinstance(environment, SkyFit):
-            if environment.source_direction is not None and np.any(environment.source_irradiance > 0):
-                source = bridge.directional_light(environment.source_direction, environment.source_irradiance)
-            environment = environment.radiance
         neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
         scene = bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
-                                   emitter_triangles=neutral, fill_unseen_sky=True, environment=environment)
-        if source is not None:
-            scene["unseen_sky_source"] = source
+                                   emitter_triangles=neutral, fill_unseen_sky=True,
+                                   environment=None if environment is None else environment.radiance)
+        if environment is not None and environment.source is not None:
+            scene["unseen_sky_source"] = environment.source
         return scene
     return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux",
                               light_roots=[lighting.source])
@@ -234,15 +247,88 @@ UNSEEN_SKY_METHODS = ("fit", "nearest")
 
 
 def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = "fit", seed: int = 0):
-    """The SkyFit of a probe lighting (its map and compact source), the ``environment`` of
-    :func:`lighting_scene`; None for a rig, and with ``method = "nearest"``."""
+    """Estimate a probe lighting's distant radiance (the relight stage's estimate; renders read
+    what it authored, :func:`authored_environment`).
+
+    returns (DistantLighting, SkyFit or None): the environment of :func:`lighting_scene`, and with
+        ``method = "fit"`` the fit itself (its residuals, for the stage's report); (None, None) for a rig
+    """
     if method not in UNSEEN_SKY_METHODS:
         raise InputError(f"unknown unseen-sky method {method!r}", where="relight.unseen_sky",
                          fix="use one of " + ", ".join(repr(m) for m in UNSEEN_SKY_METHODS))
-    if lighting.kind != tokens.LIGHTING_KIND_PROBE or method == "nearest":
-        return None
+    if lighting.kind != tokens.LIGHTING_KIND_PROBE:
+        return None, None
     check_lighting(stage, lighting)
-    return unseen_sky(stage, lighting.source, seed=seed)
+    if method == "nearest":
+        return DistantLighting(bridge.distant_radiance_map(stage, lighting.source, fill_unseen=True), method), None
+    sky = unseen_sky(stage, lighting.source, seed=seed)
+    source = None
+    if sky.source_direction is not None and np.any(sky.source_irradiance > 0):
+        source = bridge.directional_light(sky.source_direction, sky.source_irradiance)
+    return DistantLighting(np.asarray(sky.radiance, dtype=np.float32), method, source), sky
+
+
+def author_environment(stage: Usd.Stage, scope: Usd.Prim, environment: DistantLighting, asset: str) -> None:
+    """Author ``environment`` on a lighting variant's RelightLighting ``scope`` (inside the variant's
+    edit context): the map's EXR ``asset`` path (written by the caller), the fill method, and the
+    compact source as the UsdLux DistantLight ``<scope>/UnseenSource`` (``normalize``: intensity ×
+    color is its irradiance on a plane facing it; angle 0, a point-like source; its -Z shines along
+    the source's direction, in the scope's parent frame)."""
+    from pxr import Gf, Sdf, UsdLux
+
+    scope.CreateAttribute(tokens.LIGHTING_DISTANT_RADIANCE, Sdf.ValueTypeNames.Asset, custom=False).Set(
+        Sdf.AssetPath(asset))
+    scope.CreateAttribute(tokens.LIGHTING_UNSEEN_SKY, Sdf.ValueTypeNames.Token, custom=False,
+                          variability=Sdf.VariabilityUniform).Set(environment.method)
+    if environment.source is None:
+        return
+    light = UsdLux.DistantLight.Define(stage, scope.GetPath().AppendChild(tokens.LIGHTING_UNSEEN_SOURCE))
+    irradiance = np.asarray(environment.source["irradiance"]["value"], dtype=np.float64)
+    peak = float(irradiance.max())
+    light.CreateIntensityAttr().Set(peak)
+    light.CreateColorAttr().Set(Gf.Vec3f(*(irradiance / peak).tolist()))
+    light.CreateNormalizeAttr().Set(True)
+    light.CreateAngleAttr().Set(0.0)
+    # local +Z towards the source, in the parent's (world rotation only) frame
+    towards = -np.asarray(environment.source["direction"], dtype=np.float64)
+    parent = np.array(UsdGeom.Xformable(scope).ComputeLocalToWorldTransform(Usd.TimeCode.Default()),
+                      dtype=np.float64).T[:3, :3]
+    local_z = np.linalg.solve(parent, towards)
+    local_z /= np.linalg.norm(local_z)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(local_z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    local_x = np.cross(helper, local_z)
+    local_x /= np.linalg.norm(local_x)
+    local_y = np.cross(local_z, local_x)
+    matrix = np.eye(4)
+    matrix[:3, 0], matrix[:3, 1], matrix[:3, 2] = local_x, local_y, local_z
+    light.MakeMatrixXform().Set(Gf.Matrix4d(matrix.T.tolist()))
+
+
+def authored_environment(stage: Usd.Stage, lighting: Lighting) -> DistantLighting | None:
+    """The distant radiance the relight stage authored for the selected probe ``lighting`` (its
+    RelightLighting scope); None for a rig. A probe lighting without one is a StageOrderError."""
+    from usdrelight.images.exr import read_exr
+    from pxr import UsdLux
+
+    from usdrelight.usd.lighting import lighting_scope
+
+    if lighting.kind != tokens.LIGHTING_KIND_PROBE:
+        return None
+    scope = stage.GetPrimAtPath(lighting_scope(stage))
+    attribute = scope.GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE) if scope else None
+    asset = attribute.Get() if attribute else None
+    if asset is None or not asset.path:
+        raise StageOrderError(f"lighting '{lighting.name}' has no {tokens.LIGHTING_DISTANT_RADIANCE}: the stage was "
+                              "relit by an older usdrelight", where=str(lighting_scope(stage)),
+                              fix="run 'usdrelight process --force' on the capture (the relight stage estimates it)")
+    if not asset.resolvedPath:
+        raise InputError(f"the distant radiance {asset.path} was not found", where=str(lighting_scope(stage)),
+                         fix="keep the relight stage's output folder next to its layer, or run 'usdrelight process'")
+    radiance = read_exr(asset.resolvedPath).rgb().astype(np.float32)
+    method = scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() or "fit"
+    light = stage.GetPrimAtPath(scope.GetPath().AppendChild(tokens.LIGHTING_UNSEEN_SOURCE))
+    source = bridge.distant_light(UsdLux.DistantLight(light)) if light and light.IsA(UsdLux.DistantLight) else None
+    return DistantLighting(radiance, str(method), source)
 
 
 def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
@@ -311,7 +397,7 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
         if progress is not None:
             progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
                      f"{width}x{height} @ {spp} spp")
-        environment = lighting_environment(stage, lighting, seed=int(seed))
+        environment = authored_environment(stage, lighting)
         image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height), int(spp),
                                                          int(seed), progress, environment=environment)
     out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,9 @@ PSNR, separately over the estimated and the neutral surfaces (usdrelight/images/
 side-by-side PNG photo | render | error.
 
 Authors, in ``relight.usda`` only: the VariantSet ``lighting`` on the default prim, one variant per
-lighting, each defining ``RelightLighting`` (what lights it) and ``RelightLighting/Renders/<view>``
+lighting, each defining ``RelightLighting`` (what lights it; for a probe its distant radiance with
+the unseen sky filled, an EXR, and the compact source the sphere did not see as a UsdLux
+DistantLight: ``usdrelight render`` reads them and never fits) and ``RelightLighting/Renders/<view>``
 (the renders and scores), and hiding the other rigs; the selection (the first relighting probe, else
 the first lighting).
 """
@@ -65,12 +67,17 @@ def run(context: StageContext) -> StageReport:
     estimated = bridge.estimated_triangles(stage)
     views = context.capture.views
     renders: dict[str, list[dict]] = {}
+    environments: dict[str, tuple[relight.DistantLighting, str]] = {}  # name: (estimate, its EXR asset)
     for number, lighting in enumerate(lightings, 1):
         renders[lighting.name] = []
-        sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
-                                           seed=int(context.parameters["seed"]))
+        environment, sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
+                                                        seed=int(context.parameters["seed"]))
         if sky is not None:
             report.lines.append(_sky_line(lighting, sky, UsdGeom.GetStageUpAxis(stage)))
+        if environment is not None:
+            path, asset = context.asset(f"{lighting.name}_distant_radiance.exr")
+            write_exr(path, environment.radiance)
+            environments[lighting.name] = (environment, asset)
         for view in views:
             scored = lighting.input_view == view.path
             spp = int(context.parameters["score_spp" if scored else "spp"])
@@ -79,7 +86,7 @@ def run(context: StageContext) -> StageReport:
                              f"{width}x{height} @ {spp} spp")
             image, ids, samples_per_second = relight.render_lighting(
                 stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
-                progress=context.progress, environment=sky)
+                progress=context.progress, environment=environment)
             entry = {"view": view.path, "spp": spp, "resolution": (width, height),
                      "samples_per_second": samples_per_second}
             photo = _photo(view, width, height) if scored else None
@@ -97,7 +104,7 @@ def run(context: StageContext) -> StageReport:
         rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
         report.lines.append(f"lighting '{lighting.name}' ({lighting.kind} {lighting.source}): {len(views)} view(s), "
                             f"{np.median(rates) / 1e6:.2f} M samples/s")
-    _author(context, lightings, renders)
+    _author(context, lightings, renders, environments)
     return report
 
 
@@ -205,7 +212,7 @@ def _score_line(lighting, view_path: str, entry: dict) -> str:
 # authoring: the lighting VariantSet
 # ------------------------------------------------------------------------------------------------
 
-def _author(context: StageContext, lightings, renders: dict) -> None:
+def _author(context: StageContext, lightings, renders: dict, environments: dict) -> None:
     stage = context.stage
     holder = variant_prim(stage)
     rigs = [l for l in lightings if l.kind == tokens.LIGHTING_KIND_RIG]
@@ -220,6 +227,8 @@ def _author(context: StageContext, lightings, renders: dict) -> None:
             scope.CreateAttribute(tokens.LIGHTING_KIND, Sdf.ValueTypeNames.Token, custom=False,
                                   variability=Sdf.VariabilityUniform).Set(lighting.kind)
             scope.CreateRelationship(tokens.LIGHTING_SOURCE, custom=False).SetTargets([Sdf.Path(lighting.source)])
+            if lighting.name in environments:
+                relight.author_environment(stage, scope, *environments[lighting.name])
             UsdGeom.Scope.Define(stage, lighting_usd.renders_scope(stage))
             for entry in renders[lighting.name]:
                 _author_render(stage, entry)

@@ -97,6 +97,11 @@ LIGHTING_KIND = "relight:lighting:kind"
 LIGHTING_KIND_PROBE = "probe"
 LIGHTING_KIND_RIG = "rig"
 LIGHTING_SOURCE = "relight:lighting:source"
+#: asset: a probe lighting's distant radiance in every direction (EXR lat-long; the unseen sky filled)
+LIGHTING_DISTANT_RADIANCE = "relight:lighting:distantRadiance"
+LIGHTING_UNSEEN_SKY = "relight:lighting:unseenSky"  # token: how the unseen sky was filled ("fit"/"nearest")
+#: the UsdLux DistantLight under RelightLighting: the compact source (a sun) the sphere did not see
+LIGHTING_UNSEEN_SOURCE = "UnseenSource"
 RENDER_CAMERA = "relight:render:camera"
 RENDER_IMAGE = "relight:render:image"
 RENDER_PREVIEW = "relight:render:preview"
