@@ -17,6 +17,7 @@ from usdrelight.images.exr import read_exr, write_exr
 from usdrelight.optics.camera import look_at_rotation, pixel_rays_world
 from usdrelight.optics.latlong import directions_to_latlong_pixels
 from usdrelight.render import bridge
+from usdrelight.usd import radiance_outputs, triangle_ids
 from usdrelight.usd import tokens
 
 REPO = Path(__file__).resolve().parents[1]
@@ -433,7 +434,7 @@ def test_virtual_meshes_keep_the_capture_numbering(tmp_path):
     virtual.GetPrim().ApplyAPI(tokens.MATERIAL_API)
     virtual.GetPrim().CreateAttribute(tokens.ROLE, Sdf.ValueTypeNames.Token).Set(tokens.ROLE_VIRTUAL)
     _quad(stage, "/World/Set", half=5.0)
-    assert bridge.mesh_offsets(stage) == {"/World/Set": 0, "": 2}
+    assert triangle_ids.mesh_offsets(stage) == {"/World/Set": 0, "": 2}
     _camera(stage, "/World/Cam", (0.0, 3.0, 0.0), (0.0, 0.0, 0.0), up=(0.0, 0.0, -1.0))
     ids = bridge.render_triangle_ids(stage, "/World/Cam", 32, 24)
     assert set(np.unique(ids)) == {bridge.VIRTUAL_ID, 0, 1}
@@ -496,10 +497,10 @@ def test_refined_meshes_look_the_atlas_up_where_their_parents_do(processed_room)
 
     stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))
     probe = "/Room/Capture/Probes/relight"
-    atlas = bridge.radiance_atlas(stage, probe).atlas
+    atlas = radiance_outputs.radiance_atlas(stage, probe).atlas
     scene = SceneMesh.from_capture(read_capture(stage))
     refined = 0
-    for proxy in bridge._proxies(stage, probe):
+    for proxy in radiance_outputs.proxy_meshes(stage, probe):
         ids = scene.triangle_ids(proxy.source)
         refined += len(ids) != len(proxy.triangles)
         centroid = scene.centroids[ids]

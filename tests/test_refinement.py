@@ -307,6 +307,7 @@ def test_refined_topology_composes_validates_and_carries_primvars_and_subsets(pr
     from usdrelight.geometry.scene_mesh import SceneMesh
     from usdrelight.pipeline import process
     from usdrelight.render import bridge
+    from usdrelight.usd import triangle_ids
     from usdrelight.usd.capture import read_capture
     from usdrelight.usd.validate import validate
 
@@ -369,9 +370,9 @@ def test_refined_topology_composes_validates_and_carries_primvars_and_subsets(pr
 
     # numbering: the capture reader, the bridge and the proxies agree on the composed stage
     scene = SceneMesh.from_capture(read_capture(stage))
-    offsets = bridge.mesh_offsets(stage)
+    offsets = triangle_ids.mesh_offsets(stage)
     assert [offsets[p] for p in scene.mesh_paths] + [offsets[""]] == scene.mesh_offsets.tolist()
-    estimated = bridge.estimated_triangles(stage)
+    estimated = triangle_ids.estimated_triangles(stage)
     assert estimated.sum() == sum(scene.mesh_offsets[i + 1] - scene.mesh_offsets[i]
                                   for i, m in enumerate(read_capture(stage).meshes) if m.role == "estimate")
     parent_triangle = np.asarray(api.GetPrimvar("relight:parentTriangle").Get())

@@ -16,6 +16,7 @@ from usdrelight.errors import InputError
 from usdrelight.images import compare
 from usdrelight.images.exr import read_exr
 from usdrelight.render import bridge
+from usdrelight.usd import radiance_outputs, triangle_ids
 from usdrelight.usd import lighting as lighting_usd
 from usdrelight.usd import tokens
 
@@ -119,7 +120,7 @@ def _estimated_score(processed_room, name: str):
         ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
     photo = read_exr(processed_room / "images" / f"{name}_view.exr").rgb()
     ids = ids.astype(np.int64)
-    on_estimated = (ids >= 0) & bridge.estimated_triangles(stage)[np.clip(ids, 0, None)]
+    on_estimated = (ids >= 0) & triangle_ids.estimated_triangles(stage)[np.clip(ids, 0, None)]
     return compare.score(image, photo, on_estimated, ids), figure
 
 
@@ -177,7 +178,7 @@ def test_the_comparison_photo_never_enters_a_relighting_probes_radiance(processe
     probes = read_capture(stage).probes
     assert {probe.usage for probe in probes} == {tokens.USAGE_ESTIMATE, tokens.USAGE_RELIGHT}
     for probe in probes:
-        source = bridge.radiance_atlas(stage, probe.path).source
+        source = radiance_outputs.radiance_atlas(stage, probe.path).source
         assert (source == SOURCE_PROBE).any(), probe.path
         if probe.usage == tokens.USAGE_RELIGHT:
             assert not (source == SOURCE_VIEW).any(), probe.path
@@ -353,7 +354,7 @@ def test_virtual_objects_shadow_the_floor_and_the_edited_box_turns_to_clay(proce
     virtual = ids == bridge.VIRTUAL_ID
     assert virtual.sum() > 200  # both objects stand in the view
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
-    offsets = bridge.mesh_offsets(stage)
+    offsets = triangle_ids.mesh_offsets(stage)
     floor = (base_ids >= offsets["/Room/Geometry/Floor"]) & (base_ids < offsets["/Room/Geometry/Ceiling"]) & \
         (ids == base_ids)
     # The floor within 3 px of the objects is darker with them: their contact shadows under the

@@ -278,7 +278,7 @@ def main() -> None:
     estimated = _estimated_triangles(capture, scene_mesh)
     neutral = np.flatnonzero(~estimated)
     truth = load_truth(SAMPLE)
-    offsets = bridge.mesh_offsets(stage)
+    offsets = triangle_ids.mesh_offsets(stage)
     ends = dict(zip(scene_mesh.mesh_paths, scene_mesh.mesh_offsets[1:]))
     albedo = {}  # the true albedos on the estimated meshes: the image the iteration converges to
     for entry in truth["materials"].values():

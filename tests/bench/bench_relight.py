@@ -52,6 +52,7 @@ def main() -> None:
 
     import usdrelight  # noqa: F401
     from usdrelight.render import bridge, relight
+    from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant
     from usdrelight.stages.relight import DEFAULTS
     from usdrelight.usd.lighting import find_lightings
@@ -76,7 +77,7 @@ def main() -> None:
     width, height = 320, 240
     scene = relight.lighting_scene(stage, lighting, VIEW, width, height, 1024, environment=environment)
     ids = bridge.render_triangle_ids(scene)
-    estimated = bridge.estimated_triangles(stage)
+    estimated = triangle_ids.estimated_triangles(stage)
     mask = (ids >= 0) & (ids < len(estimated)) & estimated[np.clip(ids, 0, None)]
     reference, _ = relight.render_progressive(scene, 1024, seed=99)
     print(f"noise on the estimated surfaces ({mask.sum()} px) vs a 1024-spp reference, {width}x{height}:")

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from usdrelight.images.color import REC709_LUMINANCE
 from usdrelight.geometry.backprojection import ViewImage
 from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN
 from usdrelight.geometry.raycast import RayCaster
@@ -25,8 +26,6 @@ from usdrelight.optics.probe_sampling import bilinear_sample
 
 #: Hemisphere samples per point for the initial estimate (stratified, cosine-weighted).
 DEFAULT_HEMISPHERE_SAMPLES = 1024
-#: Rec. 709 luminance weights (the working space is linear Rec. 709).
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 @dataclass
@@ -270,7 +269,7 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
     else:
         extrapolated = np.zeros((len(points), 3))
     with np.errstate(invalid="ignore", divide="ignore"):
-        extrapolated_fraction = np.nan_to_num((extrapolated @ LUMINANCE) / (total @ LUMINANCE))
+        extrapolated_fraction = np.nan_to_num((extrapolated @ REC709_LUMINANCE) / (total @ REC709_LUMINANCE))
     return total, known_fraction, extrapolated_fraction
 
 
@@ -728,7 +727,7 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     if distant is None:
         raise ValueError("fit_unseen_sky: the field has no distant radiance")
     height, width = distant.valid.shape
-    luminance = LUMINANCE
+    luminance = REC709_LUMINANCE
 
     # ---------------- the seen sky on the integration grid: seen share f and mean radiance ------
     factor = max(1, width // integration_width)

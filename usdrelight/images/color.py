@@ -21,6 +21,8 @@ from usdrelight.errors import ImageError
 OCIO_CONFIG_URI = "ocio://cg-config-v5.0.0_aces-v2.1_ocio-v2.6"
 WORKING_COLOR_SPACE = "lin_rec709"  # alias of "Linear Rec.709 (sRGB)" in the pinned config
 SRGB_TEXTURE_COLOR_SPACE = "srgb_tx"  # alias of "sRGB Encoded Rec.709 (sRGB)": 8-bit photographs
+#: Luminance Y of linear Rec.709 RGB (ITU-R BT.709 weights): the working space's luminance.
+REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
 @functools.cache

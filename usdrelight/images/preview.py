@@ -19,7 +19,6 @@ DEFAULT_VIEW = "ACES 2.0 - SDR 100 nits (Rec.709)"
 MID_GREY = 0.18  # scene-linear reflectance placed at the middle of the display range
 AUTO_EXPOSURE_PERCENTILES = (50.0, 90.0)  # luminance band whose mean lands on MID_GREY
 MAX_AUTO_EXPOSURE_STOPS = 20.0
-REC709_LUMINANCE = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)  # Y of linear Rec.709 RGB
 CHECKER_SIZE = 8  # pixels per checker square
 CHECKER_DISPLAY_VALUES = (0.22, 0.32)  # display-encoded greys of the two checker squares
 MASKED_IMAGE_WEIGHT = 0.25  # how much of the image still shows through the checker
@@ -97,7 +96,7 @@ def auto_exposure(rgb_linear: np.ndarray, mask: np.ndarray | None = None) -> flo
     The band ignores dark backgrounds (half the pixels) and small highlights (sun, lamps).
     rgb_linear : (H, W, 3) working space; mask : (H, W) bool, True = use. Returns 0 with no data.
     """
-    luminance = np.asarray(rgb_linear, dtype=np.float32) @ REC709_LUMINANCE
+    luminance = np.asarray(rgb_linear, dtype=np.float32) @ color.REC709_LUMINANCE.astype(np.float32)
     usable = np.isfinite(luminance) & (luminance > 0)
     if mask is not None:
         usable &= np.asarray(mask, dtype=bool)

@@ -66,7 +66,9 @@ from pxr import Sdf, Usd, UsdGeom, UsdLux, UsdShade
 from usdrelight.errors import InputError, UnsupportedShading
 from usdrelight.render.mitsuba_env import select_variant
 from usdrelight.usd import tokens
-from usdrelight.usd.capture import Problem, _read_mesh, is_virtual, scene_prims, triangle_corner_indices, world_pose
+from usdrelight.usd.capture import Problem, _read_mesh, scene_prims, triangle_corner_indices, world_pose
+from usdrelight.usd.radiance_outputs import distant_radiance_map, probe_asset, probe_prim, proxy_meshes, proxy_on_stage
+from usdrelight.usd.triangle_ids import as_stage, face_corner_values, is_radiance_proxy, mesh_offsets, scene_meshes
 
 logger = logging.getLogger(__name__)
 
@@ -136,85 +138,6 @@ def _unique_key(scene: dict, key: str) -> str:
     return candidate
 
 
-def _open(stage) -> Usd.Stage:
-    if isinstance(stage, Usd.Stage):
-        return stage
-    opened = Usd.Stage.Open(os.fspath(stage))
-    if opened is None:
-        raise FileNotFoundError(f"cannot open USD stage {stage}")
-    return opened
-
-
-def _is_radiance_proxy(prim: Usd.Prim) -> bool:
-    return prim.HasAPI(tokens.RADIANCE_PROXY_API) or any(
-        p.name == tokens.RADIANCE_SCOPE for p in prim.GetPath().GetAncestorsRange())
-
-
-def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
-    """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies, no
-    virtual objects: the numbering is the capture's, :class:`~usdrelight.geometry.scene_mesh.SceneMesh`)."""
-    return [p for p in scene_prims(stage.GetPseudoRoot())
-            if p.IsA(UsdGeom.Mesh) and not _is_radiance_proxy(p) and not is_virtual(p)]
-
-
-def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
-    """(n,) bool per global triangle id: its mesh has ``relight:role = "estimate"`` and its material
-    cluster was estimated -- not one whose Material's ``relight:estimate:status`` says
-    ``unobserved`` or ``unexplained`` (no albedo: the probes' radiance is all that is known of it).
-
-    The others are *neutral*: under a probe's lighting they are black emitters (section 5.2.1).
-    """
-    offsets = mesh_offsets(stage)
-    estimated = np.zeros(offsets[""], dtype=bool)
-    meshes = scene_meshes(stage)
-    ends = [offsets[str(p.GetPath())] for p in meshes[1:]] + [offsets[""]]
-    not_estimated = {prim.GetAttribute(tokens.MATERIAL_CLUSTER).Get() for prim in Usd.PrimRange(stage.GetPseudoRoot())
-                     if prim.HasAPI(tokens.MATERIAL_ESTIMATE_API) and prim.GetAttribute(tokens.ESTIMATE_STATUS)
-                     and prim.GetAttribute(tokens.ESTIMATE_STATUS).Get() != tokens.ESTIMATE_STATUS_ESTIMATED}
-    for prim, end in zip(meshes, ends):
-        role = prim.GetAttribute(tokens.ROLE)
-        if prim.HasAPI(tokens.MATERIAL_API) and role and role.Get() == tokens.ROLE_ESTIMATE:
-            cluster = prim.GetAttribute(tokens.MATERIAL_CLUSTER)
-            name = cluster.Get() if cluster and cluster.Get() else prim.GetName()
-            if name not in not_estimated:
-                estimated[offsets[str(prim.GetPath())]:end] = True
-    return estimated
-
-
-def estimation_patches(stage: Usd.Stage) -> np.ndarray:
-    """(T,) int64 per global triangle id: a label shared by the triangles of one estimation patch
-    (the materials stage's ``primvars:relight:estimatePatch``, geometry/patches.py), the triangle's
-    own id where none is authored -- only equality of labels means anything."""
-    offsets = mesh_offsets(stage)
-    count = offsets[""]
-    label = np.arange(count, dtype=np.int64)
-    for prim in scene_meshes(stage):
-        primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar(tokens.ESTIMATE_PATCH_PRIMVAR.removeprefix("primvars:"))
-        values = primvar.Get() if primvar else None
-        if values is None or not len(values):
-            continue
-        data = _read_mesh(prim, [])
-        if data is None:
-            continue
-        faces = np.asarray(data.triangle_faces)
-        values = np.asarray(values, dtype=np.int64)
-        if faces.size and faces.max() < len(values):
-            first = offsets[str(prim.GetPath())]
-            label[first:first + faces.size] = count + values[faces]  # above every triangle id
-    return label
-
-
-def mesh_offsets(stage: Usd.Stage) -> dict[str, int]:
-    """{mesh path: global id of its first triangle} (the SceneMesh numbering)."""
-    offsets, total = {}, 0
-    for prim in scene_meshes(stage):
-        counts = np.asarray(UsdGeom.Mesh(prim).GetFaceVertexCountsAttr().Get() or [], dtype=np.int64)
-        offsets[str(prim.GetPath())] = total
-        total += int(np.maximum(counts - 2, 0).sum())
-    offsets[""] = total
-    return offsets
-
-
 # =============================================================================================
 # prim converters (singledispatch on the schema class)
 # =============================================================================================
@@ -250,7 +173,7 @@ def convert(prim, build: _Build) -> None:
 @convert.register
 def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
     prim = mesh.GetPrim()
-    if _is_radiance_proxy(prim):
+    if is_radiance_proxy(prim):
         return
     path = str(prim.GetPath())
     problems: list[Problem] = []
@@ -284,7 +207,7 @@ def _(mesh: UsdGeom.Mesh, build: _Build) -> None:
             in_rig = build.light_roots is None or any(prim.GetPath().HasPrefix(Sdf.Path(r)) for r in build.light_roots)
             emission = _mesh_light_radiance(prim, data.points_world, data.triangles) if in_rig else None
         attributes = {"face_albedo": albedo[local]} if albedo is not None else {}
-        st = _face_corner_st(mesh, corners, texture_st_name(material)) if uses_uv else None
+        st = face_corner_values(mesh, corners, texture_st_name(material)) if uses_uv else None
         uv = st[local] if st is not None else None
         shape = make_mesh(f"{path}_{suffix}" if suffix else path, data.points_world, data.triangles[local],
                           uv=uv, bsdf=bsdf,
@@ -313,7 +236,7 @@ def _material_pieces(mesh: UsdGeom.Mesh, triangle_faces: np.ndarray) -> list[tup
 def diffuse_albedo(stage) -> np.ndarray:
     """(T, 3) float64 the Lambertian albedo each capture triangle renders with (global ids), NaN
     where its BSDF is not a constant ``diffuse`` (a texture, a specular lobe, a mask)."""
-    stage = _open(stage)
+    stage = as_stage(stage)
     offsets = mesh_offsets(stage)
     albedo = np.full((offsets[""], 3), np.nan)
     for prim in scene_meshes(stage):
@@ -345,24 +268,6 @@ def _(sphere: UsdGeom.Sphere, build: _Build) -> None:
     if emission is not None and build.lights == "usdlux":
         shape["emitter"] = {"type": "area", "radiance": _rgb(emission)}
     build.add(str(prim.GetPath()), shape, np.array([VIRTUAL_ID]))
-
-
-def _face_corner_st(mesh: UsdGeom.Mesh, corners: np.ndarray, name: str = "st", components: int = 2
-                    ) -> np.ndarray | None:
-    """(t, 3, components) float32 per triangle corner of a primvar, USD st by default (None without it)."""
-    primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(name)
-    if not primvar or not primvar.HasValue():
-        return None
-    values = np.asarray(primvar.ComputeFlattened(), dtype=np.float32).reshape(-1, components)
-    interpolation = primvar.GetInterpolation()
-    if interpolation == UsdGeom.Tokens.faceVarying:
-        return values[corners]
-    if interpolation in (UsdGeom.Tokens.vertex, UsdGeom.Tokens.varying):
-        indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int64)
-        return values[indices[corners]]
-    logger.warning("%s: primvars:%s has %s interpolation; texture coordinates ignored", mesh.GetPath(), name,
-                   interpolation)
-    return None
 
 
 def texture_st_name(material: UsdShade.Material | None) -> str:
@@ -787,150 +692,6 @@ def sensor_dict(prim: Usd.Prim, width: int, height: int, *, spp: int = 16, rfilt
 # back-projected radiance
 # =============================================================================================
 
-def _probe_prim(stage: Usd.Stage, probe_path) -> Usd.Prim:
-    prim = stage.GetPrimAtPath(str(probe_path))
-    if not prim or prim.GetTypeName() != tokens.LIGHT_PROBE:
-        raise ValueError(f"{probe_path} is not a {tokens.LIGHT_PROBE} prim on the stage")
-    return prim
-
-
-def _asset(prim: Usd.Prim, name: str) -> Path:
-    value = prim.GetAttribute(name).Get() if prim.GetAttribute(name) else None
-    if value is None or not value.path:
-        raise ValueError(f"{prim.GetPath()}.{name} is not authored: run 'usdrelight process' (radiance stage)")
-    return Path(value.resolvedPath or value.path)
-
-
-def _proxies(stage: Usd.Stage, probe_path: str) -> list:
-    """The proxy meshes of a probe (its ``relightRadiance`` variant selected in the session layer)."""
-    from usdrelight.usd import radiance_variants
-
-    found = []
-    with radiance_variants.probe_selected(stage, probe_path) as selected:
-        if selected:
-            group = stage.GetPrimAtPath(radiance_variants.proxy_group(stage, probe_path))
-            for prim in Usd.PrimRange(group) if group else ():
-                relationship = prim.GetRelationship(tokens.RADIANCE_PROBE_REL)
-                if prim.IsA(UsdGeom.Mesh) and relationship and Sdf.Path(probe_path) in relationship.GetTargets():
-                    found.append(_ProxyMesh.read(prim))
-    if not found:
-        raise ValueError(f"{probe_path} has no radiance proxy meshes on the stage: open the result stage "
-                         "(stage.usdrelight/result.usda) after the radiance stage")
-    return found
-
-
-@dataclass
-class _ProxyMesh:
-    source: str  # source mesh path
-    points: np.ndarray  # (v, 3) world
-    triangles: np.ndarray  # (t, 3)
-    st: np.ndarray | None  # (t, 3, 2)
-    double_sided: bool
-    radiance: np.ndarray | None = None  # (t, 3) mean known radiance per triangle (NaN: none)
-
-    @classmethod
-    def read(cls, prim: Usd.Prim) -> _ProxyMesh:
-        mesh = UsdGeom.Mesh(prim)
-        data = _read_mesh(prim, [])
-        st = _face_corner_st(mesh, triangle_corner_indices(mesh))
-        source = prim.GetRelationship(tokens.RADIANCE_SOURCE_MESH).GetTargets()
-        primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(tokens.RADIANCE_TRIANGLE_PRIMVAR.removeprefix("primvars:"))
-        radiance = (np.asarray(primvar.Get(), dtype=np.float64).reshape(-1, 3)
-                    if primvar and primvar.HasValue() else None)
-        return cls(str(source[0]) if source else "", data.points_world, data.triangles, st,
-                   bool(mesh.GetDoubleSidedAttr().Get()),
-                   radiance if radiance is not None and len(radiance) == len(data.triangles) else None)
-
-
-@dataclass
-class RadianceAtlas:
-    """A probe's back-projected radiance as the renderer reads it, on the capture's triangle ids."""
-
-    atlas: object  # radiance_field.Atlas: RGB, where it has a value, corner st of every capture triangle
-    #   (unknown texels carry the radiance stage's estimate, backprojection.fill_unknown; ``source`` says
-    #   which texels were measured)
-    source: np.ndarray  # (h, w) uint8 backprojection.SOURCE_* of each texel
-    triangle_radiance: np.ndarray  # (T, 3) mean known radiance per triangle (NaN: none, or no proxy)
-    triangle_filled: np.ndarray  # (T, 3) the same, the estimate where nothing was measured (NaN: none)
-
-
-#: RelightRefinedMeshAPI (schemas/usdRelight/schema.usda): a mesh the materials stage refined keeps,
-#: per refined face, its parent fan triangle (the radiance proxies' index) and the parent corners'
-#: weights at its own corners.
-PARENT_TRIANGLE_PRIMVAR = tokens.PARENT_TRIANGLE_PRIMVAR
-PARENT_BARYCENTRIC_PRIMVAR = tokens.PARENT_BARYCENTRIC_PRIMVAR
-
-
-def _lineage(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray] | None:
-    """(parent (t,) int64, weights (t, 3, 3)) of a refined mesh's triangles (None: not refined; an
-    incomplete lineage gives no triangles and a warning)."""
-    mesh = UsdGeom.Mesh(prim)
-    parent = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(PARENT_TRIANGLE_PRIMVAR)
-    if not parent or not parent.HasValue():
-        return None
-    weights = _face_corner_st(mesh, triangle_corner_indices(mesh), PARENT_BARYCENTRIC_PRIMVAR, components=3)
-    counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
-    parent = np.asarray(parent.ComputeFlattened(), dtype=np.int64)
-    if weights is None or np.any(counts != 3) or len(parent) != len(counts):
-        logger.warning("%s: refined mesh without a complete lineage: its radiance is not looked up", prim.GetPath())
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 3, 3))
-    return parent, weights.astype(np.float64)
-
-
-def _proxy_on_stage(stage: Usd.Stage, proxy: _ProxyMesh, offsets: dict):
-    """(global ids (t,), corner points (t, 3, 3), corner st (t, 3, 2), mean radiance (t, 3) or None) of
-    a proxy's triangles on the composed stage's numbering; None without a source mesh or st.
-
-    A mesh that the materials stage refined after the radiance stage (RelightRefinedMeshAPI) has
-    other triangles than its proxy: each refined triangle takes its own corners and looks the atlas
-    up in its parent's cell, corner st = Σ_j w_j st_parent,j (its lineage's weights).
-    """
-    if proxy.source not in offsets or proxy.st is None:
-        return None
-    source = stage.GetPrimAtPath(proxy.source)
-    lineage = _lineage(source)
-    if lineage is None:
-        ids = offsets[proxy.source] + np.arange(len(proxy.triangles))
-        return ids, proxy.points[proxy.triangles], proxy.st, proxy.radiance
-    parent, weights = lineage
-    data = _read_mesh(source, [])
-    if data is None or len(data.triangles) != len(parent) or \
-            (parent.size and (parent.min() < 0 or parent.max() >= len(proxy.triangles))):
-        logger.warning("%s: its refinement lineage does not match the radiance proxy (%d triangles): not looked up",
-                       proxy.source, len(proxy.triangles))
-        return None
-    corner_st = np.einsum("tcj,tjk->tck", weights, proxy.st[parent].astype(np.float64)).astype(np.float32)
-    radiance = None if proxy.radiance is None else proxy.radiance[parent]
-    return offsets[proxy.source] + np.arange(len(parent)), data.points_world[data.triangles], corner_st, radiance
-
-
-def radiance_atlas(stage, probe_path) -> RadianceAtlas:
-    """The probe's atlas with every capture triangle's corner st (NaN for triangles without a proxy);
-    refined meshes are looked up through their lineage (:func:`_proxy_on_stage`)."""
-    from usdrelight.geometry.backprojection import atlas_values
-    from usdrelight.geometry.radiance_field import Atlas
-    from usdrelight.images.exr import read_exr
-
-    stage = _open(stage)
-    prim = _probe_prim(stage, str(probe_path))
-    offsets = mesh_offsets(stage)
-    corner_st = np.full((offsets[""], 3, 2), np.nan)
-    triangle_radiance = np.full((offsets[""], 3), np.nan)
-    for proxy in _proxies(stage, str(probe_path)):
-        mapped = _proxy_on_stage(stage, proxy, offsets)
-        if mapped is None:
-            continue
-        ids, _, st, radiance = mapped
-        corner_st[ids] = st
-        if radiance is not None:
-            triangle_radiance[ids] = radiance
-    image = read_exr(_asset(prim, tokens.RADIANCE_ATLAS))
-    radiance, valid = atlas_values(image.channels, filled=True)
-    known = atlas_values(image.channels, filled=False)[1]
-    source = image.channels["source"].astype(np.uint8) if image.has("source") else known.astype(np.uint8)
-    atlas = Atlas(radiance, valid, corner_st)
-    return RadianceAtlas(atlas, source, triangle_radiance, atlas.triangle_values(triangle_radiance))
-
 
 def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = False,
                       sampling_weight: float = 1.0) -> dict:
@@ -946,14 +707,14 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
     :data:`META_KEY`, {"shapes": {key: (t,) global ids}}
     """
     mi = _mi()
-    stage = _open(stage)
+    stage = as_stage(stage)
     probe_path = str(probe_path)
-    prim = _probe_prim(stage, probe_path)
+    prim = probe_prim(stage, probe_path)
     offsets = mesh_offsets(stage)
     points, faces, st, ids = [], [], [], []
     base = 0
-    for proxy in _proxies(stage, probe_path):
-        mapped = _proxy_on_stage(stage, proxy, offsets)
+    for proxy in proxy_meshes(stage, probe_path):
+        mapped = proxy_on_stage(stage, proxy, offsets)
         if mapped is None:
             logger.warning("%s: proxy of %s without a source mesh or st: skipped", probe_path, proxy.source)
             continue
@@ -970,7 +731,7 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
     if not points:
         raise ValueError(f"{probe_path}: none of the requested triangles has a radiance proxy")
     points, faces, st, ids = (np.concatenate(a) for a in (points, faces, st, ids))
-    atlas = _atlas_bitmap(_asset(prim, tokens.RADIANCE_ATLAS))
+    atlas = _atlas_bitmap(probe_asset(prim, tokens.RADIANCE_ATLAS))
     emitter = {"type": "area", "radiance": {"type": "bitmap", "bitmap": atlas, "raw": True,
                                             "wrap_mode": "clamp"}, "sampling_weight": float(sampling_weight)}
     black = _diffuse((0.0, 0.0, 0.0))
@@ -996,23 +757,6 @@ def _atlas_bitmap(path: Path):
     return _mi().Bitmap(atlas_values(read_exr(path).channels, filled=True)[0])
 
 
-def seen_distant_radiance(stage, probe_path):
-    """``radiance_field.DistantRadiance``: the probe's lat-long radiance where its position map says
-    ``distant`` and the map is valid (else 0), in the stage's axes."""
-    from usdrelight.geometry.radiance_field import DistantRadiance
-    from usdrelight.images.exr import read_exr
-
-    stage = _open(stage)
-    prim = _probe_prim(stage, str(probe_path))
-    latlong = read_exr(_asset(prim, tokens.RADIANCE_LATLONG))
-    position = read_exr(_asset(prim, tokens.RADIANCE_POSITION_MAP))
-    mask = position.channels["distant"] > 0.5
-    if latlong.has("A"):
-        mask &= latlong.channels["A"] > 0.5
-    rgb = np.where(mask[..., None], latlong.rgb(), 0.0).astype(np.float32)
-    return DistantRadiance(rgb, mask, str(UsdGeom.GetStageUpAxis(stage)))
-
-
 def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill_unseen: bool = False,
                         radiance: np.ndarray | None = None) -> dict:
     """The probe's lat-long radiance where its position map says ``distant`` (else 0) as an envmap dict.
@@ -1023,11 +767,11 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
     radiance : (H, W, 3) a lat-long map (stage axes, the probe's convention) to use as it is, e.g.
         radiance_field.fit_unseen_sky's (``fill_unseen`` is then ignored)
     """
-    stage = _open(stage)
+    stage = as_stage(stage)
     if radiance is None:
         rgb = distant_radiance_map(stage, probe_path, fill_unseen=fill_unseen)
     else:
-        _probe_prim(stage, str(probe_path))
+        probe_prim(stage, str(probe_path))
         rgb = np.asarray(radiance, dtype=np.float32)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[1] != 2 * rgb.shape[0] or \
                 not np.all(np.isfinite(rgb)) or np.any(rgb < 0):
@@ -1036,19 +780,6 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
     to_world = Y_POLE_TO_Z_UP if str(UsdGeom.GetStageUpAxis(stage)) == "Z" else np.eye(4)
     return {"type": "envmap", "bitmap": _mi().Bitmap(np.ascontiguousarray(rgb)), "to_world": _transform(to_world),
             "sampling_weight": float(sampling_weight)}
-
-
-def distant_radiance_map(stage, probe_path, *, fill_unseen: bool = False) -> np.ndarray:
-    """(H, 2H, 3) float32 the probe's lat-long distant radiance (stage axes, the probe's convention):
-    0 where the sphere did not see the distant scene, or, with ``fill_unseen``, the nearest seen
-    radiance there (radiance_field.filled_distant_map)."""
-    distant = seen_distant_radiance(_open(stage), probe_path)
-    rgb = distant.radiance
-    if fill_unseen and distant.valid.any():
-        from usdrelight.geometry.radiance_field import filled_distant_map
-
-        rgb = filled_distant_map(distant, width=rgb.shape[1])[0]
-    return np.asarray(rgb, dtype=np.float32)
 
 
 def directional_light(direction_to_light, irradiance) -> dict:
@@ -1082,7 +813,7 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
     environment : with a probe, (H, W, 3) lat-long distant radiance to use instead of the probe's own
         (e.g. radiance_field.fit_unseen_sky's); ``fill_unseen_sky`` is then ignored
     """
-    stage = _open(stage)
+    stage = as_stage(stage)
     build = _Build(stage, "usdlux" if lights == "usdlux" else str(lights), albedo=dict(albedo or {}),
                    light_roots=None if light_roots is None else tuple(str(r) for r in light_roots))
     build.mesh_offsets = mesh_offsets(stage)

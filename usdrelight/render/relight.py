@@ -29,6 +29,7 @@ from pxr import Usd, UsdGeom
 
 from usdrelight.errors import InputError, StageOrderError
 from usdrelight.render import bridge
+from usdrelight.usd import radiance_outputs, triangle_ids
 from usdrelight.usd import tokens
 from usdrelight.usd.lighting import Lighting
 
@@ -89,7 +90,8 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     (:data:`UNMEASURED_PASSES` refits).
     """
     from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
-    from usdrelight.geometry.radiance_field import (LUMINANCE, OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
+    from usdrelight.images.color import REC709_LUMINANCE
+    from usdrelight.geometry.radiance_field import (OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
                                                     SKY_SOURCE_SUBDIVISION, Atlas,
                                                     DistantRadiance, RadianceField, SidedAtlas, fit_unseen_sky,
                                                     subdivision_centroids, surface_observations, unmeasured_radiance)
@@ -99,16 +101,16 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
 
     capture = read_capture(stage)
     scene = SceneMesh.from_capture(capture)
-    measured = bridge.radiance_atlas(stage, probe_path)
+    measured = radiance_outputs.radiance_atlas(stage, probe_path)
     atlas = measured.atlas
     probe = next((p for p in capture.probes if p.path == str(probe_path)), None)
     capture_probe = probe is not None and probe.usage == tokens.USAGE_ESTIMATE and probe.input_view is not None
     observed_sources = (SOURCE_PROBE, SOURCE_VIEW) if capture_probe else (SOURCE_PROBE,)
     measured_only = Atlas(atlas.radiance, np.isin(measured.source, observed_sources), atlas.corner_st)
-    estimated = np.flatnonzero(bridge.estimated_triangles(stage))
+    estimated = np.flatnonzero(triangle_ids.estimated_triangles(stage))
     quadrature = subdivision_centroids(OBSERVATION_PATCHES * OBSERVATION_SUBDIVISION)  # the fit's points
     # a scan's small triangles are observed patch by patch (the materials stage's estimation patches)
-    units = bridge.estimation_patches(stage)
+    units = triangle_ids.estimation_patches(stage)
     _, unit_index, unit_size = np.unique(units[estimated], return_inverse=True, return_counts=True)
     in_patch = unit_size[unit_index.reshape(-1)] > 1
 
@@ -139,9 +141,9 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
                                  subdivision=SKY_SOURCE_SUBDIVISION, units=units)
     if not np.array_equal(dense.triangle, observations.triangle):  # the groups must be the same patches
         raise RuntimeError("unseen_sky: the dense quadrature observed other triangles than the fit's")
-    power = np.maximum(np.nan_to_num(measured.triangle_filled @ LUMINANCE) * scene.areas, 0.0)
+    power = np.maximum(np.nan_to_num(measured.triangle_filled @ REC709_LUMINANCE) * scene.areas, 0.0)
     caster = RayCaster(scene)
-    seen_distant = bridge.seen_distant_radiance(stage, probe_path)
+    seen_distant = radiance_outputs.seen_distant_radiance(stage, probe_path)
     fold = planes(scene)[observations.triangle]
     albedo = bridge.diffuse_albedo(stage)
 
@@ -211,7 +213,7 @@ def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int
     bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
     if lighting.kind == tokens.LIGHTING_KIND_PROBE:
-        neutral = np.flatnonzero(~bridge.estimated_triangles(stage))
+        neutral = np.flatnonzero(~triangle_ids.estimated_triangles(stage))
         scene = bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
                                    emitter_triangles=neutral, fill_unseen_sky=True,
                                    environment=None if environment is None else environment.radiance)
@@ -260,7 +262,7 @@ def lighting_environment(stage: Usd.Stage, lighting: Lighting, *, method: str = 
         return None, None
     check_lighting(stage, lighting)
     if method == "nearest":
-        return DistantLighting(bridge.distant_radiance_map(stage, lighting.source, fill_unseen=True), method), None
+        return DistantLighting(radiance_outputs.distant_radiance_map(stage, lighting.source, fill_unseen=True), method), None
     sky = unseen_sky(stage, lighting.source, seed=seed)
     source = None
     if sky.source_direction is not None and np.any(sky.source_irradiance > 0):

@@ -563,10 +563,11 @@ def _random_unit(rng: np.random.Generator) -> np.ndarray:
 
 def hdri_sun_pixel(hdri_path: Path) -> tuple[int, int]:
     """(x, y) integer pixel of an HDRI's brightest texel by Rec. 709 luminance (its sun, if it has one)."""
+    from usdrelight.images.color import REC709_LUMINANCE
     from usdrelight.images.exr import read_exr
 
     rgb = read_exr(hdri_path).rgb().astype(np.float64)
-    luminance = rgb @ np.array([0.2126, 0.7152, 0.0722])
+    luminance = rgb @ REC709_LUMINANCE
     y, x = np.unravel_index(int(np.argmax(luminance)), luminance.shape)
     return int(x), int(y)
 

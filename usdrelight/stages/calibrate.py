@@ -19,7 +19,7 @@ import numpy as np
 from pxr import Gf, Sdf, UsdGeom, Vt
 
 from usdrelight.errors import CalibrationError
-from usdrelight.images import draw, ldr, preview
+from usdrelight.images import color, draw, ldr, preview
 from usdrelight.images.io import read_image
 from usdrelight.optics import outline as outline_math
 from usdrelight.optics import registration
@@ -127,7 +127,7 @@ def _check_sphere_in_photo(probe: ProbeData, image, outline) -> None:
     if not (0 <= center[0] <= width and 0 <= center[1] <= height) or disc.sum() < 0.25 * np.pi * radius**2:
         raise CalibrationError(f"the mirror sphere the correspondences describe is not inside {probe.image.name} {where}",
                                where=probe.path, fix=fix)
-    luminance = image.rgb[disc] @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
+    luminance = image.rgb[disc] @ color.REC709_LUMINANCE.astype(np.float32)
     variation = float(np.std(luminance) / max(float(np.mean(np.abs(luminance))), 1e-12))
     if variation < MIN_SPHERE_CONTRAST:
         raise CalibrationError(f"no mirror sphere in {probe.image.name} where the correspondences place it {where}: "

@@ -102,22 +102,23 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
+from usdrelight.images.color import REC709_LUMINANCE
 from usdrelight.errors import InputError, StageOrderError
 from usdrelight.geometry import atlas as texel_atlas
 from usdrelight.geometry import texel_albedo
-from usdrelight.geometry.backprojection import ViewImage, atlas_values
+from usdrelight.geometry.backprojection import ViewImage
 from usdrelight.geometry.patches import Patches, estimation_patches, pixel_footprint_areas
-from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, irradiance_importance
+from usdrelight.geometry.radiance_field import DistantRadiance, RadianceField, irradiance_importance
 from usdrelight.geometry.raycast import RayCaster
 from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
                                             refine)
 from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images.exr import read_exr, write_exr
+from usdrelight.images.exr import write_exr
 from usdrelight.images.io import read_image
 from usdrelight.optics.camera import pixel_rays_world, project_points
 from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
-from usdrelight.usd import radiance_variants, tokens
+from usdrelight.usd import radiance_outputs, radiance_variants, tokens
 from usdrelight.usd.capture import MeshData, ProbeData, read_calibration, read_capture, triangle_corner_indices
 
 NAME = "materials"
@@ -147,8 +148,6 @@ WEIGHTINGS = ("distance", "distance+variance", "equal")
 #: A view pixel darker than this fraction of the view's 99th-percentile luminance is "black": at the
 #: noise floor of any camera (a 14-bit raw file spans ~1e4 over its noise), no radiance measurement.
 BLACK_RELATIVE = 1e-4
-#: Rec. 709 luminance weights (the working space is linear Rec. 709).
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: A cluster is patterned when more than this share of its estimated area is in patterned triangles:
 #: a shadow edge or a sun patch makes a few triangles vary (lighting, not a pattern), and a pattern
 #: at the triangles' scale leaves uniform the triangles inside one of its parts. Measured shares
@@ -703,25 +702,26 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     triangle = unit[valid]
     values = radiance.reshape(-1, 3)[valid].astype(np.float64)
     total = np.stack([np.bincount(triangle, values[:, c], units) for c in range(3)], axis=1)
-    count, variation = radiance_variation(triangle, values @ LUMINANCE, units)
+    count, variation = radiance_variation(triangle, values @ REC709_LUMINANCE, units)
     # the same statistic with the photo's pixel noise removed (as the refinement measures it): what
     # labels a patch patterned
     label = np.where(valid, unit, -1).reshape(image.valid.shape)
-    luminance = radiance.reshape(-1, 3).astype(np.float64) @ LUMINANCE
+    luminance = radiance.reshape(-1, 3).astype(np.float64) @ REC709_LUMINANCE
     noise = pixel_noise_variance(luminance.reshape(label.shape), label).ravel()
     _, pattern_variation = radiance_variation(triangle, luminance[valid], units, noise[valid])
     mean = total / np.maximum(count, 1)[:, None]
     sample_pixels = _sample_pixels(triangle, np.flatnonzero(valid), units, int(context.parameters["seed"]))
-    atlas = _atlas(context, lineage, probe)
+    measured, distant = _radiance_outputs(context, probe)
+    atlas = measured.atlas
     field = RadianceField(scene, caster, ViewImage(radiance, usable, intrinsics, view.camera.camera_rotation,
                                                    view.camera.camera_center),
-                          atlas, _distant(context, probe, context.capture.up_axis))
+                          atlas, distant)
     # power of each triangle (mean radiance x area) for importance sampling: the view's mean where
     # it sees the triangle, else the probe's back-projected mean (the proxies' per-face primvar; a
     # refined triangle takes its parent's), else the atlas's fill for a triangle nothing saw
-    radiance_mean = np.where((count >= 1)[patches.of_triangle, None], patches.expand(mean), atlas.triangle_values(
-        _proxy_triangle_radiance(context, lineage.source, probe)[lineage.parent]))
-    power = np.nan_to_num(radiance_mean @ LUMINANCE) * scene.areas
+    radiance_mean = np.where((count >= 1)[patches.of_triangle, None], patches.expand(mean),
+                             measured.triangle_filled)
+    power = np.nan_to_num(radiance_mean @ REC709_LUMINANCE) * scene.areas
     return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation,
             "pattern_variation": pattern_variation, "pixel_unit": label, "field": field,
             "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
@@ -757,10 +757,10 @@ def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: in
     """(T,) bool: triangles whose mean luminance over their (valid) pixels ``values`` (n, 3) is at
     most BLACK_RELATIVE of the 99th percentile of the view's valid pixels ``view_values`` (m, 3) --
     in an all-black view, every triangle it sees."""
-    view_luminance = view_values @ LUMINANCE.astype(view_values.dtype)
+    view_luminance = view_values @ REC709_LUMINANCE.astype(view_values.dtype)
     bright = max(float(np.percentile(view_luminance, 99)), 0.0) if view_luminance.size else 0.0
     count = np.bincount(triangle, minlength=triangle_count)
-    mean = np.bincount(triangle, values @ LUMINANCE, triangle_count) / np.maximum(count, 1)
+    mean = np.bincount(triangle, values @ REC709_LUMINANCE, triangle_count) / np.maximum(count, 1)
     return (count > 0) & (mean <= BLACK_RELATIVE * bright)
 
 
@@ -855,7 +855,7 @@ def explained_estimates(estimates: np.ndarray, candidates: np.ndarray,
     estimates = np.asarray(estimates, dtype=np.float64)
     views = estimates.shape[0]
     finite = candidates & np.all(np.isfinite(estimates), axis=2) & np.all(estimates > 0, axis=2)
-    log_luminance = np.log(np.where(finite, estimates @ LUMINANCE, 1.0))
+    log_luminance = np.log(np.where(finite, estimates @ REC709_LUMINANCE, 1.0))
     deviations = []
     for v in range(views):
         for w in range(v + 1, views):
@@ -994,7 +994,7 @@ def _refine(context: StageContext, scene: SceneMesh, caster: RayCaster, estimate
         image, radiance = photos[view.path]
         hits = _pixel_hits(caster, view)
         valid = hits.hit & image.valid.ravel()
-        luminance = radiance.reshape(-1, 3).astype(np.float64) @ LUMINANCE
+        luminance = radiance.reshape(-1, 3).astype(np.float64) @ REC709_LUMINANCE
         black = black_triangles(radiance.reshape(-1, 3)[valid], hits.triangle[valid], scene.triangle_count,
                                 radiance[image.valid])
         valid &= ~black[np.where(hits.hit, hits.triangle, 0)]
@@ -1226,75 +1226,13 @@ def _vt_like(template, values: np.ndarray):
 # radiance stage outputs, read back through USD
 # ------------------------------------------------------------------------------------------------
 
-def _atlas(context: StageContext, lineage: _Lineage, probe: ProbeData) -> Atlas | None:
-    """The probe's atlas with the st of every (refined) triangle's corners: the proxies carry the
-    source topology; a refined corner's st interpolates its parent's corners (st is affine over a
-    triangle, so atlas look-ups are unchanged)."""
-    prim = context.stage.GetPrimAtPath(probe.path)
-    attribute = prim.GetAttribute(tokens.RADIANCE_ATLAS)
-    if not attribute or not attribute.Get():
-        raise StageOrderError("probe has no back-projected radiance", where=probe.path, fix="run the radiance stage")
-    image = read_exr(attribute.Get().resolvedPath)
-    corner_st = lineage.corners(_proxy_corner_st(context, lineage.source, probe))
-    # as light, unknown texels carry the radiance stage's estimate (backprojection.fill_unknown):
-    # as zero they biased eq. 2's albedos 2-4 % up on the sample (and the renders as much)
-    return Atlas(*atlas_values(image.channels, filled=True), corner_st)
-
-
-def _proxy_triangle_radiance(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
-    """(T, 3) mean back-projected radiance per triangle (NaN where unknown)."""
-    values = np.full((scene.triangle_count, 3), np.nan)
-    for index, proxy in _proxies(context, scene, probe):
-        radiance = proxy.primvar("relight:radiance")
-        if radiance is not None:
-            values[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(radiance)
-    return values
-
-
-def _proxy_corner_st(context: StageContext, scene: SceneMesh, probe: ProbeData) -> np.ndarray:
-    """(T, 3, 2) st of every triangle's corners from the probe's proxy meshes."""
-    corner_st = np.full((scene.triangle_count, 3, 2), np.nan)
-    for index, proxy in _proxies(context, scene, probe):
-        st = proxy.primvar("st")
-        if st is not None:
-            corner_st[scene.mesh_offsets[index]:scene.mesh_offsets[index + 1]] = np.asarray(st).reshape(-1, 3, 2)
-    return corner_st
-
-
-def _proxies(context: StageContext, scene: SceneMesh, probe: ProbeData) -> list:
-    """(mesh index, proxy prim) of the probe's radiance variant, read on a separate stage whose
-    session layer selects the variant (nothing is authored into this stage's layer)."""
+def _radiance_outputs(context: StageContext, probe: ProbeData) -> tuple[radiance_outputs.RadianceAtlas, DistantRadiance]:
+    """The probe's atlas on the (refined) triangles of the composed stage and its seen distant
+    radiance (usd/radiance_outputs.py), read on a separate stage over the same layers: the
+    variant selection the reader makes in its session layer is not seen by ``context.stage``."""
     reader = Usd.Stage.Open(context.stage.GetRootLayer())
-    found = []
-    with radiance_variants.probe_selected(reader, probe.path):
-        group = radiance_variants.proxy_group(reader, probe.path)
-        for index, mesh_path in enumerate(scene.mesh_paths):
-            proxy = reader.GetPrimAtPath(group.AppendChild(Sdf.Path(mesh_path).name))
-            if proxy:
-                found.append((index, proxy))
-        # primvar values are read while the variant is selected
-        found = [(index, _Snapshot(proxy)) for index, proxy in found]
-    return found
-
-
-class _Snapshot:
-    """The primvars of a proxy read while its variant was selected (usable after deselection)."""
-
-    def __init__(self, prim):
-        api = UsdGeom.PrimvarsAPI(prim)
-        self._values = {name: api.GetPrimvar(name).Get() for name in ("st", "relight:radiance")
-                        if api.GetPrimvar(name)}
-
-    def primvar(self, name):
-        return self._values.get(name)
-
-
-def _distant(context: StageContext, probe: ProbeData, up_axis: str) -> DistantRadiance | None:
-    prim = context.stage.GetPrimAtPath(probe.path)
-    latlong_map = read_exr(prim.GetAttribute(tokens.RADIANCE_LATLONG).Get().resolvedPath)
-    position = read_exr(prim.GetAttribute(tokens.RADIANCE_POSITION_MAP).Get().resolvedPath)
-    valid = (latlong_map.channels["A"] > 0.5) & (position.channels["distant"] > 0.5)
-    return DistantRadiance(np.ascontiguousarray(latlong_map.rgb()), valid, up_axis)
+    return (radiance_outputs.radiance_atlas(reader, probe.path),
+            radiance_outputs.seen_distant_radiance(reader, probe.path))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -1324,7 +1262,7 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
     per_point = max(1, int(context.parameters["hemisphere_samples"]) // IRRADIANCE_POINTS)
     incoming, known, extrapolated = irradiance_importance(observation["field"], points, normals, observation["power"],
                                                           samples=per_point, seed=int(context.parameters["seed"]))
-    point_luminance = (incoming @ LUMINANCE).reshape(len(triangles), IRRADIANCE_POINTS)
+    point_luminance = (incoming @ REC709_LUMINANCE).reshape(len(triangles), IRRADIANCE_POINTS)
     incoming = incoming.reshape(len(triangles), IRRADIANCE_POINTS, 3).mean(axis=1)
     known = known.reshape(len(triangles), IRRADIANCE_POINTS).mean(axis=1)
     # the guessed share of the summed irradiance: Σ x_i E_i / Σ E_i over the points

@@ -31,10 +31,10 @@ from usdrelight.images import compare, ldr, preview
 from usdrelight.images.exr import write_exr
 from usdrelight.images.io import read_image
 from usdrelight.optics.probe_sampling import resample_image
-from usdrelight.render import bridge, relight
+from usdrelight.render import relight
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import lighting as lighting_usd
-from usdrelight.usd import tokens
+from usdrelight.usd import tokens, triangle_ids
 from usdrelight.usd.radiance_variants import variant_prim
 
 NAME = "relight"
@@ -64,7 +64,7 @@ def run(context: StageContext) -> StageReport:
     if not any(p.HasAPI(tokens.MATERIAL_ESTIMATE_API) for p in Usd.PrimRange(stage.GetPseudoRoot())):
         context.logger.warning("relight: no estimated material on the stage (did the materials stage estimate "
                                "anything?): estimated surfaces render with their authored or default material")
-    estimated = bridge.estimated_triangles(stage)
+    estimated = triangle_ids.estimated_triangles(stage)
     views = context.capture.views
     renders: dict[str, list[dict]] = {}
     environments: dict[str, tuple[relight.DistantLighting, str]] = {}  # name: (estimate, its EXR asset)
