@@ -158,7 +158,7 @@ def test_each_capture_lighting_re_renders_its_own_input_view(processed_room, nam
 
 
 def test_an_unknown_unseen_sky_method_is_an_input_error(processed_room):
-    from usdrelight.render import relight
+    from usdrelight.stages import relight
 
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
     lighting = next(l for l in lighting_usd.find_lightings(stage) if l.name == "relight")
@@ -240,53 +240,55 @@ def test_render_reads_the_distant_radiance_the_relight_stage_authored(processed_
     for a kept sun, a UsdLux DistantLight); ``usdrelight render`` reads it and fits nothing: its
     render equals one under the stage's own estimate made again (same seed, same spp)."""
     from usdrelight.render import relight
+    from usdrelight.stages.relight import lighting_environment
 
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
     for name in LIGHTINGS - {"StudioRig"}:
         with lighting_usd.lighting_selected(stage, name) as lighting:
-            authored = relight.authored_environment(stage, lighting)
+            authored = lighting_usd.read_distant_lighting(stage, lighting)
             scope = stage.GetPrimAtPath(lighting_usd.lighting_scope(stage))
             assert scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() == "fit"
             height, width, channels = authored.radiance.shape
             assert (width, channels) == (2 * height, 3)
             assert np.all(np.isfinite(authored.radiance)) and authored.radiance.min() >= 0.0
     with lighting_usd.lighting_selected(stage, "relight") as lighting:
-        estimated, sky = relight.lighting_environment(stage, lighting)
-        authored = relight.authored_environment(stage, lighting)
+        estimated, sky = lighting_environment(stage, lighting)
+        authored = lighting_usd.read_distant_lighting(stage, lighting)
         np.testing.assert_array_equal(authored.radiance, estimated.radiance)
-        assert (authored.source is None) == (estimated.source is None) == (sky.source_direction is None)
+        assert (authored.source_direction is None) == (estimated.source_direction is None)
+        if estimated.source_direction is not None:
+            np.testing.assert_allclose(authored.source_direction, estimated.source_direction, atol=1e-6)
+            np.testing.assert_allclose(authored.source_irradiance, estimated.source_irradiance, rtol=1e-6)
         renders = [relight.render_lighting(stage, lighting, "/Room/Capture/Views/relight", 48, 36, 8, seed=3,
                                            environment=environment)[0] for environment in (authored, estimated)]
     np.testing.assert_allclose(renders[0], renders[1], rtol=1e-4, atol=1e-6)
     with lighting_usd.lighting_selected(stage, "StudioRig") as lighting:
-        assert relight.authored_environment(stage, lighting) is None
+        assert lighting_usd.read_distant_lighting(stage, lighting) is None
 
 
-def test_an_authored_unseen_source_round_trips_as_the_directional_light_it_was(tmp_path):
-    """author_environment's DistantLight, under a rotated and scaled parent on a Z-up stage, reads
-    back (bridge.distant_light, the generic UsdLux path) as the direction and irradiance it was given."""
-    from pxr import Gf
-
-    from usdrelight.render import relight
+def test_an_authored_unseen_source_reads_back_as_the_source_it_was(tmp_path):
+    """author_distant_lighting's DistantLight, under a rotated and scaled parent on a Z-up stage,
+    reads back as the direction and irradiance it was given, both through usd/lighting's reader and
+    through the bridge's generic UsdLux conversion (bridge.distant_light)."""
+    from pxr import Gf, UsdLux
 
     stage = Usd.Stage.CreateNew(os.fspath(tmp_path / "lighting.usda"))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     parent = UsdGeom.Xform.Define(stage, "/World")
     parent.AddTransformOp().Set(Gf.Matrix4d().SetScale(Gf.Vec3d(2.0, 0.5, 3.0)) *
                                 Gf.Matrix4d().SetRotate(Gf.Rotation(Gf.Vec3d(1, 2, 3), 40.0)))
-    scope = UsdGeom.Scope.Define(stage, "/World/RelightLighting").GetPrim()
+    scope = UsdGeom.Scope.Define(stage, "/World/" + tokens.LIGHTING_SCOPE).GetPrim()
+    stage.SetDefaultPrim(parent.GetPrim())
     towards_sun = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
     irradiance = np.array([7.0, 5.5, 3.25])
-    environment = relight.DistantLighting(np.zeros((4, 8, 3), np.float32), "fit",
-                                          bridge.directional_light(towards_sun, irradiance))
-    relight.author_environment(stage, scope, environment, "sky.exr")
-    light = stage.GetPrimAtPath("/World/RelightLighting/" + tokens.LIGHTING_UNSEEN_SOURCE)
-    from pxr import UsdLux
-
-    read = bridge.distant_light(UsdLux.DistantLight(light))
-    np.testing.assert_allclose(read["direction"], -towards_sun, atol=1e-6)
-    np.testing.assert_allclose(read["irradiance"]["value"], irradiance, rtol=1e-6)
+    lighting_usd.author_distant_lighting(stage, scope, lighting_usd.DistantLighting(
+        np.zeros((4, 8, 3), np.float32), "fit", towards_sun, irradiance), "sky.exr")
+    light = UsdLux.DistantLight(stage.GetPrimAtPath(scope.GetPath().AppendChild(tokens.LIGHTING_UNSEEN_SOURCE)))
+    generic = bridge.distant_light(light)
+    np.testing.assert_allclose(generic["direction"], -towards_sun, atol=1e-6)
+    np.testing.assert_allclose(generic["irradiance"]["value"], irradiance, rtol=1e-6)
     assert scope.GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE).Get().path == "sky.exr"
+    assert scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() == "fit"
 
 
 def test_a_result_relit_without_its_distant_radiance_asks_for_the_relight_stage(processed_room, tmp_path, capsys):

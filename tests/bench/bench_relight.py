@@ -8,7 +8,7 @@ materials; a few minutes). Then, in the same run:
 * a 640 x 480 render of the relight input view under the lighting at the relight stage's default
   spp, timed end to end (scene build + render + triangle ids) and in samples per second (issue
   target: < 30 s here), with the distant radiance the stage renders with (a probe lighting's
-  fitted unseen sky and sun, relight.lighting_environment, timed apart: the relight stage makes it
+  fitted unseen sky and sun, stages/relight.lighting_environment, timed apart: the relight stage makes it
   once per lighting and authors it; ``usdrelight render`` reads it);
 * noise against spp: 320 x 240 renders at 4 ... 256 spp against a 1024-spp reference of the same
   scene; the relative RMS error over the estimated surfaces should fall as 1 / sqrt(spp).
@@ -54,7 +54,7 @@ def main() -> None:
     from usdrelight.render import bridge, relight
     from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant
-    from usdrelight.stages.relight import DEFAULTS
+    from usdrelight.stages.relight import DEFAULTS, lighting_environment
     from usdrelight.usd.lighting import find_lightings
 
     stage = Usd.Stage.Open(str(_result(arguments.result)))
@@ -64,7 +64,7 @@ def main() -> None:
     # the distant radiance as the relight stage and `usdrelight render` use it: the fitted unseen sky
     # (and sun) of a probe lighting, computed once per lighting (None for a rig)
     started = time.perf_counter()
-    environment, _ = relight.lighting_environment(stage, lighting)
+    environment, _ = lighting_environment(stage, lighting)
     if environment is not None:
         print(f"unseen-sky fit: {time.perf_counter() - started:.1f} s (once per lighting, not per render)")
     relight.render_lighting(stage, lighting, VIEW, 64, 48, 4, environment=environment)  # JIT warm-up, not timed

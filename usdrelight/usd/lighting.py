@@ -17,7 +17,10 @@ lighting is authored *inside* the variants only, because a local opinion (even i
 beats a variant opinion (NOTES.md):
 
 * ``/<default>/RelightLighting`` (Scope, RelightLightingAPI): ``relight:lighting:kind`` and
-  ``relight:lighting:source``;
+  ``relight:lighting:source``; for a probe, its distant radiance with the unseen sky filled
+  (``relight:lighting:distantRadiance``, an EXR; ``relight:lighting:unseenSky``) and the compact
+  source the sphere did not see as the UsdLux DistantLight ``RelightLighting/UnseenSource``
+  (:class:`DistantLighting`);
 * ``/<default>/RelightLighting/Renders/<view>`` (Scope, RelightRenderAPI): the rendered input views
   and their scores;
 * ``visibility = "invisible"`` on every rig that is not the variant's (so usdview shows only the
@@ -32,9 +35,10 @@ import contextlib
 from dataclasses import dataclass
 from typing import Iterator
 
-from pxr import Sdf, Usd
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 
-from usdrelight.errors import InputError
+from usdrelight.errors import InputError, StageOrderError
 from usdrelight.usd import tokens
 from usdrelight.usd.radiance_variants import variant_prim, variant_selected
 
@@ -122,3 +126,99 @@ def read_selected_lighting(stage: Usd.Stage, name: str) -> Lighting:
                          where=stage.GetRootLayer().identifier, fix="rerun the relight stage")
     usage = source_prim.GetAttribute(tokens.USAGE).Get() if source_prim.GetAttribute(tokens.USAGE) else None
     return Lighting(name, str(kind), source, _target(source_prim, tokens.INPUT_VIEW_REL), usage)
+
+
+# ------------------------------------------------------------------------------------------------
+# a probe lighting's distant radiance, as the relight stage authors it in the variant
+# ------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class DistantLighting:
+    """A probe lighting's distant radiance in every direction: what the relight stage estimates once
+    per lighting, authors in the lighting's variant (:func:`author_distant_lighting`), and every
+    render under the lighting reads (:func:`read_distant_lighting`).
+
+    radiance : (H, 2H, 3) float32 lat-long radiance (stage axes, the probe's convention,
+        render/bridge.distant_environment): the directions the sphere saw as distant as it saw
+        them, the others filled by ``method``
+    method : ``"fit"`` (fitted to the estimated surfaces the sphere saw lit) or ``"nearest"`` (the
+        nearest seen radiance)
+    source_direction : (3,) unit world direction towards a compact source the sphere did not see
+        (a sun), None where there is none; source_irradiance : (3,) its RGB irradiance on a plane
+        facing it (radiance integrated over its solid angle)
+    """
+
+    radiance: np.ndarray
+    method: str
+    source_direction: np.ndarray | None = None
+    source_irradiance: np.ndarray | None = None
+
+
+def author_distant_lighting(stage: Usd.Stage, scope: Usd.Prim, lighting: DistantLighting, asset: str) -> None:
+    """Author ``lighting`` on a variant's RelightLighting ``scope`` (call inside the variant's edit
+    context): ``relight:lighting:distantRadiance`` (the EXR at ``asset``, written by the caller),
+    ``relight:lighting:unseenSky`` (the method), and the compact source as the UsdLux DistantLight
+    ``<scope>/UnseenSource``: ``normalize = 1`` (intensity × color is the irradiance on a plane
+    facing it, whatever the angle), angle 0 (a point-like source), its local -Z along the light's
+    travel (its +Z towards the source) in the scope's frame."""
+    scope.CreateAttribute(tokens.LIGHTING_DISTANT_RADIANCE, Sdf.ValueTypeNames.Asset, custom=False).Set(
+        Sdf.AssetPath(asset))
+    scope.CreateAttribute(tokens.LIGHTING_UNSEEN_SKY, Sdf.ValueTypeNames.Token, custom=False,
+                          variability=Sdf.VariabilityUniform).Set(lighting.method)
+    if lighting.source_direction is None or not np.any(np.asarray(lighting.source_irradiance) > 0):
+        return
+    light = UsdLux.DistantLight.Define(stage, scope.GetPath().AppendChild(tokens.LIGHTING_UNSEEN_SOURCE))
+    irradiance = np.asarray(lighting.source_irradiance, dtype=np.float64)
+    peak = float(irradiance.max())
+    light.CreateIntensityAttr().Set(peak)
+    light.CreateColorAttr().Set(Gf.Vec3f(*(irradiance / peak).tolist()))
+    light.CreateNormalizeAttr().Set(True)
+    light.CreateAngleAttr().Set(0.0)
+    parent = _world_rotation_scale(scope)
+    local_z = np.linalg.solve(parent, np.asarray(lighting.source_direction, dtype=np.float64))
+    local_z /= np.linalg.norm(local_z)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(local_z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    local_x = np.cross(helper, local_z)
+    local_x /= np.linalg.norm(local_x)
+    matrix = np.eye(4)
+    matrix[:3, 0], matrix[:3, 1], matrix[:3, 2] = local_x, np.cross(local_z, local_x), local_z
+    light.MakeMatrixXform().Set(Gf.Matrix4d(matrix.T.tolist()))  # Gf is row-vector: the transpose
+
+
+def read_distant_lighting(stage: Usd.Stage, lighting: Lighting) -> DistantLighting | None:
+    """The distant radiance the relight stage authored for the selected probe ``lighting`` (its
+    RelightLighting scope, :func:`author_distant_lighting`); None for a rig.
+
+    Raises StageOrderError where a probe lighting has none (a stage relit by an older version),
+    InputError where its EXR is missing.
+    """
+    from usdrelight.images.exr import read_exr
+
+    if lighting.kind != tokens.LIGHTING_KIND_PROBE:
+        return None
+    scope = stage.GetPrimAtPath(lighting_scope(stage))
+    attribute = scope.GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE) if scope else None
+    asset = attribute.Get() if attribute else None
+    if asset is None or not asset.path:
+        raise StageOrderError(f"lighting '{lighting.name}' has no {tokens.LIGHTING_DISTANT_RADIANCE}: the stage "
+                              "was relit by an older usdrelight", where=str(lighting_scope(stage)),
+                              fix="run 'usdrelight process --force' on the capture (the relight stage estimates it)")
+    if not asset.resolvedPath:
+        raise InputError(f"the distant radiance {asset.path} was not found", where=str(lighting_scope(stage)),
+                         fix="keep the relight stage's output folder beside its layer, or run 'usdrelight process'")
+    radiance = read_exr(asset.resolvedPath).rgb().astype(np.float32)
+    method = scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() or "fit"
+    prim = stage.GetPrimAtPath(scope.GetPath().AppendChild(tokens.LIGHTING_UNSEEN_SOURCE))
+    if not prim or not prim.IsA(UsdLux.DistantLight):
+        return DistantLighting(radiance, str(method))
+    light = UsdLux.DistantLight(prim)
+    towards = _world_rotation_scale(prim) @ np.array([0.0, 0.0, 1.0])
+    irradiance = (float(light.GetIntensityAttr().Get()) * 2.0 ** float(light.GetExposureAttr().Get() or 0.0)
+                  * np.asarray(light.GetColorAttr().Get(), dtype=np.float64))
+    return DistantLighting(radiance, str(method), towards / np.linalg.norm(towards), irradiance)
+
+
+def _world_rotation_scale(prim: Usd.Prim) -> np.ndarray:
+    """(3, 3) the linear part of the prim's local-to-world transform (column vectors)."""
+    matrix = UsdGeom.Imageable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
+    return np.array(matrix, dtype=np.float64).T[:3, :3]
