@@ -119,7 +119,7 @@ from usdrelight.optics.camera import pixel_rays_world, project_points
 from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_outputs, radiance_variants, tokens
-from usdrelight.usd.capture import MeshData, ProbeData, read_calibration, read_capture, triangle_corner_indices
+from usdrelight.usd.capture import InputView, MeshData, ProbeData, read_calibration, read_capture, triangle_corner_indices
 
 NAME = "materials"
 LAYER = "materials.usda"
@@ -211,18 +211,19 @@ def run(context: StageContext) -> StageReport:
 
     # ---- initial estimate (eq. 2) from every view that shows a triangle, then the view it is
     # estimated from: one whose captured light explains it (section 5.1's illumination clusters) ----
-    counts = np.stack([o["count"] for o in observations])  # (views, T) usable pixels
+    counts = np.stack([o.count for o in observations])  # (views, T) usable pixels
     candidates = estimated[None, :] & (counts >= min_pixels)
     per_view = np.full((len(observations), unit_count, 3), np.nan)
     per_view_extrapolated = np.ones((len(observations), unit_count))
     for index, observation in enumerate(observations):
         triangles = np.flatnonzero(candidates[index])
-        observation.setdefault("extrapolated", np.zeros(unit_count))
+        if observation.extrapolated is None:
+            observation.extrapolated = np.zeros(unit_count)
         if not triangles.size:
             continue
-        context.progress(f"initial estimate (eq. 2) of {triangles.size} patches seen by {observation['view'].path}")
+        context.progress(f"initial estimate (eq. 2) of {triangles.size} patches seen by {observation.view.path}")
         per_view[index, triangles] = _initial_estimate(context, scene, observation, triangles, patches)
-        per_view_extrapolated[index, triangles] = observation["extrapolated"][triangles]
+        per_view_extrapolated[index, triangles] = observation.extrapolated[triangles]
     explained, spread = explained_estimates(per_view, candidates, per_view_extrapolated)
     assignment = choose_views(counts, per_view_extrapolated, explained)
     for index, observation in enumerate(observations):
@@ -230,11 +231,11 @@ def run(context: StageContext) -> StageReport:
         # measured (emitters) in this view's renders, never estimated from it
         observation["unexplained"] = np.flatnonzero(candidates[index] & ~explained[index])
     report.figures["explained_spread"] = spread
-    report.figures["unexplained_triangles"] = {observation["view"].path:
+    report.figures["unexplained_triangles"] = {observation.view.path:
                                                patches.triangles_of(observation["unexplained"]).tolist()
                                                for observation in observations}
     report.figures["views"] = {
-        observation["view"].path: {
+        observation.view.path: {
             "candidates": int(candidates[index].sum()), "explained": int(explained[index].sum()),
             "estimated": int(np.sum(assignment == index)),
             "median_estimate": np.nanmedian(per_view[index, candidates[index]], axis=0).tolist()
@@ -246,8 +247,8 @@ def run(context: StageContext) -> StageReport:
         lost = observation["unexplained"]
         if lost.size:
             names = sorted({name for name, members in clusters.items() if np.isin(members, lost).any()})
-            line = (f"input view {observation['view'].path}: {lost.size} estimated patch(es) ({', '.join(names)}) "
-                    f"lit by light its probe {observation['probe'].path} did not capture (eq. 2 above the "
+            line = (f"input view {observation.view.path}: {lost.size} estimated patch(es) ({', '.join(names)}) "
+                    f"lit by light its probe {observation.probe.path} did not capture (eq. 2 above the "
                     f"physical bound or {OUTLIER_SIGMAS:g} robust sigmas above another view's): not estimated "
                     f"from this view")
             context.progress(line)
@@ -262,14 +263,14 @@ def run(context: StageContext) -> StageReport:
         triangles = np.flatnonzero(assignment == index)
         if not triangles.size:
             continue
-        context.progress(f"{triangles.size} patches estimated from {observation['view'].path}")
+        context.progress(f"{triangles.size} patches estimated from {observation.view.path}")
         start = context.parameters["initial_albedo"]
         albedo[triangles] = per_view[index, triangles] if start == "eq2" else float(start)
-        extrapolated[triangles] = observation["extrapolated"][triangles]
-        variation[triangles] = observation["variation"][triangles]
-        pattern_variation[triangles] = observation["pattern_variation"][triangles]
+        extrapolated[triangles] = observation.extrapolated[triangles]
+        variation[triangles] = observation.variation[triangles]
+        pattern_variation[triangles] = observation.pattern_variation[triangles]
         distance[triangles] = np.linalg.norm(scene.centroids[patches.representative[triangles]]
-                                             - observation["sphere_center"], axis=1)
+                                             - observation.sphere_center, axis=1)
     # a refined triangle that no view shows well enough takes the estimate of the rest of its source
     # triangle (as the source triangle would have had): rendering and the per-face primvar use it,
     # the coherent estimate does not (it is no measurement of its own)
@@ -423,7 +424,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             triangles = np.flatnonzero(assignment == index)
             if not triangles.size:
                 continue
-            context.progress(f"iteration {iteration + 1}: rendering {observation['view'].path}")
+            context.progress(f"iteration {iteration + 1}: rendering {observation.view.path}")
             # what the view shows lit by light its probe never captured, and estimated triangles no
             # view estimated (an unobserved cluster), render as measured: emitters of their radiance
             filled = lineage.filled(patches.expand(shown), scene.areas)
@@ -441,9 +442,9 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
             rendered, ids, photo, photo_usable = _render_view(context, scene, observation, filled, emitters, bridge)
             ids = np.where(ids >= 0, patches.of_triangle[np.maximum(ids, 0)], -1)  # pixels -> patches
             ratio_view, error = _compare(photo, rendered, ids, triangles, patches.count, photo_usable)
-            last_renders[observation["view"].path] = (rendered, ids, photo, triangles, photo_usable)
+            last_renders[observation.view.path] = (rendered, ids, photo, triangles, photo_usable)
             ratio[triangles] = ratio_view[triangles]
-            errors[observation["view"].path] = error
+            errors[observation.view.path] = error
         cluster_e = {name: _weighted(ratio[t], weights_of[name][: len(t)]) for name, t in clusters.items()
                      if name in history}
         score = max((float(np.nanmax(np.abs(e - 1.0))) for e in cluster_e.values()), default=0.0)
@@ -542,7 +543,7 @@ def _weighted(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
 def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, neutral, bridge):
     """(rendered (h, w, 3), triangle ids (h, w), photo at the same resolution (h, w, 3), usable (h, w) bool:
     the photo's pixels that measure radiance -- not saturated, invalid or black)."""
-    view = observation["view"]
+    view = observation.view
     width, height = view.image_size
     scale = float(context.parameters["render_scale"])
     render_width, render_height = max(8, int(round(width * scale))), max(8, int(round(height * scale)))
@@ -554,12 +555,12 @@ def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, n
         per_mesh[mesh_path] = np.where(np.isfinite(albedo[ids]), albedo[ids], 0.5)  # unestimated: grey
     spp = int(context.parameters["render_spp"])
     scene_dict = bridge.build_scene(context.stage, camera=view.path, width=render_width, height=render_height,
-                                    spp=spp, lights=observation["probe"].path, albedo=per_mesh,
+                                    spp=spp, lights=observation.probe.path, albedo=per_mesh,
                                     emitter_triangles=neutral, fill_unseen_sky=True)
     rendered = bridge.render(scene_dict, spp, int(context.parameters["seed"]))
     ids = bridge.render_triangle_ids(scene_dict)
-    photo = observation["field"].view.radiance
-    usable = observation["usable"]
+    photo = observation.field.view.radiance
+    usable = observation.usable
     if (render_width, render_height) != (width, height):
         photo = resample_image(photo, render_width, render_height)
         # a resampled pixel is usable only if every source pixel it blends is
@@ -673,8 +674,34 @@ def _pixel_hits(caster: RayCaster, view):
     return caster.intersect(origins, directions)
 
 
+@dataclass
+class Observation:
+    """What one input view and its probe measure of the estimated patches (:func:`_observe`).
+
+    Arrays of length P are per estimation patch (geometry/patches.py); (H, W) are the view's pixels.
+    """
+
+    probe: ProbeData  # the condition's probe
+    view: InputView  # its input view
+    count: np.ndarray  # (P,) usable pixels showing each patch
+    mean: np.ndarray  # (P, 3) their mean radiance
+    variation: np.ndarray  # (P,) relative std of their luminance
+    pattern_variation: np.ndarray  # (P,) the same with the photo's pixel noise removed
+    pixel_unit: np.ndarray  # (H, W) int the patch each usable pixel shows (-1: none)
+    field: RadianceField  # the condition's radiance: view, then atlas, then distant
+    sphere_center: np.ndarray  # (3,) the probe's calibrated sphere centre (world)
+    power: np.ndarray  # (T,) mean radiance x area of each triangle (importance sampling)
+    usable: np.ndarray  # (H, W) bool pixels that measure radiance
+    seen: np.ndarray  # (P,) pixels showing each patch, usable or not
+    saturated: np.ndarray  # (P,) of them saturated
+    black: np.ndarray  # (P,) of them on a patch that is black on average
+    sample_points: np.ndarray  # (P, q, 3) world points of sampled pixels per patch (NaN: none)
+    sample_triangles: np.ndarray  # (P, q) their triangles (-1: none)
+    extrapolated: np.ndarray | None = None  # (P,) share of eq. 2's irradiance from extrapolated sky
+
+
 def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: ProbeData, view, photo,
-             lineage: _Lineage, patches: Patches) -> dict:
+             lineage: _Lineage, patches: Patches) -> Observation:
     """Per-patch statistics of one input view (``patches``: the estimation units; arrays of length P,
     ``pixel_unit`` the patch each pixel shows), and the radiance field of its lighting."""
     calibration = read_calibration(context.stage, probe)
@@ -722,12 +749,12 @@ def _observe(context: StageContext, scene: SceneMesh, caster: RayCaster, probe: 
     radiance_mean = np.where((count >= 1)[patches.of_triangle, None], patches.expand(mean),
                              measured.triangle_filled)
     power = np.nan_to_num(radiance_mean @ REC709_LUMINANCE) * scene.areas
-    return {"probe": probe, "view": view, "count": count, "mean": mean, "variation": variation,
-            "pattern_variation": pattern_variation, "pixel_unit": label, "field": field,
-            "sphere_center": calibration.sphere_center, "power": np.maximum(power, 0.0), "usable": usable,
-            "seen": seen, "saturated": saturated, "black": dark,
-            "sample_points": np.where(sample_pixels[..., None] >= 0, hits.points[np.maximum(sample_pixels, 0)], np.nan),
-            "sample_triangles": np.where(sample_pixels >= 0, hits.triangle[np.maximum(sample_pixels, 0)], -1)}
+    return Observation(
+        probe=probe, view=view, count=count, mean=mean, variation=variation, pattern_variation=pattern_variation,
+        pixel_unit=label, field=field, sphere_center=calibration.sphere_center, power=np.maximum(power, 0.0),
+        usable=usable, seen=seen, saturated=saturated, black=dark,
+        sample_points=np.where(sample_pixels[..., None] >= 0, hits.points[np.maximum(sample_pixels, 0)], np.nan),
+        sample_triangles=np.where(sample_pixels >= 0, hits.triangle[np.maximum(sample_pixels, 0)], -1))
 
 
 #: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
@@ -764,7 +791,7 @@ def black_triangles(values: np.ndarray, triangle: np.ndarray, triangle_count: in
     return (count > 0) & (mean <= BLACK_RELATIVE * bright)
 
 
-def unusable_observations(observations: list[dict], clusters: dict, assignment: np.ndarray,
+def unusable_observations(observations: list[Observation], clusters: dict, assignment: np.ndarray,
                           min_pixels: int, covered: np.ndarray | None = None) -> list[dict]:
     """Per (view, cluster): the estimated triangles the view shows with at least ``min_pixels``
     pixels, but with fewer than ``min_pixels`` usable ones, mostly because the others are
@@ -775,18 +802,18 @@ def unusable_observations(observations: list[dict], clusters: dict, assignment: 
     covered = assignment >= 0 if covered is None else covered
     found = []
     for observation in observations:
-        seen, usable = observation["seen"], observation["count"]
-        unusable = observation["saturated"] + observation["black"]
+        seen, usable = observation.seen, observation.count
+        unusable = observation.saturated + observation.black
         for name, triangles in clusters.items():
             lost = triangles[(seen[triangles] >= min_pixels) & (usable[triangles] < min_pixels)
                              & (unusable[triangles] >= 0.5 * seen[triangles])]
             if not lost.size:
                 continue
-            found.append({"view": observation["view"].path, "image": str(observation["view"].image), "cluster": name,
+            found.append({"view": observation.view.path, "image": str(observation.view.image), "cluster": name,
                           "triangles": int(lost.size), "elsewhere": int(np.sum(covered[lost])),
                           "from_source_triangle": int(np.sum(covered[lost] & (assignment[lost] < 0))),
-                          "saturated_pixels": int(observation["saturated"][lost].sum()),
-                          "black_pixels": int(observation["black"][lost].sum())})
+                          "saturated_pixels": int(observation.saturated[lost].sum()),
+                          "black_pixels": int(observation.black[lost].sum())})
     return found
 
 
@@ -1239,7 +1266,7 @@ def _radiance_outputs(context: StageContext, probe: ProbeData) -> tuple[radiance
 # estimation (5.2)
 # ------------------------------------------------------------------------------------------------
 
-def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict, triangles: np.ndarray,
+def _initial_estimate(context: StageContext, scene: SceneMesh, observation: Observation, triangles: np.ndarray,
                       patches: Patches) -> np.ndarray:
     """(n, 3) albedo π L_r / E per patch (eq. 2) from one view, NaN where less than half the
     hemisphere's light is known. ``triangles``: the patches (of ``patches``); L_r is the mean over
@@ -1250,17 +1277,17 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
 
     Computed whatever ``initial_albedo`` says: the estimate decides which views explain a triangle
     (:func:`explained_estimates`), and its extrapolated-sky share (stored in
-    ``observation["extrapolated"]``) sets the coherence weights (:func:`_weights`); a constant start
+    ``observation.extrapolated``) sets the coherence weights (:func:`_weights`); a constant start
     replaces the values only afterwards.
     """
-    surface = observation["sample_triangles"][triangles].ravel()  # (n · q,) the sampled pixels' triangles
+    surface = observation.sample_triangles[triangles].ravel()  # (n · q,) the sampled pixels' triangles
     normals = scene.face_normals[surface].copy()
-    towards_view = observation["view"].camera.camera_center - observation["sample_points"][triangles].reshape(-1, 3)
+    towards_view = observation.view.camera.camera_center - observation.sample_points[triangles].reshape(-1, 3)
     normals[np.einsum("ij,ij->i", normals, towards_view) < 0] *= -1.0  # the side the camera sees
     offset = 1e-4 * max(scene.scale, 1.0)
-    points = observation["sample_points"][triangles].reshape(-1, 3) + offset * normals
+    points = observation.sample_points[triangles].reshape(-1, 3) + offset * normals
     per_point = max(1, int(context.parameters["hemisphere_samples"]) // IRRADIANCE_POINTS)
-    incoming, known, extrapolated = irradiance_importance(observation["field"], points, normals, observation["power"],
+    incoming, known, extrapolated = irradiance_importance(observation.field, points, normals, observation.power,
                                                           samples=per_point, seed=int(context.parameters["seed"]))
     point_luminance = (incoming @ REC709_LUMINANCE).reshape(len(triangles), IRRADIANCE_POINTS)
     incoming = incoming.reshape(len(triangles), IRRADIANCE_POINTS, 3).mean(axis=1)
@@ -1269,11 +1296,13 @@ def _initial_estimate(context: StageContext, scene: SceneMesh, observation: dict
     guessed = extrapolated.reshape(len(triangles), IRRADIANCE_POINTS) * point_luminance
     with np.errstate(invalid="ignore", divide="ignore"):
         extrapolated = np.nan_to_num(guessed.sum(axis=1) / point_luminance.sum(axis=1))
-    observation.setdefault("extrapolated", np.zeros(patches.count))[triangles] = extrapolated
+    if observation.extrapolated is None:
+        observation.extrapolated = np.zeros(patches.count)
+    observation.extrapolated[triangles] = extrapolated
     # Lambertian: L_r = (ρ / π) E. The paper's eq. 2 gives the BRDF value ρ_d = L_r / E; the
     # albedo (UsdPreviewSurface diffuseColor, Mitsuba's diffuse reflectance) is π times that.
     with np.errstate(invalid="ignore", divide="ignore"):
-        estimate = np.pi * observation["mean"][triangles] / incoming
+        estimate = np.pi * observation.mean[triangles] / incoming
     estimate[known < 0.5] = np.nan  # less than half the hemisphere known: no estimate
     return estimate
 
@@ -1452,7 +1481,7 @@ class _DiffuseMap:
     summary: dict
 
 
-def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
+def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[Observation],
                  assignment: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, fallback: np.ndarray,
                  patches: Patches) -> _DiffuseMap:
     """The diffuse map of one patterned cluster (section 5.2.1; usdrelight/geometry/texel_albedo.py).
@@ -1471,9 +1500,9 @@ def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
     distance, focal = np.full(triangles.size, np.nan), np.full(triangles.size, np.nan)
     for index, observation in enumerate(observations):
         here = view_of == index
-        camera = observation["view"].camera
+        camera = observation.view.camera
         distance[here] = np.linalg.norm(scene.centroids[triangles[here]] - camera.camera_center, axis=1)
-        focal[here] = camera.intrinsics(*observation["view"].image_size).pixel_focal[0]
+        focal[here] = camera.intrinsics(*observation.view.image_size).pixel_focal[0]
     footprint = distance / focal
     footprint = np.where(np.isfinite(footprint), footprint,
                          np.nanmedian(footprint) if np.isfinite(footprint).any() else scene.scale * 1e-2)
@@ -1487,7 +1516,7 @@ def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
         here = np.flatnonzero(view_of[local] == index)
         if not here.size:
             continue
-        view = observation["view"]
+        view = observation.view
         camera = view.camera
         pixels, in_front = project_points(points[here], camera.intrinsics(*view.image_size), camera.camera_rotation,
                                           camera.camera_center)
@@ -1495,10 +1524,10 @@ def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[dict],
         length = np.linalg.norm(offset, axis=1)
         origins = np.broadcast_to(camera.camera_center, offset.shape)
         visible = in_front & ~caster.occluded(origins, offset / length[:, None], length * (1.0 - VISIBILITY_MARGIN))
-        label = observation["pixel_unit"]
+        label = observation.pixel_unit
         # measured: all four pixels around the texel's centre usable and on this cluster
-        own = np.isin(label, patches.of(triangles)) & observation["usable"]
-        values, taps_own = bilinear_sample(observation["field"].view.radiance, pixels, own)
+        own = np.isin(label, patches.of(triangles)) & observation.usable
+        values, taps_own = bilinear_sample(observation.field.view.radiance, pixels, own)
         radiance[here] = values
         measured[here] = visible & taps_own
     image = texel_albedo.diffuse_map(atlas, texel, local, radiance, measured, rho_t)
