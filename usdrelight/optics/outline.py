@@ -35,30 +35,13 @@ of rim positions refined by a parabola; (3) a robust ellipse: RANSAC over 5-poin
 gradient-weighted Fitzgibbon fits (Halir–Flusser form) with a Huber weight on the Sampson distance.
 (2b)-(3) run MODEL_PASSES times; of the two consensus starts, the fit with more inliers wins.
 
-Known limits (tests/test_optics_outline.py): off-axis spheres are found 1-5 px off in the synthetic
-test scene, and an initial centre *and* radius together can lock onto a wrong rim; for a centred
-telephoto probe the outline is within 0.1 px. On the committed sample's path-traced probes
-(samples/room, 384², 256 spp, box pixel filter) the detector finds no outline at all, even from a
-guess 1.4 px off (17-48 % of the rays fit one ellipse; strict xfail), so issue 3's 0.5 px target is
-not met from the photo. Why (measured on those probes, 2026-12): the per-pixel path-tracing noise is
-7-21 % (median |relative difference| of neighbours), larger than the rim step itself, which is only
-the reflectance (log 0.9 = -0.105) wherever the surround is smooth; and the sphere's inside at the
-rim is not ρ × the outside at pixel scale: δ px inside, the reflected ray has turned by
-2·sqrt(2δ/r0) (≈ 14° at δ = 1 px for r0 ≈ 125 px) while one px outside is 0.02° off, so the
-continuity ρ·L_out holds only within ~1e-3 px and the first inside pixel already shows a different
-part of the room (+2.6 or -0.5 in log in some sectors). Whole-rim likelihoods did not localise it
-either (a prototype measured on 2026-12-13, not kept in the package: 180 angular bins, each a
-profile across the rim with exact pixel-area integration of an outside quadratic and an inside
-basis in sqrt(δ) tied to 0.9 × the outside at the rim, the summed profile likelihoods searched over
-the 3 circle parameters): within 0.12 px on synthetic discs with 18 % noise, but started from the
-true outline of the sample probes they drift 0.3-1.3 px away (0.7-0.8 px on the centred synthetic
-probe of the tests with 7-18 % noise), and from the noisy-click outline they end 0.8-3.4 px off. A
-freer inside model lets a rim placed further out fit as well or better; a stiffer one, or a cost
-for pixels left unmodelled, trades that for a bias set by the model, not by the data.
-The paper's §4.1 sidesteps the problem: it takes the sphere's pixel diameter M_s as known (it does
-not say how it is measured) and the sphere centred. calibrate (usdrelight/stages/calibrate.py)
-therefore takes the outline from the correspondences when none is authored (within 0.01 px on
-exact clicks, 0.7-3.5 px with 1 px click noise and 2 outliers).
+Known limits (tests/test_optics_outline.py): off-axis spheres are found a few px off, an initial
+centre *and* radius together can lock onto a wrong rim, and on path-traced probes the detector
+is not sub-pixel: their per-pixel noise is larger than the rim step (the reflectance), and the
+first pixel inside the rim already shows a different part of the room. The paper's §4.1 takes
+the sphere's pixel diameter as known. calibrate (usdrelight/stages/calibrate.py) therefore fits
+the cone of tangent rays to the correspondences when no outline is authored, and does not call
+this detector.
 """
 
 from __future__ import annotations

@@ -34,8 +34,7 @@ Methods
   model, robust loss by IRLS (or plain least squares), analytic Jacobian (implicit differentiation
   of the reflection point, :func:`_mirror_pixel_jacobians`); covariance of S = σ̂² (JᵀWJ)⁻¹.
 * :func:`sphere_center_lower_bound`: the Cramér–Rao bound on Cov(S) for a given pose, click noise
-  and outline precision: what any unbiased estimator can reach (the figures of issue 3: about
-  6-7 mm RMS for 18 clicks of 1 px noise with an exact outline, 12-16 mm without one).
+  and outline precision: what any unbiased estimator can reach.
 * :func:`estimate_cone_from_correspondences`: D and the cone axis from the clicks alone (no outline).
 * :func:`calibrate_probe`: all of it, with the checks and errors a user needs: RANSAC, a robust
   LM, then the maximum-likelihood fit (plain least squares) on the inliers.
@@ -81,8 +80,8 @@ INVISIBLE_RESIDUAL_PX = 1e3
 OUTLINE_PRIOR_WEIGHT = 5.0
 #: Levenberg–Marquardt: initial damping, iteration cap, stopping tolerances: a step whose predicted
 #: (Gauss–Newton model) decrease is below LM_RELATIVE_COST_TOLERANCE of the cost or below
-#: LM_ABSOLUTE_COST_TOLERANCE px² is not tried (at the optimum such steps only fail on rounding
-#: and used to cost a dozen rejected evaluations), nor a step below LM_STEP_TOLERANCE.
+#: LM_ABSOLUTE_COST_TOLERANCE px² is not tried (at the optimum such steps only fail on rounding),
+#: nor a step below LM_STEP_TOLERANCE.
 LM_INITIAL_DAMPING = 1e-3
 LM_MAX_ITERATIONS = 60
 LM_RELATIVE_COST_TOLERANCE = 1e-10
@@ -493,11 +492,9 @@ def ransac_registration(
     on all points by the exact finite-distance mirror model (MSAC); a new best is re-fitted on its
     inliers (local optimisation) by both linear solvers, the exact-line one and the paper's (lines
     through S), and a re-fit is kept only if it scores better. Why not minimal 6-point samples of
-    the exact-line solver: its affine 3 × 3 block is ill-conditioned under click noise (measured on
-    inlier-only samples with 1 px noise: 24 % of 6-point hypotheses put 14 of 20 points within
-    5 px; the paper's solver on 8 points: 90 %; at 1.5 px noise 17 % vs 72 %, and RANSAC found no
-    consensus at all on some probes), and the exact-line solve of many noisy points can be far
-    worse than a sample (0.6 m off on 18 inliers). The number of iterations adapts to the inlier
+    the exact-line solver: its affine 3 × 3 block is ill-conditioned under click noise, so
+    its hypotheses rarely gather the inliers, and its solve of many noisy points can be far worse
+    than a sample. The number of iterations adapts to the inlier
     ratio w as log(1 − confidence) / log(1 − w^m) (m = the sample size).
     returns : RansacRegistration (``pose``: the best-scoring hypothesis; ``errors_px`` its errors)
     raises : CalibrationError if fewer than 6 points are consistent with any hypothesis
@@ -878,10 +875,9 @@ def sphere_center_lower_bound(
 #: Search of the cone (S's pixel (u, v) and log D): a coarse grid of CONE_SEARCH_GRID³ cones over
 #: ± CONE_SEARCH_SPAN (fraction of the image points' spread, log D) around the start, then the
 #: CONE_SEARCH_BEAMS best separated grid cones are each refined by CONE_SEARCH_FINE_LEVELS levels of
-#: a 3 × 3 × 3 pattern search whose step halves per level, and the best of them wins. One greedy
-#: coarse-to-fine path (the previous search) picked a wrong basin in ~1 noise draw of 8 on some
-#: placements (measured: 4 of 30 draws on test probe 4, the cone 20-45 px off); the true basin was
-#: among the best few coarse cones. The fine levels end at ~1 px and 0.3 % of D: the 9-parameter LM
+#: a 3 × 3 × 3 pattern search whose step halves per level, and the best of them wins. Several beams
+#: because one greedy coarse-to-fine path can pick a wrong basin while the true one is among the
+#: best few coarse cones. The fine levels end at ~1 px and 0.3 % of D: the 9-parameter LM
 #: that follows converges from there in a few iterations.
 CONE_SEARCH_GRID = 9
 CONE_SEARCH_SPAN = 0.45
@@ -987,8 +983,8 @@ def _cone_candidates_errors(scene_points, image_points, intrinsics, sphere_radiu
     The pose is solved on the ``active`` points ((n,) or (k, n)) whose rays hit the candidate's
     sphere (a wild click outside the outline leaves the solve instead of ruling the candidate out),
     then re-solved ``reweight_rounds`` times with Cauchy weights 1 / (1 + (e / c)²) of its own
-    errors (c = 2 × their median): the plain linear solve is least squares, and two 40-80 px
-    mis-clicks moved the pose at the true cone by tens of pixels (measured), so an unweighted
+    errors (c = 2 × their median): the plain linear solve is least squares, and a few gross
+    mis-clicks can move the pose at the true cone far enough that an unweighted
     score can rank the true cone below wrong ones. ``start`` (k, 12): warm starts for the solves.
     """
     reweight_rounds = CONE_SEARCH_REWEIGHT_ROUNDS if reweight_rounds is None else reweight_rounds
@@ -1193,8 +1189,7 @@ def calibrate_probe(
     if outline is None:
         # No outline: the cone comes from the correspondences and LM refines it freely (no prior):
         # first from the search's linear pose on the points it kept, so that RANSAC then works with
-        # an exact cone (with the searched one, a few px off, it found as few as 6 of 18 inliers and
-        # ran to its iteration cap; measured: 18 of 200 noisy draws misclassified, against 6).
+        # an exact cone (the searched one is a few px off, which costs RANSAC inliers).
         search = _search_cone(scene_points, image_points, intrinsics, sphere_radius)
         refine_distance, refine_axis, prior_weight = True, True, 0.0
         observed = (search.cone_axis, search.camera_distance)

@@ -1,13 +1,14 @@
 """The ``calibrate`` stage: pose of every mirror sphere and of the camera that photographed it.
 
 Paper section 4.1 (camera distance from the sphere's outline) and 4.2 (registration from >= 6
-scene-point <-> probe-pixel correspondences), then past it: automatic sub-pixel outline detection
-(off-axis spheres are ellipses), RANSAC against mis-clicked points, and a robust nonlinear
-refinement through the exact finite-distance mirror model (usdrelight/optics/registration.py).
+scene-point <-> probe-pixel correspondences), then past it: the outline optional (without one, the
+cone of tangent rays is fitted to the correspondences; off-axis spheres are ellipses), RANSAC
+against mis-clicked points, and a robust nonlinear refinement through the exact finite-distance
+mirror model (usdrelight/optics/registration.py).
 
 Authors, in ``calibration.usda`` only:
  * on each ``RelightLightProbe``: its transform (origin = sphere centre S, axes = the probe
-   camera's axes), the detected outline (``relight:sphereCenterPixel``, ``relight:sphereRadiusPixels``
+   camera's axes), the fitted outline (``relight:sphereCenterPixel``, ``relight:sphereRadiusPixels``
    and the ellipse) when it was not authored, ``relight:calibration:*`` (camera distance, per-point
    residuals, RMS, inlier mask, 1-sigma uncertainty of S, method);
  * on the prim that ``relight:camera`` targets: its world transform.
@@ -88,15 +89,9 @@ def _calibrate(probe: ProbeData, image, parameters):
     Not authored: the cone is fitted to the correspondences directly
     (registration.estimate_cone_from_correspondences, then a free LM), and the outline is the
     projection of the fitted sphere. Why not from the photo's rim: a mirror sphere's rim is only a
-    ~10% brightness step (its reflectance) against what it reflects at grazing angles, which is
-    nearly what lies beside it; on our path-traced probes every image-based detector we built
-    missed by 1-20 px (measured against ray-traced truth, see tests/test_optics_outline.py), while
-    the correspondence fit lands within 0.01 px on exact clicks. The photo is still checked for a
-    sphere at the fitted place (_check_sphere_in_photo). What that costs with noisy clicks (1 px
-    Gaussian + 2 gross outliers, the committed sample, one draw): the fitted outline is 0.7-3.5 px
-    off and S 6-64 mm off, against 2-7 mm with the true outline and 2-11 mm with one 0.5 px off; a
-    photo detector that met the issue's 0.5 px would be worth having, none here does yet (the
-    module docstring of usdrelight/optics/outline.py says why).
+    small brightness step (its reflectance) against what it reflects at grazing angles, and no
+    image-based detector here is sub-pixel on path-traced probes (usdrelight/optics/outline.py
+    says why). The photo is still checked for a sphere at the fitted place (_check_sphere_in_photo).
     """
     common = dict(seed=int(parameters["seed"]), ransac_threshold_px=float(parameters["ransac_threshold_px"]),
                   refine_distance=bool(parameters["refine_distance"]), refine_axis=bool(parameters["refine_axis"]))
