@@ -12,16 +12,13 @@ radiance under lighting condition i comes from
 
 The view comes first because it resolves the surface far better: one of its pixels covers ~1 cm
 of the sample's walls, while the sphere shows everything behind it in a thin ring at its rim,
-where one probe pixel covers decimetres and mixes neighbouring surfaces. On the sample's evening
-the back wall's top corner read 30 % brighter from the probe than in the view; the relight
-stage's sky fit, trusting it, lit that corner 1.6-2.2x too much (the evening's re-render: 3.1 % ->
-2.1 % per triangle, pixel-weighted mean, with the view first). A relighting probe has no view.
+where one probe pixel covers decimetres and mixes neighbouring surfaces. A relighting probe has
+no view.
 
 Unknown texels still need a value where the radiance is used as *light* (eq. 2's gather, the black
-emitters of the renders): as zero they darken the irradiance of everything they face -- on the
-sample the unknown share of a triangle's surface irradiance is 1-4 % (up to 28 %), and eq. 2 read
-albedos 2-4 % high. :func:`fill_unknown` gives each one an explicit estimate instead (the nearest
-known texels of its own triangle under a capture probe, its known mean under a relighting probe;
+emitters of the renders): as zero they darken the irradiance of everything they face.
+:func:`fill_unknown` gives each one an explicit estimate instead (the nearest known texels of its
+own triangle under a capture probe, its known mean under a relighting probe;
 for a triangle nothing saw, the mean of its neighbours across edges of the same mesh, coplanar
 ones first), carried beside the measured radiance (the atlas's ``filled`` channels), never in
 place of it: A still says unknown.
@@ -31,22 +28,16 @@ solves Alhazen per texel: the same exact mapping without a second resampling (an
 
 Pixels that mix in the sky: a photo's pixel integrates its whole footprint (and the lens's
 spread), so a pixel at the edge of a window mixes the sky, often 10-100x brighter, into the wall
-beside it. On the sample, wall texels within ~5 cm of the window read 20-70x the wall's radiance,
-which doubled the emitted power of the window wall under relighting. Every other surface edge
-mixes too, less visibly: on the sample's night probe the ceiling lamp's texels within 8 cm of its
-edge read 63-98 % of its radiance and the ceiling around it up to 75x its own, so the lamp emitted
-6 % too little and the night view's eq. 2 albedos came out 2-4 % high. Pixels within
+beside it. A lamp's edge blurs onto the ceiling around it alike. Pixels within
 :data:`MIXED_PIXEL_RADIUS` of a pixel whose centre ray (reflected on the sphere, or straight from
 the view; :func:`pixel_surfaces`) sees another surface -- another mesh, a face beyond a crease, or
 the sky (:func:`mixed_pixels`) -- are therefore not used for surfaces: a texel there interpolates
 its other taps (:func:`_sample_without`), or, when all four are mixed, is unknown and filled from
 its triangle's known texels (:func:`fill_unknown`), so the surface keeps its coverage (an unknown
 strip along every window would darken the irradiance that eq. 2 divides by). Those texels stay
-unknown, not read from the clean pixels of their own surface a pixel or two in (tried): the
-triangles along the edges, then measured over less than 90 % of their surface, leave the relight
-stage's sky fit (radiance_field.OBSERVATION_MIN_MEASURED), and that fit was better without them
-(the sample's night: RMS residual 3.5 % against 18.7 %; README known limits). The lamp then emits
-3.2417 of its true 3.2417 lum·m².
+unknown, not read from the clean pixels of their own surface a pixel or two in: the triangles along
+the edges are then measured over less than 90 % of their surface and leave the relight stage's sky
+fit (radiance_field.OBSERVATION_MIN_MEASURED), which is better without them.
 
 Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
 (the disc of radius r_px pixels maps to ~4π sr: dω ≈ 4π / (π r_px²) = 4 / r_px² per pixel). A
@@ -279,22 +270,15 @@ def _grow_within_triangles(texel_triangle: np.ndarray, radiance: np.ndarray, kno
     known one of its triangle reaches is valued.
 
     Why not the triangle's known mean: what the sphere cannot see is usually next to what changes
-    the radiance -- the occluder that hides it, a bright emitter's edge (on the sample's night probe
-    87 % of the ceiling within 1 cm of the lamp is unknown: hidden by the lamp 1 cm below it, the
-    occlusion margin, and the mixed pixels along every surface edge, :func:`mixed_pixels`) -- and
-    the mean mixes in texels a triangle's length away. Measured on the committed sample (calibrate,
-    radiance, materials with 3 rendered iterations), before the mixed-pixel margin covered every
-    surface edge: the white box's estimate from the night view 0.813 -> 0.805 (truth 0.8), on
-    ``sample room --seed 11`` 0.828 -> 0.820. Growth could not undo the photo's blur of the lamp's
-    edge (6 % of its power moved onto the ceiling); leaving the mixed pixels out does, and growth
-    then continues the lamp's and the ceiling's clean texels into the strip between them.
+    the radiance -- the occluder that hides it, a bright emitter's edge (the ceiling beside a lamp:
+    hidden by it, the occlusion margin, the mixed pixels along every surface edge,
+    :func:`mixed_pixels`) -- and the mean mixes in texels a triangle's length away.
 
     Only for a lighting whose input view filled the texels it sees (a capture probe): there every
     texel left unknown is one that no camera of the lighting saw, and a render of that view never
     shows what the growth put there. A relighting probe's view must not fill anything (its photo is
-    the comparison), so its unknown texels include what that view sees: grown, the lamp's blurred
-    edge and the box's surround showed in the comparison renders, and the sample's neutral surfaces
-    under the relighting probe went from 3.9 to 7.9 % per triangle (2 rings only: 6.3 %); they keep
+    the comparison), so its unknown texels include what that view sees: grown, it would show in the
+    comparison renders; they keep
     the triangle's mean (``fill_unknown(grow=False)``).
     returns : radiance (h, w, 3) float64 (the known values where known), valued (h, w) bool
     """
@@ -429,10 +413,8 @@ def mixed_pixels(mesh: np.ndarray, normal: np.ndarray, radius: int) -> np.ndarra
     the sky, or a face of the same mesh beyond a crease (:data:`CREASE_DEGREES`). Pixels off the
     sphere (:data:`LABEL_OFF`) are no surface: the photo's validity mask handles them.
 
-    Why every surface edge and not only the sky's: a ceiling lamp's edge blurs just the same. On the
-    sample's night probe the lamp's texels within 8 cm of its edge read 5.1-7.9 of its 8.1 (luminance)
-    and the ceiling within 8 cm outside it 0.13-1.7 of its 0.02: the lamp emitted 6 % too little
-    and the albedos it lights came out high."""
+    Why every surface edge and not only the sky's: a ceiling lamp's edge blurs just the same,
+    which lowers the lamp's emitted power and raises the albedos it lights."""
     crease_cos = np.cos(np.radians(CREASE_DEGREES))
     surface = mesh != LABEL_OFF
     mixed = np.zeros(mesh.shape, dtype=bool)

@@ -489,7 +489,7 @@ class LatlongRasterizer:
 
 #: Tiles of the batched rasterization (rows x columns of the lat-long map). Smaller tiles waste
 #: fewer pixels around each triangle's box, larger ones make numpy's inner loops longer (columns)
-#: and the pairs fewer (measured on the sample room, 2048 x 1024: 16 x 32 is the best of 8-16 x 32-64).
+#: and the pairs fewer.
 TILE_ROWS, TILE_COLUMNS = 16, 32
 #: Pairs per batch: a batch's edge values are 3 x TILE_ROWS x TILE_COLUMNS float32 per pair (~0.8 MB).
 TILE_BATCH_PAIRS = 256

@@ -63,10 +63,8 @@ class SidedAtlas:
     they are seen from, instead of the radiance stage's fill (:func:`unmeasured_radiance`).
 
     The fill continues a surface's measured neighbours (backprojection.fill_unknown): right for a
-    strip of wall just outside the probe's view, wrong for a face turned away from every camera --
-    the sample's box face towards the red wall, filled from the lit faces beside it, gave the wall
-    37 % more surface irradiance on the morning than the path tracer gives it (0.034 against
-    0.025, relight.unseen_sky). One value per triangle cannot hold both sides
+    strip of wall just outside the probe's view, wrong for a face turned away from every
+    camera, which it lights like its lit neighbours. One value per triangle cannot hold both sides
     of a wall or a box face (one lit by the room, the other by the outdoors or the box's inside):
     the side is the one the looking point is on.
     """
@@ -410,13 +408,7 @@ SKY_FIT_MIN_KNOWN = 0.8
 #: and the candidates of each given a joint solve. It is kept when it lowers the cross-validated
 #: error by SKY_SOURCE_MIN_CV_GAIN, or, not raising it, lowers the fit's relative RMS residual by
 #: the share SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP, or carries most of the light of
-#: the patches it lights (SKY_SOURCE_MIN_CARRIED). Measured on quarter-triangle patches
-#: (cross-validated error ratio, RMS before -> after, carried share): the sample's morning 0.92,
-#: 0.28 -> 0.12, 0.90; its relighting probe 0.79, 0.099 -> 0.090, 0.60; seed 5's relighting probe
-#: 0.81, 0.083 -> 0.072, 0.60 (all kept; the renders improve, README); evening 1.21 and night 1.0006
-#: (not kept); a smooth sky already fitted within 2 % RMS (tests/test_radiance.py's window room,
-#: random folds) 0.84, 0.023 -> 0.020, 0.10: a spurious point that made the held-out wall's p90
-#: error 8 % -> 15 %, rejected by every rule.
+#: the patches it lights (SKY_SOURCE_MIN_CARRIED).
 SKY_SOURCE_CANDIDATES = 8
 SKY_SOURCE_REFINE_LEVELS = 3
 SKY_SOURCE_REFINE_SOLVES = 8
@@ -425,15 +417,11 @@ SKY_SOURCE_MIN_GAIN = 0.1
 SKY_SOURCE_MIN_DROP = 0.02
 #: ... or, not raising it, carries at least this share of the unseen light of the rows it lights (a
 #: sun's window patch is lit mostly by the sun; a spurious point fitted to a residual carries little).
-#: Measured: seed 5's relighting probe 0.60 (cross-validated ratio 0.81, RMS 0.083 -> 0.072: kept
-#: by this rule only; its box rendered +14 % without it), the sample's morning 0.90 and relighting
-#: probe 0.60; the window room's spurious point 0.10.
 SKY_SOURCE_MIN_CARRIED = 0.5
 #: Shrinkage of the source's amplitude in the cross-validation, relative to its column's squared
 #: norm over all rows. A source that lights one plane only (a sun's window patch on one wall) is
 #: unconstrained when that plane is held out; without shrinkage a single row lit by its edge set
-#: the amplitude (measured: the sample's morning with view-first texels, one box row holding 0.15 %
-#: of the column's sum made the held-out wall's error 10x that of the grid alone).
+#: the amplitude.
 SKY_SOURCE_CV_RIDGE = 1e-2
 #: Subdivision of an observed patch for the compact source's columns (4² points, 8² per triangle of
 #: OBSERVATION_PATCHES² patches): a sun's window patch has sharp edges across the triangles, and a
@@ -554,9 +542,9 @@ def _compact_source_search(caster, distant, points, normals, group, rows, per_pa
     facing it is the unknown; irradiance at x is E⊥ max(0, n·d) V(x, d)).
 
     A sun that the sphere did not see lights sharp window patches; a 5.6° grid cell, bilinear and
-    smoothed, spreads it over a wider patch and the cross-validated penalties shrink it (measured on
-    the sample's morning: 0.43 of 2.6 lum·sr within 10° of the sun recovered). Coarse: the integration
-    grid's unseen pixel centres (their columns come free with the design's visibility pairs), ranked
+    smoothed, spreads it over a wider patch and the cross-validated penalties shrink it. Coarse: the
+    integration grid's unseen pixel centres (their columns come free with the design's visibility
+    pairs), ranked
     by a matched filter against the grid-only fit's residual and against the target, the best
     :data:`SKY_SOURCE_CANDIDATES` of each given a joint solve (grid + source). Fine: 7 x 7 exact
     directions around the best (ray cast on ``quadrature``'s points where given), ranked by the
@@ -624,7 +612,7 @@ def _compact_source_search(caster, distant, points, normals, group, rows, per_pa
                                   directions) / normaliser[:, None]
         # the best candidates by a matched filter (the grid held at the last solution), then each
         # given a joint solve (grid + source): the matched filter alone favours directions next to
-        # the last one (measured: 0.57° off the sun instead of 0.2°)
+        # the last one
         residual = target_y - a_all @ solution[:n_active]
         dot = columns.T @ residual
         squared = np.einsum("ij,ij->j", columns, columns)
@@ -691,15 +679,14 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
     chosen by cross-validation over ``fold`` (leave one group out): with one group per plane, each
     candidate must predict a whole surface from the others, which is what the fit is for -- random
     folds interleave the held-out patches with their neighbours and always pick the weakest
-    penalty (measured on the sample: box +19 % with random folds, +2 % by plane). Directions that
+    penalty. Directions that
     no observed point sees minimise the same penalties with the fitted cells given (the harmonic
     extension, decaying towards 0 with the ridge): no unbounded extrapolation.
 
     A sun the sphere did not see is a compact source the grid cannot hold: spread over a 5.6° cell,
-    bilinear and smoothed, its sharp window patch blurs and the cross-validated penalties shrink it
-    (the sample's morning: 0.43 of the 2.6 lum·sr within 10° of the sun kept, the sun-lit back-wall
-    triangles rendered 82 % too dark, the room's bounce lost with it). With ``compact_source`` the
-    model gets one more unknown, a distant point source of irradiance E⊥ ≥ 0 in a direction d
+    bilinear and smoothed, its sharp window patch blurs and the cross-validated penalties shrink it.
+    With ``compact_source`` the model gets one more unknown, a distant point source of irradiance
+    E⊥ ≥ 0 in a direction d
     among the unseen ones, unpenalised:
 
         Σ_k A_gk s_k + E⊥ a_g(d) = π L_g / ρ_g − mean_x∈g [E_s(x) + E_seen(x)],
@@ -965,10 +952,7 @@ OBSERVATION_MIN_MEASURED = 0.9
 #: Each estimated triangle offers the fit the patches of its n-fold subdivision (n² of them), each
 #: observed on its own: a triangle measured only in part (e.g. one the view frames in part, with
 #: the rest only the probe's blurrier texels, or none) still constrains the sky through the
-#: patches measured all over. Measured on the sample, re-rendered capture conditions, per-triangle
-#: median / pixel-weighted mean, whole triangles -> quarters: morning 2.6 / 3.0 -> 2.5 / 2.7 %,
-#: evening 1.8 / 2.1 -> 1.7 / 1.9 %, night 1.1 / 1.7 -> 1.1 / 1.2 %, the relighting probe 1.7 / 2.5
-#: -> 1.9 / 2.4 %; ninths (one point each) lost the relighting probe's sun (2.9 / 4.3 %).
+#: patches measured all over.
 OBSERVATION_PATCHES = 2
 #: Subdivision of an observed patch into n² sub-triangles whose centroids carry its geometry:
 #: a quadrature of the patch's mean sky visibility (a window's light has sharp edges; random

@@ -24,8 +24,7 @@ the size of the scene, and its decisions -- which triangle is hit, whether a hit
 scene lies (~1e-6 m for a 5 m room), given ray origins near the scene. The reported ``t``,
 barycentrics and points are then recomputed in float64 from the hit triangle's float64 vertices
 (ray/plane intersection, barycentric dual vectors): they are exact to float64 rounding of the
-world coordinates (measured against analytic box rooms: 6e-15 m max for a room at the origin,
-6e-11 m with the room 1e4 m away, 7e-10 m at 1e5 m; numpy backend alike).
+world coordinates.
 
 What stays float32: a ray passing within ~1e-7 x scale of a triangle edge may be given either
 neighbour, and a hit within that distance of ``t_min`` or ``t_max`` may be counted or not (the
@@ -472,7 +471,7 @@ def _castable_rows(rays: _LeanRays, chunk: slice, directions, t_min, t_max) -> n
 
 def _run_chunks(work, n: int) -> None:
     """Call ``work(slice)`` over [0, n) in chunks, on all cores: embreex releases the GIL while
-    Embree traces, and each chunk writes disjoint output rows (measured: 2 threads ~1.9x faster)."""
+    Embree traces, and each chunk writes disjoint output rows."""
     chunks = [slice(start, min(start + EMBREE_RAY_CHUNK, n)) for start in range(0, n, EMBREE_RAY_CHUNK)]
     if len(chunks) <= 1 or _THREADS <= 1:
         for rays in chunks:

@@ -119,13 +119,11 @@ BISECTION_STEPS = 60
 #: Points processed per block (bounds the temporaries: about 4 MB of workspace per block).
 CHUNK_SIZE = 1 << 14
 #: Block of solve_plane_cosines, which the radiance pipeline calls from several threads at once:
-#: larger blocks mean fewer numpy calls, hence fewer round trips through the GIL (measured on 2
-#: cores: 2048 x 1024 registration ~5-8 % faster than with CHUNK_SIZE; alone, both sizes are equal).
+#: larger blocks mean fewer numpy calls, hence fewer round trips through the GIL.
 PLANE_COSINES_CHUNK_SIZE = 1 << 15
 #: Default solver: bracketed Halley steps on the half-angle quartic G(t), then one Newton step
 #: whose size must be at most HALLEY_STEP_TOLERANCE (in t = tan(θ/2)) to accept the point
-#: without the fallback (Halley converges cubically: 3 steps reach machine precision from tan(δ/4)
-#: away from grazing, measured in tests/bench/bench_alhazen.py).
+#: without the fallback (Halley converges cubically, so a few steps suffice away from grazing).
 HALLEY_ITERATIONS = 3
 HALLEY_STEP_TOLERANCE = 1e-12
 #: Of those HALLEY_ITERATIONS, the number run on every point of a block before a first Newton

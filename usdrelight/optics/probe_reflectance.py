@@ -391,8 +391,8 @@ def fit_conductor_fresnel(bins: AngleBins) -> FresnelFit | None:
 
 #: Two fitted curves are taken for the same ball when they agree within this (max over channels and
 #: over 0° to :data:`AGREEMENT_MAX_DEGREES`): above the combined estimation noise of two small, noisy
-#: probes, below the gap between a chromium and a steel ball (0.1-0.25 in some channel). Tuned on
-#: the quick room and chrome seed 0 only; not yet checked across the family on other seeds.
+#: probes, below the gap between a chromium and a steel ball (0.1-0.25 in some channel). Not yet
+#: checked across the capture family.
 SAME_BALL_TOLERANCE = 0.08
 #: Curves are compared up to this incidence angle (degrees): the range every probe measures well;
 #: beyond it each fit is mostly the model's extrapolation towards 1 at the rim.

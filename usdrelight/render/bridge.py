@@ -933,8 +933,7 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
     triangles : optional (n,) global triangle ids to keep (e.g. the neutral ones); default all
     two_sided : add a back-facing copy of the emitter mesh. Off by default although the proxies are
         authored ``doubleSided`` (for display): in Mitsuba the coincident reversed copy, with its black
-        BSDF, occludes the front one about half of the time (measured: the evening view rendered from
-        the proxies came out ~5x too dark with the copy, 1.5 % block error without). Use it only for
+        BSDF, occludes the front one about half of the time. Use it only for
         open surfaces seen from both sides, where the wrong side is never seen.
     returns {shape key: mi.Mesh} (one merged mesh, two for two-sided proxies) and, under
     :data:`META_KEY`, {"shapes": {key: (t,) global ids}}

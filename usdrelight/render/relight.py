@@ -152,9 +152,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
 
     sky = fit(atlas)
     # The estimated surfaces' texels nothing measured hold the radiance stage's fill, which copies
-    # measured neighbours: on the sample's morning the box face towards the red wall, filled from
-    # its lit faces, gave the wall 37 % more surface light than the path tracer later renders there,
-    # the fit took that much sky away, and the render came out 5 % dark. They are given the
+    # measured neighbours, wrong on a face turned away from every camera. They are given the
     # radiance the renderer will give them instead -- ρ Ē / π under this fit, on the side they are
     # seen from -- and the sky is fitted again (radiance_field.unmeasured_radiance, SidedAtlas).
     measured_texels = measured.source != SOURCE_UNKNOWN

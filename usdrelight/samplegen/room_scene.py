@@ -387,8 +387,7 @@ CONDITIONS = (
     Condition("night", "estimate", "night.exr", 1.0, -78.0, (9.0, 8.0, 6.5), (-1.55, 1.0, 0.3)),
     # The relighting probe hangs above the box, at about the height of the window's lower edge: from
     # there it sees the sky through the window at the elevations the estimated walls and box see it
-    # (-8 to +34 degrees). A sphere near the floor saw only 20-45 degrees, and the extrapolated sky
-    # made the relit walls ~100 % too bright (measured): a single probe cannot know sky it never saw.
+    # (-8 to +34 degrees): a single probe cannot know sky it never saw.
     Condition("relight", "relight", "forest.exr", 1.0, 35.0, (4.0, 5.0, 7.0), (-0.8, 1.05, -0.6)),
 )
 

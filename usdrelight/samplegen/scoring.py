@@ -1,7 +1,7 @@
 """Score stage outputs against a generated sample's ray-traced ground truth (truth/ folder).
 
-Used by the tests and by the README figures script; the truth comes from Mitsuba ray tracing
-through the true sphere (samplegen/room_truth.py), never from usdrelight's own mirror model.
+Used by the tests and by the results report (samplegen/report.py); the truth comes from Mitsuba
+ray tracing through the true sphere (samplegen/room_truth.py), never from usdrelight's own mirror model.
 
 Truth is in metres in the generator's Y-up frame; a stage in centimetres or Z-up records its frame
 in truth.json's ``stage_frame`` (stage_frame.py). Stage outputs are mapped into the truth's frame

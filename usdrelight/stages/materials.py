@@ -14,11 +14,7 @@ For every surface marked ``relight:role = "estimate"``:
    view shows with ``min_pixels`` takes the estimate of the rest of its source triangle for
    rendering and for the per-face primvar (as the source triangle had one), not for the coherent
    estimate. Defaults: 0.1 m², 0.15, 24
-   pixels, 2 levels; on the committed sample they take the estimated walls from 180 to 390
-   triangles (the box needs no split) for 1-2 s more of a ~85 s stage; the albedo errors stay
-   within the noise of the rendered iterations (README: Refinement). Finer settings (0.05 m²,
-   0.1, 16 pixels, 3 levels) refined the box too and made its estimate worse (0.040 against
-   0.025): fewer pixels per triangle, noisier E.
+   pixels, 2 levels.
    ``refine_max_depth = 0`` turns it off.
 0b. **Estimation patches** (the reverse of the refinement, for scanned sets): an estimated triangle
    that every view can expect fewer than ``min_pixels`` pixels of is grouped with its small
@@ -495,10 +491,7 @@ def rendered_albedo(albedo: np.ndarray, clusters: dict, coherent: dict, measured
 
     Why (not in the paper, which renders each triangle's own estimate): a triangle whose light was
     mostly guessed has a wrong estimate, and in the renders of *other* views it lights the surfaces
-    beside it with that error -- on ``sample room --seed 11`` the red wall's triangles estimated
-    from the morning view (65 % guessed sky, [0.35 0.06 0.06] against the true [0.60 0.10 0.08])
-    lit the box of the night view, whose estimate went from 0.011 (eq. 2) to 0.020 off after the
-    iterations. Its cluster's coherent value is the better guess of its albedo there."""
+    beside it with that error. Its cluster's coherent value is the better guess of its albedo there."""
     shown = albedo.copy()
     for name, share in measured.items():
         triangles = clusters[name]
@@ -1397,8 +1390,7 @@ def _weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
     comes from sky directions its probe did not see (extrapolated, nearest-seen): the estimate is
     only as good as the light it was computed from. An inverse-variance weight: the estimate's
     relative error variance is σ² + (x_t σ_sky)², and the extrapolated sky is far less certain than
-    the rest (its irradiance is 20-250 % off on the sample's conditions,
-    radiance_field.SkyFit.residual_nearest, against a few % for the measured light), so x₀ = σ /
+    the rest (radiance_field.SkyFit.residual_nearest says how far off), so x₀ = σ /
     σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`.
     """
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)
@@ -1418,25 +1410,8 @@ def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extr
     footprint patches, Σ_v pixels / :data:`INDEPENDENT_PIXELS`, and the mean of 1/d is over
     pixels: what a surface shows, whatever its tessellation (n_v as a count of triangles let a
     view whose surfaces were split finer outweigh the others). Per-triangle inverse variances alone let a view's many
-    triangles outvote a few well-lit ones (on ``sample room --seed 5`` the evening view's 124
-    blue-wall triangles, 42 % guessed light, 3 % high, against the night view's 37, 1 % guessed:
-    the coherent value was 0.019 off with them, 0.007 with these). Triangles with ``group`` < 0 keep
+    triangles outvote a few well-lit ones. Triangles with ``group`` < 0 keep
     their weight.
-
-    Max |error| over R, G, B after 3 rendered iterations, whole runs (red wall / blue wall / box):
-
-        capture                  A: per-triangle,          B: A, renders of ρ̂         C: B, illumination
-                                 renders of ρ_t, x₀ 0.05   (:func:`rendered_albedo`)   clusters, x₀ 0.1
-        the committed sample     0.0001 / 0.0068 / 0.0041  0.0008 / 0.0036 / 0.0030  0.0010 / 0.0044 / 0.0054
-        sample room --seed 5     0.0067 / 0.0007 / 0.0142  0.0026 / 0.0146 / 0.0024  0.0028 / 0.0072 / 0.0024
-        sample room --seed 11    0.0175 / 0.0120 / 0.0204  0.0160 / 0.0060 / 0.0117  0.0097 / 0.0031 / 0.0125
-
-    (all with every surface edge's mixed pixels left out of the back-projection; before that, with
-    only the sky's, A gave 0.010 / 0.008 / 0.006, 0.002 / 0.007 / 0.010 and 0.006 / 0.003 / 0.022:
-    the night lamp emitted 6 % too little and errors cancelled.) Re-weighting C's final albedos
-    with per-triangle weights at x₀ = 0.1 gives 0.019 on seed 5's blue wall; at x₀ = 0.05 seed 11's
-    red wall is 0.016 off either way: its night view has triangles in a patch lit through the
-    window by light the probe did not see, which no weight can tell from the rest.
     """
     weights = weights.copy()
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)

@@ -3,7 +3,7 @@
 A user's stage is a root layer whose sublayers hold the scene geometry (UsdGeomMesh prims) and the
 capture prims: ``RelightLightProbe`` prims (one mirror-sphere photograph each, with its
 ``relight:camera`` intrinsics and correspondences) and UsdGeomCameras with ``RelightCaptureAPI``
-(the input views). See README.md, "The capture contract".
+(the input views). See docs/data-model.md, "The capture contract".
 
 Everything is read in the stage's own units and axes (``metersPerUnit``, ``upAxis``): the optics
 are unit-free, so a scene in centimetres or Z-up gives the same results up to that change of units.
