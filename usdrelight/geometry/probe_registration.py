@@ -283,11 +283,8 @@ class _PositionMapRaster:
     otherwise every chunk casts Embree rays.
 
     Before the workers start: the rasterizer threads its own batches (latlong_raster._TilePairs),
-    large numpy calls that release the GIL. (Measured and dropped, when it was a Python loop over
-    the triangles on one thread: running it beside the workers, or as a *producer* of bands of 128
-    rows whose chunks were registered as soon as each band was done. On 2 cores the two fought
-    over the GIL: the core took 0.408-0.428 s against 0.416-0.417 s, with 0.08 s more CPU.) The
-    threaded numpy steps scale only ~1.3-1.4x on this machine's two cores.
+    large numpy calls that release the GIL. It runs before the workers,
+    not beside them: the two would fight over the GIL.
     """
 
     def __init__(self, candidates: np.ndarray | None, seconds: dict):

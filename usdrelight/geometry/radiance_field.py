@@ -386,8 +386,7 @@ def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.nd
 # =============================================================================================
 
 #: Width of the coarse lat-long grid (height = width / 2) of the unseen sky's unknowns: 5.6° cells.
-#: Measured on the sample: 11.25° cells blurred the sun's window patch on the back wall by ~0.5 m
-#: (per-triangle error 6.3 % -> 5.3 % with 5.6°, relighting probe, 64 spp).
+#: Coarser cells blur a sun's window patch.
 SKY_FIT_GRID_WIDTH = 64
 #: Candidate penalty weights (relative to the data term's mean diagonal): smoothness (first
 #: differences between cells) and ridge (shrinkage towards 0), chosen by cross-validation.
@@ -891,9 +890,8 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
         whole = np.ones(rows.size, dtype=bool)
         if source_column is not None:
             # rows the source lights in part hinge on where its patch's edge falls (0.2° of d moves
-            # it 1.2 cm at 3.5 m; the sun's disk and glow soften it): left out of the final solve.
-            # Measured on the morning: the sun-lit triangles' predicted irradiance 5 % low with them
-            # (the over-predicted edge rows hold E⊥ down), E⊥ 2.13 -> 2.21 lum·sr (truth 2.25 within 0.5°)
+            # it 1.2 cm at 3.5 m; the sun's disk and glow soften it): left out of the final solve, where
+            # over-predicted edge rows would hold E⊥ down.
             edge = (lit_share > SKY_SOURCE_EDGE) & (lit_share < 1.0 - SKY_SOURCE_EDGE)
             if np.any(~edge & (source_column > 0)):
                 whole = ~edge
@@ -1133,8 +1131,7 @@ def _interpolate(corners: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
 
 #: Quadrature of :func:`unmeasured_radiance` (subdivision², centroids) and surface-light samples per
 #: point: an unmeasured triangle's radiance only enters the fit through its neighbours' irradiance
-#: integrals, which average its Monte Carlo error further. Measured on the sample: 2² x 128 renders
-#: the morning and the evening within 0.1 % (per triangle) of 3² x 256, in 1.1 s instead of 2.9 s.
+#: integrals, which average its Monte Carlo error further.
 UNMEASURED_SUBDIVISION = 2
 UNMEASURED_SURFACE_SAMPLES = 128
 

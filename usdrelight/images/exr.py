@@ -3,7 +3,7 @@
 Pixels are ``(H, W)`` arrays per channel; float channels are returned as float32 (half is widened),
 ``UINT`` channels (ids such as ``triangle``) stay uint32 so that large ids survive.
 
-Measured pitfalls of OpenEXR 3.5 (see shared NOTES.md): non-contiguous numpy views are written
+Pitfalls of OpenEXR 3.5: non-contiguous numpy views are written
 wrongly, so every array is made C-contiguous before it reaches the library; reads are
 single-threaded unless ``OpenEXR.set_global_thread_count`` is called, which we do once.
 """

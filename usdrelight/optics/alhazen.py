@@ -5,8 +5,8 @@ given the camera centre C, the sphere (centre S, radius R) and a scene point p, 
 on the sphere where the ray from C reflects towards p; its projection is p's pixel in the probe
 photograph. Vectorized over millions of points; numpy only.
 
-Derivation (the complex form of /work/shared/NOTES.md, checked numerically here)
--------------------------------------------------------------------------------
+Derivation (the complex form, checked numerically here)
+-------------------------------------------------------
 C, S and p span a plane that contains the reflection point and the normal (the law of reflection
 keeps the incoming ray, the outgoing ray and the normal coplanar). In that plane take S as the
 origin, R as the unit and C on the positive real axis:
@@ -137,9 +137,7 @@ HALLEY_CERTIFIED_ITERATIONS = 2
 #: the cost of every numpy pass (and sqrt's by 3x). The certificate and the verification are then
 #: accepted at float32's scale: a last Newton step of at most SINGLE_STEP_TOLERANCE in t, and a
 #: miss of at most SINGLE_MISS_TOLERANCE·|p − S| (float32 rounding of the residual is ~1e-6 of
-#: that scale). Measured against the float64 solve on random configurations (ρ, c from 1.01 to
-#: 200): θ within 1.7e-7 rad (6e-7 with ρ, c < 3), a true miss of at most 3.5e-7·|p − S| (1.7e-6);
-#: for the sample probe (R = 5 cm, sphere ~400 px across at 1024²) that is below 1e-4 px.
+#: that scale), far below a probe pixel.
 #: Validity decisions are the float64 ones: the visibility test runs in float64, and every point
 #: the float32 iteration does not certify or verify goes to the float64 quartic path.
 SINGLE_STEP_TOLERANCE = 1e-5
@@ -249,7 +247,7 @@ def _outer_side(theta: np.ndarray, c: np.ndarray, rho: np.ndarray, delta: np.nda
 
 
 def _select_root(roots: np.ndarray, theta_low: np.ndarray, theta_high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The root of (Q) on the unit circle with θ in [θ_lo, θ_hi] (NOTES.md's selection rule).
+    """The root of (Q) on the unit circle with θ in [θ_lo, θ_hi].
 
     roots : (m, 4) complex; theta_low, theta_high : (m,)
     returns : theta (m,) (NaN where none qualifies), found (m,) bool

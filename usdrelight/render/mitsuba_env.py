@@ -1,7 +1,7 @@
 """Choose a Mitsuba variant without ever letting an LLVM abort reach the user.
 
-Mitsuba's JIT (``llvm_*`` variants) loads a shared libLLVM at the first JIT use. Measured on this
-project's machines (NOTES.md): drjit 1.4.0 (mitsuba 3.9.0) works with LLVM 15 and refuses 14;
+Mitsuba's JIT (``llvm_*`` variants) loads a shared libLLVM at the first JIT use. On this
+project's machines: drjit 1.4.0 (mitsuba 3.9.0) works with LLVM 15 and refuses 14;
 drjit 1.5.0 (mitsuba 3.9.1) *aborts the process* with LLVM 15 and 16 and works with 19. An abort
 cannot be caught, so the version is checked here, before Mitsuba is asked for an LLVM variant, and
 ``scalar_rgb`` (about 3x slower) is used with a warning when no usable LLVM is found.

@@ -147,11 +147,7 @@ BLACK_RELATIVE = 1e-4
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 #: A cluster is patterned when more than this share of its estimated area is in patterned triangles:
 #: a shadow edge or a sun patch makes a few triangles vary (lighting, not a pattern), and a pattern
-#: at the triangles' scale leaves uniform the triangles inside one of its parts. Measured shares
-#: (noise removed, patterned_threshold 0.35): the committed sample 0.00, 0.02, 0.00 (red wall, blue
-#: wall, box); the quick sample with a striped red wall (tests/test_patterned.py) 0.35, 0.13, 0.09
-#: at 80 x 60 pixels and 0.50, 0.08, 0.00 at 160 x 120 (with the noise included the uniform blue
-#: wall had 82 % of its triangles above the threshold).
+#: at the triangles' scale leaves uniform the triangles inside one of its parts.
 PATTERNED_CLUSTER_SHARE = 0.25
 #: The faceVarying texture coordinates of the diffuse maps (the materials layer's own: a user ``st``
 #: stays as authored) and the shaders that read them.

@@ -14,7 +14,7 @@ illumination, two ways to render them:
 A lighting is named after its source prim (names must be unique). The relight stage authors, on the
 default prim, the VariantSet ``lighting`` with one variant per lighting. Everything that varies per
 lighting is authored *inside* the variants only, because a local opinion (even in a weaker layer)
-beats a variant opinion (NOTES.md):
+beats a variant opinion (USD's strength ordering: local before variants):
 
 * ``/<default>/RelightLighting`` (Scope, RelightLightingAPI): ``relight:lighting:kind`` and
   ``relight:lighting:source``;
