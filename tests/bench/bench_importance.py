@@ -265,6 +265,7 @@ def main() -> None:
     import usdrelight  # noqa: F401  (schemas)
     from usdrelight.geometry.scene_mesh import SceneMesh
     from usdrelight.render import bridge
+    from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant
     from usdrelight.samplegen.scoring import load_truth
     from usdrelight.stages.materials import _estimated_triangles

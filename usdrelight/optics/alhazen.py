@@ -5,8 +5,8 @@ given the camera centre C, the sphere (centre S, radius R) and a scene point p, 
 on the sphere where the ray from C reflects towards p; its projection is p's pixel in the probe
 photograph. Vectorized over millions of points; numpy only.
 
-Derivation (the complex form of /work/shared/NOTES.md, checked numerically here)
--------------------------------------------------------------------------------
+Derivation (the complex form, checked numerically here)
+-------------------------------------------------------
 C, S and p span a plane that contains the reflection point and the normal (the law of reflection
 keeps the incoming ray, the outgoing ray and the normal coplanar). In that plane take S as the
 origin, R as the unit and C on the positive real axis:
@@ -119,13 +119,11 @@ BISECTION_STEPS = 60
 #: Points processed per block (bounds the temporaries: about 4 MB of workspace per block).
 CHUNK_SIZE = 1 << 14
 #: Block of solve_plane_cosines, which the radiance pipeline calls from several threads at once:
-#: larger blocks mean fewer numpy calls, hence fewer round trips through the GIL (measured on 2
-#: cores: 2048 x 1024 registration ~5-8 % faster than with CHUNK_SIZE; alone, both sizes are equal).
+#: larger blocks mean fewer numpy calls, hence fewer round trips through the GIL.
 PLANE_COSINES_CHUNK_SIZE = 1 << 15
 #: Default solver: bracketed Halley steps on the half-angle quartic G(t), then one Newton step
 #: whose size must be at most HALLEY_STEP_TOLERANCE (in t = tan(θ/2)) to accept the point
-#: without the fallback (Halley converges cubically: 3 steps reach machine precision from tan(δ/4)
-#: away from grazing, measured in tests/bench/bench_alhazen.py).
+#: without the fallback (Halley converges cubically, so a few steps suffice away from grazing).
 HALLEY_ITERATIONS = 3
 HALLEY_STEP_TOLERANCE = 1e-12
 #: Of those HALLEY_ITERATIONS, the number run on every point of a block before a first Newton
@@ -139,9 +137,7 @@ HALLEY_CERTIFIED_ITERATIONS = 2
 #: the cost of every numpy pass (and sqrt's by 3x). The certificate and the verification are then
 #: accepted at float32's scale: a last Newton step of at most SINGLE_STEP_TOLERANCE in t, and a
 #: miss of at most SINGLE_MISS_TOLERANCE·|p − S| (float32 rounding of the residual is ~1e-6 of
-#: that scale). Measured against the float64 solve on random configurations (ρ, c from 1.01 to
-#: 200): θ within 1.7e-7 rad (6e-7 with ρ, c < 3), a true miss of at most 3.5e-7·|p − S| (1.7e-6);
-#: for the sample probe (R = 5 cm, sphere ~400 px across at 1024²) that is below 1e-4 px.
+#: that scale), far below a probe pixel.
 #: Validity decisions are the float64 ones: the visibility test runs in float64, and every point
 #: the float32 iteration does not certify or verify goes to the float64 quartic path.
 SINGLE_STEP_TOLERANCE = 1e-5
@@ -251,7 +247,7 @@ def _outer_side(theta: np.ndarray, c: np.ndarray, rho: np.ndarray, delta: np.nda
 
 
 def _select_root(roots: np.ndarray, theta_low: np.ndarray, theta_high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The root of (Q) on the unit circle with θ in [θ_lo, θ_hi] (NOTES.md's selection rule).
+    """The root of (Q) on the unit circle with θ in [θ_lo, θ_hi].
 
     roots : (m, 4) complex; theta_low, theta_high : (m,)
     returns : theta (m,) (NaN where none qualifies), found (m,) bool
