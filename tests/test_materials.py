@@ -10,9 +10,10 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from usdrelight.samplegen import scoring
-from usdrelight.stages.materials import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
-                                        cluster_status, coherent_albedo, coherence_weights, explained_estimates,
-                                        illumination_cluster_weights, rendered_albedo, weighted_median)
+from usdrelight.geometry.coherence import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
+                                          coherent_albedo, coherence_weights, explained_estimates,
+                                          illumination_cluster_weights, weighted_median)
+from usdrelight.stages.materials import cluster_status, rendered_albedo
 from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
@@ -129,7 +130,7 @@ def test_coherent_estimate_is_the_weighted_mean_without_outliers():
 
 
 def test_a_views_guessed_light_is_one_guess_its_many_triangles_do_not_outvote_a_few_well_lit_ones():
-    """Illumination-cluster weights (materials.illumination_cluster_weights): with no guessed light
+    """Illumination-cluster weights (coherence.illumination_cluster_weights): with no guessed light
     they are the paper's 1/d weights unchanged; with a view whose light was 40 % guessed, its 100
     triangles weigh together what one triangle of it would alone with its error shared, W =
     mean(1/d) / (1/n + (x/x₀)²), and 5 triangles of a view with 1 % guessed light outweigh them."""

@@ -18,7 +18,7 @@ rendered refinement, ~2 min per run on 2 cores), and prints per cluster the true
 
 Measured on the committed sample (max |error| over R, G, B; 2026-12-13, ``--iterations 0 3``,
 307 s; ``distance`` = 1/d times the extrapolated-sky factor 1 / (1 + (x/0.1)²) of
-materials._weights, each view's triangles weighing together by materials.illumination_cluster_weights;
+coherence.distance_weights, each view's triangles weighing together by coherence.illumination_cluster_weights;
 the back-projection leaving out the pixels at every surface edge):
 
     iterations  cluster      equal    distance   distance+variance
@@ -42,7 +42,7 @@ rendered iterations; blue / red / box), measured before those changes:
     seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0059 / 0.0018 / 0.0276   ((1 − x)²: 0.0143 / 0.0024 / 0.0269)
 
 and, with ``distance`` as it is now, seed 5 0.0072 / 0.0028 / 0.0024 and seed 11 0.0031 / 0.0097 /
-0.0125 (the table of materials.illumination_cluster_weights).
+0.0125 (the table of coherence.illumination_cluster_weights).
 
 So equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
 measure well), and 1/d stays the default; it is now better than equal weights on the sample too
