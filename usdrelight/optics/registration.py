@@ -50,6 +50,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from usdrelight.errors import CalibrationError
 from usdrelight.optics.alhazen import scene_points_to_pixels, solve_reflection_points
@@ -238,7 +239,8 @@ def _probe_rays(image_points, intrinsics, cone_axis, camera_distance, sphere_rad
 
 
 def _project_to_rotation(matrices: np.ndarray) -> np.ndarray:
-    """Nearest rotations (k, 3, 3) of (k, 3, 3) matrices (SVD, det fixed to +1)."""
+    """Nearest rotations (k, 3, 3) of (k, 3, 3) matrices (SVD, det fixed to +1). Kept over
+    scipy's ``Rotation.from_matrix`` (same matrices to rounding): that is slower on these batches."""
     u, _, vt = np.linalg.svd(matrices)
     sign = np.sign(np.linalg.det(u @ vt))
     u = u.copy()
@@ -575,15 +577,8 @@ def ransac_registration(
 
 
 def _rotation_vectors_to_matrices(vectors: np.ndarray) -> np.ndarray:
-    """Rodrigues: (k, 3) axis-angle -> (k, 3, 3)."""
-    angle = np.linalg.norm(vectors, axis=1)
-    safe = np.where(angle > 0, angle, 1.0)
-    axis = vectors / safe[:, None]
-    skew = np.zeros((vectors.shape[0], 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    skew = skew - np.swapaxes(skew, 1, 2)
-    sin, cos = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) + sin * skew + (1 - cos) * skew @ skew
+    """Rodrigues: (k, 3) axis-angle (rad) -> (k, 3, 3) rotation matrices (scipy Rotation)."""
+    return Rotation.from_rotvec(vectors).as_matrix()
 
 
 def _skew(vectors: np.ndarray) -> np.ndarray:
@@ -751,6 +746,8 @@ def refine_registration(
     f·Δα_t and f·Δa, about the outline's radius and centre errors in px: weight w says the outline
     is w times more precise than a click); without them D (a) is held at the start (hard constraint).
     Covariance of S: σ̂² (JᵀWJ)⁻¹ with σ̂² = Σ w r² / (2 n_in − parameters), mapped to world units.
+    Hand-written LM kept over scipy.optimize.least_squares: scipy's losses act per residual component,
+    not on a point's 2D error, and with robustified residuals its per-call overhead made it slower.
     returns : RefinedRegistration (residuals of all points, inf where invisible)
     """
     scene_points, image_points = _check_inputs(scene_points, image_points, sphere_radius)
@@ -908,7 +905,8 @@ def _nearest_rotations_polar(matrices: np.ndarray, iterations: int = POLAR_ITERA
     """Nearest rotations (k, 3, 3) of matrices with det > 0: the orthogonal polar factor, by scaled
     Newton iteration X ← (ζX + (ζX)⁻ᵀ)/2, ζ = |det X|^(−1/3) (quadratic convergence; the same
     result as the SVD projection of :func:`_project_to_rotation`, without a LAPACK call per matrix:
-    the cone search projects hundreds of matrices per level)."""
+    the cone search projects hundreds of matrices per level). Kept over ``Rotation.from_matrix``
+    and ``scipy.linalg.polar`` (same result to rounding): both are slower on these batches."""
     current = matrices
     for _ in range(iterations):
         first, second, third = current[..., 0, :], current[..., 1, :], current[..., 2, :]
