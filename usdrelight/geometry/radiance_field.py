@@ -507,9 +507,13 @@ def _nonnegative_solve(q: np.ndarray, c: np.ndarray, free: np.ndarray | None = N
     the normal equations): with y = Q x − c, the optimum has x ≥ 0, y ≥ 0, x · y = 0; every
     variable that breaks it swaps between the free and the zero set at once, with the single-swap
     safeguard that guarantees termination. ``free``: a starting guess of the positive variables
-    (e.g. a neighbouring problem's solution > 0); default none.
+    (e.g. a neighbouring problem's solution > 0); default none. n = 0 gives an empty solution.
+    Kept over scipy.optimize.nnls on the Cholesky factor: it stops at a slightly different active
+    set (optimality conditions met far less tightly), and lsq_linear's BVLS is much slower.
     """
     n = len(c)
+    if n == 0:
+        return np.zeros(0)
     free = np.zeros(n, dtype=bool) if free is None else np.asarray(free, dtype=bool).copy()
     x = np.zeros(n)
     best, backup = n + 1, 3
