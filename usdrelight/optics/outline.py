@@ -66,6 +66,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import gaussian_filter, map_coordinates
 
 from usdrelight.errors import CalibrationError
 from usdrelight.optics.camera import Intrinsics
@@ -374,18 +375,9 @@ def fit_ellipse_robust(
 
 
 def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian blur with edge replication (shifted-slice sums, no per-pixel loops)."""
-    radius = max(1, int(np.ceil(3.0 * sigma)))
-    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
-    taps /= taps.sum()
-    result = image
-    for axis in (0, 1):
-        padded = np.pad(result, [(radius, radius) if a == axis else (0, 0) for a in (0, 1)], mode="edge")
-        length = result.shape[axis]
-        result = sum(
-            tap * np.take(padded, np.arange(k, k + length), axis=axis) for k, tap in enumerate(taps)
-        )
-    return result
+    """(H, W) float64 Gaussian blur of σ px, kernel radius ⌈3σ⌉ px, edges replicated (scipy.ndimage)."""
+    return gaussian_filter(np.asarray(image, dtype=np.float64), sigma, mode="nearest",
+                           radius=max(1, int(np.ceil(3.0 * sigma))))
 
 
 def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -393,12 +385,9 @@ def _bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     height, width = image.shape
     u, v = x - 0.5, y - 0.5
     inside = (u >= 0) & (v >= 0) & (u <= width - 1) & (v <= height - 1)
-    u0 = np.clip(np.floor(u).astype(np.int64), 0, width - 2)
-    v0 = np.clip(np.floor(v).astype(np.int64), 0, height - 2)
-    fu, fv = np.clip(u - u0, 0, 1), np.clip(v - v0, 0, 1)
-    top = image[v0, u0] * (1 - fu) + image[v0, u0 + 1] * fu
-    bottom = image[v0 + 1, u0] * (1 - fu) + image[v0 + 1, u0 + 1] * fu
-    return np.where(inside, top * (1 - fv) + bottom * fv, np.nan)
+    samples = map_coordinates(np.asarray(image, dtype=np.float64), np.stack([np.ravel(v), np.ravel(u)]), order=1,
+                              mode="nearest", prefilter=False).reshape(np.shape(u))
+    return np.where(inside, samples, np.nan)
 
 
 def _log_luminance(image_luminance: np.ndarray) -> np.ndarray:
