@@ -123,7 +123,8 @@ def bilinear_sample(image: np.ndarray, pixels: np.ndarray, valid_mask: np.ndarra
     valid_mask : (H, W) bool or None; a sample is valid only if its four taps are valid
     returns : values (n, C) float32 (0 where invalid), valid (n,) bool
     Samples within half a pixel of the border clamp to the edge texels; samples outside the image
-    are invalid.
+    are invalid. Kept over scipy.ndimage.map_coordinates (order=1, same values to float32
+    rounding): that one is single-threaded float64 with no tap mask, and slower here.
     """
     prepared = BilinearImage(image, valid_mask)
     pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
