@@ -19,6 +19,7 @@ from functools import cached_property
 from typing import TYPE_CHECKING
 
 import numpy as np
+import trimesh.grouping
 
 from usdrelight.errors import CaptureError
 
@@ -224,23 +225,35 @@ def planes(scene: "SceneMesh") -> np.ndarray:
     return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
 
 
+def _row_labels(rows: np.ndarray) -> np.ndarray:
+    """(n,) int64 label of each row of integer ``rows`` (n, k): equal rows share one, labels are the
+    rows' lexicographic ranks (as ``np.unique(rows, axis=0, return_inverse=True)``; grouped by
+    trimesh.grouping.unique_rows, which hashes the rows instead of sorting all of them)."""
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.int64)
+    first, inverse = trimesh.grouping.unique_rows(rows)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.lexsort(rows[first].T[::-1])] = np.arange(len(first))
+    return rank[inverse]
+
+
 def welded_corners(scene: SceneMesh) -> np.ndarray:
     """(T, 3) int64 vertex id of each triangle corner, vertices welded by position (a mesh split at
     normal or uv seams still connects there)."""
     scale = max(scene.scale, 1e-12)
-    _, welded = np.unique(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64),
-                          axis=0, return_inverse=True)
+    welded = _row_labels(np.round(scene.triangle_vertices.reshape(-1, 3) / (1e-7 * scale)).astype(np.int64))
     return welded.reshape(-1, 3)
 
 
 def edge_neighbours(scene: SceneMesh) -> tuple[np.ndarray, np.ndarray]:
     """(pairs,) triangle ids ``first``, ``second`` sharing an edge in the same mesh (welded vertices:
-    backprojection.fill_unknown's neighbours, patches.estimation_patches' adjacency)."""
+    backprojection.fill_unknown's neighbours, patches.estimation_patches' adjacency). Every two
+    consecutive triangles around an edge are a pair, so a non-manifold edge (3+ triangles) still
+    connects them all (trimesh's face_adjacency keeps only edges of exactly two faces)."""
     corners = welded_corners(scene)
     edges = np.sort(np.stack([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]], axis=1), axis=2)
     keys = np.column_stack([np.repeat(scene.mesh_of_triangle, 3), edges.reshape(-1, 2)])
-    _, group = np.unique(keys, axis=0, return_inverse=True)
-    group = group.ravel()
+    group = _row_labels(keys.astype(np.int64))
     order = np.argsort(group, kind="stable")
     triangle = np.repeat(np.arange(scene.triangle_count), 3)[order]
     same = group[order][1:] == group[order][:-1]  # consecutive entries of one edge (2 on a manifold edge)
