@@ -90,7 +90,7 @@ def _calibrate(probe: ProbeData, image, parameters):
     (registration.estimate_cone_from_correspondences, then a free LM), and the outline is the
     projection of the fitted sphere. Why not from the photo's rim: a mirror sphere's rim is only a
     small brightness step (its reflectance) against what it reflects at grazing angles, and no
-    image-based detector here is sub-pixel on path-traced probes (usdrelight/optics/outline.py
+    image-based detector was sub-pixel on path-traced probes (docs/notes/rim-detector/
     says why). The photo is still checked for a sphere at the fitted place (_check_sphere_in_photo).
     """
     common = dict(seed=int(parameters["seed"]), ransac_threshold_px=float(parameters["ransac_threshold_px"]),
