@@ -521,14 +521,15 @@ def _parallel_rectangle_view_factor(a0, a1, b0, b1, c):
 
 
 def test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance():
-    """Paper 4.4 / 5.2.1 read the other way round (radiance_field.fit_unseen_sky): a black room whose
+    """Paper 4.4 / 5.2.1 read the other way round (sky_fit.fit_unseen_sky): a black room whose
     back wall (albedo 0.5) is lit only through the window by a sky of radiance 4 above the horizon
     and 1 below (the ground); the probe, hung above the window's top, saw only the ground through
     it. The wall's radiance is exact (the view factors of the window's parts above and below the
     wall point's horizon). The fitted sky must give the irradiance at other points of the
     wall within 5 %; the nearest-seen extrapolation (the sky as 1 everywhere) is far off."""
-    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, filled_distant_map,
-                                                    fit_unseen_sky, sky_visibility, subdivision_centroids)
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, filled_distant_map, sky_visibility
+    from usdrelight.geometry.sky_fit import fit_unseen_sky
+    from usdrelight.geometry.surface_observations import subdivision_centroids
 
     high, low, slope = 4.0, 1.0, 0.0  # the sky is `high` above the plane y = slope z
     scene = _window_room(back_wall_cells=(8, 6))
@@ -592,7 +593,8 @@ def test_a_closed_room_has_no_unseen_sky_to_fit():
     """A closed room (no opening: no ray leaves it, the sphere saw no distant radiance) is a normal
     capture (paper section 5.3.1): fit_unseen_sky returns a black sky and no compact source instead
     of failing on an empty problem, whatever the lit walls' radiance."""
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, fit_unseen_sky
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField
+    from usdrelight.geometry.sky_fit import fit_unseen_sky
 
     (x0, y0, z0), (x1, y1, z1) = ROOM_MIN, ROOM_MAX
     pieces = [_quad((x0, y0, z0), (x1 - x0, 0, 0), (0, y1 - y0, 0), 4, 3),
@@ -617,7 +619,7 @@ def test_a_closed_room_has_no_unseen_sky_to_fit():
 
 
 def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
-    """radiance_field.fit_unseen_sky's compact source: the window room lit through its window by a
+    """sky_fit.fit_unseen_sky's compact source: the window room lit through its window by a
     sun (a distant point source, E⊥ = 20) 12° up, which the probe above the window never saw, and a
     dim sky (0.5 above the horizon, 1 below). The back wall's triangle radiances are exact (the
     sun's lit share of each triangle by an analytic window test on a 24² quadrature, the sky by
@@ -627,8 +629,9 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     blurred one, and the unlit triangles around it (lit by the dim sky only) weigh that
     over-prediction relative to their own small irradiance (measured: the lit squares 99.6 % too
     dark)."""
-    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, fit_unseen_sky,
-                                                    sky_visibility, subdivision_centroids)
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, sky_visibility
+    from usdrelight.geometry.sky_fit import fit_unseen_sky
+    from usdrelight.geometry.surface_observations import subdivision_centroids
 
     high, low, sun_irradiance = 0.5, 1.0, 20.0
     sun = np.array([0.25, 0.21, 1.0])
@@ -718,13 +721,13 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
 ])
 def test_a_compact_source_is_kept_on_the_evidence_of_the_fits_measured(case, cv_ratio, rms_before, rms_after, carried,
                                                                          kept):
-    """radiance_field.keep_compact_source on the figures its fits measured (quarter-triangle
+    """sky_fit.keep_compact_source on the figures its fits measured (quarter-triangle
     patches, view-first atlas; the window room's is the fit of
     test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance). The
     seed-5 forest sun (found 0.85° off; its box rendered +14 % without it) is kept only because it
     carries most of the light of the patches it lights: by the held-out error and the residual
     alone it would be lost."""
-    from usdrelight.geometry.radiance_field import keep_compact_source
+    from usdrelight.geometry.sky_fit import keep_compact_source
 
     assert keep_compact_source(cv_ratio, rms_before, rms_after, carried) is kept, case
     if case.startswith("seed 5"):
@@ -732,12 +735,12 @@ def test_a_compact_source_is_kept_on_the_evidence_of_the_fits_measured(case, cv_
 
 
 def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
-    """radiance_field.surface_observations: a triangle is offered to the sky fit as the patches of
+    """surface_observations.surface_observations: a triangle is offered to the sky fit as the patches of
     its 2-fold subdivision, each observed where its look-ups were measured (90 %). A triangle whose
     atlas knows only its quarter at corner 1 (radiance 2; the rest unknown) gives that quarter, with
     its radiance and its quadrature points inside it; as a whole it gives nothing."""
-    from usdrelight.geometry.radiance_field import (Atlas, subdivision_centroids, subdivision_triangles,
-                                                    surface_observations)
+    from usdrelight.geometry.radiance_field import Atlas
+    from usdrelight.geometry.surface_observations import subdivision_centroids, subdivision_triangles, surface_observations
 
     cells = subdivision_triangles(3)
     np.testing.assert_allclose(cells.mean(axis=1), subdivision_centroids(3))  # one order for both
@@ -760,12 +763,13 @@ def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
 
 
 def test_a_scans_small_triangles_are_observed_by_the_sky_fit_patch_by_patch():
-    """radiance_field.surface_observations with ``units``: the same right triangle as above split
+    """surface_observations.surface_observations with ``units``: the same right triangle as above split
     into 64 (samplegen.tessellation, 4^3), its triangles grouped into the four quarters of its first
     split. Only the quarter at corner 1 lies where the atlas knows the radiance (2): it is the one
     observation, with that radiance, its points inside it, its triangle one of its own; which
     patches are observed does not depend on the points' density (the sky-source quadrature)."""
-    from usdrelight.geometry.radiance_field import Atlas, surface_observations
+    from usdrelight.geometry.radiance_field import Atlas
+    from usdrelight.geometry.surface_observations import surface_observations
     from usdrelight.samplegen.tessellation import subdivide
 
     corners = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -793,14 +797,14 @@ def test_a_scans_small_triangles_are_observed_by_the_sky_fit_patch_by_patch():
 
 
 def test_an_unmeasured_face_reads_the_light_of_its_own_side():
-    """radiance_field.unmeasured_radiance and SidedAtlas: a 1 m square (two triangles, normal +z) alone
+    """surface_observations.unmeasured_radiance and SidedAtlas: a 1 m square (two triangles, normal +z) alone
     under a uniform sky of radiance 1 and a sun of E⊥ = 2 at 60° from its normal. A diffuse face of
     albedo 0.5 has radiance ρ (π + E⊥ cos 60°) / π on the sun's side and ρ on the other (rendering
     equation, nothing occludes either hemisphere). Its first triangle was measured (radiance 7) and
     keeps that from both sides; the second, unmeasured, reads the side the looking point is on
     instead of the fill (radiance 9)."""
-    from usdrelight.geometry.radiance_field import (Atlas, DistantRadiance, RadianceField, SidedAtlas,
-                                                    unmeasured_radiance)
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
+    from usdrelight.geometry.surface_observations import unmeasured_radiance
 
     scene = SceneMesh.from_arrays([("/Square", _quad((-0.5, -0.5, 0.0), (1, 0, 0), (0, 1, 0)).reshape(-1, 3),
                                     np.arange(6).reshape(-1, 3))])

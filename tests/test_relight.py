@@ -315,7 +315,7 @@ def test_lightings_need_unique_names(tmp_path):
 
 
 def test_an_unseen_sun_renders_as_a_directional_light_of_its_irradiance():
-    """radiance_field.SkyFit's compact source goes to Mitsuba as bridge.directional_light (direction
+    """sky_fit.SkyFit's compact source goes to Mitsuba as bridge.directional_light (direction
     towards the sun, irradiance E⊥ on a plane facing it): a Lambertian plane of albedo ρ tilted
     by θ from the sun must reflect L = ρ E⊥ cos θ / π (the sign of the direction decides between
     that and black)."""

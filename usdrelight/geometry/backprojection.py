@@ -37,7 +37,7 @@ its triangle's known texels (:func:`fill_unknown`), so the surface keeps its cov
 strip along every window would darken the irradiance that eq. 2 divides by). Those texels stay
 unknown, not read from the clean pixels of their own surface a pixel or two in: the triangles along
 the edges are then measured over less than 90 % of their surface and leave the relight stage's sky
-fit (radiance_field.OBSERVATION_MIN_MEASURED), which is better without them.
+fit (surface_observations.OBSERVATION_MIN_MEASURED), which is better without them.
 
 Texel size: a probe pixel seen from S subtends about (2 / r_px) rad on average over the sphere
 (the disc of radius r_px pixels maps to ~4π sr: dω ≈ 4π / (π r_px²) = 4 / r_px² per pixel). A

@@ -62,7 +62,7 @@ def distance_weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarr
     comes from sky directions its probe did not see (extrapolated, nearest-seen): the estimate is
     only as good as the light it was computed from. An inverse-variance weight: the estimate's
     relative error variance is σ² + (x_t σ_sky)², and the extrapolated sky is far less certain than
-    the rest (radiance_field.SkyFit.residual_nearest says how far off), so x₀ = σ /
+    the rest (sky_fit.SkyFit.residual_nearest says how far off), so x₀ = σ /
     σ_sky = :data:`EXTRAPOLATED_SHARE_SCALE`.
     """
     inverse_distance = 1.0 / np.maximum(np.nan_to_num(distance, nan=np.inf), 1e-6)

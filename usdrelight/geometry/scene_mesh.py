@@ -216,7 +216,7 @@ PLANE_OFFSET_STEP = 1e-4
 def planes(scene: "SceneMesh") -> np.ndarray:
     """(T,) int: the plane of each triangle, numbered over the scene; two triangles share one when
     they belong to the same mesh and are coplanar (quantised normals and offsets agree), e.g. the
-    cross-validation groups of radiance_field.fit_unseen_sky, the corners backprojection.fill_unknown
+    cross-validation groups of sky_fit.fit_unseen_sky, the corners backprojection.fill_unknown
     interpolates between."""
     normals = scene.face_normals
     offsets = np.einsum("ij,ij->i", normals, scene.centroids) / max(scene.scale, 1e-12)

@@ -764,7 +764,7 @@ def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill
         distant (geometry_field.filled_distant_map): a surface sees the sky through a window in
         other directions than the sphere does (parallax); scene geometry still occludes them.
     radiance : (H, W, 3) a lat-long map (stage axes, the probe's convention) to use as it is, e.g.
-        radiance_field.fit_unseen_sky's (``fill_unseen`` is then ignored)
+        sky_fit.fit_unseen_sky's (``fill_unseen`` is then ignored)
     """
     stage = as_stage(stage)
     if radiance is None:
@@ -810,7 +810,7 @@ def build_scene(stage, *, camera, width: int, height: int, spp: int = 16, lights
     light_roots : with "usdlux", only the UsdLux lights (and MeshLightAPI meshes) under these prim
         paths shine (a lighting rig); None: all of them
     environment : with a probe, (H, W, 3) lat-long distant radiance to use instead of the probe's own
-        (e.g. radiance_field.fit_unseen_sky's); ``fill_unseen_sky`` is then ignored
+        (e.g. sky_fit.fit_unseen_sky's); ``fill_unseen_sky`` is then ignored
     """
     stage = as_stage(stage)
     build = _Build(stage, "usdlux" if lights == "usdlux" else str(lights), albedo=dict(albedo or {}),

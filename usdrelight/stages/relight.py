@@ -100,7 +100,7 @@ def run(context: StageContext) -> StageReport:
             renders[lighting.name].append(entry)
         report.figures[lighting.name] = {"kind": lighting.kind, "source": lighting.source,
                                          "renders": [_figures(entry) for entry in renders[lighting.name]]}
-        if sky is not None and sky.source_direction is not None:  # the fitted sun (radiance_field.fit_unseen_sky)
+        if sky is not None and sky.source_direction is not None:  # the fitted sun (sky_fit.fit_unseen_sky)
             report.figures[lighting.name]["unseen_sun"] = {"direction": sky.source_direction.tolist(),
                                                            "irradiance": sky.source_irradiance.tolist()}
         rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
@@ -120,10 +120,10 @@ UNMEASURED_PASSES = 1
 
 
 def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
-    """``radiance_field.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
-    the estimated surfaces it saw lit (radiance_field.fit_unseen_sky; paper sections 4.4, 5.2.1).
+    """``sky_fit.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
+    the estimated surfaces it saw lit (sky_fit.fit_unseen_sky; paper sections 4.4, 5.2.1).
 
-    Observations: the patches of estimated triangles (quarters, radiance_field.OBSERVATION_PATCHES;
+    Observations: the patches of estimated triangles (quarters, surface_observations.OBSERVATION_PATCHES;
     on a scan the materials stage's estimation patches, whatever their triangles: per surface area)
     whose radiance the lighting's atlas measured, their albedo as rendered (the materials stage's
     coherent estimate). For a capture probe (``relight:usage = estimate``) that is its input view's
@@ -138,13 +138,14 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     (:data:`UNMEASURED_PASSES` refits).
     """
     from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
-    from usdrelight.images.color import REC709_LUMINANCE
-    from usdrelight.geometry.radiance_field import (OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
-                                                    SKY_SOURCE_SUBDIVISION, Atlas,
-                                                    DistantRadiance, RadianceField, SidedAtlas, fit_unseen_sky,
-                                                    subdivision_centroids, surface_observations, unmeasured_radiance)
+    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
     from usdrelight.geometry.raycast import RayCaster
     from usdrelight.geometry.scene_mesh import SceneMesh, planes
+    from usdrelight.geometry.sky_fit import SKY_SOURCE_SUBDIVISION, fit_unseen_sky
+    from usdrelight.geometry.surface_observations import (OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
+                                                          subdivision_centroids, surface_observations,
+                                                          unmeasured_radiance)
+    from usdrelight.images.color import REC709_LUMINANCE
     from usdrelight.usd.capture import read_capture, world_pose
 
     capture = read_capture(stage)
@@ -184,7 +185,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
         viewpoint[mostly_view] = view.camera.camera_center
     observations = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed, units=units)
     # the same patches (same seed, same look-ups) on a denser quadrature, for the compact source's
-    # sharp window patch (radiance_field.SKY_SOURCE_SUBDIVISION)
+    # sharp window patch (sky_fit.SKY_SOURCE_SUBDIVISION)
     dense = surface_observations(scene, measured_only, estimated, viewpoint, seed=seed,
                                  subdivision=SKY_SOURCE_SUBDIVISION, units=units)
     if not np.array_equal(dense.triangle, observations.triangle):  # the groups must be the same patches
@@ -205,7 +206,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     # The estimated surfaces' texels nothing measured hold the radiance stage's fill, which copies
     # measured neighbours, wrong on a face turned away from every camera. They are given the
     # radiance the renderer will give them instead -- ρ Ē / π under this fit, on the side they are
-    # seen from -- and the sky is fitted again (radiance_field.unmeasured_radiance, SidedAtlas).
+    # seen from -- and the sky is fitted again (surface_observations.unmeasured_radiance, SidedAtlas).
     measured_texels = measured.source != SOURCE_UNKNOWN
     unmeasured = estimated[estimated_share(measured_texels) < 1.0]
     surfaces = atlas
