@@ -176,8 +176,38 @@ def _source_columns(caster: RayCaster, points: np.ndarray, normals: np.ndarray, 
     return columns
 
 
-def _compact_source_search(caster, distant, points, normals, group, rows, per_patch, scale, point_index, pixel_index,
-                           weight, seen_fraction, fine_width, a_all, target_y, joint_system, quadrature=None):
+@dataclass(frozen=True)
+class _FitRows:
+    """The unseen-sky fit's rows and their visibility pairs, as :func:`_compact_source_search` reads them.
+
+    caster : the scene's RayCaster; distant : the seen DistantRadiance
+    points, normals : (m, 3) the observations' quadrature points and normals; group : (m,) their patch
+    rows : (r,) the patches that are rows of the fit; per_patch : (patches,) points per patch;
+        scale : (r,) each row's scale (its target's magnitude)
+    point_index, pixel_index, weight : (pairs,) the open-sky pairs (radiance_field.sky_visibility):
+        quadrature point, pixel of the integration grid (``fine_width`` wide), weight cos θ Ω
+    seen_fraction : (fine pixels,) the share of each integration pixel the sphere saw
+    design : (r, n) the grid's columns; target : (r,) the luminance target
+    """
+
+    caster: RayCaster
+    distant: object
+    points: np.ndarray
+    normals: np.ndarray
+    group: np.ndarray
+    rows: np.ndarray
+    per_patch: np.ndarray
+    scale: np.ndarray
+    point_index: np.ndarray
+    pixel_index: np.ndarray
+    weight: np.ndarray
+    seen_fraction: np.ndarray
+    fine_width: int
+    design: np.ndarray
+    target: np.ndarray
+
+
+def _compact_source_search(fit_rows: _FitRows, joint_system, quadrature=None):
     """The direction d of a compact source (a sun) among the unseen distant directions, and its
     column of the fit: a_g(d) = mean_x∈g max(0, n_x·d) V(x, d) / scale_g (its irradiance E⊥ on a plane
     facing it is the unknown; irradiance at x is E⊥ max(0, n·d) V(x, d)).
@@ -195,6 +225,12 @@ def _compact_source_search(caster, distant, points, normals, group, rows, per_pa
     returns : (direction (3,), column (rows,), lit share of each row's points (rows,)) or None when no
         unseen direction reaches an observation
     """
+    caster, distant, points, normals, group = (fit_rows.caster, fit_rows.distant, fit_rows.points,
+                                               fit_rows.normals, fit_rows.group)
+    rows, per_patch, scale = fit_rows.rows, fit_rows.per_patch, fit_rows.scale
+    point_index, pixel_index, weight = fit_rows.point_index, fit_rows.pixel_index, fit_rows.weight
+    seen_fraction, fine_width = fit_rows.seen_fraction, fit_rows.fine_width
+    a_all, target_y = fit_rows.design, fit_rows.target
     fine_height = fine_width // 2
     n_active = a_all.shape[1]
     row_of_patch = np.full(len(per_patch), -1)
@@ -503,10 +539,10 @@ def fit_unseen_sky(field: RadianceField, points: np.ndarray, normals: np.ndarray
             # a compact source (the sun) the grid smears: its direction by a coarse-to-fine search,
             # kept where the held-out planes are predicted better, or no worse and the residual drops
             # enough or the source carries most of the light of the patches it lights
+            fit_rows = _FitRows(field.caster, distant, points, normals, group, rows, per_patch, scale, point_index,
+                                pixel_index, weight, seen_fraction, fine_width, a_all, target_y)
             search = _compact_source_search(
-                field.caster, distant, points, normals, group, rows, per_patch, scale, point_index, pixel_index,
-                weight, seen_fraction, fine_width, a_all, target_y, lambda column: system(
-                    a_all, target_y, chosen, column, anchor_y), source_quadrature)
+                fit_rows, lambda column: system(a_all, target_y, chosen, column, anchor_y), source_quadrature)
             if search is not None:
                 direction, column, lit_share = search
                 with_source = [cross_validation(weights, column) for weights in candidates]
