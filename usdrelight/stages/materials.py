@@ -75,7 +75,7 @@ faceVarying ``primvars:relight:albedoSt`` authored on its meshes (a user ``st`` 
 coherent value stays as the input's value (the fallback of renderers without textures).
 
 **The refined topology is authored over the mesh's own** in this stage's layer, so muting
-materials.usda shows the mesh as modelled (see :func:`_author_refined_mesh`): ``points`` (the
+materials.usda shows the mesh as modelled (see usd/refined_mesh.author_refined_mesh): ``points`` (the
 authored ones first, unchanged, then the new edge midpoints), ``faceVertexCounts`` (all 3) and
 ``faceVertexIndices``; primvars, ``normals``, ``velocities`` and GeomSubsets carried over (uniform
 data exactly through the parent face, vertex and faceVarying data interpolated); and
@@ -116,8 +116,8 @@ from usdrelight.images.io import read_image
 from usdrelight.optics.camera import pixel_rays_world, project_points
 from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
-from usdrelight.usd import radiance_outputs, radiance_variants, tokens
-from usdrelight.usd.capture import InputView, MeshData, ProbeData, read_calibration, read_capture, triangle_corner_indices
+from usdrelight.usd import radiance_outputs, radiance_variants, refined_mesh, tokens
+from usdrelight.usd.capture import InputView, ProbeData, read_calibration, read_capture, triangle_corner_indices
 
 NAME = "materials"
 LAYER = "materials.usda"
@@ -833,11 +833,6 @@ def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray) -> 
 # refinement of the estimated surfaces (5.1), authored over their topology
 # ------------------------------------------------------------------------------------------------
 
-#: Applied to every mesh whose topology the materials stage refined (names in usd/tokens.py).
-REFINED_MESH_API = tokens.REFINED_MESH_API
-PARENT_FACE_PRIMVAR = tokens.PARENT_FACE_PRIMVAR
-PARENT_TRIANGLE_PRIMVAR = tokens.PARENT_TRIANGLE_PRIMVAR
-PARENT_BARYCENTRIC_PRIMVAR = tokens.PARENT_BARYCENTRIC_PRIMVAR
 #: Most refinement levels accepted (each level can cut a triangle into 4).
 MAX_REFINE_DEPTH = 8
 #: A refined mesh read back must match the refinement to this fraction of the scene's size (the
@@ -957,7 +952,7 @@ def _refine(context: StageContext, scene: SceneMesh, caster: RayCaster, estimate
             parents.append(np.arange(start, end, dtype=np.int64))
             barycentrics.append(lineage.corner_barycentric[start:end])
             continue
-        _author_refined_mesh(context, context.stage.GetPrimAtPath(mesh.path), mesh, refinement)
+        refined_mesh.author_refined_mesh(context.stage.GetPrimAtPath(mesh.path), mesh, refinement)
         parents.append(start + refinement.parent)
         barycentrics.append(refinement.corner_barycentric)
         summary[mesh.path] = _refinement_summary(refinement, max_area, max_variation, min_pixels, depth)
@@ -991,163 +986,6 @@ def _animated(prim: Usd.Prim) -> bool:
     mesh = UsdGeom.Mesh(prim)
     return any(attribute.GetNumTimeSamples() > 0 for attribute in
                (mesh.GetPointsAttr(), mesh.GetFaceVertexCountsAttr(), mesh.GetFaceVertexIndicesAttr()))
-
-
-def _author_refined_mesh(context: StageContext, prim: Usd.Prim, mesh: MeshData, refinement: Refinement) -> None:
-    """Override the mesh's topology with the refinement, in this stage's layer (the edit target).
-
-    * ``points`` = the authored points, then the new ones (each interpolates the points of its
-      parent triangle: an edge midpoint); ``faceVertexCounts`` all 3; ``faceVertexIndices`` the
-      refined triangles, in the mesh's ``orientation`` (so the fan triangulation of the composed
-      mesh is the refinement, triangle for triangle, in the order of their parents);
-    * primvars (and ``normals``, ``velocities``, ``accelerations``): constant unchanged; uniform
-      expanded through the parent face (exact: indexed ones get new indices over the same values);
-      vertex / varying / faceVarying interpolated with the barycentric origin (normals
-      renormalised; integers, booleans and tokens take the nearest corner's value) and authored
-      flattened (their indices blocked); time samples are not carried (the default value is);
-    * GeomSubsets: face subsets get the refined faces of their faces; point subsets keep their
-      points plus the new points between them; ``holeIndices`` likewise;
-    * the lineage: RelightRefinedMeshAPI with ``primvars:relight:parentFace`` (the authored face),
-      ``primvars:relight:parentTriangle`` (the source fan triangle: the radiance proxies' index)
-      and ``primvars:relight:parentBarycentric`` (faceVarying: at each corner of a refined face, in
-      its authored order, the weights of the source triangle's corners in the order of the radiance
-      proxy's triangle -- the fan triangle re-wound right-handed, as capture.py reads it).
-    """
-    geom = UsdGeom.Mesh(prim)
-    counts = np.asarray(geom.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
-    # the refinement works on right-handed triangles (capture.py re-winds left-handed meshes); the
-    # authored faces, face-varying data and lineage follow the mesh's own orientation
-    left_handed = geom.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded
-    # the corners (face-vertex indices) of each source triangle, as capture.py triangulates
-    corners = triangle_corner_indices(geom)
-    winding = [0, 2, 1] if left_handed else [0, 1, 2]  # authored corner order <-> right-handed (an involution)
-    carry = _Carry(refinement, mesh.triangle_faces[refinement.parent], corners, winding, len(counts))
-
-    points = np.asarray(geom.GetPointsAttr().Get(), dtype=np.float64)
-    geom.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(refinement.interpolate_vertex(points).astype(np.float32)))
-    geom.GetFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(np.full(refinement.face_count, 3, dtype=np.int32)))
-    geom.GetFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(
-        np.ascontiguousarray(refinement.triangles[:, winding], dtype=np.int32).ravel()))
-
-    for primvar in UsdGeom.PrimvarsAPI(prim).GetPrimvarsWithAuthoredValues():
-        _carry_primvar(context, primvar, carry)
-    for attribute, interpolation in ((geom.GetNormalsAttr(), geom.GetNormalsInterpolation()),
-                                     (geom.GetVelocitiesAttr(), UsdGeom.Tokens.vertex),
-                                     (geom.GetAccelerationsAttr(), UsdGeom.Tokens.vertex)):
-        if attribute.HasAuthoredValue() and interpolation != UsdGeom.Tokens.constant:
-            values = carry.values(np.asarray(attribute.Get()), interpolation, 1, attribute.GetName() == "normals")
-            if values is None:
-                context.logger.warning("materials: %s.%s does not match the topology: not carried over",
-                                       prim.GetPath(), attribute.GetName())
-            else:
-                attribute.Set(_vt_like(attribute.Get(), values))
-    holes = geom.GetHoleIndicesAttr()
-    if holes.HasAuthoredValue() and len(holes.Get()):
-        holes.Set(Vt.IntArray.FromNumpy(carry.faces(np.asarray(holes.Get())).astype(np.int32)))
-    if geom.GetCreaseIndicesAttr().HasAuthoredValue() or geom.GetCornerIndicesAttr().HasAuthoredValue():
-        context.logger.warning("materials: %s: subdivision creases and corners refer to the source cage's edges and "
-                               "vertices: kept as authored", prim.GetPath())
-    for subset in UsdGeom.Subset.GetAllGeomSubsets(geom):
-        element = subset.GetElementTypeAttr().Get()
-        indices = np.asarray(subset.GetIndicesAttr().Get() or [], dtype=np.int64)
-        if element == UsdGeom.Tokens.face:
-            subset.GetIndicesAttr().Set(Vt.IntArray.FromNumpy(carry.faces(indices).astype(np.int32)))
-        elif element == UsdGeom.Tokens.point:
-            subset.GetIndicesAttr().Set(Vt.IntArray.FromNumpy(carry.points(indices, len(points)).astype(np.int32)))
-        else:
-            context.logger.warning("materials: GeomSubset %s has elementType '%s': not remapped to the refined "
-                                   "topology", subset.GetPath(), element)
-
-    prim.ApplyAPI(REFINED_MESH_API)
-    primvars = UsdGeom.PrimvarsAPI(prim)
-    primvars.CreatePrimvar(PARENT_FACE_PRIMVAR, Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
-        Vt.IntArray.FromNumpy(carry.parent_face.astype(np.int32)))
-    primvars.CreatePrimvar(PARENT_TRIANGLE_PRIMVAR, Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
-        Vt.IntArray.FromNumpy(refinement.parent.astype(np.int32)))
-    primvars.CreatePrimvar(PARENT_BARYCENTRIC_PRIMVAR, Sdf.ValueTypeNames.Float3Array, UsdGeom.Tokens.faceVarying).Set(
-        Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(refinement.corner_barycentric[:, winding], dtype=np.float32)
-                                .reshape(-1, 3)))
-
-
-@dataclass
-class _Carry:
-    """How per-face, per-point and per-corner data of a source mesh maps onto its refinement."""
-
-    refinement: Refinement
-    parent_face: np.ndarray  # (F',) int64 authored source face of each refined face
-    corners: np.ndarray  # (n, 3) int64 face-vertex index of each source triangle's corners (right-handed)
-    winding: list  # authored corner order of a refined face
-    face_count: int  # authored source faces
-
-    def values(self, values: np.ndarray, interpolation: str, element_size: int = 1,
-               normalize: bool = False) -> np.ndarray | None:
-        """Data of one interpolation on the source -> on the refinement (None: sizes do not match)."""
-        refinement = self.refinement
-        size = {UsdGeom.Tokens.uniform: self.face_count, UsdGeom.Tokens.vertex: refinement.input_vertex_count,
-                UsdGeom.Tokens.varying: refinement.input_vertex_count,
-                UsdGeom.Tokens.faceVarying: int(self.corners.max()) + 1 if self.corners.size else 0}.get(interpolation)
-        if size is None or len(values) != size * element_size:
-            return None
-        rows = values.reshape(size, -1)
-        nearest = not np.issubdtype(rows.dtype, np.floating)
-        if interpolation == UsdGeom.Tokens.uniform:
-            carried = rows[self.parent_face]
-        elif interpolation == UsdGeom.Tokens.faceVarying:
-            carried = refinement.interpolate_corners(rows[self.corners], nearest)[:, self.winding]
-            carried = carried.reshape(-1, rows.shape[1])
-        else:
-            carried = refinement.interpolate_vertex(rows, nearest)
-        carried = carried.reshape((-1,) + values.shape[1:])
-        if normalize and not nearest:
-            length = np.linalg.norm(carried, axis=-1, keepdims=True)
-            carried = np.where(length > 0, carried / np.maximum(length, 1e-30), carried)
-        return carried
-
-    def faces(self, source_faces: np.ndarray) -> np.ndarray:
-        """Refined faces of a set of source faces (sorted)."""
-        return np.flatnonzero(np.isin(self.parent_face, source_faces))
-
-    def points(self, source_points: np.ndarray, point_count: int) -> np.ndarray:
-        """Refined points of a set of source points: themselves and the new points whose every
-        source (non-zero weight) is in the set."""
-        member = np.zeros(point_count, dtype=bool)
-        member[source_points[(source_points >= 0) & (source_points < point_count)]] = True
-        inside = member[self.refinement.vertex_sources] | (self.refinement.vertex_weights == 0)
-        return np.flatnonzero(inside.all(axis=1))
-
-
-def _carry_primvar(context: StageContext, primvar: UsdGeom.Primvar, carry: _Carry) -> None:
-    interpolation = primvar.GetInterpolation()
-    if interpolation == UsdGeom.Tokens.constant:
-        return
-    where = f"{primvar.GetAttr().GetPath()}"
-    if primvar.GetAttr().GetNumTimeSamples() > 0:
-        context.logger.warning("materials: %s is time-sampled: its default value is carried over to the refined "
-                               "topology", where)
-    if interpolation == UsdGeom.Tokens.uniform and primvar.IsIndexed():
-        indices = carry.values(np.asarray(primvar.GetIndices()), interpolation, primvar.GetElementSize())
-        if indices is not None:
-            primvar.SetIndices(Vt.IntArray.FromNumpy(np.ascontiguousarray(indices, dtype=np.int32)))
-            return
-    else:
-        template = primvar.ComputeFlattened()
-        values = carry.values(np.asarray(template), interpolation, primvar.GetElementSize(),
-                              primvar.GetPrimvarName() == "normals")
-        if values is not None:
-            primvar.Set(_vt_like(template, values))
-            if primvar.IsIndexed():
-                primvar.BlockIndices()
-            return
-    context.logger.warning("materials: %s (%s) does not match the mesh's topology: not carried over", where,
-                           interpolation)
-
-
-def _vt_like(template, values: np.ndarray):
-    """``values`` as a Vt array of the type of ``template``."""
-    kind = type(template)
-    if hasattr(kind, "FromNumpy") and np.asarray(template).dtype != object:
-        return kind.FromNumpy(np.ascontiguousarray(values, dtype=np.asarray(template).dtype))
-    return kind([v.item() if hasattr(v, "item") else v for v in values])
 
 
 # ------------------------------------------------------------------------------------------------

@@ -95,23 +95,14 @@ class RadianceAtlas:
     triangle_filled: np.ndarray  # (T, 3) the same, the estimate where nothing was measured (NaN: none)
 
 
-#: RelightRefinedMeshAPI (schemas/usdRelight/schema.usda): a mesh the materials stage refined keeps,
-#: per refined face, its parent fan triangle (the radiance proxies' index) and the parent corners'
-#: weights at its own corners.
-PARENT_TRIANGLE_PRIMVAR = tokens.PARENT_TRIANGLE_PRIMVAR
-
-
-PARENT_BARYCENTRIC_PRIMVAR = tokens.PARENT_BARYCENTRIC_PRIMVAR
-
-
 def refinement_lineage(prim: Usd.Prim) -> tuple[np.ndarray, np.ndarray] | None:
     """(parent (t,) int64, weights (t, 3, 3)) of a refined mesh's triangles (None: not refined; an
     incomplete lineage gives no triangles and a warning)."""
     mesh = UsdGeom.Mesh(prim)
-    parent = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(PARENT_TRIANGLE_PRIMVAR)
+    parent = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(tokens.PARENT_TRIANGLE_PRIMVAR)
     if not parent or not parent.HasValue():
         return None
-    weights = face_corner_values(mesh, triangle_corner_indices(mesh), PARENT_BARYCENTRIC_PRIMVAR, components=3)
+    weights = face_corner_values(mesh, triangle_corner_indices(mesh), tokens.PARENT_BARYCENTRIC_PRIMVAR, components=3)
     counts = np.asarray(mesh.GetFaceVertexCountsAttr().Get(), dtype=np.int64)
     parent = np.asarray(parent.ComputeFlattened(), dtype=np.int64)
     if weights is None or np.any(counts != 3) or len(parent) != len(counts):
