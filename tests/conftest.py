@@ -11,7 +11,7 @@ import pytest
 import usdrelight  # noqa: F401  (schemas)
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
-from usdrelight.images.exr import write_exr
+from usdrelight.io.exr import write_exr
 from usdrelight.usd import tokens
 
 

@@ -12,8 +12,8 @@ import pytest
 import usdrelight  # noqa: F401  (schemas)
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdShade, Vt
 
-from usdrelight.geometry.atlas import pack
-from usdrelight.images.exr import read_exr, write_exr
+from usdrelight.radiance.texel_atlas import pack
+from usdrelight.io.exr import read_exr, write_exr
 from usdrelight.optics.camera import look_at_rotation, pixel_rays_world
 from usdrelight.optics.latlong import directions_to_latlong_pixels
 from usdrelight.render import bridge
@@ -199,8 +199,8 @@ def test_truth_stage_render_matches_the_evening_input_image(evening_truth_stage)
 
 @needs_sample
 def test_triangle_ids_agree_with_embree(evening_truth_stage):
-    from usdrelight.geometry.raycast import RayCaster, embree_available
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.raycast import RayCaster, embree_available
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.usd.capture import read_capture
 
     stage = evening_truth_stage
@@ -492,7 +492,7 @@ def test_refined_meshes_look_the_atlas_up_where_their_parents_do(processed_room)
     the renderer's emitters and radiance_atlas then map every refined triangle into its parent's
     atlas cell. Checked geometrically: the st at each triangle's centroid equals the st of that
     world point in the proxy triangle that contains it (found by a point-in-triangle search)."""
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.usd.capture import read_capture
 
     stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))

@@ -10,7 +10,7 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
 from usdrelight import cli
-from usdrelight.images.exr import write_exr
+from usdrelight.io.exr import write_exr
 from usdrelight.pipeline import process
 from usdrelight.samplegen import SAMPLES, scoring
 from usdrelight.usd import tokens
@@ -159,7 +159,7 @@ def test_centimetres_and_z_up_give_the_same_calibration(placement_sample, tmp_pa
 
 
 def test_calibration_preview_is_written_and_referenced(quick_sample, tmp_path):
-    from usdrelight.images.ldr import read_bitmap_pixels
+    from usdrelight.io.ldr import read_bitmap_pixels
 
     result = process(quick_sample, tmp_path / "out", stages=["calibrate"], parameters={"calibrate.preview": True})
     stage = Usd.Stage.Open(os.fspath(result.result_path))
@@ -219,7 +219,7 @@ def test_a_point_that_no_camera_can_see_in_the_sphere_is_reported(sample_copy, c
 def test_outline_found_on_the_committed_sample_is_within_half_a_pixel(processed_room):
     """The authored (found) outline of every probe of the committed sample against the analytic
     outline of the true sphere and camera (truth.json): max distance around the ellipse < 0.5 px."""
-    from usdrelight.images.draw import ellipse_points
+    from usdrelight.io.draw import ellipse_points
 
     stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usdrelight" / "result.usda"))
     truth = scoring.load_truth(processed_room)

@@ -60,7 +60,7 @@ def _unreadable_exr(stage_path):
 
 
 def _wrong_channels(stage_path):
-    from usdrelight.images.exr import write_exr
+    from usdrelight.io.exr import write_exr
 
     write_exr(stage_path.parent / "images" / "probe.exr", {"Z": np.ones((64, 64), np.float32), "W": np.ones((64, 64), np.float32)})
 

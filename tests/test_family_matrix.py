@@ -133,7 +133,7 @@ def test_a_scan_tessellated_4_cubed_gives_the_clusters_and_albedos_of_the_modell
     """The same closed room as the matrix's, re-tessellated like a scan (64 irregular triangles per
     modelled one, most of them a pixel or less in the views): every cluster gets the status the
     modelled room's gets, and each estimated albedo is within TESSELLATED_ALBEDO of its -- the
-    estimation units are patches at the views' pixel footprint (geometry/patches.py), not triangles."""
+    estimation units are patches at the views' pixel footprint (reflectance/patches.py), not triangles."""
     from usdrelight.samplegen import scoring
 
     coarse = rows("closed", 2)

@@ -10,9 +10,9 @@ import pytest
 from pxr import Usd
 
 from usdrelight.errors import CaptureError
-from usdrelight.geometry import raycast
-from usdrelight.geometry.raycast import RayCaster, RayHits
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.scene import raycast
+from usdrelight.scene.raycast import RayCaster, RayHits
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.usd.capture import read_capture
 
 ROOM_LOW, ROOM_HIGH = np.array([-2.0, 0.0, -1.75]), np.array([2.0, 3.0, 1.75])  # 4 x 3 x 3.5 m
@@ -323,7 +323,7 @@ def test_numpy_blocks_give_the_same_hits(scene, rays, monkeypatch):
 
 def test_auto_falls_back_to_numpy_with_a_warning(scene, monkeypatch, caplog):
     monkeypatch.setattr(raycast, "embree_available", lambda: False)
-    with caplog.at_level(logging.WARNING, logger="usdrelight.geometry.raycast"):
+    with caplog.at_level(logging.WARNING, logger="usdrelight.scene.raycast"):
         caster = RayCaster(scene)
     assert caster.backend == "numpy"
     assert "embreex" in caplog.text
@@ -358,8 +358,8 @@ def _fill_scene():
 
 
 def test_fill_unknown_texels_by_triangle_then_coplanar_neighbours():
-    from usdrelight.geometry import atlas as atlas_layout
-    from usdrelight.geometry.backprojection import _mean_per_triangle, fill_unknown
+    from usdrelight.radiance import texel_atlas as atlas_layout
+    from usdrelight.radiance.backprojection import _mean_per_triangle, fill_unknown
 
     scene = _fill_scene()
     atlas = atlas_layout.pack(np.full(scene.triangle_count, 4))
@@ -402,8 +402,8 @@ def test_fill_unknown_continues_the_nearest_known_texels_not_the_triangle_mean()
     """A strip the sphere could not see beside a bright edge (a ceiling along a lamp) takes the
     edge's value, grown texel by texel from it, and never a neighbouring triangle's texels that
     happen to lie next to it in the atlas."""
-    from usdrelight.geometry import atlas as atlas_layout
-    from usdrelight.geometry.backprojection import _mean_per_triangle, fill_unknown
+    from usdrelight.radiance import texel_atlas as atlas_layout
+    from usdrelight.radiance.backprojection import _mean_per_triangle, fill_unknown
 
     scene = _fill_scene()
     atlas = atlas_layout.pack(np.full(scene.triangle_count, 8))
@@ -437,8 +437,8 @@ def test_fill_unknown_continues_the_nearest_known_texels_not_the_triangle_mean()
 
 
 def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():
-    from usdrelight.geometry import atlas as atlas_layout
-    from usdrelight.geometry.backprojection import fill_unknown
+    from usdrelight.radiance import texel_atlas as atlas_layout
+    from usdrelight.radiance.backprojection import fill_unknown
 
     scene = _fill_scene()
     atlas = atlas_layout.pack(np.full(scene.triangle_count, 3))
@@ -455,8 +455,8 @@ def test_fill_unknown_crosses_to_other_planes_only_when_its_own_has_nothing():
 
 def test_fill_unknown_ends_when_only_degenerate_neighbours_are_left():
     """A zero-area measured triangle gives no weight: the fill stops instead of looping forever."""
-    from usdrelight.geometry import atlas as atlas_layout
-    from usdrelight.geometry.backprojection import fill_unknown
+    from usdrelight.radiance import texel_atlas as atlas_layout
+    from usdrelight.radiance.backprojection import fill_unknown
 
     vertices = np.array([(0, 0, 0), (1, 0, 0), (1, 1, 0), (0.5, 0, 0)], dtype=float)
     # the 2nd triangle is collinear (zero area) and shares the edge (0, 1) with the 1st

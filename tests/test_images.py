@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from usdrelight.errors import ImageError
-from usdrelight.images import color, exr, io, ldr, preview
+from usdrelight.io import color, exr, image_reader as io, ldr, preview
 
 SRGB_EOTF_TOLERANCE = 1e-3
 HALF_RELATIVE_TOLERANCE = 1e-3  # half has 11 significant bits: relative error <= 2**-11
@@ -407,7 +407,7 @@ def test_block_relative_error_is_the_mean_error_of_whole_blocks_inside_the_mask(
     """compare.block_relative_error on a 16 x 24 image: blocks 8 x 8; the left block's render is 10 %
     bright, the middle one exact, the right one only half inside the mask (not scored); per-pixel
     noise of zero mean inside a block averages out."""
-    from usdrelight.images import compare
+    from usdrelight.io import compare
 
     rng = np.random.default_rng(2)
     photo = np.full((16, 24, 3), 0.5)

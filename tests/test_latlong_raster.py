@@ -1,4 +1,4 @@
-"""Exact spherical rasterization (geometry/latlong_raster.py) against brute-force ray casting."""
+"""Exact spherical rasterization (radiance/latlong_raster.py) against brute-force ray casting."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import pytest
 import trimesh
 from test_geometry import room_scene
 
-from usdrelight.geometry import latlong_raster, probe_registration
-from usdrelight.geometry.latlong_raster import LatlongRasterizer
-from usdrelight.geometry.probe_registration import grid_directions, register_probe
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.radiance import latlong_raster, latlong_registration as probe_registration
+from usdrelight.radiance.latlong_raster import LatlongRasterizer
+from usdrelight.radiance.latlong_registration import grid_directions, register_probe
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.samplegen.scoring import true_probe_view
 
 SAMPLE = Path(__file__).resolve().parents[1] / "samples" / "room"

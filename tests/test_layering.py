@@ -5,13 +5,19 @@ never above (lazy imports inside functions count: they are dependencies all the 
 under ``if TYPE_CHECKING:`` are annotations only and do not). The layers, bottom to top:
 
 0. ``errors``, ``atomic``: what every module may use;
-1. ``images`` (file I/O and colour), ``optics`` (camera, mirror sphere, probe calibration maths);
-2. ``geometry`` (scene meshes, ray casting, radiance and reflectance maths): pure numpy/Embree;
-3. ``usd``: reading and authoring the layers (the capture, the stages' outputs);
-4. ``render``: the USD -> Mitsuba bridge and relit renders;
-5. ``stages``: one module per processing stage;
-6. ``pipeline``: runs the stages;
-7. ``samplegen`` (synthetic captures, built by running the pipeline), ``cli`` (the console).
+1. ``io`` (image files and colour), ``optics`` (camera, mirror sphere, Alhazen, lat-long maps);
+2. ``scene`` (the capture's triangles, ray casting);
+3. ``calibration`` (the probe's pose, paper 4.1-4.2), ``radiance`` (lat-long registration and
+   back-projection, 4.3-4.5);
+4. ``reflectance`` (the radiance field, refinement, estimation patches, coherence, 5.1-5.2);
+5. ``sky`` (the unseen sky fitted to the surfaces, 5.2.1);
+6. ``usd``: reading and authoring the layers (the capture, the stages' outputs);
+7. ``render``: the USD -> Mitsuba bridge and relit renders;
+8. ``stages``: one module per processing stage;
+9. ``pipeline``: runs the stages;
+10. ``samplegen`` (synthetic captures, built by running the pipeline), ``cli`` (the console).
+
+Layers 1-5 are pure numpy / Embree: arrays in, arrays out, no USD.
 """
 
 from __future__ import annotations
@@ -22,13 +28,16 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "usdrelight"
 LAYERS = {
     "errors": 0, "atomic": 0,
-    "images": 1, "optics": 1,
-    "geometry": 2,
-    "usd": 3,
-    "render": 4,
-    "stages": 5,
-    "pipeline": 6,
-    "samplegen": 7, "cli": 7,
+    "io": 1, "optics": 1,
+    "scene": 2,
+    "calibration": 3, "radiance": 3,
+    "reflectance": 4,
+    "sky": 5,
+    "usd": 6,
+    "render": 7,
+    "stages": 8,
+    "pipeline": 9,
+    "samplegen": 10, "cli": 10,
 }
 
 

@@ -10,7 +10,7 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
 
 from usdrelight.samplegen import scoring
-from usdrelight.geometry.coherence import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
+from usdrelight.reflectance.coherence import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
                                           coherent_albedo, coherence_weights, explained_estimates,
                                           illumination_cluster_weights, weighted_median)
 from usdrelight.stages.materials import cluster_status, rendered_albedo
@@ -209,7 +209,7 @@ def test_starting_from_grey_converges_to_the_same_estimates(processed_room, tmp_
 
 def _cluster_pixels(sample_dir, view: str, mesh: str) -> np.ndarray:
     """(H, W) bool: the pixels of ``view`` that see ``mesh`` (the sample's ray-traced truth)."""
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.exr import read_exr
 
     truth = scoring.load_truth(sample_dir)
     entry = next(m for m in truth["meshes"] if m["name"] == mesh)
@@ -219,8 +219,8 @@ def _cluster_pixels(sample_dir, view: str, mesh: str) -> np.ndarray:
 
 def _as_8bit_png(sample_dir, view: str, saturate: np.ndarray) -> None:
     """Replace the view's EXR with an 8-bit sRGB PNG (exposure compensated), ``saturate`` pixels at 255."""
-    from usdrelight.images import color, ldr
-    from usdrelight.images.io import read_image
+    from usdrelight.io import color, ldr
+    from usdrelight.io.image_reader import read_image
 
     radiance = read_image(sample_dir / "images" / f"{view}_view.exr").rgb
     scale = 0.9 / float(radiance[~saturate].max())  # nothing else reaches the clipping code value
@@ -243,7 +243,7 @@ def test_black_or_saturated_view_pixels_are_not_used_and_named(sample_copy, capl
     to 0 (black) or to a clipped value."""
     import logging
 
-    from usdrelight.images.exr import read_exr, write_exr
+    from usdrelight.io.exr import read_exr, write_exr
     from usdrelight.pipeline import process
 
     sample_dir = sample_copy.parent

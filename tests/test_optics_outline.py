@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from usdrelight.images.exr import read_exr
+from usdrelight.io.exr import read_exr
 from usdrelight.optics.camera import Intrinsics
-from usdrelight.optics.outline import (
+from usdrelight.calibration.sphere_outline import (
     SphereOutline,
     camera_distance,
     camera_distance_centered,
@@ -126,7 +126,7 @@ def test_sample_outline_from_correspondences_is_within_target(sample_truth):
     sample's exact clicks) is within the target of the truth (measured 0.002-0.007 px)."""
     from pxr import Usd
 
-    from usdrelight.optics import registration
+    from usdrelight.calibration import probe_pose as registration
     from usdrelight.usd.capture import read_capture
 
     probes = read_capture(Usd.Stage.Open(str(SAMPLE_DIR / "stage.usda"))).probes

@@ -15,8 +15,8 @@ from usdrelight.errors import CalibrationError
 from usdrelight.optics.alhazen import scene_points_to_pixels
 from usdrelight.optics.camera import Intrinsics, look_at_rotation
 from usdrelight.optics.mirror_sphere import reflect_pixels
-from usdrelight.optics.outline import SphereOutline, project_sphere_outline
-from usdrelight.optics.registration import (
+from usdrelight.calibration.sphere_outline import SphereOutline, project_sphere_outline
+from usdrelight.calibration.probe_pose import (
     calibrate_probe,
     linear_registration,
     ransac_registration,
@@ -130,7 +130,7 @@ def test_exact_correspondences(seed):
 
 def test_reflection_point_linear_is_exact_on_exact_data():
     probe = make_probe(1)
-    from usdrelight.optics.outline import outline_cone, camera_distance
+    from usdrelight.calibration.sphere_outline import outline_cone, camera_distance
 
     axis, half_angle = outline_cone(probe["outline"], probe["intrinsics"])
     distance = camera_distance(half_angle, SPHERE_RADIUS)
@@ -174,7 +174,7 @@ def test_refined_beats_linear_on_noisy_inliers():
 
 def test_ransac_flags_outliers_and_refine_reports_residuals():
     probe = noisy_probe(5)
-    from usdrelight.optics.outline import outline_cone, camera_distance
+    from usdrelight.calibration.sphere_outline import outline_cone, camera_distance
 
     axis, half_angle = outline_cone(probe["outline"], probe["intrinsics"])
     distance = camera_distance(half_angle, SPHERE_RADIUS)
@@ -281,7 +281,7 @@ def _numeric_lower_bound(probe, points, outline_exact):
     """Independent CRB: central differences of the Alhazen projection w.r.t. the world pose
     (camera rotation, camera centre, sphere centre; with an exact outline the sphere's camera-space
     position is fixed, C = S − R_c s_cam), 1 px noise."""
-    from usdrelight.optics.registration import _rotation_vectors_to_matrices
+    from usdrelight.calibration.probe_pose import _rotation_vectors_to_matrices
 
     rotation0, camera0, center0 = probe["camera_rotation"], probe["camera_center"], probe["sphere_center"]
     sphere_camera = rotation0.T @ (center0 - camera0)
@@ -322,7 +322,7 @@ def test_lower_bound_matches_an_independent_numeric_bound(seed):
 def test_analytic_jacobian_matches_finite_differences():
     """The LM's analytic Jacobian (implicit differentiation of the reflection point) against
     central differences of its own residuals, all 9 parameters and both priors."""
-    from usdrelight.optics.registration import _PoseModel, _PoseState
+    from usdrelight.calibration.probe_pose import _PoseModel, _PoseState
     from usdrelight.optics.mirror_sphere import tangent_half_angle
 
     probe = make_probe(2)
@@ -407,7 +407,7 @@ def test_coplanar_points():
 
 def test_rank_deficient_linear_system():
     probe = make_probe(0)
-    from usdrelight.optics.outline import outline_cone, camera_distance
+    from usdrelight.calibration.sphere_outline import outline_cone, camera_distance
 
     axis, half_angle = outline_cone(probe["outline"], probe["intrinsics"])
     # six copies of one pixel: every reflected direction is the same
@@ -429,7 +429,7 @@ def test_invisible_scene_point_is_named():
 
 def test_pixel_outside_outline_in_linear():
     probe = make_probe(0)
-    from usdrelight.optics.outline import outline_cone, camera_distance
+    from usdrelight.calibration.sphere_outline import outline_cone, camera_distance
 
     axis, half_angle = outline_cone(probe["outline"], probe["intrinsics"])
     pixels = probe["image_points"].copy()

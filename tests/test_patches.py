@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from usdrelight.geometry.patches import (MAX_NORMAL_ANGLE_DEGREES, Patches, estimation_patches,
+from usdrelight.reflectance.patches import (MAX_NORMAL_ANGLE_DEGREES, Patches, estimation_patches,
                                          pixel_footprint_areas)
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.optics.camera import Intrinsics, look_at_rotation, pixel_rays_world
 from usdrelight.samplegen.tessellation import modelled_triangle, subdivide
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom, UsdShade
 
-from usdrelight.geometry import texel_albedo
+from usdrelight.reflectance import texel_albedo
 from usdrelight.usd.validate import validate
 
 VIEWS = ("morning", "evening", "night")
@@ -44,9 +44,9 @@ def _material(stage: Usd.Stage, cluster: str) -> UsdShade.Material:
 def _wall_pixels(folder, stage: Usd.Stage, view: str):
     """(RayHits of the pixel centres of ``view`` on the composed stage, first triangle id of the
     wall, (h * w,) bool: pixels on the red wall both here and in the generator's truth)."""
-    from usdrelight.geometry.raycast import RayCaster
-    from usdrelight.geometry.scene_mesh import SceneMesh
-    from usdrelight.images.exr import read_exr
+    from usdrelight.scene.raycast import RayCaster
+    from usdrelight.scene.scene_mesh import SceneMesh
+    from usdrelight.io.exr import read_exr
     from usdrelight.optics.camera import pixel_rays_world
     from usdrelight.samplegen import scoring
     from usdrelight.usd.capture import read_capture
@@ -73,7 +73,7 @@ def _wall_lookup(folder, stage: Usd.Stage, view: str):
     """Per pixel of ``view`` on the red wall: the authored map looked up at the authored st
     (interpolated with the pixel's hit barycentrics on the refined wall), the true albedo, and the
     coherent constant."""
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.exr import read_exr
 
     hits, first, on_wall = _wall_pixels(folder, stage, view)
     # the authored st of each hit triangle's corners (faceVarying, all faces triangles), interpolated
@@ -127,7 +127,7 @@ def test_the_diffuse_map_matches_the_true_albedo_per_pixel(patterned_room):
 def test_the_bridge_renders_the_map(patterned_room):
     """The USD -> Mitsuba bridge reads the texture through primvars:relight:albedoSt: Mitsuba's albedo
     AOV of the result stage on the wall matches the truth as the direct look-up does."""
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.exr import read_exr
     from usdrelight.render import bridge
 
     folder, stage, _ = patterned_room
@@ -168,7 +168,7 @@ def test_the_material_reads_the_map_and_the_stage_validates(patterned_room):
 
 def test_texel_albedo_is_the_triangle_albedo_times_the_relative_radiance():
     """texel_albedo on known arrays: ρ_texel = ρ_t · L_texel / L̄_t, unmeasured texels ρ_t, and the map looked up at a triangle's corner st is its corner's."""
-    from usdrelight.geometry.atlas import pack
+    from usdrelight.radiance.texel_atlas import pack
 
     atlas = pack(np.array([4, 2]))
     vertices = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 0, 1], [1, 0, 1], [0, 1, 1]]], dtype=np.float64)

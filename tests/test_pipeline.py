@@ -73,7 +73,7 @@ def test_skip_if_unchanged_force_and_changed_inputs(sample_copy, caplog):
     assert statuses(stages=["radiance"], parameters={"radiance.texel_scale": 2.0}) == {"radiance": "ran"}
     # an edited photograph (same layers) reruns the stage that reads it
     probe_image = sorted((sample_copy.parent / "images").glob("*probe*.exr"))[0]
-    from usdrelight.images.exr import read_exr, write_exr
+    from usdrelight.io.exr import read_exr, write_exr
 
     image = read_exr(probe_image)
     write_exr(probe_image, image.rgb() * 1.01)

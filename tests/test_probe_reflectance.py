@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from pxr import Usd
 
-from usdrelight.optics import probe_reflectance as pr
+from usdrelight.radiance import probe_reflectance as pr
 from usdrelight.optics.camera import Intrinsics
 from usdrelight.usd import tokens
 
@@ -272,7 +272,7 @@ def test_with_nothing_to_estimate_from_the_sphere_is_assumed_ideal_and_the_probe
 def test_an_authored_reflectance_wins_and_is_divided_out_as_a_constant(quick_sample, tmp_path):
     """The generated room authors 0.9: the probe radiance is the photo / 0.9 exactly (as before the
     estimate existed), and relight:radiance:reflectance says 'authored'."""
-    from usdrelight.images.io import read_image
+    from usdrelight.io.image_reader import read_image
     from usdrelight.pipeline import process
     from usdrelight.stages import radiance as radiance_stage
     from usdrelight.usd.capture import read_calibration, read_capture

@@ -10,14 +10,14 @@ import pytest
 from pxr import Sdf, Usd, UsdGeom
 
 from usdrelight import cli
-from usdrelight.geometry.backprojection import (FILLED_CHANNELS, SOURCE_PROBE, SOURCE_VIEW, ViewImage, _from_view,
+from usdrelight.radiance.backprojection import (FILLED_CHANNELS, SOURCE_PROBE, SOURCE_VIEW, ViewImage, _from_view,
                                                backproject)
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images.exr import read_exr, write_exr
-from usdrelight.images.io import read_image
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
+from usdrelight.io.exr import read_exr, write_exr
+from usdrelight.io.image_reader import read_image
 from usdrelight.optics import latlong
-from usdrelight.optics.probe_sampling import naive_directions_to_pixels
+from usdrelight.optics.image_sampling import naive_directions_to_pixels
 from usdrelight.samplegen import scoring
 from usdrelight.stages import radiance as radiance_stage
 from usdrelight.usd import tokens
@@ -303,7 +303,7 @@ def _window_probe(scene, caster, wall_radiance=1.0, sky_radiance=100.0, supersam
     supersampling² sub-pixel rays (a box filter: edge pixels mix the wall and the sky).
     mesh_radiance : {mesh path: radiance} for meshes brighter or darker than ``wall_radiance``;
     pattern : optional (points (n, 3), triangle (n,)) -> radiance (n,) of the surfaces, instead."""
-    from usdrelight.geometry.probe_registration import ProbeView
+    from usdrelight.radiance.latlong_registration import ProbeView
     from usdrelight.optics.camera import Intrinsics, look_at_rotation
     from usdrelight.optics.mirror_sphere import reflect_pixels
 
@@ -343,7 +343,7 @@ def test_probe_pixels_that_mix_in_the_sky_are_not_used_for_the_wall_beside_the_w
     wall as bright as a piece of sky (on the sample: 20-70x near the window, doubling the wall's
     emitted power under relighting). Ray-traced probe photo, walls 1, sky 100: every wall texel the
     probe resolves reads 1; with the mixed pixels allowed (radius 0) some read far more."""
-    from usdrelight.geometry import backprojection
+    from usdrelight.radiance import backprojection
 
     scene = _window_room()
     caster = RayCaster(scene)
@@ -452,7 +452,7 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
     0.5 %, and no ceiling texel reads more than the ceiling; without the margin the lamp loses 3 %
     of its power (10 % before a texel's taps had to see its own surface) and the ceiling beside it
     reads up to 3x its radiance."""
-    from usdrelight.geometry import backprojection
+    from usdrelight.radiance import backprojection
 
     scene = _window_room_with_lamp((-0.5, -0.3), (1.0, 0.6))
     caster = RayCaster(scene)
@@ -489,7 +489,7 @@ def test_probe_pixels_at_a_lamps_edge_are_not_used_for_the_lamp_or_the_ceiling(m
 def test_mixed_pixels_are_the_ones_beside_another_surface_a_crease_or_the_sky_not_a_smooth_curve():
     """A box's edge (one mesh, normals 90° apart) mixes like a mesh boundary or the sky; a tessellated
     cylinder (normals turning 3° a pixel) is one surface; pixels off the sphere are no surface."""
-    from usdrelight.geometry.backprojection import LABEL_OFF, LABEL_SKY, mixed_pixels
+    from usdrelight.radiance.backprojection import LABEL_OFF, LABEL_SKY, mixed_pixels
 
     height, width = 8, 12
     mesh = np.zeros((height, width), dtype=np.int64)
@@ -527,9 +527,9 @@ def test_unseen_sky_fitted_to_a_lit_wall_matches_the_analytic_window_irradiance(
     it. The wall's radiance is exact (the view factors of the window's parts above and below the
     wall point's horizon). The fitted sky must give the irradiance at other points of the
     wall within 5 %; the nearest-seen extrapolation (the sky as 1 everywhere) is far off."""
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, filled_distant_map, sky_visibility
-    from usdrelight.geometry.sky_fit import fit_unseen_sky
-    from usdrelight.geometry.surface_observations import subdivision_centroids
+    from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField, filled_distant_map, sky_visibility
+    from usdrelight.sky.sky_fit import fit_unseen_sky
+    from usdrelight.sky.surface_observations import subdivision_centroids
 
     high, low, slope = 4.0, 1.0, 0.0  # the sky is `high` above the plane y = slope z
     scene = _window_room(back_wall_cells=(8, 6))
@@ -593,8 +593,8 @@ def test_a_closed_room_has_no_unseen_sky_to_fit():
     """A closed room (no opening: no ray leaves it, the sphere saw no distant radiance) is a normal
     capture (paper section 5.3.1): fit_unseen_sky returns a black sky and no compact source instead
     of failing on an empty problem, whatever the lit walls' radiance."""
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField
-    from usdrelight.geometry.sky_fit import fit_unseen_sky
+    from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField
+    from usdrelight.sky.sky_fit import fit_unseen_sky
 
     (x0, y0, z0), (x1, y1, z1) = ROOM_MIN, ROOM_MAX
     pieces = [_quad((x0, y0, z0), (x1 - x0, 0, 0), (0, y1 - y0, 0), 4, 3),
@@ -629,9 +629,9 @@ def test_a_sun_the_probe_did_not_see_is_found_from_its_window_patch():
     blurred one, and the unlit triangles around it (lit by the dim sky only) weigh that
     over-prediction relative to their own small irradiance (measured: the lit squares 99.6 % too
     dark)."""
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, sky_visibility
-    from usdrelight.geometry.sky_fit import fit_unseen_sky
-    from usdrelight.geometry.surface_observations import subdivision_centroids
+    from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField, sky_visibility
+    from usdrelight.sky.sky_fit import fit_unseen_sky
+    from usdrelight.sky.surface_observations import subdivision_centroids
 
     high, low, sun_irradiance = 0.5, 1.0, 20.0
     sun = np.array([0.25, 0.21, 1.0])
@@ -727,7 +727,7 @@ def test_a_compact_source_is_kept_on_the_evidence_of_the_fits_measured(case, cv_
     seed-5 forest sun (found 0.85° off; its box rendered +14 % without it) is kept only because it
     carries most of the light of the patches it lights: by the held-out error and the residual
     alone it would be lost."""
-    from usdrelight.geometry.sky_fit import keep_compact_source
+    from usdrelight.sky.sky_fit import keep_compact_source
 
     assert keep_compact_source(cv_ratio, rms_before, rms_after, carried) is kept, case
     if case.startswith("seed 5"):
@@ -739,8 +739,8 @@ def test_a_triangle_measured_in_part_offers_the_sky_fit_its_measured_quarters():
     its 2-fold subdivision, each observed where its look-ups were measured (90 %). A triangle whose
     atlas knows only its quarter at corner 1 (radiance 2; the rest unknown) gives that quarter, with
     its radiance and its quadrature points inside it; as a whole it gives nothing."""
-    from usdrelight.geometry.radiance_field import Atlas
-    from usdrelight.geometry.surface_observations import subdivision_centroids, subdivision_triangles, surface_observations
+    from usdrelight.reflectance.radiance_field import Atlas
+    from usdrelight.sky.surface_observations import subdivision_centroids, subdivision_triangles, surface_observations
 
     cells = subdivision_triangles(3)
     np.testing.assert_allclose(cells.mean(axis=1), subdivision_centroids(3))  # one order for both
@@ -768,8 +768,8 @@ def test_a_scans_small_triangles_are_observed_by_the_sky_fit_patch_by_patch():
     split. Only the quarter at corner 1 lies where the atlas knows the radiance (2): it is the one
     observation, with that radiance, its points inside it, its triangle one of its own; which
     patches are observed does not depend on the points' density (the sky-source quadrature)."""
-    from usdrelight.geometry.radiance_field import Atlas
-    from usdrelight.geometry.surface_observations import surface_observations
+    from usdrelight.reflectance.radiance_field import Atlas
+    from usdrelight.sky.surface_observations import surface_observations
     from usdrelight.samplegen.tessellation import subdivide
 
     corners = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -803,8 +803,8 @@ def test_an_unmeasured_face_reads_the_light_of_its_own_side():
     equation, nothing occludes either hemisphere). Its first triangle was measured (radiance 7) and
     keeps that from both sides; the second, unmeasured, reads the side the looking point is on
     instead of the fill (radiance 9)."""
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
-    from usdrelight.geometry.surface_observations import unmeasured_radiance
+    from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
+    from usdrelight.sky.surface_observations import unmeasured_radiance
 
     scene = SceneMesh.from_arrays([("/Square", _quad((-0.5, -0.5, 0.0), (1, 0, 0), (0, 1, 0)).reshape(-1, 3),
                                     np.arange(6).reshape(-1, 3))])

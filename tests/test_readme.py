@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd
 
-from usdrelight.images.exr import write_exr
+from usdrelight.io.exr import write_exr
 from usdrelight.usd.capture import read_capture
 from usdrelight.usd.validate import validate
 

@@ -11,7 +11,7 @@ import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import InputError
-from usdrelight.geometry.refinement import pixel_noise_variance, radiance_variation, refine, triangle_areas
+from usdrelight.reflectance.refinement import pixel_noise_variance, radiance_variation, refine, triangle_areas
 
 # ------------------------------------------------------------------------------------------------
 # small meshes and a pixel grid "photograph" of them (truth computed here, not by the module)
@@ -304,7 +304,7 @@ def _decorate_wall(geometry_path) -> dict:
 
 
 def test_refined_topology_composes_validates_and_carries_primvars_and_subsets(processed_room, tmp_path):
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.pipeline import process
     from usdrelight.render import bridge
     from usdrelight.usd import triangle_ids

@@ -13,8 +13,8 @@ from pxr import Sdf, Usd, UsdGeom
 
 from usdrelight.cli import main
 from usdrelight.errors import InputError
-from usdrelight.images import compare
-from usdrelight.images.exr import read_exr
+from usdrelight.io import compare
+from usdrelight.io.exr import read_exr
 from usdrelight.render import bridge
 from usdrelight.usd import radiance_outputs, triangle_ids
 from usdrelight.usd import lighting as lighting_usd
@@ -171,7 +171,7 @@ def test_the_comparison_photo_never_enters_a_relighting_probes_radiance(processe
     lit the scene. A capture probe's atlas fills what the sphere missed from its own input view
     (§5.2.1); a relighting probe's holds sphere texels only, and the unseen-sky fit observes only
     those (relight.unseen_sky)."""
-    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_VIEW
+    from usdrelight.radiance.backprojection import SOURCE_PROBE, SOURCE_VIEW
     from usdrelight.usd.capture import read_capture
 
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import usdrelight  # noqa: F401 - registers the schemas
-from usdrelight.images.exr import exr_size, read_exr
+from usdrelight.io.exr import exr_size, read_exr
 from usdrelight.optics.camera import Intrinsics, look_at_rotation, pixel_rays_world
 from usdrelight.samplegen import SAMPLES, generate_room, raytrace
 from usdrelight.samplegen import room_scene as scene

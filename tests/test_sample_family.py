@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import usdrelight  # noqa: F401 - registers the schemas
-from usdrelight.images.exr import read_exr
+from usdrelight.io.exr import read_exr
 from usdrelight.optics.camera import Intrinsics, pixel_rays_world
 from usdrelight.samplegen import SAMPLES, VARIANTS, generate_room
 from usdrelight.samplegen.family import PROBE_FULL_SIZE, PROBE_RADIUS_PX, ROOM_DEPTH, ROOM_HEIGHT, ROOM_WIDTH, variant_layout

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 import usdrelight
-from usdrelight.images.exr import read_exr
-from usdrelight.images.io import read_image
+from usdrelight.io.exr import read_exr
+from usdrelight.io.image_reader import read_image
 from usdrelight.samplegen import SAMPLES, scoring
 from usdrelight.usd import tokens
 
@@ -348,7 +348,7 @@ def test_ldr_jpeg_views_decode_near_the_hdr_render(captures):
         assert np.median(error[~clipped]) <= JPEG_MEDIAN_CODE_TOLERANCE, name
 
 
-@pytest.mark.xfail(strict=True, reason="product limit (images/io.py _saturated_jpeg_pixels): 4:2:0 chroma averages a "
+@pytest.mark.xfail(strict=True, reason="product limit (io/image_reader.py _saturated_jpeg_pixels): 4:2:0 chroma averages a "
                                        "clipped one-pixel firefly's colour with its neighbours': only masking most of the view would catch it")
 def test_ldr_jpeg_clipped_pixels_are_masked(captures):
     folder = captures("ldr_jpeg")

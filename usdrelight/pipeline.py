@@ -229,7 +229,7 @@ def write_result_layer(out_dir: Path, user_stage_path: Path, stage_layers: list[
     ]
     layer.comment = "usdrelight result: muting a stage layer shows the state before that stage"
     data = dict(layer.customLayerData)
-    from usdrelight.images.color import WORKING_COLOR_SPACE
+    from usdrelight.io.color import WORKING_COLOR_SPACE
 
     data["relight:workingColorSpace"] = WORKING_COLOR_SPACE
     data["relight:toolVersion"] = usdrelight.__version__
@@ -242,7 +242,7 @@ def _run_stage(module: ModuleType, user_stage_path: Path, out_dir: Path, earlier
                parameters: dict[str, Any], force: bool) -> StageOutcome:
     import time
 
-    from usdrelight.images.color import WORKING_COLOR_SPACE
+    from usdrelight.io.color import WORKING_COLOR_SPACE
 
     name = module.NAME
     layer_path = out_dir / module.LAYER

@@ -24,8 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from test_optics_registration import SPHERE_RADIUS, noisy_probe  # noqa: E402
 
-from usdrelight.optics.outline import camera_distance, outline_cone  # noqa: E402
-from usdrelight.optics.registration import (  # noqa: E402
+from usdrelight.calibration.sphere_outline import camera_distance, outline_cone  # noqa: E402
+from usdrelight.calibration.probe_pose import (  # noqa: E402
     OUTLINE_PRIOR_WEIGHT,
     calibrate_probe,
     linear_registration,

@@ -263,7 +263,7 @@ def main() -> None:
     from pxr import Usd
 
     import usdrelight  # noqa: F401  (schemas)
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.render import bridge
     from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant

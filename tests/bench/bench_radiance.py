@@ -10,7 +10,7 @@ stage is needed) and times, in the same run:
   directions -> orthographic mirror-ball pixels -> bilinear resampling);
 * usdrelight's registration: position map, Alhazen per point, occlusion of the reflected segments,
   resampling; and the naive map + distortion image that the stage also writes. Twice: with the
-  position map rasterized exactly (geometry/latlong_raster.py, the default for scenes of up to
+  position map rasterized exactly (radiance/latlong_raster.py, the default for scenes of up to
   ``latlong_raster.MAX_TRIANGLES`` triangles; it also proves most reflected segments unblocked, so
   only the rest are ray-cast) and with one Embree ray per pixel (the path for larger scenes).
 
@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from usdrelight.geometry import latlong_raster, probe_registration
-from usdrelight.geometry.probe_registration import grid_directions, naive_unwarp, register_probe
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.radiance import latlong_raster, latlong_registration as probe_registration
+from usdrelight.radiance.latlong_registration import grid_directions, naive_unwarp, register_probe
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.samplegen.scoring import true_probe_view
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "room"

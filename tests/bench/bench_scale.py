@@ -27,7 +27,7 @@ from pathlib import Path
 CHILD = r"""
 import json, resource, sys, time
 from usdrelight.pipeline import process
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.usd.capture import read_capture
 from pxr import Usd
 

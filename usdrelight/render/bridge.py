@@ -9,7 +9,7 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
 * **Units and axes**: the scene is rendered in the stage's own units and axes (radiance does not
   depend on the unit of length). Points are world positions (``ComputeLocalToWorldTransform``).
 * **Meshes**: fan-triangulated exactly as :mod:`usdrelight.usd.capture` does (the same function),
-  so triangle k of mesh m is the global triangle id of :class:`~usdrelight.geometry.scene_mesh.SceneMesh`
+  so triangle k of mesh m is the global triangle id of :class:`~usdrelight.scene.scene_mesh.SceneMesh`
   (meshes in stage order, ``RelightRadiance`` proxies left out). Left-handed meshes are re-wound;
   normals are the face normals of the winding (no smoothing). ``doubleSided`` wraps the BSDF in
   ``twosided``. A ``materialBind`` GeomSubset becomes its own Mitsuba shape; every shape keeps the
@@ -468,7 +468,7 @@ def _dome(light, build: _Build, pole: str) -> None:
     if np.allclose(color, 1.0):
         emitter["filename"] = os.fspath(resolved)
     else:  # a tinted dome: the texture times the colour
-        from usdrelight.images.exr import read_exr
+        from usdrelight.io.exr import read_exr
 
         emitter["bitmap"] = _mi().Bitmap(np.ascontiguousarray(read_exr(resolved).rgb() * color.astype(np.float32)))
     build.add(str(light.GetPath()), emitter)
@@ -527,7 +527,7 @@ def _texture(shader: UsdShade.Shader, output: str, *, scalar: bool = False) -> d
                                                                                               "repeat")
     texture = {"type": "bitmap", "wrap_mode": wrap_mode, "raw": space == "raw"}
     if scalar or output in ("r", "g", "b", "a"):
-        from usdrelight.images.io import read_image
+        from usdrelight.io.image_reader import read_image
 
         image = read_image(path, "raw" if space == "raw" else "auto")
         channel = "rgba".index(output) if output in "rgba" and output else 0
@@ -750,8 +750,8 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
 def _atlas_bitmap(path: Path):
     """The atlas as a float32 ``mi.Bitmap``: the radiance stage's estimate where the texel is unknown
     (backprojection.fill_unknown; an atlas without it: 0 where A says unknown)."""
-    from usdrelight.geometry.backprojection import atlas_values
-    from usdrelight.images.exr import read_exr
+    from usdrelight.radiance.backprojection import atlas_values
+    from usdrelight.io.exr import read_exr
 
     return _mi().Bitmap(atlas_values(read_exr(path).channels, filled=True)[0])
 

@@ -123,7 +123,7 @@ def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: in
 def camera_resolution(stage: Usd.Stage, camera: str, width: int | None = None) -> tuple[int, int]:
     """Default resolution of a camera: its capture image's size if it is an input view, else 640
     wide with the aperture's aspect."""
-    from usdrelight.images.io import image_size
+    from usdrelight.io.image_reader import image_size
 
     prim = bridge.camera_prim(stage, camera)
     image = prim.GetAttribute(tokens.IMAGE)
@@ -151,8 +151,8 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
     import os
     from pathlib import Path
 
-    from usdrelight.images import preview
-    from usdrelight.images.exr import write_exr
+    from usdrelight.io import preview
+    from usdrelight.io.exr import write_exr
     from usdrelight.usd import layers
     from usdrelight.usd.lighting import lighting_selected
 

@@ -161,7 +161,7 @@ def _relight_anchor(layout: Layout) -> tuple[float, float, float]:
 def _sun_azimuth_degrees(hdri_path: Path) -> tuple[float, float]:
     """(azimuth, elevation) in degrees of an HDRI's brightest texel before rotation (azimuth from
     +z towards +x of the envmap's local direction, see room_scene.envmap_direction)."""
-    from usdrelight.images.exr import exr_size
+    from usdrelight.io.exr import exr_size
     from usdrelight.samplegen.room_scene import envmap_direction
 
     d = envmap_direction(hdri_sun_pixel(hdri_path), exr_size(hdri_path), 0.0)

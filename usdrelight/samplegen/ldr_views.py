@@ -65,7 +65,7 @@ def write_ldr_view(path: Path, codes: np.ndarray, ldr_format: str) -> None:
     """Write (H, W, 3) uint8 code values as ``ldr_format`` ("png": lossless; "jpeg": quality
     :data:`JPEG_QUALITY`, through Mitsuba's Bitmap)."""
     if ldr_format == "png":
-        from usdrelight.images import ldr
+        from usdrelight.io import ldr
 
         ldr.write_png(path, codes)
     elif ldr_format == "jpeg":

@@ -17,7 +17,7 @@ tests/bench/bench_matrix.py at full quality):
 * **relit comparison view**: the relight stage's render of the relighting probe's paired view
   (a photograph no stage reads) against that photograph, on the surfaces of the ``estimated``
   clusters: the median per-triangle relative error and the mean over 8 x 8-pixel blocks
-  (:func:`usdrelight.images.compare.block_relative_error`).
+  (:func:`usdrelight.io.compare.block_relative_error`).
 
 All lengths are in metres (the truth's frame), whatever the stage's units.
 """
@@ -117,7 +117,7 @@ def score(sample_dir: Path, result_path: Path, *, variant: str, seed: int) -> Ca
 
 
 def _registration(sample_dir: Path, stage, probe, entry: dict) -> float | None:
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.exr import read_exr
     from usdrelight.samplegen import scoring
     from usdrelight.usd import tokens
 
@@ -164,9 +164,9 @@ def _albedos(stage, truth: dict) -> tuple[dict, float, bool]:
 
 def _relit(stage, capture, clusters: dict) -> tuple[float, float]:
     """(median per-triangle, mean 8 x 8 block) relative error of the relighting probe's scored render."""
-    from usdrelight.images import compare
-    from usdrelight.images.exr import read_exr
-    from usdrelight.images.io import read_image
+    from usdrelight.io import compare
+    from usdrelight.io.exr import read_exr
+    from usdrelight.io.image_reader import read_image
     from usdrelight.usd import lighting as lighting_usd
     from usdrelight.usd import tokens
 
@@ -196,7 +196,7 @@ def _estimated_cluster_triangles(stage, capture, clusters: dict) -> np.ndarray:
     """(T,) bool: the triangles of the meshes of ``estimated`` clusters (the composed stage's ids)."""
     from pxr import Sdf
 
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.usd import tokens
 
     scene = SceneMesh.from_capture(capture)
@@ -237,7 +237,7 @@ def _modelled_parents(stage) -> np.ndarray:
     """(T,) the modelled (unrefined) global triangle id of every triangle of the composed stage."""
     from pxr import UsdGeom
 
-    from usdrelight.geometry.scene_mesh import SceneMesh
+    from usdrelight.scene.scene_mesh import SceneMesh
     from usdrelight.usd import tokens
     from usdrelight.usd.capture import read_capture
 
@@ -291,7 +291,7 @@ def noisy_click_calibration(sample_dir, out_dir, *, seed: int) -> dict:
     """Calibrate a copy of a capture whose clicks have :data:`CLICK_NOISE_PX` of noise and two
     mis-clicks (the 4th and the 12th of each probe) and score it: per probe name, the sphere-centre
     error (metres), the Cramér–Rao bound's √trace Cov(S) for that noise at the true pose without an
-    outline (:func:`usdrelight.optics.registration.sphere_center_lower_bound`; metres), and whether
+    outline (:func:`usdrelight.calibration.probe_pose.sphere_center_lower_bound`; metres), and whether
     both mis-clicks were flagged in ``relight:calibration:inliers``. Copies ``sample_dir`` (without
     its outputs) into ``out_dir``."""
     import shutil
@@ -300,7 +300,7 @@ def noisy_click_calibration(sample_dir, out_dir, *, seed: int) -> dict:
 
     import usdrelight  # noqa: F401  (registers the schemas)
     from usdrelight.optics.camera import Intrinsics
-    from usdrelight.optics.registration import sphere_center_lower_bound
+    from usdrelight.calibration.probe_pose import sphere_center_lower_bound
     from usdrelight.pipeline import process
     from usdrelight.samplegen import scoring
     from usdrelight.usd import tokens

@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from usdrelight.errors import InputError
-from usdrelight.images.exr import write_exr
+from usdrelight.io.exr import write_exr
 from usdrelight.samplegen import raytrace
 from usdrelight.samplegen.ldr_views import (
     LDR_COLOR_SPACE, LDR_FORMATS, clipping_exposure, encode_view, ldr_format_name, write_ldr_view,
@@ -76,7 +76,7 @@ from usdrelight.samplegen.room_usd import (
 
 def write_contact_sheet(path: Path, photos: list[tuple[np.ndarray, np.ndarray]]) -> None:
     """One row per condition: input view | probe photo, each auto-exposed, at half size (8-bit PNG)."""
-    from usdrelight.images import ldr, preview
+    from usdrelight.io import ldr, preview
 
     def half_size(image: np.ndarray) -> np.ndarray:
         h, w = image.shape[0] // 2 * 2, image.shape[1] // 2 * 2

@@ -562,8 +562,8 @@ def _random_unit(rng: np.random.Generator) -> np.ndarray:
 
 def hdri_sun_pixel(hdri_path: Path) -> tuple[int, int]:
     """(x, y) integer pixel of an HDRI's brightest texel by Rec. 709 luminance (its sun, if it has one)."""
-    from usdrelight.images.color import REC709_LUMINANCE
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.color import REC709_LUMINANCE
+    from usdrelight.io.exr import read_exr
 
     rgb = read_exr(hdri_path).rgb().astype(np.float64)
     luminance = rgb @ REC709_LUMINANCE
@@ -712,7 +712,7 @@ def condition_sun_direction(condition: Condition, hdri_dir: Path) -> np.ndarray 
     """(3,) unit world direction towards the condition's HDRI's brightest texel, or None without an HDRI."""
     if condition.hdri is None:
         return None
-    from usdrelight.images.exr import exr_size
+    from usdrelight.io.exr import exr_size
 
     path = Path(hdri_dir) / condition.hdri
     return envmap_direction(hdri_sun_pixel(path), exr_size(path), condition.hdri_rotation_y)

@@ -248,7 +248,7 @@ def sun_truth(geometry_scene, surfaces: list[Surface], condition: Condition, pla
     across = np.linalg.svd(sun[None])[2][1:]  # (2, 3) unit vectors perpendicular to the sun
     origins = placement.sphere_center + layout.sphere_radius * np.concatenate([[[0.0, 0.0, 0.0]], across, -across])
     probe_hits = raytrace.cast_rays(geometry_scene, origins, np.broadcast_to(sun, origins.shape))
-    from usdrelight.images.exr import exr_size
+    from usdrelight.io.exr import exr_size
 
     return {
         "hdri_pixel": list(hdri_sun_pixel(Path(hdri_dir) / condition.hdri)),

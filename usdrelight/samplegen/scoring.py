@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usdrelight.images.exr import read_exr
+from usdrelight.io.exr import read_exr
 from usdrelight.samplegen.stage_frame import frame_from_truth
 
 
@@ -111,11 +111,11 @@ def true_probe_view(sample_dir: Path, probe_name: str, size: int | None = None):
     from pxr import Usd
 
     import usdrelight  # noqa: F401  (registers the schemas)
-    from usdrelight.geometry.probe_registration import ProbeView
-    from usdrelight.geometry.scene_mesh import SceneMesh
-    from usdrelight.images.io import read_image
+    from usdrelight.radiance.latlong_registration import ProbeView
+    from usdrelight.scene.scene_mesh import SceneMesh
+    from usdrelight.io.image_reader import read_image
     from usdrelight.optics.camera import Intrinsics
-    from usdrelight.optics.probe_sampling import resample_image
+    from usdrelight.optics.image_sampling import resample_image
     from usdrelight.usd.capture import read_capture
 
     sample_dir = Path(sample_dir)

@@ -9,7 +9,7 @@ probes rendered from the modelled room are the photographs of the tessellated on
 
 Numbering: the children of a mesh's triangle ``t`` are its triangles ``t * 4^k`` to
 ``(t + 1) * 4^k - 1``, and since every triangle of every mesh is split alike, the same holds for
-the global triangle id (usdrelight/geometry/scene_mesh.py): a tessellated capture's triangle ``g``
+the global triangle id (usdrelight/scene/scene_mesh.py): a tessellated capture's triangle ``g``
 lies in the modelled triangle ``g // 4^k`` of truth.json (:func:`modelled_triangle`).
 """
 

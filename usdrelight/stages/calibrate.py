@@ -4,7 +4,7 @@ Paper section 4.1 (camera distance from the sphere's outline) and 4.2 (registrat
 scene-point <-> probe-pixel correspondences), then past it: the outline optional (without one, the
 cone of tangent rays is fitted to the correspondences; off-axis spheres are ellipses), RANSAC
 against mis-clicked points, and a robust nonlinear refinement through the exact finite-distance
-mirror model (usdrelight/optics/registration.py).
+mirror model (usdrelight/calibration/probe_pose.py).
 
 Authors, in ``calibration.usda`` only:
  * on each ``RelightLightProbe``: its transform (origin = sphere centre S, axes = the probe
@@ -20,10 +20,10 @@ import numpy as np
 from pxr import Gf, Sdf, UsdGeom, Vt
 
 from usdrelight.errors import CalibrationError
-from usdrelight.images import color, draw, ldr, preview
-from usdrelight.images.io import read_image
-from usdrelight.optics import outline as outline_math
-from usdrelight.optics import registration
+from usdrelight.io import color, draw, ldr, preview
+from usdrelight.io.image_reader import read_image
+from usdrelight.calibration import sphere_outline as outline_math
+from usdrelight.calibration import probe_pose as registration
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import ProbeData

@@ -4,7 +4,7 @@ For every surface marked ``relight:role = "estimate"``:
 
 0. **Refinement** (5.1: "the original triangles are further triangulated based on a variance and
    area constraint"): each estimated triangle is split (conforming longest-edge bisection,
-   usdrelight/geometry/refinement.py) until its area is at most ``refine_max_area`` m² and the
+   usdrelight/reflectance/refinement.py) until its area is at most ``refine_max_area`` m² and the
    relative standard deviation of the radiance over it -- the luminance of the pixels of the input
    view that shows it best, with the photo's pixel noise removed (von Neumann's estimate from
    adjacent pixels: noise cannot be split away) -- is at most ``refine_variance``, for at most
@@ -19,7 +19,7 @@ For every surface marked ``relight:role = "estimate"``:
 0b. **Estimation patches** (the reverse of the refinement, for scanned sets): an estimated triangle
    that every view can expect fewer than ``min_pixels`` pixels of is grouped with its small
    neighbours of the same cluster and normal into a *patch* at the views' pixel footprint
-   (usdrelight/geometry/patches.py). Below, "triangle" reads "patch": patches get the eq. 2
+   (usdrelight/reflectance/patches.py). Below, "triangle" reads "patch": patches get the eq. 2
    estimate, the E update, the outlier tests and the coherence weights, and their triangles take
    their value (renders, ``primvars:relight:albedo``); a modelled set's triangles are their own
    patches. ``primvars:relight:estimatePatch`` records the grouping for the relight stage.
@@ -49,7 +49,7 @@ For every surface marked ``relight:role = "estimate"``:
 4. **Patterned clusters** (5.2.1, "a per pixel estimate ... stored in a diffuse map"): per estimated
    triangle a cell of texels at its view's pixel footprint, ρ_texel = ρ_t · L_texel / L̄_t with ρ_t
    the triangle's estimate after the iterations (E stays per triangle) -- see
-   usdrelight/geometry/texel_albedo.py; texels its view does not see take ρ_t.
+   usdrelight/reflectance/texel_albedo.py; texels its view does not see take ρ_t.
 5. **Coherence** (5.2.2): one albedo per material cluster, the weighted mean of its triangles with
    w_t ∝ 1/d_t (d_t: distance to the probe that lit it) times its usable pixels (per surface
    shown, not per triangle: a cluster tessellated finer does not weigh more) times a factor for the share of its light
@@ -98,23 +98,23 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
-from usdrelight.images.color import REC709_LUMINANCE
+from usdrelight.io.color import REC709_LUMINANCE
 from usdrelight.errors import InputError, StageOrderError
-from usdrelight.geometry import atlas as texel_atlas
-from usdrelight.geometry import texel_albedo
-from usdrelight.geometry.backprojection import ViewImage
-from usdrelight.geometry.coherence import (OUTLIER_SIGMAS, choose_views, coherence_weights, coherent_albedo,
+from usdrelight.radiance import texel_atlas
+from usdrelight.reflectance import texel_albedo
+from usdrelight.radiance.backprojection import ViewImage
+from usdrelight.reflectance.coherence import (OUTLIER_SIGMAS, choose_views, coherence_weights, coherent_albedo,
                                           explained_estimates, measured_light_share)
-from usdrelight.geometry.patches import Patches, estimation_patches, pixel_footprint_areas
-from usdrelight.geometry.radiance_field import DistantRadiance, RadianceField, irradiance_importance
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
+from usdrelight.reflectance.patches import Patches, estimation_patches, pixel_footprint_areas
+from usdrelight.reflectance.radiance_field import DistantRadiance, RadianceField, irradiance_importance
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.reflectance.refinement import (SPLIT_SAMPLE_FACTOR, Refinement, pixel_noise_variance, radiance_variation,
                                             refine)
-from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images.exr import write_exr
-from usdrelight.images.io import read_image
+from usdrelight.scene.scene_mesh import SceneMesh
+from usdrelight.io.exr import write_exr
+from usdrelight.io.image_reader import read_image
 from usdrelight.optics.camera import pixel_rays_world, project_points
-from usdrelight.optics.probe_sampling import bilinear_sample, resample_image
+from usdrelight.optics.image_sampling import bilinear_sample, resample_image
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_outputs, radiance_variants, refined_mesh, tokens
 from usdrelight.usd.capture import InputView, ProbeData, read_calibration, read_capture, triangle_corner_indices
@@ -497,7 +497,7 @@ def rendered_albedo(albedo: np.ndarray, clusters: dict, coherent: dict, measured
 def _error_images(context: StageContext, renders: dict) -> list:
     """|I_i − Î_i| / I_i per view on the estimated surfaces (false colour, 0-10 %), per triangle:
     per pixel both images are path-traced noise (the photo too), which would hide the estimate's error."""
-    from usdrelight.images import preview
+    from usdrelight.io import preview
 
     paths = []
     for view_path, (rendered, ids, photo, triangles, usable) in renders.items():
@@ -577,7 +577,7 @@ def _compare(photo, rendered, ids, triangles, triangle_count, usable=None):
 
 def _convergence_plots(context: StageContext, history: dict) -> list:
     """One PNG per cluster: R, G, B of the coherent estimate against the iteration (paper Fig. 9b/c)."""
-    from usdrelight.images import draw, ldr
+    from usdrelight.io import draw, ldr
 
     paths = []
     for name, values in history.items():
@@ -630,7 +630,7 @@ def _clusters(capture, scene: SceneMesh, estimated: np.ndarray) -> dict[str, np.
 
 
 def _patches(capture, scene: SceneMesh, clusters: dict, views, min_pixels: int) -> Patches:
-    """The estimation units (usdrelight/geometry/patches.py): every estimated triangle its own patch
+    """The estimation units (usdrelight/reflectance/patches.py): every estimated triangle its own patch
     unless the finest view can expect fewer than ``min_pixels`` pixels of it; neutral triangles
     stay single."""
     group = np.full(scene.triangle_count, -1, dtype=np.int64)
@@ -661,7 +661,7 @@ def _pixel_hits(caster: RayCaster, view):
 class Observation:
     """What one input view and its probe measure of the estimated patches (:func:`_observe`).
 
-    Arrays of length P are per estimation patch (geometry/patches.py); (H, W) are the view's pixels.
+    Arrays of length P are per estimation patch (reflectance/patches.py); (H, W) are the view's pixels.
     """
 
     probe: ProbeData  # the condition's probe
@@ -898,7 +898,7 @@ def _refine(context: StageContext, scene: SceneMesh, caster: RayCaster, estimate
     Each source triangle is refined with the pixels of the input view that shows it with the most
     usable pixels (the view it is estimated from, unless a child is better seen elsewhere), their
     luminance as the radiance statistic and the photo's pixel noise removed from its variance
-    (geometry/refinement.py). Meshes that need no split keep their authored topology.
+    (reflectance/refinement.py). Meshes that need no split keep their authored topology.
     returns the lineage of the triangles (identity when nothing was refined)
     """
     parameters = context.parameters
@@ -1087,7 +1087,7 @@ class _DiffuseMap:
 def _diffuse_map(scene: SceneMesh, caster: RayCaster, observations: list[Observation],
                  assignment: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, fallback: np.ndarray,
                  patches: Patches) -> _DiffuseMap:
-    """The diffuse map of one patterned cluster (section 5.2.1; usdrelight/geometry/texel_albedo.py).
+    """The diffuse map of one patterned cluster (section 5.2.1; usdrelight/reflectance/texel_albedo.py).
 
     Each triangle's cell is sized at the pixel footprint of the view it is estimated from; its
     texels look that view's photo up (bilinear) where the view sees them -- nothing in between, all

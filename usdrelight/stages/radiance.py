@@ -1,7 +1,7 @@
 """The ``radiance`` stage: finite-distance radiance registration and back-projection (paper §4.3–4.5).
 
-For every calibrated ``RelightLightProbe`` (geometry/probe_registration.py and
-geometry/backprojection.py do the work):
+For every calibrated ``RelightLightProbe`` (radiance/latlong_registration.py and
+radiance/backprojection.py do the work):
 
 * a lat-long map LL_i of the radiance seen from the sphere centre, corrected for the finite
   distances (Alhazen per scene point), its position map, the naive map for comparison and the
@@ -12,7 +12,7 @@ geometry/backprojection.py do the work):
   replace), each bound to a preview material that shows the radiance as emission, so usdview shows
   what each probe saw on the set (and later stages use it as textured emitters).
 
-The sphere's reflectance (optics/probe_reflectance.py) is divided out of each probe photo first:
+The sphere's reflectance (radiance/probe_reflectance.py) is divided out of each probe photo first:
 ``relight:reflectance`` where authored (one constant per channel, at every angle, as the user said),
 else a conductor Fresnel curve F(θ_i) fitted to the surfaces both the probe and its input view see,
 each probe pixel divided by F at its own incidence angle θ_i. Which fit a probe takes
@@ -46,16 +46,16 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import StageOrderError
-from usdrelight.geometry.backprojection import (FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject,
+from usdrelight.radiance.backprojection import (FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject,
                                                paired_samples)
-from usdrelight.geometry.probe_registration import LatlongMaps, ProbeView, register_probe
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.images import draw, ldr, preview
-from usdrelight.images.exr import write_exr
-from usdrelight.images.io import read_image
-from usdrelight.optics import probe_reflectance
-from usdrelight.optics.probe_reflectance import FresnelFit
+from usdrelight.radiance.latlong_registration import LatlongMaps, ProbeView, register_probe
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
+from usdrelight.io import draw, ldr, preview
+from usdrelight.io.exr import write_exr
+from usdrelight.io.image_reader import read_image
+from usdrelight.radiance import probe_reflectance
+from usdrelight.radiance.probe_reflectance import FresnelFit
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import CalibratedProbe, ProbeData, instance_root, read_calibration
@@ -212,7 +212,7 @@ def _check_sphere_center(context: StageContext, probe: ProbeData, scene: SceneMe
 
 
 # ------------------------------------------------------------------------------------------------
-# the sphere's reflectance (optics/probe_reflectance.py; the module docstring says which probe takes which)
+# the sphere's reflectance (radiance/probe_reflectance.py; the module docstring says which probe takes which)
 # ------------------------------------------------------------------------------------------------
 
 @dataclass

@@ -11,7 +11,7 @@ sphere saw lit (parameter ``unseen_sky``: ``fit``, or ``nearest`` for the neares
 photograph of that view (a probe's or rig's ``relight:inputView``: for a relighting probe the
 comparison photograph I_r of the paper) it renders at ``score_spp`` and scores the render against
 the photo: the relative error image (EXR + false-colour PNG), its mean and 95th percentile and the
-PSNR, separately over the estimated and the neutral surfaces (usdrelight/images/compare.py), and a
+PSNR, separately over the estimated and the neutral surfaces (usdrelight/io/compare.py), and a
 side-by-side PNG photo | render | error.
 
 Authors, in ``relight.usda`` only: the VariantSet ``lighting`` on the default prim, one variant per
@@ -27,10 +27,10 @@ from __future__ import annotations
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom
 
-from usdrelight.images import compare, ldr, preview
-from usdrelight.images.exr import write_exr
-from usdrelight.images.io import read_image
-from usdrelight.optics.probe_sampling import resample_image
+from usdrelight.io import compare, ldr, preview
+from usdrelight.io.exr import write_exr
+from usdrelight.io.image_reader import read_image
+from usdrelight.optics.image_sampling import resample_image
 from usdrelight.errors import InputError
 from usdrelight.render import bridge, relight
 from usdrelight.stages.context import StageContext, StageReport
@@ -127,7 +127,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     on a scan the materials stage's estimation patches, whatever their triangles: per surface area)
     whose radiance the lighting's atlas measured, their albedo as rendered (the materials stage's
     coherent estimate). For a capture probe (``relight:usage = estimate``) that is its input view's
-    texels and, where the view did not see the surface, the sphere's (geometry/backprojection.py):
+    texels and, where the view did not see the surface, the sphere's (radiance/backprojection.py):
     section 5.2.1 takes a point's radiance "from either I_i (when visible in I_i) or LL_i", and both
     are measurements of the same lighting. A relighting probe's atlas never holds view
     texels (the radiance stage does not fill from the comparison photograph I_r), and they are
@@ -137,15 +137,15 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     -- ρ Ē / π under a first fit, on the side they are seen from -- and the sky fitted again
     (:data:`UNMEASURED_PASSES` refits).
     """
-    from usdrelight.geometry.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
-    from usdrelight.geometry.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
-    from usdrelight.geometry.raycast import RayCaster
-    from usdrelight.geometry.scene_mesh import SceneMesh, planes
-    from usdrelight.geometry.sky_fit import SKY_SOURCE_SUBDIVISION, fit_unseen_sky
-    from usdrelight.geometry.surface_observations import (OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
+    from usdrelight.radiance.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
+    from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
+    from usdrelight.scene.raycast import RayCaster
+    from usdrelight.scene.scene_mesh import SceneMesh, planes
+    from usdrelight.sky.sky_fit import SKY_SOURCE_SUBDIVISION, fit_unseen_sky
+    from usdrelight.sky.surface_observations import (OBSERVATION_PATCHES, OBSERVATION_SUBDIVISION,
                                                           subdivision_centroids, surface_observations,
                                                           unmeasured_radiance)
-    from usdrelight.images.color import REC709_LUMINANCE
+    from usdrelight.io.color import REC709_LUMINANCE
     from usdrelight.usd.capture import read_capture, world_pose
 
     capture = read_capture(stage)

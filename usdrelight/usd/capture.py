@@ -210,7 +210,7 @@ def _check_camera(prim: Usd.Prim, role: str, problems: list[Problem], need_pose:
 
 
 def _check_image(prim: Usd.Prim, attribute: str, problems: list[Problem]) -> tuple[Path | None, str, tuple[int, int] | None]:
-    from usdrelight.images import color, io
+    from usdrelight.io import color, image_reader as io
 
     where = f"{prim.GetPath()}.{attribute}"
     resolved, authored = _asset_path(prim, attribute)

@@ -192,7 +192,7 @@ def read_distant_lighting(stage: Usd.Stage, lighting: Lighting) -> DistantLighti
     Raises StageOrderError where a probe lighting has none (a stage relit by an older version),
     InputError where its EXR is missing.
     """
-    from usdrelight.images.exr import read_exr
+    from usdrelight.io.exr import read_exr
 
     if lighting.kind != tokens.LIGHTING_KIND_PROBE:
         return None

@@ -141,9 +141,9 @@ def proxy_on_stage(stage: Usd.Stage, proxy: ProxyMesh, offsets: dict):
 def radiance_atlas(stage, probe_path) -> RadianceAtlas:
     """The probe's atlas with every capture triangle's corner st (NaN for triangles without a proxy);
     refined meshes are looked up through their lineage (:func:`proxy_on_stage`)."""
-    from usdrelight.geometry.backprojection import atlas_values
-    from usdrelight.geometry.radiance_field import Atlas
-    from usdrelight.images.exr import read_exr
+    from usdrelight.radiance.backprojection import atlas_values
+    from usdrelight.reflectance.radiance_field import Atlas
+    from usdrelight.io.exr import read_exr
 
     stage = as_stage(stage)
     prim = probe_prim(stage, str(probe_path))
@@ -169,8 +169,8 @@ def radiance_atlas(stage, probe_path) -> RadianceAtlas:
 def seen_distant_radiance(stage, probe_path):
     """``radiance_field.DistantRadiance``: the probe's lat-long radiance where its position map says
     ``distant`` and the map is valid (else 0), in the stage's axes."""
-    from usdrelight.geometry.radiance_field import DistantRadiance
-    from usdrelight.images.exr import read_exr
+    from usdrelight.reflectance.radiance_field import DistantRadiance
+    from usdrelight.io.exr import read_exr
 
     stage = as_stage(stage)
     prim = probe_prim(stage, str(probe_path))
@@ -190,7 +190,7 @@ def distant_radiance_map(stage, probe_path, *, fill_unseen: bool = False) -> np.
     distant = seen_distant_radiance(as_stage(stage), probe_path)
     rgb = distant.radiance
     if fill_unseen and distant.valid.any():
-        from usdrelight.geometry.radiance_field import filled_distant_map
+        from usdrelight.reflectance.radiance_field import filled_distant_map
 
         rgb = filled_distant_map(distant, width=rgb.shape[1])[0]
     return np.asarray(rgb, dtype=np.float32)

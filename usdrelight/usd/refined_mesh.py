@@ -1,7 +1,7 @@
 """A mesh's topology overridden with its refinement (paper section 5.1), carrying what is authored on it.
 
 The materials stage splits estimated triangles where one albedo cannot explain their radiance
-(geometry/refinement.py) and authors the refined topology over the mesh, in its own layer: the
+(reflectance/refinement.py) and authors the refined topology over the mesh, in its own layer: the
 composed mesh is then the refinement, triangle for triangle, with its primvars, normals, GeomSubsets
 and holes carried over, and RelightRefinedMeshAPI's lineage (usd/radiance_outputs.py reads it to
 look the radiance stage's atlas up on the refined triangles).
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from pxr import Sdf, Usd, UsdGeom, Vt
 
-from usdrelight.geometry.refinement import Refinement
+from usdrelight.reflectance.refinement import Refinement
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import MeshData, triangle_corner_indices
 

@@ -82,7 +82,7 @@ ESTIMATE_STATUS_ESTIMATED = "estimated"
 ESTIMATE_STATUS_UNOBSERVED = "unobserved"
 ESTIMATE_STATUS_UNEXPLAINED = "unexplained"
 ALBEDO_PRIMVAR = "primvars:relight:albedo"
-#: uniform int on estimated meshes of a scan: the estimation patch of each face (geometry/patches.py);
+#: uniform int on estimated meshes of a scan: the estimation patch of each face (reflectance/patches.py);
 #: absent where every triangle is its own patch
 ESTIMATE_PATCH_PRIMVAR = "primvars:relight:estimatePatch"
 
@@ -124,7 +124,7 @@ PARENT_TRIANGLE_PRIMVAR = "relight:parentTriangle"  # uniform int: its fan trian
 PARENT_BARYCENTRIC_PRIMVAR = "relight:parentBarycentric"  # faceVarying float3: weights of its corners
 
 # --- RelightLightProbe: the sphere's reflectance as the radiance stage applied it ----------------
-# (optics/probe_reflectance.py; schemas/usdRelight/schema.usda documents each)
+# (radiance/probe_reflectance.py; schemas/usdRelight/schema.usda documents each)
 RADIANCE_REFLECTANCE = "relight:radiance:reflectance"  # color3f: F(0°) per channel
 RADIANCE_REFLECTANCE_ETA = "relight:radiance:reflectanceEta"  # float3: fitted η per channel
 RADIANCE_REFLECTANCE_KAPPA = "relight:radiance:reflectanceK"  # float3: fitted κ per channel

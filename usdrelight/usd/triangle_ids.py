@@ -38,7 +38,7 @@ def is_radiance_proxy(prim: Usd.Prim) -> bool:
 
 def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
     """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies, no
-    virtual objects: the numbering is the capture's, :class:`~usdrelight.geometry.scene_mesh.SceneMesh`)."""
+    virtual objects: the numbering is the capture's, :class:`~usdrelight.scene.scene_mesh.SceneMesh`)."""
     return [p for p in scene_prims(stage.GetPseudoRoot())
             if p.IsA(UsdGeom.Mesh) and not is_radiance_proxy(p) and not is_virtual(p)]
 
@@ -69,7 +69,7 @@ def estimated_triangles(stage: Usd.Stage) -> np.ndarray:
 
 def estimation_patches(stage: Usd.Stage) -> np.ndarray:
     """(T,) int64 per global triangle id: a label shared by the triangles of one estimation patch
-    (the materials stage's ``primvars:relight:estimatePatch``, geometry/patches.py), the triangle's
+    (the materials stage's ``primvars:relight:estimatePatch``, reflectance/patches.py), the triangle's
     own id where none is authored -- only equality of labels means anything."""
     offsets = mesh_offsets(stage)
     count = offsets[""]

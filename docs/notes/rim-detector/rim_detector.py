@@ -2,7 +2,7 @@
 
 No processing stage calls it: calibrate takes the outline as authored, or from the sphere it fits
 to the correspondences (usdrelight/stages/calibrate.py). The code is kept runnable against the
-package's outline geometry (usdrelight/optics/outline.py) for whoever picks image-based outline
+package's outline geometry (usdrelight/calibration/sphere_outline.py) for whoever picks image-based outline
 detection up again; see README.md beside it for the analysis.
 
     PYTHONPATH=. python3 -m pytest docs/notes/rim-detector/test_rim_detector.py
@@ -38,7 +38,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter, map_coordinates
 
 from usdrelight.errors import CalibrationError
-from usdrelight.optics.outline import (_FIX, SphereOutline, _orient_inside_negative, conic_to_ellipse,
+from usdrelight.calibration.sphere_outline import (_FIX, SphereOutline, _orient_inside_negative, conic_to_ellipse,
                                        sampson_distance)
 
 #: Luminance below this fraction of the 99th percentile is clamped before the logarithm.

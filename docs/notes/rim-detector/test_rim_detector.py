@@ -3,7 +3,7 @@
 Truth is independent of the detector: the probe image is rendered by forward ray tracing (pixel ray
 -> sphere -> mirror reflection -> a procedural environment, times the chrome's reflectance; the
 environment seen directly outside the sphere), and compared with the analytic outline of
-usdrelight.optics.outline.project_sphere_outline. On the committed sample's path-traced probe
+usdrelight.calibration.sphere_outline.project_sphere_outline. On the committed sample's path-traced probe
 photos the 0.5 px target is a strict xfail (README.md here).
 
     PYTHONPATH=.:docs/notes/rim-detector python3 -m pytest docs/notes/rim-detector/test_rim_detector.py
@@ -19,11 +19,11 @@ import pytest
 from rim_detector import detect_sphere_outline, fit_ellipse_direct
 
 from usdrelight.errors import CalibrationError
-from usdrelight.images.color import REC709_LUMINANCE as LUMINANCE_WEIGHTS
-from usdrelight.images.exr import read_exr
+from usdrelight.io.color import REC709_LUMINANCE as LUMINANCE_WEIGHTS
+from usdrelight.io.exr import read_exr
 from usdrelight.optics.camera import Intrinsics, pixels_to_camera_directions
 from usdrelight.optics.mirror_sphere import intersect_sphere, reflect
-from usdrelight.optics.outline import (SphereOutline, camera_distance, conic_to_ellipse, outline_cone,
+from usdrelight.calibration.sphere_outline import (SphereOutline, camera_distance, conic_to_ellipse, outline_cone,
                                        project_sphere_outline, sampson_distance)
 
 CHROME_REFLECTANCE = 0.9
@@ -155,7 +155,7 @@ def test_bad_images_raise():
 @pytest.mark.xfail(raises=(CalibrationError, AssertionError), strict=True,
                    reason="issue 3 section 2 not met: on the sample's path-traced probes the image detector "
                           "finds no consistent rim (17-48 % of the rays fit one ellipse; see the module "
-                          "docstring of usdrelight.optics.outline)")
+                          "docstring of usdrelight.calibration.sphere_outline)")
 @pytest.mark.parametrize("name", ["night", "evening"])
 def test_detector_finds_the_sample_outline_within_target(sample_truth, name):
     """The issue's target on real (path-traced) probe photos; night has the most rim found, evening the

@@ -3,7 +3,7 @@
 The **global triangle id** numbers the triangles of every mesh, meshes in ``capture.meshes`` order
 (the stage's prim order) and triangles in each mesh's own order (the fan triangulation of
 :mod:`usdrelight.usd.capture`). Mesh ``m`` owns the ids ``mesh_offsets[m] : mesh_offsets[m + 1]``.
-Ray casting (:mod:`usdrelight.geometry.raycast`), per-triangle radiance and material clusters all
+Ray casting (:mod:`usdrelight.scene.raycast`), per-triangle radiance and material clusters all
 index with this id.
 
 Winding is right-handed: the face normal of triangle ``(v0, v1, v2)`` is

@@ -4,7 +4,7 @@ Data model
 ----------
 A calibrated probe is (camera_rotation R_c, sphere_center S, camera_distance D) plus the cone axis
 ``a``: the unit camera-space direction from the camera centre towards S (from the sphere's outline,
-:func:`usdrelight.optics.outline.outline_cone`). The **probe frame** has its origin at S and the
+:func:`usdrelight.calibration.sphere_outline.outline_cone`). The **probe frame** has its origin at S and the
 probe camera's axes (rotation R_c), so a world point p has probe coordinates p' = R_cᵀ (p − S), and
 the camera centre is
 
@@ -55,7 +55,7 @@ from usdrelight.errors import CalibrationError
 from usdrelight.optics.alhazen import scene_points_to_pixels, solve_reflection_points
 from usdrelight.optics.camera import Intrinsics, camera_directions_to_pixels, pixels_to_camera_directions
 from usdrelight.optics.mirror_sphere import reflect_pixels, tangent_half_angle
-from usdrelight.optics.outline import SphereOutline, camera_distance as distance_from_half_angle, outline_cone
+from usdrelight.calibration.sphere_outline import SphereOutline, camera_distance as distance_from_half_angle, outline_cone
 
 #: Correspondences needed by the linear solver (18 equations for 12 + 6 unknowns).
 MINIMAL_SAMPLE = 6

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdrelight.images.color import REC709_LUMINANCE
+from usdrelight.io.color import REC709_LUMINANCE
 
 
 def measured_light_share(extrapolated: np.ndarray) -> np.ndarray:

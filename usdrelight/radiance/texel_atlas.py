@@ -21,7 +21,9 @@ MAX_CELL_TEXELS = 32
 
 
 @dataclass
-class Atlas:
+class AtlasLayout:
+    """Where each triangle's cell lies in a texel atlas, and what each texel samples (:func:`pack`)."""
+
     width: int
     height: int
     cell_origin: np.ndarray  # (T, 2) int64 texel (x, y) of each triangle's cell
@@ -47,7 +49,7 @@ def cell_sizes(triangle_edge_lengths: np.ndarray, texel_world_size: np.ndarray) 
     return np.clip(k, MIN_CELL_TEXELS, MAX_CELL_TEXELS)
 
 
-def pack(cell_size: np.ndarray, *, max_width: int = 4096) -> Atlas:
+def pack(cell_size: np.ndarray, *, max_width: int = 4096) -> AtlasLayout:
     """Shelf-pack square cells and tabulate every texel's triangle and barycentrics.
 
     Cells of one size k fill shelves of height k, ``width // k`` cells per shelf, largest sizes
@@ -69,7 +71,7 @@ def pack(cell_size: np.ndarray, *, max_width: int = 4096) -> Atlas:
         y += int(np.ceil(members.size / per_shelf)) * k
     height = max(8, int(np.ceil(y / 8) * 8))
     texel_triangle, barycentric, mirrored = _tabulate(origin, cell_size, width, height)
-    return Atlas(width, height, origin, cell_size, texel_triangle, barycentric, mirrored)
+    return AtlasLayout(width, height, origin, cell_size, texel_triangle, barycentric, mirrored)
 
 
 def _tabulate(origin: np.ndarray, cell_size: np.ndarray, width: int, height: int):

@@ -9,7 +9,7 @@ surface light it sees (the atlas), the seen distant radiance and the fitted one
 (:func:`fit_unseen_sky`); smoothness and ridge weights chosen by cross-validation over the
 observations' groups. A compact source the grid smears (a sun) is searched coarse to fine with
 exact ray-cast visibility and kept only where it lowers the cross-validated error
-(:func:`keep_compact_source`). The rows come from geometry/surface_observations.py.
+(:func:`keep_compact_source`). The rows come from sky/surface_observations.py.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usdrelight.geometry.radiance_field import (DISTANT_INTEGRATION_WIDTH, RadianceField, filled_distant_map,
+from usdrelight.reflectance.radiance_field import (DISTANT_INTEGRATION_WIDTH, RadianceField, filled_distant_map,
                                                 irradiance_importance, sky_visibility, tangent_frames)
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.images.color import REC709_LUMINANCE
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.io.color import REC709_LUMINANCE
 from usdrelight.optics import latlong
 
 

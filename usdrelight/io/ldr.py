@@ -17,7 +17,7 @@ import zlib
 import numpy as np
 
 from usdrelight.errors import ImageError
-from usdrelight.images.exr import atomic_output_path
+from usdrelight.io.exr import atomic_output_path
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PNG_COLOR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type (grey, grey+A, RGB, RGBA)

@@ -8,7 +8,7 @@ the probe's distant radiance (its lat-long map where the position map says *dist
 Also: cosine-weighted hemisphere gathering of irradiance at points (Embree), for the initial
 estimate ρ_d = L_r / ∫ L_i cos θ dω (eq. 2), and the seen distant radiance's nearest-seen extension
 into the directions the sphere did not see (:func:`filled_distant_map`). The fit of those
-directions to the surfaces the sphere saw lit is geometry/sky_fit.py.
+directions to the surfaces the sphere saw lit is sky/sky_fit.py.
 """
 
 from __future__ import annotations
@@ -17,14 +17,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usdrelight.images.color import REC709_LUMINANCE
-from usdrelight.geometry.backprojection import ViewImage
-from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.io.color import REC709_LUMINANCE
+from usdrelight.radiance.backprojection import ViewImage
+from usdrelight.radiance.latlong_registration import OCCLUSION_MARGIN
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.optics import latlong
 from usdrelight.optics.camera import project_points
-from usdrelight.optics.probe_sampling import bilinear_sample
+from usdrelight.optics.image_sampling import bilinear_sample
 
 #: Hemisphere samples per point for the initial estimate (stratified, cosine-weighted).
 DEFAULT_HEMISPHERE_SAMPLES = 1024

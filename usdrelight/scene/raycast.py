@@ -1,4 +1,4 @@
-"""Ray casting against a :class:`~usdrelight.geometry.scene_mesh.SceneMesh`: one interface, two backends.
+"""Ray casting against a :class:`~usdrelight.scene.scene_mesh.SceneMesh`: one interface, two backends.
 
 * ``"embree"`` -- Intel Embree 4 through ``embreex`` (float32 BVH), for production ray counts;
 * ``"numpy"`` -- vectorized Möller–Trumbore over (rays x triangles) in float64 blocks: the reference
@@ -46,7 +46,7 @@ from functools import cached_property
 import numpy as np
 
 from usdrelight.errors import EnvironmentProblem
-from usdrelight.geometry.scene_mesh import SceneMesh
+from usdrelight.scene.scene_mesh import SceneMesh
 
 logger = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Back-projection of probe radiance onto the geometry (paper section 4.4, exact).
 
-Every texel of a per-triangle atlas (geometry/atlas.py) is a world point P on its triangle. Its
+Every texel of a per-triangle atlas (radiance/texel_atlas.py) is a world point P on its triangle. Its
 radiance under lighting condition i comes from
 
 1. the paired input view I_i, when it sees P (section 5.2.1: "from either I_i (when visible in
@@ -52,14 +52,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usdrelight.geometry import atlas as atlas_layout
-from usdrelight.geometry.probe_registration import OCCLUSION_MARGIN, ProbeView
-from usdrelight.geometry.raycast import RayCaster
-from usdrelight.geometry.scene_mesh import SceneMesh, edge_neighbours, planes, welded_corners
+from usdrelight.radiance import texel_atlas as atlas_layout
+from usdrelight.radiance.latlong_registration import OCCLUSION_MARGIN, ProbeView
+from usdrelight.scene.raycast import RayCaster
+from usdrelight.scene.scene_mesh import SceneMesh, edge_neighbours, planes, welded_corners
 from usdrelight.optics.alhazen import solve_reflection_points
 from usdrelight.optics.camera import Intrinsics, pixel_rays_world, project_points
 from usdrelight.optics.mirror_sphere import reflect_pixels
-from usdrelight.optics.probe_sampling import bilinear_sample
+from usdrelight.optics.image_sampling import bilinear_sample
 
 SOURCE_UNKNOWN, SOURCE_PROBE, SOURCE_VIEW = 0, 1, 2
 #: The atlas EXR's channels of :func:`fill_unknown`'s radiance (RGB, A and source are the measured).
@@ -79,7 +79,7 @@ class ViewImage:
 
 @dataclass
 class Backprojection:
-    atlas: atlas_layout.Atlas
+    atlas: atlas_layout.AtlasLayout
     radiance: np.ndarray  # (h, w, 3) float32 atlas, 0 where unknown
     source: np.ndarray  # (h, w) uint8: SOURCE_*
     triangle_radiance: np.ndarray  # (T, 3) float32 mean over known texels (NaN when none)
@@ -144,7 +144,7 @@ def backproject(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: Vie
 
 
 def _texel_points(scene: SceneMesh, probe: ProbeView, texel_scale: float
-                  ) -> tuple[atlas_layout.Atlas, np.ndarray, np.ndarray, np.ndarray]:
+                  ) -> tuple[atlas_layout.AtlasLayout, np.ndarray, np.ndarray, np.ndarray]:
     """The probe's atlas and its texels: flat texel ids (n,), their triangles (n,) and world points (n, 3)."""
     corners = scene.triangle_vertices
     edges = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2)
@@ -185,7 +185,7 @@ def paired_samples(scene: SceneMesh, caster: RayCaster, probe: ProbeView, view: 
     The same look-ups as :func:`backproject` (Alhazen and the reflected segment's occlusion for the
     probe, the straight segment for the view, the mixed pixels of both), but stricter: a sample
     counts only where both see it and all four bilinear taps of each are clean, so that it is one
-    surface's radiance in both photos (the probe reflectance's measurement, optics/probe_reflectance.py).
+    surface's radiance in both photos (the probe reflectance's measurement, radiance/probe_reflectance.py).
     """
     _, _, _, points = _texel_points(scene, probe, texel_scale)
     reflection, probe_pixels, probe_seen = _probe_lookup(caster, probe, points)

@@ -2,7 +2,7 @@
 
 Rules
 - EXR and Radiance HDR hold float scene-linear values: ``color_space="auto"`` means they are
-  already in the working space (:data:`usdrelight.images.color.WORKING_COLOR_SPACE`).
+  already in the working space (:data:`usdrelight.io.color.WORKING_COLOR_SPACE`).
 - PNG and JPEG hold 8-bit (or 16-bit PNG) code values: ``"auto"`` means ``srgb_tx`` (the sRGB
   transfer function, Rec.709 primaries), linearised through OCIO. Pixels with any colour channel at
   or above :data:`SATURATION_CODE_VALUE` / 255 are clipped by the camera: they are masked out.
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from usdrelight.errors import ImageError
-from usdrelight.images import color, exr, ldr
+from usdrelight.io import color, exr, ldr
 
 logger = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def read_image(path: str | os.PathLike, color_space: str = AUTO_COLOR_SPACE) -> 
     """Read an EXR/HDR/PNG/JPEG file into the working colour space with a validity mask.
 
     color_space : ``"auto"`` (see the module rules) or any name/alias of
-        :func:`usdrelight.images.color.valid_color_space_names`, overriding the rule.
+        :func:`usdrelight.io.color.valid_color_space_names`, overriding the rule.
     """
     path = os.fspath(path)
     extension = _extension(path)

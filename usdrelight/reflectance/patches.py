@@ -36,7 +36,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from usdrelight.geometry.scene_mesh import SceneMesh, edge_neighbours
+from usdrelight.scene.scene_mesh import SceneMesh, edge_neighbours
 from usdrelight.optics.camera import project_points
 
 #: A patch of small triangles aims at this many times ``min_pixels`` pixels (its grid cell holds

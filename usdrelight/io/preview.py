@@ -12,7 +12,7 @@ import os
 import numpy as np
 import PyOpenColorIO as ocio
 
-from usdrelight.images import color, ldr
+from usdrelight.io import color, ldr
 
 DISPLAY = "sRGB - Display"
 DEFAULT_VIEW = "ACES 2.0 - SDR 100 nits (Rec.709)"

@@ -13,7 +13,7 @@ For every pixel of a latitude-longitude map centred on the sphere centre S:
 4. **resampling** -- radiance L(p) = photo(q) / ρ_sphere (bilinear).
 
 Also: the *naive* map (HDRShop/skylibs: orthographic camera, scene at infinity; see
-optics/probe_sampling.py) and the **distortion image** (section 4.5): for every p, the distance to
+optics/image_sampling.py) and the **distortion image** (section 4.5): for every p, the distance to
 the point b that the naive reading of the same probe pixel q puts p's radiance on.
 
 How it is computed (the speed matters: a 2048 x 1024 map is 2 M rays, Alhazen solves and reads)
@@ -34,7 +34,7 @@ How it is computed (the speed matters: a 2048 x 1024 map is 2 M rays, Alhazen so
   the probe pixels and the position map, and casts only the naive rays.
 * Every position-map ray starts at S, so for scenes of up to ``latlong_raster.MAX_TRIANGLES``
   triangles the whole position map is *rasterized* onto the sphere of directions instead
-  (geometry/latlong_raster.py: exact, watertight, float64, ~1/3 of the CPU time of one Embree ray
+  (radiance/latlong_raster.py: exact, watertight, float64, ~1/3 of the CPU time of one Embree ray
   per pixel on the sample), and the same machinery proves most reflected segments unblocked (a triangle can block
   x -> p only if p lies behind its plane and ω lies near its footprint), so occlusion rays are cast
   only for the few candidates; larger scenes take Embree rays for both (:class:`_PositionMapRaster`).
@@ -49,12 +49,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usdrelight.geometry import latlong_raster
-from usdrelight.geometry.raycast import RayCaster
+from usdrelight.radiance import latlong_raster
+from usdrelight.scene.raycast import RayCaster
 from usdrelight.optics import latlong
 from usdrelight.optics.alhazen import solve_plane_cosines
 from usdrelight.optics.camera import Intrinsics
-from usdrelight.optics.probe_sampling import (
+from usdrelight.optics.image_sampling import (
     NAIVE_POLE_EPSILON,
     BilinearImage,
     bilinear_sample,
@@ -277,7 +277,7 @@ class _Outputs:
 
 
 class _PositionMapRaster:
-    """The whole position map by exact spherical rasterization (geometry/latlong_raster.py), written
+    """The whole position map by exact spherical rasterization (radiance/latlong_raster.py), written
     into the outputs before the pipeline runs, and the occlusion candidates. Used when the scene is
     small enough for the rasterizer to beat ray casting (``latlong_raster.MAX_TRIANGLES``);
     otherwise every chunk casts Embree rays.
@@ -492,7 +492,7 @@ def _sine_from_cosine(cos_delta: np.ndarray, omega: np.ndarray, axis: np.ndarray
 
 def _naive_band(camera_directions, frame, sampler, values, valid) -> None:
     """The naive map of a chunk from its camera-frame directions Mᵀω (3, m), overwritten: the
-    arithmetic of :func:`~usdrelight.optics.probe_sampling.naive_directions_to_pixels`."""
+    arithmetic of :func:`~usdrelight.optics.image_sampling.naive_directions_to_pixels`."""
     camera_directions[2] += 1.0  # ω + v with v = +Z (towards the camera)
     norm = np.einsum("ij,ij->j", camera_directions, camera_directions)
     np.sqrt(norm, out=norm)
@@ -513,7 +513,7 @@ def _distortion_band(caster, frame, probe_pixel, local, omega, t, out) -> None:
     """|p − b| (section 4.5) for a chunk: b is where the naive reading of p's probe pixel q sends
     p's radiance (the first hit from S along q's naive direction); NaN where undefined, inf where
     that ray leaves the scene. The arithmetic of
-    :func:`~usdrelight.optics.probe_sampling.naive_pixels_to_directions`, on coordinate rows."""
+    :func:`~usdrelight.optics.image_sampling.naive_pixels_to_directions`, on coordinate rows."""
     out[:] = np.nan
     selected = None if local.all() else np.flatnonzero(local)  # None: every pixel of the chunk
     if selected is not None and selected.size == 0:

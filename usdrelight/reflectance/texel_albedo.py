@@ -4,7 +4,7 @@
 estimates in a diffuse map (dm) [with] the same dimensions as the radiance texture stored for that
 particular triangle ... The update of E is still calculated per triangle (for noise reduction)."
 
-Each patterned triangle t gets a cell of k_t x k_t texels in an atlas (usdrelight/geometry/atlas.py)
+Each patterned triangle t gets a cell of k_t x k_t texels in an atlas (usdrelight/radiance/texel_atlas.py)
 at the pixel footprint of the input view it is estimated from. The irradiance E_t is taken as
 smooth over a (refined, small) triangle, so with L_r = (ρ / π) E per texel and the triangle's
 estimate ρ_t = π L̄_t / E_t (eq. 2, then ρ ← E ρ per rendered iteration):
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from usdrelight.geometry.atlas import Atlas, cell_sizes
-from usdrelight.optics.probe_sampling import bilinear_sample
+from usdrelight.radiance.texel_atlas import AtlasLayout, cell_sizes
+from usdrelight.optics.image_sampling import bilinear_sample
 
 #: ρ_texel is clamped to the physical range of an albedo.
 ALBEDO_RANGE = (0.0, 1.0)
@@ -41,7 +41,7 @@ def footprint_cell_sizes(triangle_vertices: np.ndarray, footprint: np.ndarray) -
     return cell_sizes(edges, np.asarray(footprint, dtype=np.float64))
 
 
-def texel_points(atlas: Atlas, triangle_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def texel_points(atlas: AtlasLayout, triangle_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The world point each texel of the atlas samples.
 
     triangle_vertices : (T, 3, 3) world corners of the atlas's triangles (in its numbering)
@@ -57,7 +57,7 @@ def texel_points(atlas: Atlas, triangle_vertices: np.ndarray) -> tuple[np.ndarra
     return texel, triangle, points
 
 
-def diffuse_map(atlas: Atlas, texel: np.ndarray, triangle: np.ndarray, radiance: np.ndarray, measured: np.ndarray,
+def diffuse_map(atlas: AtlasLayout, texel: np.ndarray, triangle: np.ndarray, radiance: np.ndarray, measured: np.ndarray,
                 triangle_albedo: np.ndarray) -> np.ndarray:
     """(h, w, 3) float32 the atlas's diffuse map: ρ_texel = ρ_t · L_texel / L̄_t (module docstring).
 

@@ -13,10 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from usdrelight.geometry.radiance_field import (Atlas, RadianceField, _interpolate, _uniform_barycentrics,
+from usdrelight.reflectance.radiance_field import (Atlas, RadianceField, _interpolate, _uniform_barycentrics,
                                                 irradiance_importance)
-from usdrelight.geometry.scene_mesh import SceneMesh
-from usdrelight.geometry.sky_fit import _source_columns
+from usdrelight.scene.scene_mesh import SceneMesh
+from usdrelight.sky.sky_fit import _source_columns
 
 
 @dataclass
