@@ -42,8 +42,7 @@ DEFAULTS = {
 
 def run(context: StageContext) -> StageReport:
     report = StageReport()
-    for index, probe in enumerate(context.capture.probes):
-        context.progress(f"probe {index + 1}/{len(context.capture.probes)} {probe.path}")
+    for index, probe in enumerate(context.track(context.capture.probes, "probes", label=lambda p: p.path)):
         image = read_image(probe.image, probe.color_space)
         try:
             result, outline, found = _calibrate(probe, image, context.parameters)
@@ -65,6 +64,8 @@ def run(context: StageContext) -> StageReport:
         }
         if context.parameters["preview"]:
             report.previews.append(_write_preview(context, probe, image.rgb, outline, result))
+    report.headline = (f"{len(context.capture.probes)} probe(s) calibrated, reprojection rms <= "
+                       f"{max((report.figures[p.path]['rms_px'] for p in context.capture.probes), default=0.0):.3f} px")
     return report
 
 

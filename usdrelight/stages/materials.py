@@ -352,6 +352,8 @@ def run(context: StageContext) -> StageReport:
     _author(context, scene, clusters_t, coherent, patches.expand(albedo), history, lineage, maps, status, patches)
     if context.parameters["preview"]:
         report.previews += _convergence_plots(context, history)
+    report.headline = (f"{len(coherent)} material cluster(s) estimated"
+                       + (f", {report.figures['iteration_stop']['reason']}" if "iteration_stop" in report.figures else ""))
     return report
 
 
@@ -407,7 +409,7 @@ def _iterate(context: StageContext, scene: SceneMesh, observations, assignment, 
     stop = {"status": "limit", "reason": f"stopped at the iteration limit ({iterations})"}
     errors: dict = {}
     last_renders: dict = {}
-    for iteration in range(iterations):
+    for iteration in context.track(range(iterations), "rendered iterations"):
         shown = np.clip(rendered_albedo(albedo, clusters, {name: values[-1] for name, values in history.items()},
                                         measured), 0.0, 1.0)
         ratio = np.full((patches.count, 3), np.nan)

@@ -93,9 +93,8 @@ def run(context: StageContext) -> StageReport:
     if pooled is not None:
         report.lines.append(f"probe reflectance pooled over {', '.join(members)}: {_describe_fit(pooled)}")
         report.figures["pooled_reflectance"] = {**_fit_figures(pooled), "probes": members}
-    for index, probe in enumerate(capture.probes):
+    for index, probe in enumerate(context.track(capture.probes, "probes", label=lambda p: p.path)):
         calibration = calibrations[probe.path]
-        context.progress(f"probe {index + 1}/{len(capture.probes)} {probe.path}")
         reflectance = reflectances[probe.path]
         probe_view, masked_fraction = _probe_view(probe, calibration, reflectance)
         width = _latlong_width(context.parameters["latlong_width"], probe_view.outline_radius)
@@ -131,6 +130,7 @@ def run(context: StageContext) -> StageReport:
             "reflectance": reflectance.figures(),
         }
     _author_proxies(context, scene, results)
+    report.headline = f"{len(results)} probe(s) registered and back-projected onto {scene.triangle_count} triangles"
     return report
 
 

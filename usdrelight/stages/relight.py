@@ -68,6 +68,7 @@ def run(context: StageContext) -> StageReport:
     views = context.capture.views
     renders: dict[str, list[dict]] = {}
     environments: dict[str, tuple[relight.DistantLighting, str]] = {}  # name: (estimate, its EXR asset)
+    step = context.steps(len(lightings) * len(views), "renders")
     for number, lighting in enumerate(lightings, 1):
         renders[lighting.name] = []
         environment, sky = relight.lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
@@ -82,11 +83,10 @@ def run(context: StageContext) -> StageReport:
             scored = lighting.input_view == view.path
             spp = int(context.parameters["score_spp" if scored else "spp"])
             width, height = _resolution(view.image_size, float(context.parameters["render_scale"]))
-            context.progress(f"lighting {number}/{len(lightings)} '{lighting.name}': {view.path} "
-                             f"{width}x{height} @ {spp} spp")
+            step(f"lighting {number}/{len(lightings)} '{lighting.name}': {view.path} {width}x{height} @ {spp} spp")
             image, ids, samples_per_second = relight.render_lighting(
                 stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
-                progress=context.progress, environment=environment)
+                progress=step.detail, environment=environment)
             entry = {"view": view.path, "spp": spp, "resolution": (width, height),
                      "samples_per_second": samples_per_second}
             photo = _photo(view, width, height) if scored else None
@@ -104,7 +104,9 @@ def run(context: StageContext) -> StageReport:
         rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
         report.lines.append(f"lighting '{lighting.name}' ({lighting.kind} {lighting.source}): {len(views)} view(s), "
                             f"{np.median(rates) / 1e6:.2f} M samples/s")
+    step.close()
     _author(context, lightings, renders, environments)
+    report.headline = f"{len(lightings)} lighting(s) x {len(views)} view(s) rendered"
     return report
 
 
