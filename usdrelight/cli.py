@@ -114,12 +114,16 @@ def _cmd_process(args: argparse.Namespace) -> int:
     stages = args.stages.split(",") if args.stages else None
     result = process(args.stage, args.out, stages=stages, force=args.force, parameters=parameters)
     schemas = Path(__file__).resolve().parents[1] / "schemas"
+    print("summary:")
+    for line in result.summary():
+        print(f"  {line}")
     print(f"result: {result.result_path}")
     print(f"  look at it: PXR_PLUGINPATH_NAME={schemas} usdview {result.result_path}")
     print(f"  check it:   usdrelight validate {result.result_path}")
-    for outcome in result.outcomes:
-        for preview in outcome.report.previews:
-            print(f"  preview ({outcome.name}): {preview}")
+    if result.contact_sheet is not None:
+        print(f"  previews:   {result.contact_sheet} ({len(result.previews)} images)")
+    else:
+        print("  previews:   none (--preview writes them)")
     return EXIT_OK
 
 

@@ -36,6 +36,12 @@ from usdrelight.usd import layers
 logger = logging.getLogger("usdrelight")
 
 RESULT_LAYER = "result.usda"
+#: The contact sheet of every stage's previews, beside the result layer.
+CONTACT_SHEET = "previews.html"
+#: Provenance key of a stage layer: its previews, as asset paths relative to the layer.
+PREVIEWS_KEY = "previews"
+#: A stage's headline in the end-of-run summary is cut to this many characters (the log has it whole).
+SUMMARY_HEADLINE_CHARS = 100
 #: Development hook for the atomicity test: the named stage kills its own process (SIGKILL) after
 #: writing everything to temporary files and before publishing, like a crash or a farm preemption.
 KILL_BEFORE_PUBLISH_ENV = "USDRELIGHT_TEST_KILL_BEFORE_PUBLISH"
@@ -55,6 +61,23 @@ class ProcessResult:
     out_dir: Path
     result_path: Path
     outcomes: list[StageOutcome]
+    contact_sheet: Path | None = None  # OUTDIR/previews.html; None when no published stage has previews
+    previews: list[Path] = field(default_factory=list)  # on the sheet: every published stage's, pipeline order
+
+    def summary(self) -> list[str]:
+        """Lines for the end of a run, one per stage run or skipped: its name, time and headline
+        (``StageReport.headline``, else its first report line; cut to :data:`SUMMARY_HEADLINE_CHARS`)."""
+        width = max((len(o.name) for o in self.outcomes), default=0)
+        lines = []
+        for outcome in self.outcomes:
+            if outcome.status == "skipped":
+                lines.append(f"{outcome.name:<{width}}  skipped   up to date")
+                continue
+            headline = outcome.report.headline or next(iter(outcome.report.lines), "")
+            if len(headline) > SUMMARY_HEADLINE_CHARS:
+                headline = headline[: SUMMARY_HEADLINE_CHARS - 1] + "…"
+            lines.append(f"{outcome.name:<{width}}  {outcome.seconds:6.1f} s  {headline}".rstrip())
+        return lines
 
 
 def load_stage_modules() -> list[ModuleType]:
@@ -271,12 +294,17 @@ def _run_stage(module: ModuleType, user_stage_path: Path, out_dir: Path, earlier
         context = StageContext(name=name, stage=stage, capture=capture, layer=output_layer, layer_path=layer_path,
                                asset_dir=provisional_assets, staging_dir=staging_dir, parameters=dict(parameters),
                                logger=logger)
-        report = module.run(context) or StageReport()
+        try:
+            report = module.run(context) or StageReport()
+        finally:
+            context.close_progress()
         layers.write_fallback_types(output_layer)
         layers.set_provenance(output_layer, {
             "tool": "usdrelight", "toolVersion": usdrelight.__version__, "stage": name,
             "parameters": {k: str(v) for k, v in sorted(parameters.items())}, "inputHash": digest,
             "inputs": [layers.relative_asset_path(p, layer_path) for p in layers.stage_asset_paths(reading)],
+            # the contact sheet lists them for a later run that skips this stage
+            PREVIEWS_KEY: [layers.relative_asset_path(p, layer_path) for p in report.previews],
         }, WORKING_COLOR_SPACE)
         _publish(output_layer, layer_path, out_dir, name, digest, staging_dir, provisional_assets, report)
     finally:
@@ -357,4 +385,26 @@ def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = N
         outcomes.append(_run_stage(module, stage_path, out_dir, earlier, by_stage[module.NAME], force))
     published = [out_dir / m.LAYER for m in modules if (out_dir / m.LAYER).is_file()]
     result_path = write_result_layer(out_dir, stage_path, published)
-    return ProcessResult(out_dir, result_path, outcomes)
+    sections = [(m.NAME, published_previews(out_dir / m.LAYER)) for m in modules]
+    sheet = write_preview_sheet(out_dir, stage_path, sections)
+    return ProcessResult(out_dir, result_path, outcomes, sheet, [p for _, previews in sections for p in previews])
+
+
+def published_previews(layer_path: Path) -> list[Path]:
+    """The previews a published stage layer lists in its provenance that exist on disk."""
+    provenance = layers.get_provenance(layer_path) or {}
+    previews = [(layer_path.parent / p).resolve() for p in provenance.get(PREVIEWS_KEY, ())]
+    return [p for p in previews if p.is_file()]
+
+
+def write_preview_sheet(out_dir: Path, stage_path: Path, sections: list[tuple[str, list[Path]]]) -> Path | None:
+    """(Re)write ``OUTDIR/previews.html`` from ``(stage, previews)`` sections, in pipeline order,
+    leaving out the empty ones; with no previews at all, remove a stale sheet and return None."""
+    from usdrelight.images.contact_sheet import write_contact_sheet
+
+    sheet = out_dir / CONTACT_SHEET
+    sections = [(name, previews) for name, previews in sections if previews]
+    if not sections:
+        sheet.unlink(missing_ok=True)
+        return None
+    return write_contact_sheet(sheet, f"usdrelight previews: {stage_path.name}", sections)
