@@ -89,7 +89,7 @@ def test_runs_are_deterministic(sample_copy):
         assert _tree_digest(first.out_dir / assets) == _tree_digest(second.out_dir / assets), assets
 
 
-def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_copy):
+def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_copy, capsys):
     out = sample_copy.parent / "out"
     process(sample_copy, out, stages=["calibrate"], parameters={"calibrate.preview": True})
     published = (out / "calibration.usda").read_bytes()
@@ -102,15 +102,37 @@ def test_a_killed_stage_leaves_the_previous_layer_and_a_rerun_completes(sample_c
     assert (out / "calibration.usda").read_bytes() == published
     assert {k: v for k, v in _tree_digest(out / "calibrate").items() if k in assets_before} == assets_before
     assert any(out.glob(".calibration-*.usda")), "the kill happened after the temporary layer was written"
+    capsys.readouterr()
     assert cli.main(["process", os.fspath(sample_copy), "-o", os.fspath(out), "-q", "--stages", "calibrate",
-                     "--param", "calibrate.seed=9"]) == 0
+                     "--param", "calibrate.seed=9", "--preview"]) == 0
     assert get_provenance(out / "calibration.usda")["parameters"]["seed"] == "9"
     assert not any(out.glob(".calibration-*.usda")) and not any(out.glob(".calibrate-staging-*"))
+    # the end of the output: a summary line per stage and one contact sheet, not every preview
+    printed = capsys.readouterr().out
+    assert "summary:" in printed and "calibrate" in printed and "probe(s) calibrated" in printed
+    assert f"previews:   {out / 'previews.html'} (" in printed and "preview (" not in printed
+    _check_contact_sheet(out / "previews.html", expected=sorted((out / "calibrate").glob("*/*.png")))
+    # a rerun that skips the stage still shows its previews
+    assert cli.main(["process", os.fspath(sample_copy), "-o", os.fspath(out), "-q", "--stages", "calibrate",
+                     "--param", "calibrate.seed=9", "--preview"]) == 0
+    assert "skipped" in capsys.readouterr().out
+    _check_contact_sheet(out / "previews.html", expected=sorted((out / "calibrate").glob("*/*.png")))
+
+
+def _check_contact_sheet(sheet: Path, expected: list[Path]) -> None:
+    """The sheet links (relative to itself) every expected preview, and each link is a file."""
+    import re
+
+    assert expected, "the stage wrote previews"
+    links = re.findall(r'<img src="([^"]+)"', sheet.read_text())
+    assert all(not Path(link).is_absolute() for link in links)
+    assert sorted((sheet.parent / link).resolve() for link in links) == [p.resolve() for p in expected]
 
 
 def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tmp_path):
     out = sample_copy.parent / "out"
-    process(sample_copy, out, parameters={"calibrate.preview": True})
+    result = process(sample_copy, out, parameters={"calibrate.preview": True})
+    assert result.contact_sheet == out / "previews.html" and result.previews
     for layer in ("calibration.usda", "radiance.usdc", "materials.usda", "relight.usda", "result.usda"):
         errors = [f for f in validate(out / layer) if f.severity == "error"]
         assert errors == [], errors
@@ -122,6 +144,8 @@ def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tm
             if attribute.GetTypeName() == Sdf.ValueTypeNames.Asset and attribute.Get() is not None:
                 assert attribute.Get().resolvedPath.startswith(os.fspath(moved)), attribute.GetPath()
     assert [f for f in validate(moved / "out" / "result.usda") if f.severity == "error"] == []
+    # the contact sheet's relative links still find the previews
+    _check_contact_sheet(moved / "out" / "previews.html", [moved / "out" / p.relative_to(out) for p in result.previews])
 
 
 def test_unknown_stage_and_parameter_are_input_errors(sample_copy, capsys):
