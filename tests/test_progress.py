@@ -96,7 +96,7 @@ def test_on_a_terminal_a_bar_is_drawn_and_log_lines_go_above_it(logger):
     finally:
         stream.close()
         os.close(controller)
-    assert "calibrate: probes 0/3" in written and "/Probe/a: pass 2/4" in written and "probes 1/3" in written
+    assert "calibrate: probes 0/3" in written and "pass 2/4 · /Probe/a" in written and "probes 1/3" in written
     # the bar is cleared, the record printed on its own line, the bar redrawn below it
     before, record, after = written.partition("\ra warning while the bar is drawn\r\n")
     assert record and "probes 0/3" in before and "probes 0/3" in after

@@ -23,6 +23,9 @@ from typing import IO, Iterator
 
 #: Counted work with more items than this logs every ceil(total / PLAIN_LINES)-th item only.
 PLAIN_LINES = 20
+#: Characters of the bar itself; the description, count and times come before it, the current
+#: item's label and notes after it, cut at the terminal's width.
+BAR_WIDTH = 24
 
 
 def is_terminal(stream: IO[str]) -> bool:
@@ -73,7 +76,8 @@ class Steps:
     def note(self, message: str) -> None:
         """Free text about the current item (an iteration's error): on the bar, or an INFO line."""
         if self._bar is not None:
-            self._bar.set_postfix_str(f"{self._label}: {message}" if self._label else message)
+            # the changing text first: a line longer than the terminal is cut at its end
+            self._bar.set_postfix_str(f"{message} · {self._label}" if self._label else message)
         elif not self._quiet:
             self._logger.info("%s%s", self._prefix, message)
 
@@ -166,7 +170,7 @@ def start(total: int, description: str, *, logger: logging.Logger, prefix: str =
     from tqdm import tqdm
 
     bar = tqdm(total=max(0, int(total)), desc=f"{prefix}{description}", file=stream, leave=False, dynamic_ncols=True,
-               bar_format="{desc} {n_fmt}/{total_fmt} |{bar}| {elapsed}<{remaining}{postfix}")
+               bar_format="{desc} {n_fmt}/{total_fmt} |{bar:%d}| {elapsed}<{remaining}{postfix}" % BAR_WIDTH)
     redirect = _log_above_bar(logger, stream)
     redirect.__enter__()
     counter = Steps(total, description, logger, prefix, bar=bar)
