@@ -126,7 +126,7 @@ def _check_contact_sheet(sheet: Path, expected: list[Path]) -> None:
     assert expected, "the stage wrote previews"
     links = re.findall(r'<img src="([^"]+)"', sheet.read_text())
     assert all(not Path(link).is_absolute() for link in links)
-    assert sorted((sheet.parent / link).resolve() for link in links) == [p.resolve() for p in expected]
+    assert sorted((sheet.parent / link).resolve() for link in links) == sorted(p.resolve() for p in expected)
 
 
 def test_written_layers_validate_clean_and_outdir_is_relocatable(sample_copy, tmp_path):
