@@ -13,7 +13,8 @@ under ``if TYPE_CHECKING:`` are annotations only and do not). The layers, bottom
 5. ``sky`` (the unseen sky fitted to the surfaces, 5.2.1);
 6. ``usd``: reading and authoring the layers (the capture, the stages' outputs);
 7. ``render``: the USD -> Mitsuba bridge and relit renders;
-8. ``stages``: one module per processing stage;
+8. ``stages``: one module per processing stage; ``progress``: how they show counted work (a bar
+   on a terminal, plain lines elsewhere);
 9. ``pipeline``: runs the stages;
 10. ``samplegen`` (synthetic captures, built by running the pipeline), ``cli`` (the console).
 
@@ -35,7 +36,7 @@ LAYERS = {
     "sky": 5,
     "usd": 6,
     "render": 7,
-    "stages": 8,
+    "stages": 8, "progress": 8,
     "pipeline": 9,
     "samplegen": 10, "cli": 10,
 }
