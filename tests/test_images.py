@@ -15,6 +15,7 @@ from usdrelight.images import color, exr, io, ldr, preview
 
 SRGB_EOTF_TOLERANCE = 1e-3
 HALF_RELATIVE_TOLERANCE = 1e-3  # half has 11 significant bits: relative error <= 2**-11
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 def srgb_eotf(encoded: np.ndarray) -> np.ndarray:
@@ -23,8 +24,8 @@ def srgb_eotf(encoded: np.ndarray) -> np.ndarray:
 
 
 def decode_png_filter0(data: bytes) -> np.ndarray:
-    """Minimal decoder for 8-bit, non-interlaced PNGs with filter type 0 (what ldr.encode_png writes)."""
-    assert data[:8] == ldr.PNG_SIGNATURE
+    """Minimal decoder for 8-bit, non-interlaced PNGs with filter type 0 (what ldr.write_png writes)."""
+    assert data[:8] == PNG_SIGNATURE
     position, idat, header = 8, b"", None
     while position < len(data):
         (length,) = struct.unpack(">I", data[position : position + 4])
@@ -233,7 +234,7 @@ def all_codes_png(path) -> np.ndarray:
     return pixels
 
 
-def test_mitsuba_bitmap_gives_raw_code_values(tmp_path):
+def test_read_bitmap_pixels_gives_raw_code_values(tmp_path):
     pixels = all_codes_png(tmp_path / "codes.png")
     stored = ldr.read_bitmap_pixels(tmp_path / "codes.png")
     assert stored.dtype == np.uint8
@@ -282,7 +283,7 @@ def test_transparent_pixels_are_invalid_and_grey_is_replicated(tmp_path):
     assert np.allclose(image.rgb, image.rgb[..., :1])
 
 
-def test_jpeg_reads_through_mitsuba(tmp_path):
+def test_jpeg_written_by_mitsuba_reads_back(tmp_path):
     import mitsuba as mi
 
     path = tmp_path / "photo.jpg"
@@ -320,8 +321,8 @@ def test_exr_auto_is_working_space_and_explicit_space_converts(tmp_path, rng):
 
 
 def test_unknown_extension_raises_image_error(tmp_path):
-    path = tmp_path / "image.tiff"
-    path.write_bytes(b"II*\x00")
+    path = tmp_path / "image.bmp"
+    path.write_bytes(b"BM")
     for read in (io.read_image, io.image_size, io.check_readable):
         with pytest.raises(ImageError, match="unsupported image extension"):
             read(path)
@@ -329,7 +330,8 @@ def test_unknown_extension_raises_image_error(tmp_path):
 
 def test_corrupt_png_raises_image_error(tmp_path):
     path = tmp_path / "broken.png"
-    path.write_bytes(ldr.encode_png(np.zeros((8, 8, 3), np.uint8))[:30])
+    ldr.write_png(path, np.zeros((8, 8, 3), np.uint8))
+    path.write_bytes(path.read_bytes()[:30])
     with pytest.raises(ImageError) as caught:
         io.read_image(path)
     assert caught.value.where == str(path)
@@ -437,7 +439,6 @@ def test_clipped_disc_in_a_jpeg_is_masked_and_the_far_background_is_not(tmp_path
     pixels[:] = (120, 96, 80)
     pixels[disc] = (255, 214, 170)
     path = tmp_path / "highlight.jpg"
-    ldr._mitsuba()
     mi.Bitmap(pixels, mi.Bitmap.PixelFormat.RGB).write(str(path), mi.Bitmap.FileFormat.JPEG, JPEG_QUALITY)
     assert ldr.jpeg_chroma_footprint(path) == (2, 2)
     decoded = ldr.read_bitmap_pixels(path)
@@ -451,7 +452,6 @@ def test_jpeg_chroma_footprint_of_a_grey_jpeg_is_one_pixel(tmp_path):
     import mitsuba as mi
 
     path = tmp_path / "grey.jpg"
-    ldr._mitsuba()
     mi.Bitmap(np.full((8, 8, 1), 200, np.uint8), mi.Bitmap.PixelFormat.Y).write(str(path), mi.Bitmap.FileFormat.JPEG, 95)
     assert ldr.jpeg_chroma_footprint(path) == (1, 1)
     assert io.image_size(path) == (8, 8)

@@ -1,11 +1,16 @@
 """The one image entry point of the processing stages: any supported file -> linear working space.
 
+EXR is read through OpenEXR (:mod:`usdrelight.images.exr`), every other format through
+OpenImageIO (:mod:`usdrelight.images.ldr`).
+
 Rules
-- EXR and Radiance HDR hold float scene-linear values: ``color_space="auto"`` means they are
-  already in the working space (:data:`usdrelight.images.color.WORKING_COLOR_SPACE`).
-- PNG and JPEG hold 8-bit (or 16-bit PNG) code values: ``"auto"`` means ``srgb_tx`` (the sRGB
-  transfer function, Rec.709 primaries), linearised through OCIO. Pixels with any colour channel at
-  or above :data:`SATURATION_CODE_VALUE` / 255 are clipped by the camera: they are masked out.
+- EXR, Radiance HDR and float TIFF (32-bit or half) hold float scene-linear values:
+  ``color_space="auto"`` means they are already in the working space
+  (:data:`usdrelight.images.color.WORKING_COLOR_SPACE`).
+- PNG, JPEG and integer TIFF hold 8-bit or 16-bit code values (code / 255 or code / 65535):
+  ``"auto"`` means ``srgb_tx`` (the sRGB transfer function, Rec.709 primaries), linearised through
+  OCIO. Pixels with any colour channel at or above :data:`SATURATION_CODE_VALUE` / 255 of full
+  scale are clipped by the camera: they are masked out.
 - JPEG is lossy, so a clipped channel decodes below full scale: its 8x8 DCT blocks are quantised,
   and its chroma is stored once per chroma sample (2x2 pixels in 4:2:0), so a clipped pixel's colour
   is averaged with its neighbours'. A JPEG pixel is masked where the brightest channel of
@@ -41,8 +46,9 @@ JPEG_LUMA_WEIGHTS = (0.299, 0.587, 0.114)
 EXR_EXTENSIONS = (".exr",)
 HDR_EXTENSIONS = (".hdr",)
 JPEG_EXTENSIONS = (".jpg", ".jpeg")
+TIFF_EXTENSIONS = (".tif", ".tiff")  # integer (code values) or float (scene-linear) samples
 LDR_EXTENSIONS = (".png",) + JPEG_EXTENSIONS
-SUPPORTED_EXTENSIONS = EXR_EXTENSIONS + HDR_EXTENSIONS + LDR_EXTENSIONS
+SUPPORTED_EXTENSIONS = EXR_EXTENSIONS + HDR_EXTENSIONS + LDR_EXTENSIONS + TIFF_EXTENSIONS
 
 
 @dataclass
@@ -51,7 +57,7 @@ class LinearImage:
 
     rgb : (H, W, 3) float32, working space (scene-linear Rec.709); 0 where not finite in the file.
     valid : (H, W) bool, False where saturated, non-finite or fully transparent.
-    saturated_fraction : fraction of pixels with a clipped channel (8-bit files only, else 0).
+    saturated_fraction : fraction of pixels with a clipped channel (integer files only, else 0).
     nonfinite_fraction : fraction of pixels with a NaN/Inf channel.
     source_color_space : canonical OCIO name of the colour space the file was read in.
     """
@@ -73,15 +79,15 @@ class LinearImage:
 
 
 def read_image(path: str | os.PathLike, color_space: str = AUTO_COLOR_SPACE) -> LinearImage:
-    """Read an EXR/HDR/PNG/JPEG file into the working colour space with a validity mask.
+    """Read an EXR/HDR/PNG/JPEG/TIFF file into the working colour space with a validity mask.
 
     color_space : ``"auto"`` (see the module rules) or any name/alias of
         :func:`usdrelight.images.color.valid_color_space_names`, overriding the rule.
     """
     path = os.fspath(path)
     extension = _extension(path)
-    source_space = _source_color_space(path, extension, color_space)
     stored_rgb, alpha, is_integer = _read_stored_pixels(path, extension)
+    source_space = _source_color_space(path, is_integer, color_space)
     if not is_integer:
         saturated = np.zeros(stored_rgb.shape[:2], bool)
     elif extension in JPEG_EXTENSIONS:
@@ -119,16 +125,12 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     extension = _extension(path)
     if extension in EXR_EXTENSIONS:
         return exr.exr_size(path)
-    if extension in HDR_EXTENSIONS:
-        return ldr.hdr_size(path)
-    if extension == ".png":
-        return ldr.png_size(path)
-    return ldr.jpeg_size(path)
+    return ldr.bitmap_size(path)
 
 
 def check_readable(path: str | os.PathLike) -> None:
-    """Decode the file fully (no colour conversion); ImageError if missing, unreadable or not
-    RGB/RGBA/grey."""
+    """Decode the file fully (no colour conversion); ImageError if missing, unreadable, not
+    RGB/RGBA/grey, or of an unsupported sample type."""
     path = os.fspath(path)
     _read_stored_pixels(path, _extension(path))
 
@@ -149,10 +151,11 @@ def _extension(path: str) -> str:
     return extension
 
 
-def _source_color_space(path: str, extension: str, color_space: str) -> str:
+def _source_color_space(path: str, is_integer: bool, color_space: str) -> str:
+    """Canonical name of the file's colour space; ``"auto"``: sRGB-encoded for integer code values,
+    the working space for float values."""
     if color_space == AUTO_COLOR_SPACE:
-        is_float = extension in EXR_EXTENSIONS + HDR_EXTENSIONS
-        color_space = color.WORKING_COLOR_SPACE if is_float else color.SRGB_TEXTURE_COLOR_SPACE
+        color_space = color.SRGB_TEXTURE_COLOR_SPACE if is_integer else color.WORKING_COLOR_SPACE
     try:
         return color.canonical_color_space(color_space)
     except ImageError as err:

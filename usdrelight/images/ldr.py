@@ -1,28 +1,35 @@
-"""8-bit (and Radiance .hdr) images: reading through Mitsuba's Bitmap, writing PNG in pure numpy.
+"""Every image file but EXR (PNG, JPEG, Radiance HDR, TIFF), read and written through OpenImageIO.
 
-Reading: ``mi.Bitmap`` decodes PNG, JPEG and Radiance HDR; ``np.array(bitmap)`` gives the stored
-code values (uint8 for 8-bit PNG/JPEG, uint16 for 16-bit PNG, float32 for .hdr) with no gamma
-conversion; the sRGB flag of the bitmap only records how to interpret them.
+Reading gives the stored values: integer code values for 8-bit and 16-bit files, floats for HDR and
+float TIFF, with no transfer function or colour conversion applied, and colour channels as stored
+(no association with alpha). :mod:`usdrelight.images.io` turns them into linear radiance.
 
-Writing: a minimal PNG encoder (8-bit grey/RGB/RGBA, filter type 0, zlib), independent of Mitsuba,
-so that previews need no renderer.
+Writing: 8-bit PNG (grey, grey+alpha, RGB, RGBA), atomically.
 """
 
 from __future__ import annotations
 
 import os
-import struct
-import zlib
 
 import numpy as np
 
+from usdrelight.atomic import atomic_output_path
 from usdrelight.errors import ImageError
-from usdrelight.images.exr import atomic_output_path
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-PNG_COLOR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type (grey, grey+A, RGB, RGBA)
-PNG_ZLIB_LEVEL = 6  # zlib's default: ~as small as 9 for photographs, several times faster
-JPEG_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers
+#: OpenImageIO format name of each extension: a file whose content is another format is refused.
+OIIO_FORMATS = {".png": "png", ".jpg": "jpeg", ".jpeg": "jpeg", ".hdr": "hdr", ".tif": "tiff", ".tiff": "tiff"}
+#: Stored sample types read as they are; float64 is narrowed to float32, the rest is refused.
+STORED_DTYPES = (np.uint8, np.uint16, np.float16, np.float32)
+PNG_CHANNELS = (1, 2, 3, 4)  # grey, grey+alpha, RGB, RGBA
+PNG_ZLIB_LEVEL = 6  # zlib's default: about as small as 9 for photographs, several times faster
+#: libpng's PNG_FILTER_NONE: rows stored unfiltered (filter type 0), the fastest to encode.
+PNG_FILTER_NONE = 0x08
+#: (rows, columns) of full-resolution pixels per stored chroma sample, by OpenImageIO's
+#: ``jpeg:subsampling`` name (JPEG's luma is stored at full resolution).
+JPEG_CHROMA_FOOTPRINTS = {"4:4:4": (1, 1), "4:2:2": (1, 2), "4:2:0": (2, 2), "4:1:1": (1, 4)}
+#: Footprint of a colour JPEG whose sampling factors OpenImageIO does not name (4:4:0 and rarer):
+#: 4:2:0's, which covers 4:4:0's (2, 1).
+JPEG_UNNAMED_CHROMA_FOOTPRINT = (2, 2)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -31,21 +38,37 @@ JPEG_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of
 
 
 def read_bitmap_pixels(path: str | os.PathLike) -> np.ndarray:
-    """Stored pixels of a PNG/JPEG/HDR file: (H, W, C) with C in 1..4, raw code values.
+    """Stored pixels of a PNG/JPEG/HDR/TIFF file: (H, W, C), C >= 1, first subimage.
 
-    dtype is uint8 (8-bit files), uint16 (16-bit PNG) or float32 (Radiance .hdr). Raises ImageError
-    if the file is missing or cannot be decoded.
+    dtype is uint8 (8-bit files), uint16 (16-bit PNG/TIFF), float16 (half TIFF) or float32 (HDR,
+    float TIFF; float64 TIFF is narrowed to float32). Raises ImageError if the file is missing, is
+    not the format its extension names, cannot be decoded, or stores another sample type (signed or
+    32-bit integers).
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ImageError("image file not found", where=path, fix="check the path")
-    mi = _mitsuba()
+    import OpenImageIO as oiio
+
+    image_input = _open(path)
     try:
-        pixels = np.array(mi.Bitmap(path))
-    except RuntimeError as err:
+        stored_type = image_input.spec().format
+        pixels = image_input.read_image(oiio.UNKNOWN)  # UNKNOWN: the stored type, not float
+        if pixels is None or image_input.has_error:
+            raise ImageError(
+                f"cannot decode image ({_first_line(image_input.geterror())})",
+                where=path,
+                fix="the file is truncated or corrupt: re-export it",
+            )
+    finally:
+        image_input.close()
+    pixels = np.asarray(pixels)
+    if pixels.dtype == np.float64:
+        pixels = pixels.astype(np.float32)
+    if pixels.dtype not in STORED_DTYPES:
         raise ImageError(
-            f"cannot decode image ({err})", where=path, fix="the file is truncated or corrupt: re-export it"
-        ) from err
+            f"image stores {stored_type} samples",
+            where=path,
+            fix="save it with 8-bit or 16-bit unsigned integer, half or float samples",
+        )
     if pixels.ndim == 2:
         pixels = pixels[..., np.newaxis]
     return pixels
@@ -58,13 +81,67 @@ def code_values_to_unit(code_values: np.ndarray) -> np.ndarray:
     return code_values.astype(np.float32, copy=False)
 
 
-def _mitsuba():
-    """Mitsuba, with a variant set (scalar_rgb) only if the process has not chosen one yet."""
-    import mitsuba as mi
+def bitmap_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) in pixels of a PNG/JPEG/HDR/TIFF file's first subimage, from its header.
 
-    if mi.variant() is None:
-        mi.set_variant("scalar_rgb")
-    return mi
+    Raises ImageError as :func:`read_bitmap_pixels` does for a missing file or another format.
+    """
+    image_input = _open(os.fspath(path))
+    try:
+        spec = image_input.spec()
+        return spec.width, spec.height
+    finally:
+        image_input.close()
+
+
+def jpeg_chroma_footprint(path: str | os.PathLike) -> tuple[int, int]:
+    """(rows, columns) of full-resolution pixels that share one stored chroma sample of a JPEG:
+    (2, 2) for 4:2:0, (1, 2) for 4:2:2, (1, 4) for 4:1:1, (1, 1) for 4:4:4 and grey.
+
+    Read from OpenImageIO's ``jpeg:subsampling``; a colour JPEG whose sampling OpenImageIO does not
+    name gets :data:`JPEG_UNNAMED_CHROMA_FOOTPRINT`.
+    """
+    image_input = _open(os.fspath(path))
+    try:
+        spec = image_input.spec()
+        subsampling = spec.get_string_attribute("jpeg:subsampling")
+    finally:
+        image_input.close()
+    if spec.nchannels < 3:
+        return 1, 1
+    return JPEG_CHROMA_FOOTPRINTS.get(subsampling, JPEG_UNNAMED_CHROMA_FOOTPRINT)
+
+
+def _open(path: str):
+    """An OpenImageIO ImageInput of ``path``, its header read; ImageError if the file is missing,
+    cannot be opened, or holds another format than its extension names."""
+    import OpenImageIO as oiio
+
+    if not os.path.isfile(path):
+        raise ImageError("image file not found", where=path, fix="check the path")
+    expected = OIIO_FORMATS.get(os.path.splitext(path)[1].lower())
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)  # colour as stored, not multiplied by alpha
+    image_input = oiio.ImageInput.open(path, config)
+    if image_input is None:
+        raise ImageError(
+            f"cannot open image ({_first_line(oiio.geterror())})",
+            where=path,
+            fix="the file is truncated, corrupt or not an image: re-export it",
+        )
+    if expected is not None and image_input.format_name() != expected:
+        found = image_input.format_name()
+        image_input.close()
+        raise ImageError(
+            f"file holds a {found} image, not {expected}",
+            where=path,
+            fix=f"rename it with a .{found} extension or re-export it as {expected}",
+        )
+    return image_input
+
+
+def _first_line(message: str) -> str:
+    return message.strip().splitlines()[0] if message.strip() else "no reason given"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -72,117 +149,35 @@ def _mitsuba():
 # ---------------------------------------------------------------------------------------------------
 
 
-def encode_png(pixels: np.ndarray) -> bytes:
-    """PNG file bytes of (H, W), (H, W, 1..4) uint8 pixels (grey, grey+alpha, RGB, RGBA)."""
+def write_png(path: str | os.PathLike, pixels: np.ndarray) -> None:
+    """Write (H, W) or (H, W, C) uint8 pixels, C in 1..4 (grey, grey+alpha, RGB, RGBA), as an 8-bit
+    PNG, atomically. Colour is written as given (not divided by alpha).
+
+    Raises ValueError for another dtype or shape, OSError if OpenImageIO cannot write the file.
+    """
+    import OpenImageIO as oiio
+
     if pixels.dtype != np.uint8:
         raise ValueError(f"PNG pixels must be uint8, got {pixels.dtype}")
     if pixels.ndim == 2:
         pixels = pixels[..., np.newaxis]
-    if pixels.ndim != 3 or pixels.shape[2] not in PNG_COLOR_TYPES or 0 in pixels.shape:
+    if pixels.ndim != 3 or pixels.shape[2] not in PNG_CHANNELS or 0 in pixels.shape:
         raise ValueError(f"PNG pixels must be (H, W, 1..4) and non-empty, got {pixels.shape}")
     height, width, channels = pixels.shape
-    # Each scanline starts with its filter type byte (0 = none).
-    scanlines = np.zeros((height, 1 + width * channels), dtype=np.uint8)
-    scanlines[:, 1:] = pixels.reshape(height, width * channels)
-    header = struct.pack(">IIBBBBB", width, height, 8, PNG_COLOR_TYPES[channels], 0, 0, 0)
-    return b"".join(
-        [
-            PNG_SIGNATURE,
-            _png_chunk(b"IHDR", header),
-            _png_chunk(b"IDAT", zlib.compress(scanlines.tobytes(), PNG_ZLIB_LEVEL)),
-            _png_chunk(b"IEND", b""),
-        ]
-    )
-
-
-def write_png(path: str | os.PathLike, pixels: np.ndarray) -> None:
-    """Write (H, W[, C]) uint8 pixels as a PNG, atomically."""
-    data = encode_png(pixels)
+    spec = oiio.ImageSpec(width, height, channels, oiio.UINT8)
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    spec.attribute("png:compressionLevel", PNG_ZLIB_LEVEL)
+    spec.attribute("png:filter", PNG_FILTER_NONE)
     with atomic_output_path(path) as temporary_path:
-        with open(temporary_path, "wb") as stream:
-            stream.write(data)
-
-
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
-    crc = zlib.crc32(kind + data) & 0xFFFFFFFF
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
-
-
-# ---------------------------------------------------------------------------------------------------
-# sizes without decoding
-# ---------------------------------------------------------------------------------------------------
-
-
-def png_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) from the PNG IHDR chunk (the first 24 bytes)."""
-    head = _read_head(path, 24)
-    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
-        raise ImageError("not a PNG file (bad signature or IHDR)", where=os.fspath(path), fix="re-export it as PNG")
-    return struct.unpack(">II", head[16:24])
-
-
-def jpeg_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) from the JPEG start-of-frame segment, without decoding."""
-    width, height, _ = _jpeg_frame(path)
-    return width, height
-
-
-def jpeg_chroma_footprint(path: str | os.PathLike) -> tuple[int, int]:
-    """(rows, columns) of full-resolution pixels that share one stored chroma sample, from the
-    start-of-frame sampling factors: (2, 2) for 4:2:0, (1, 2) for 4:2:2, (1, 1) for 4:4:4 and grey."""
-    _, _, sampling = _jpeg_frame(path)
-    if len(sampling) < 3:
-        return 1, 1
-    horizontal = max(h for h, _ in sampling)
-    vertical = max(v for _, v in sampling)
-    chroma_h, chroma_v = sampling[1]
-    return max(vertical // chroma_v, 1), max(horizontal // chroma_h, 1)
-
-
-def _jpeg_frame(path: str | os.PathLike) -> tuple[int, int, list[tuple[int, int]]]:
-    """(width, height, [(horizontal, vertical) sampling factor per component]) of the JPEG frame."""
-    path = os.fspath(path)
-    data = _read_head(path, None)
-    position = 2
-    if data[:2] == b"\xff\xd8":
-        while position + 9 <= len(data):
-            if data[position] != 0xFF:
-                break
-            marker = data[position + 1]
-            if marker == 0xFF:  # fill byte
-                position += 1
-                continue
-            (segment_length,) = struct.unpack(">H", data[position + 2 : position + 4])
-            if marker in JPEG_SOF_MARKERS:
-                height, width = struct.unpack(">HH", data[position + 5 : position + 9])
-                components = data[position + 10 : position + 10 + 3 * data[position + 9]]
-                sampling = [(byte >> 4, byte & 0x0F) for byte in components[1::3]]
-                if not sampling or min(min(pair) for pair in sampling) < 1:
-                    break
-                return width, height, sampling
-            position += 2 + segment_length
-    raise ImageError("not a JPEG file, or no frame header found", where=path, fix="re-export it as JPEG")
-
-
-def hdr_size(path: str | os.PathLike) -> tuple[int, int]:
-    """(width, height) from a Radiance .hdr header (resolution line ``-Y H +X W``)."""
-    path = os.fspath(path)
-    lines = _read_head(path, 4096).split(b"\n")
-    if not lines[0].startswith(b"#?"):
-        raise ImageError("not a Radiance HDR file", where=path, fix="re-export it as .hdr or .exr")
-    for line in lines[1:]:
-        fields = line.split()
-        if len(fields) == 4 and fields[0] in (b"-Y", b"+Y") and fields[2] in (b"+X", b"-X"):
-            return int(fields[3]), int(fields[1])
-    raise ImageError("Radiance HDR without a resolution line", where=path, fix="re-export the image")
-
-
-def _read_head(path: str | os.PathLike, size: int | None) -> bytes:
-    path = os.fspath(path)
-    try:
-        with open(path, "rb") as stream:
-            return stream.read(-1 if size is None else size)
-    except FileNotFoundError as err:
-        raise ImageError("image file not found", where=path, fix="check the path") from err
-    except OSError as err:
-        raise ImageError(f"cannot read image ({err.strerror})", where=path, fix="check the permissions") from err
+        image_output = oiio.ImageOutput.create("png")
+        if image_output is None:
+            raise OSError(f"{os.fspath(path)}: OpenImageIO has no PNG writer ({oiio.geterror()})")
+        try:
+            written = image_output.open(temporary_path, spec) and image_output.write_image(
+                np.ascontiguousarray(pixels)
+            )
+            error = "" if written else image_output.geterror()
+        finally:
+            image_output.close()
+        if not written:
+            raise OSError(f"{os.fspath(path)}: cannot write PNG ({_first_line(error)})")

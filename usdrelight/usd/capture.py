@@ -232,7 +232,7 @@ def _check_image(prim: Usd.Prim, attribute: str, problems: list[Problem]) -> tup
         io.check_readable(resolved)
         size = io.image_size(resolved)
     except ImageError as error:
-        problems.append(Problem(where, str(error), "re-export the image as RGB/RGBA EXR, PNG or JPEG", kind="image"))
+        problems.append(Problem(where, str(error), "re-export the image as RGB/RGBA EXR, PNG, JPEG or TIFF", kind="image"))
         return None, space, None
     return resolved, space, size
 
