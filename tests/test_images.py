@@ -455,3 +455,288 @@ def test_jpeg_chroma_footprint_of_a_grey_jpeg_is_one_pixel(tmp_path):
     mi.Bitmap(np.full((8, 8, 1), 200, np.uint8), mi.Bitmap.PixelFormat.Y).write(str(path), mi.Bitmap.FileFormat.JPEG, 95)
     assert ldr.jpeg_chroma_footprint(path) == (1, 1)
     assert io.image_size(path) == (8, 8)
+
+
+# ---------------------------------------------------------------------------------------------------
+# TIFF input, the PNG writer and sizes (OpenImageIO)
+# ---------------------------------------------------------------------------------------------------
+
+#: Largest |difference| between the albedos authored from EXR and from float TIFF input images.
+ALBEDO_FORMAT_TOLERANCE = 1e-5
+
+
+def write_tiff(path, pixels: np.ndarray) -> None:
+    """Write (H, W, C) pixels as a TIFF with OpenImageIO, storing the array's own sample type
+    (uint8, uint16, int16, float16 or float32); alpha (C = 2 or 4) stays unassociated."""
+    import OpenImageIO as oiio
+
+    sample_types = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16, np.int16: oiio.INT16,
+                    np.float16: oiio.HALF, np.float32: oiio.FLOAT}
+    height, width, channels = pixels.shape
+    spec = oiio.ImageSpec(width, height, channels, sample_types[pixels.dtype.type])
+    spec.attribute("oiio:UnassociatedAlpha", 1)
+    if pixels.dtype == np.float16:
+        spec.attribute("tiff:half", 1)  # else OpenImageIO's TIFF writer widens half to float
+    output = oiio.ImageOutput.create(str(path))
+    assert output.open(str(path), spec) and output.write_image(np.ascontiguousarray(pixels)), output.geterror()
+    output.close()
+
+
+def stored_tiff_type(path) -> str:
+    import OpenImageIO as oiio
+
+    image_input = oiio.ImageInput.open(str(path))
+    try:
+        return str(image_input.spec().format)
+    finally:
+        image_input.close()
+
+
+def write_png16(path, pixels: np.ndarray) -> None:
+    """Write (H, W, 3) uint16 code values as a 16-bit PNG (OpenImageIO; write_png is 8-bit only)."""
+    import OpenImageIO as oiio
+
+    height, width, channels = pixels.shape
+    output = oiio.ImageOutput.create(str(path))
+    assert output.open(str(path), oiio.ImageSpec(width, height, channels, oiio.UINT16))
+    assert output.write_image(np.ascontiguousarray(pixels)), output.geterror()
+    output.close()
+
+
+def test_8bit_tiff_reads_like_the_png_of_the_same_codes(tmp_path):
+    pixels = all_codes_png(tmp_path / "codes.png")
+    write_tiff(tmp_path / "codes.tif", pixels)
+    assert stored_tiff_type(tmp_path / "codes.tif") == "uint8"
+    np.testing.assert_array_equal(ldr.read_bitmap_pixels(tmp_path / "codes.tif"), pixels)
+    tiff, png = io.read_image(tmp_path / "codes.tif"), io.read_image(tmp_path / "codes.png")
+    assert tiff.source_color_space == png.source_color_space == "sRGB Encoded Rec.709 (sRGB)"
+    np.testing.assert_allclose(tiff.rgb, srgb_eotf(pixels / 255.0), atol=SRGB_EOTF_TOLERANCE)
+    np.testing.assert_array_equal(tiff.rgb, png.rgb)
+    np.testing.assert_array_equal(tiff.valid, png.valid)
+    assert tiff.saturated_fraction == png.saturated_fraction > 0  # codes 250..255 are clipped
+
+
+def test_16bit_tiff_reads_like_the_16bit_png_of_the_same_codes(tmp_path, rng):
+    codes = rng.integers(0, 64250, (6, 9, 3), dtype=np.uint16)
+    codes[0, 0], codes[0, 1] = (0, 1, 2), (64249, 65535 // 2, 257)  # extremes kept valid
+    write_tiff(tmp_path / "codes.tiff", codes)
+    write_png16(tmp_path / "codes.png", codes)
+    assert stored_tiff_type(tmp_path / "codes.tiff") == "uint16"
+    tiff, png = io.read_image(tmp_path / "codes.tiff"), io.read_image(tmp_path / "codes.png")
+    assert tiff.source_color_space == "sRGB Encoded Rec.709 (sRGB)"
+    np.testing.assert_allclose(tiff.rgb, srgb_eotf(codes / 65535.0), atol=SRGB_EOTF_TOLERANCE)
+    np.testing.assert_array_equal(tiff.rgb, png.rgb)
+    assert tiff.valid.all() and tiff.saturated_fraction == 0
+    linear = io.read_image(tmp_path / "codes.tiff", color_space="lin_rec709")
+    np.testing.assert_allclose(linear.rgb, codes / 65535.0, rtol=1e-6)  # code / 65535, no transfer
+
+
+def test_saturated_tiff_codes_are_masked_as_for_png(tmp_path):
+    full_scale = {np.uint8: 255, np.uint16: 65535}
+    for dtype, scale in full_scale.items():
+        threshold = io.SATURATION_CODE_VALUE * scale // 255  # 250 of 255, 64250 of 65535
+        pixels = np.full((4, 4, 3), scale // 2, dtype)
+        pixels[0, 0] = (threshold, 10, 10)  # one clipped channel is enough
+        pixels[1, 1] = (threshold - 1,) * 3  # just below: valid
+        pixels[2, 2, 2] = scale
+        path = tmp_path / f"clipped_{np.dtype(dtype).name}.tif"
+        write_tiff(path, pixels)
+        image = io.read_image(path)
+        expected_invalid = np.zeros((4, 4), bool)
+        expected_invalid[0, 0] = expected_invalid[2, 2] = True
+        np.testing.assert_array_equal(~image.valid, expected_invalid)
+        assert image.saturated_fraction == pytest.approx(2 / 16)
+
+
+def test_float_tiffs_read_like_the_exr_of_the_same_array(tmp_path, rng):
+    rgb = rng.uniform(0, 1000, (6, 9, 3)).astype(np.float32)  # scene-linear: far above 1, unmasked
+    rgb[0, 0] = (0.0, 1e-3, 4.0e4)  # half-normal values: relative error <= 2**-11
+    write_tiff(tmp_path / "float.tif", rgb)
+    exr.write_exr(tmp_path / "float.exr", rgb)
+    assert stored_tiff_type(tmp_path / "float.tif") == "float"
+    tiff, from_exr = io.read_image(tmp_path / "float.tif"), io.read_image(tmp_path / "float.exr")
+    assert tiff.source_color_space == from_exr.source_color_space == "Linear Rec.709 (sRGB)"
+    np.testing.assert_array_equal(tiff.rgb, rgb)
+    np.testing.assert_array_equal(tiff.rgb, from_exr.rgb)
+    assert tiff.valid.all() and tiff.saturated_fraction == 0
+    acescg = io.read_image(tmp_path / "float.tif", color_space="ACEScg")
+    np.testing.assert_array_equal(acescg.rgb, io.read_image(tmp_path / "float.exr", color_space="ACEScg").rgb)
+
+    half = rgb.astype(np.float16)
+    write_tiff(tmp_path / "half.tif", half)
+    exr.write_exr(tmp_path / "half.exr", rgb, half=True)
+    assert stored_tiff_type(tmp_path / "half.tif") == "half"
+    assert ldr.read_bitmap_pixels(tmp_path / "half.tif").dtype == np.float16
+    half_tiff = io.read_image(tmp_path / "half.tif")
+    assert half_tiff.source_color_space == "Linear Rec.709 (sRGB)"
+    np.testing.assert_allclose(half_tiff.rgb, rgb, rtol=HALF_RELATIVE_TOLERANCE)
+    np.testing.assert_array_equal(half_tiff.rgb, io.read_image(tmp_path / "half.exr").rgb)
+
+
+def test_float_tiff_alpha_nonfinite_and_grey(tmp_path, rng):
+    rgba = rng.uniform(0.1, 2, (3, 4, 4)).astype(np.float32)
+    rgba[0, 0, 3] = 0.0
+    rgba[2, 3, 1] = np.nan
+    write_tiff(tmp_path / "rgba.tif", rgba)
+    with pytest.warns(RuntimeWarning, match="NaN/Inf"):
+        image = io.read_image(tmp_path / "rgba.tif")
+    assert not image.valid[0, 0] and not image.valid[2, 3] and image.valid.sum() == 10
+    np.testing.assert_array_equal(image.rgb[0, 0], rgba[0, 0, :3])  # colour kept where alpha is 0
+    grey = rng.integers(0, 60000, (3, 4, 1), dtype=np.uint16)
+    write_tiff(tmp_path / "grey.tif", grey)
+    image = io.read_image(tmp_path / "grey.tif")
+    np.testing.assert_allclose(image.rgb, np.repeat(srgb_eotf(grey / 65535.0), 3, axis=-1), atol=SRGB_EOTF_TOLERANCE)
+
+
+def test_unsupported_or_broken_tiffs_raise_image_errors_naming_the_file(tmp_path):
+    signed = tmp_path / "signed.tif"
+    write_tiff(signed, np.zeros((2, 2, 3), np.int16))
+    for read in (io.read_image, io.check_readable):
+        with pytest.raises(ImageError, match="int16 samples") as caught:
+            read(signed)
+        assert caught.value.where == str(signed) and "8-bit or 16-bit" in caught.value.fix
+    text = tmp_path / "text.tiff"
+    text.write_text("not an image")
+    for read in (io.read_image, io.check_readable, io.image_size):
+        with pytest.raises(ImageError, match="cannot open image") as caught:
+            read(text)
+        assert caught.value.where == str(text) and caught.value.fix
+    truncated = tmp_path / "truncated.tif"
+    write_tiff(truncated, np.random.default_rng(1).uniform(0, 1, (64, 64, 3)).astype(np.float32))
+    truncated.write_bytes(truncated.read_bytes()[: truncated.stat().st_size // 2])
+    with pytest.raises(ImageError, match="cannot decode image") as caught:
+        io.read_image(truncated)
+    assert caught.value.where == str(truncated)
+
+
+def test_a_file_of_another_format_than_its_extension_is_refused(tmp_path):
+    import mitsuba as mi
+
+    path = tmp_path / "photo.png"
+    mi.Bitmap(np.full((4, 4, 3), 100, np.uint8)).write(str(tmp_path / "photo.jpg"))
+    os.replace(tmp_path / "photo.jpg", path)
+    for read in (io.read_image, io.image_size, io.check_readable):
+        with pytest.raises(ImageError, match="holds a jpeg image, not png") as caught:
+            read(path)
+        assert caught.value.where == str(path)
+
+
+def test_png_writer_round_trips_through_oiio_and_mitsuba(tmp_path, rng):
+    import mitsuba as mi
+    import OpenImageIO as oiio
+
+    for channels in (1, 2, 3, 4):
+        pixels = rng.integers(0, 256, (5, 7, channels), dtype=np.uint8)
+        if channels in (2, 4):
+            pixels[0, :, -1] = 0  # transparent pixels keep their colour (not premultiplied)
+        path = tmp_path / f"c{channels}.png"
+        ldr.write_png(path, pixels)
+        config = oiio.ImageSpec()
+        config.attribute("oiio:UnassociatedAlpha", 1)
+        image_input = oiio.ImageInput.open(str(path), config)
+        assert image_input.spec().format == oiio.UINT8 and image_input.spec().nchannels == channels
+        np.testing.assert_array_equal(image_input.read_image(oiio.UNKNOWN).reshape(pixels.shape), pixels)
+        image_input.close()
+        np.testing.assert_array_equal(np.array(mi.Bitmap(str(path))).reshape(pixels.shape), pixels)
+    ldr.write_png(tmp_path / "2d.png", pixels[..., 0])
+    np.testing.assert_array_equal(decode_png_filter0((tmp_path / "2d.png").read_bytes())[..., 0], pixels[..., 0])
+
+
+def test_png_writer_refuses_other_types_and_shapes(tmp_path):
+    for bad in (np.zeros((2, 2, 3), np.uint16), np.zeros((2, 2, 5), np.uint8), np.zeros((0, 2, 3), np.uint8)):
+        with pytest.raises(ValueError):
+            ldr.write_png(tmp_path / "bad.png", bad)
+    assert not os.listdir(tmp_path)
+
+
+def test_sizes_of_png_jpeg_hdr_and_tiff(tmp_path):
+    import mitsuba as mi
+
+    width, height = 11, 6
+    ldr.write_png(tmp_path / "a.png", np.zeros((height, width, 3), np.uint8))
+    mi.Bitmap(np.zeros((height, width, 3), np.uint8)).write(str(tmp_path / "a.jpg"))
+    mi.Bitmap(np.zeros((height, width, 3), np.uint8)).write(str(tmp_path / "a.jpeg"))
+    mi.Bitmap(np.ones((height, width, 3), np.float32)).write(str(tmp_path / "a.hdr"))
+    for name, dtype in (("a8.tif", np.uint8), ("a16.tiff", np.uint16), ("af.tif", np.float32), ("ah.tif", np.float16)):
+        write_tiff(tmp_path / name, np.zeros((height, width, 3), dtype))
+    exr.write_exr(tmp_path / "a.exr", np.zeros((height, width, 3), np.float32))
+    for name in sorted(os.listdir(tmp_path)):
+        assert io.image_size(tmp_path / name) == (width, height), name
+        io.check_readable(tmp_path / name)
+
+
+@pytest.mark.parametrize(("subsampling", "footprint"), [("4:4:4", (1, 1)), ("4:2:2", (1, 2)), ("4:2:0", (2, 2))])
+def test_jpeg_chroma_footprint_follows_the_stored_subsampling(tmp_path, rng, subsampling, footprint):
+    import OpenImageIO as oiio
+
+    path = tmp_path / "photo.jpg"
+    spec = oiio.ImageSpec(16, 16, 3, oiio.UINT8)
+    spec.attribute("jpeg:subsampling", subsampling)
+    spec.attribute("Compression", "jpeg:95")
+    output = oiio.ImageOutput.create(str(path))
+    assert output.open(str(path), spec) and output.write_image(rng.integers(0, 256, (16, 16, 3), dtype=np.uint8))
+    output.close()
+    assert ldr.jpeg_chroma_footprint(path) == footprint
+
+
+# ---------------------------------------------------------------------------------------------------
+# float TIFF input images through the stages
+# ---------------------------------------------------------------------------------------------------
+
+
+def _authored_albedos(result_path) -> dict[str, np.ndarray]:
+    """{material prim path: diffuseColor} and {mesh path: relight:albedo primvar} of a result stage."""
+    from pxr import Usd, UsdGeom, UsdShade
+
+    stage = Usd.Stage.Open(os.fspath(result_path))
+    albedos = {}
+    for prim in stage.Traverse():
+        if prim.IsA(UsdShade.Shader) and prim.GetName() == "PreviewSurface":
+            albedos[str(prim.GetPath())] = np.asarray(UsdShade.Shader(prim).GetInput("diffuseColor").Get())
+        primvar = UsdGeom.PrimvarsAPI(prim).GetPrimvar("relight:albedo") if prim.IsA(UsdGeom.Mesh) else None
+        if primvar and primvar.HasAuthoredValue():
+            albedos[str(prim.GetPath())] = np.asarray(primvar.Get())
+    return albedos
+
+
+@pytest.mark.slow
+def test_float_tiff_input_images_give_the_same_albedos_as_exr(sample_copy, tmp_path):
+    """Issue 21: the quick sample's EXR probe photographs and input views, rewritten as float32
+    TIFFs (the EXRs deleted) and repointed in the capture layer, give the same authored albedos
+    through calibrate, radiance and materials (one rendered iteration, to stay quick)."""
+    import shutil
+
+    from pxr import Sdf
+
+    from usdrelight.pipeline import process
+    from usdrelight.usd import tokens
+
+    tiff_stage = tmp_path / "room_tiff" / sample_copy.name
+    shutil.copytree(sample_copy.parent, tiff_stage.parent)
+    layer = Sdf.Layer.FindOrOpen(os.fspath(tiff_stage.parent / "capture.usda"))
+    converted = []
+
+    def repoint(spec_path):
+        prim = layer.GetPrimAtPath(spec_path)
+        attribute = prim.attributes.get(tokens.IMAGE) if prim else None
+        if attribute is None or not attribute.default.path.endswith(".exr"):
+            return
+        exr_path = tiff_stage.parent / attribute.default.path
+        write_tiff(exr_path.with_suffix(".tif"), exr.read_exr(exr_path).rgb())
+        exr_path.unlink()  # the TIFF run cannot read the EXR
+        attribute.default = Sdf.AssetPath(attribute.default.path[: -len(".exr")] + ".tif")
+        converted.append(spec_path)
+
+    layer.Traverse(Sdf.Path.absoluteRootPath, repoint)
+    layer.Save()
+    assert len(converted) == 8  # four probes, four input views
+
+    parameters = {"materials.iterations": 1, "materials.preview": False}
+    stages = ["calibrate", "radiance", "materials"]
+    from_exr = _authored_albedos(process(sample_copy, stages=stages, parameters=parameters).result_path)
+    from_tiff = _authored_albedos(process(tiff_stage, stages=stages, parameters=parameters).result_path)
+    assert from_exr and set(from_tiff) == set(from_exr)
+    difference = max(float(np.abs(from_tiff[path] - albedo).max()) for path, albedo in from_exr.items())
+    print(f"{len(from_exr)} authored albedos (materials and mesh primvars), max |TIFF - EXR| {difference:.3g}")
+    for path, albedo in from_exr.items():
+        np.testing.assert_allclose(from_tiff[path], albedo, rtol=0, atol=ALBEDO_FORMAT_TOLERANCE, err_msg=path)
