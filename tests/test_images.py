@@ -609,6 +609,19 @@ def test_unsupported_or_broken_tiffs_raise_image_errors_naming_the_file(tmp_path
     assert caught.value.where == str(truncated)
 
 
+def test_truncated_jpeg_raises_image_error(tmp_path, rng):
+    """libjpeg decodes a JPEG cut short with a warning, filling the missing rows: refused."""
+    import mitsuba as mi
+
+    path = tmp_path / "cut.jpg"
+    mi.Bitmap(rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)).write(str(path))
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    for read in (io.read_image, io.check_readable):
+        with pytest.raises(ImageError, match="cannot decode image") as caught:
+            read(path)
+        assert caught.value.where == str(path)
+
+
 def test_a_file_of_another_format_than_its_extension_is_refused(tmp_path):
     import mitsuba as mi
 
