@@ -13,7 +13,8 @@ from usdrelight.samplegen import scoring
 from usdrelight.reflectance.coherence import (EXTRAPOLATED_SHARE_SCALE, MIN_LOG_SPREAD, OUTLIER_SIGMAS, choose_views,
                                           coherent_albedo, coherence_weights, explained_estimates,
                                           illumination_cluster_weights, weighted_median)
-from usdrelight.stages.materials import cluster_status, rendered_albedo
+from usdrelight.stages.materials.clusters import cluster_status
+from usdrelight.stages.materials.render_compare import rendered_albedo
 from usdrelight.usd import tokens
 from usdrelight.usd.validate import validate
 
@@ -344,7 +345,7 @@ def test_conflicting_or_unknown_roles_exit_2_before_anything_is_written(case, mi
 
 
 def test_iteration_decision():
-    from usdrelight.stages.materials import DIVERGENCE_FACTOR, iteration_decision
+    from usdrelight.stages.materials.render_compare import DIVERGENCE_FACTOR, iteration_decision
 
     # the scores of the diverging run below: 0.969 (white start), then 19.7
     assert iteration_decision(0.969, np.inf, 0.005) == "continue"

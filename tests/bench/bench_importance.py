@@ -11,7 +11,7 @@ texture samples positions from a 2D distribution over the texels' luminance.
 
 This script renders each input view of the committed sample (processed into a temporary OUTDIR by
 the calibrate and radiance stages, or an existing processed OUTDIR given with ``--processed``)
-exactly as ``materials._render_view`` builds it (``bridge.build_scene(..., lights=probe,
+exactly as ``materials.render_compare._render_view`` builds it (``bridge.build_scene(..., lights=probe,
 emitter_triangles=neutral ids, fill_unseen_sky=True)``; true albedos on the estimated meshes) and
 again with the SAME emitter mesh and texture but *uniform area sampling*: the texture is wrapped in
 a small Python texture that reports itself as not spatially varying, so Mitsuba's ``area`` emitter
@@ -268,7 +268,7 @@ def main() -> None:
     from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant
     from usdrelight.samplegen.scoring import load_truth
-    from usdrelight.stages.materials import _estimated_triangles
+    from usdrelight.stages.materials.clusters import estimated_triangles as _estimated_triangles
     from usdrelight.usd.capture import read_capture
 
     started = time.perf_counter()

@@ -25,7 +25,7 @@ Everything is vectorised over triangles (numpy and scipy.sparse.csgraph): no per
 Python objects, so millions of triangles are grouped in seconds. Radiance similarity is not a
 grouping criterion: a patch is a few pixels across, below the scale at which section 5.1's
 variance test can tell lighting from noise; a patch that straddles a sun patch's edge is found by
-the same explained-light test as a triangle (usdrelight/stages/materials.py).
+the same explained-light test as a triangle (usdrelight/stages/materials/).
 """
 
 from __future__ import annotations
