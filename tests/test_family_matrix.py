@@ -25,7 +25,7 @@ CASES = [("closed", 2), ("chrome", 2), ("locked-off", 2), ("daylight", 2), ("hid
 #: The variant CI also relights: a room lit by lamps only (no sky to fit: the relight stage's case
 #: that crashed). The window-lit variants' relit views are tests/bench/bench_matrix.py's: at this
 #: quality (64 spp photos and renders, a few dozen pixels per triangle) their per-triangle error is
-#: not yet under the issue's 5 % (README, known limits).
+#: not yet under the issue's 5 % (docs/limits.md).
 RELIT_CASES = [("closed", 2)]
 
 #: Exact clicks: the sphere centre within 2 mm (issue 18), the registration median within 2 mm.

@@ -16,41 +16,7 @@ weighting and per ``--iterations`` value (0 = the eq. 2 estimate only, fast; 3 =
 rendered refinement, ~2 min per run on 2 cores), and prints per cluster the true albedo
 (truth/truth.json), each weighting's estimate and its max absolute error over R, G, B.
 
-Measured on the committed sample (max |error| over R, G, B; 2026-12-13, ``--iterations 0 3``,
-307 s; ``distance`` = 1/d times the extrapolated-sky factor 1 / (1 + (x/0.1)²) of
-coherence.distance_weights, each view's triangles weighing together by coherence.illumination_cluster_weights;
-the back-projection leaving out the pixels at every surface edge):
-
-    iterations  cluster      equal    distance   distance+variance
-    0           blue_wall    0.0047   0.0008     0.0011
-                red_wall     0.0076   0.0037     0.0037
-                white_box    0.0123   0.0025     0.0025
-                mean         0.0082   0.0023     0.0024
-    3           blue_wall    0.0031   0.0044     0.0044
-                red_wall     0.0004   0.0010     0.0010
-                white_box    0.0110   0.0054     0.0054
-                mean         0.0048   0.0036     0.0036
-
-Before those changes (per-triangle weights with the factor at x₀ = 0.1, only the sky's mixed
-pixels left out) ``distance`` gave 0.0245 / 0.0103 / 0.0297 at 0 iterations and 0.0104 / 0.0109 /
-0.0132 at 3, equal weights 0.0090 / 0.0050 / 0.0373 and 0.0009 / 0.0096 / 0.0140 (blue / red /
-box); with the earlier factor (1 − x)², 0.0196 / 0.0103 / 0.0205 and 0.0154 / 0.0113 / 0.0102. On
-other generated captures (``usdrelight sample room --seed N``, whole calibrate -> materials, 3
-rendered iterations; blue / red / box), measured before those changes:
-
-    seed 5    equal 0.0197 / 0.0099 / 0.0321    distance 0.0130 / 0.0032 / 0.0133   ((1 − x)²: 0.0263 / 0.0030 / 0.0115)
-    seed 11   equal 0.0074 / 0.1576 / 0.0265    distance 0.0059 / 0.0018 / 0.0276   ((1 − x)²: 0.0143 / 0.0024 / 0.0269)
-
-and, with ``distance`` as it is now, seed 5 0.0072 / 0.0028 / 0.0024 and seed 11 0.0031 / 0.0097 /
-0.0125 (the table of coherence.illumination_cluster_weights).
-
-So equal weights can fail badly (seed 11's red wall: its far triangles see light the probes do not
-measure well), and 1/d stays the default; it is now better than equal weights on the sample too
-(mean 0.0036 against 0.0048), though not on every cluster. The variance term changes
-little: few triangles vary much inside, and the robust outlier rejection already drops the worst
-ones. (What the clusters miss is the sky the probes did not see: with the true sky in those
-directions, an experiment outside the package with the (1 − x)² factor, seed 5 gives 0.0031 /
-0.0096 / 0.0089 and seed 11 0.0010 / 0.0072 / 0.0066.)
+What was measured with it, and why ``distance`` is the default: docs/notes/2026-12-13-coherence-weightings.md.
 """
 
 from __future__ import annotations

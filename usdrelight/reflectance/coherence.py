@@ -106,7 +106,7 @@ def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extr
 #: Pixels of one independent eq. 2 measurement in :func:`illumination_cluster_weights`: a footprint
 #: patch (patches.PATCH_PIXEL_FACTOR x the default min_pixels), the unit a scan's surfaces are
 #: estimated in.
-INDEPENDENT_PIXELS = 16.0  # derived, not tuned; count vs pixels compared on the quick room and closed seed 2 only
+INDEPENDENT_PIXELS = 16.0  # derived (2 x 8 pixels), not tuned
 
 
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)

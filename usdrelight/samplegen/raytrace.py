@@ -37,7 +37,7 @@ def mitsuba():
         except (ImportError, AttributeError) as err:  # pragma: no cover - environment problem
             raise EnvironmentProblem(
                 f"Mitsuba variant {MITSUBA_VARIANT!r} is unavailable ({err}); it needs a shared libLLVM 15 "
-                "for mitsuba 3.9.0 (see NOTES.md)"
+                "for mitsuba 3.9.0 (apt-get install libllvm15; docs/development.md)"
             ) from err
     return mi
 

@@ -553,7 +553,7 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
                                 "sublayer the scene geometry into the stage"))
     if not any(p.GetTypeName() == tokens.LIGHT_PROBE for p in scene_prims(root)):
         problems.append(Problem(str(stage.GetRootLayer().identifier), f"the stage has no {tokens.LIGHT_PROBE} prim",
-                                "add one probe per mirror-sphere photograph (see README)"))
+                                "add one probe per mirror-sphere photograph (docs/data-model.md, the capture contract)"))
     return capture, problems
 
 

@@ -135,7 +135,7 @@ def pixel_hits(caster: RayCaster, view):
 
 #: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
 #: (:func:`initial_estimate`), the hemisphere samples shared among them.
-IRRADIANCE_POINTS = 4  # not tuned (same sample budget, spread); checked on closed seed 2 only, not across the family
+IRRADIANCE_POINTS = 4  # not tuned: the same sample budget, spread over a patch's pixels
 
 
 def _sample_pixels(unit: np.ndarray, pixel: np.ndarray, units: int, seed: int) -> np.ndarray:
