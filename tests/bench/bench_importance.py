@@ -33,28 +33,7 @@ against the envmap it renders the same mean within 0.15 % at 1024 spp, morning a
 how concentrated the emitted power is, and a check that both strategies agree in the mean (both
 are unbiased).
 
-Measured (llvm_ad_rgb, 2 cores, 80 x 60 px, reference 2 x 512 spp; geometric mean over 4/16/64 spp;
-2026-12-13, on the committed sample processed by calibrate and radiance, with the back-projection
-leaving out the pixels at every surface edge, so the ceiling lamp no longer blurs onto the ceiling):
-
-    view      (a) as the stage renders it   (b) back-projected emitter only   (c) every emitter uniform
-    evening   1.59x                         10.77x                            1.67x
-    night     4.42x                         16.41x                            16.28x
-    morning   1.00x                         0.94x                             1.08x
-
-(Before that change: 1.52x / 9.03x / 1.60x, 3.91x / 12.54x / 15.35x, 1.00x / 0.96x / 1.08x.)
-The issue's >= 4x holds for the back-projected emitters where their power is concentrated (the
-brightest 1 % of the emitter area emits 53 % (evening) and 69 % (night) of it: the ceiling lamp).
-In the morning the lamp is off and the emitter's radiance is nearly uniform (coefficient of
-variation 0.55, the brightest 1 % of its area emits 3 %): luminance sampling has nothing to gain
-over uniform area sampling there, and costs more per sample. In the evening the sky through the
-window makes most of the variance (MSE 6.5e-5 against 2.9e-6 without it at 64 spp), and uniform
-sampling of the sky is hardly worse than the envmap's own luminance sampling (c): most of the
-bright sky that the envmap favours is behind the walls, so both strategies waste their sky samples
-alike, and only the window's solid angle matters. At night (c) shows the whole gain (16x).
-Importance sampling costs ~1.6-2x more time per sample (texel distribution + a uv lookup on the
-mesh), so at equal time the gain of (b) is 6-10x at night and in the evening, below 1x in the
-morning.
+What it measured, and what that means for the >= 4x target: docs/notes/2026-12-13-importance-sampling.md.
 """
 
 from __future__ import annotations
