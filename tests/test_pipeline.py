@@ -154,3 +154,24 @@ def test_unknown_stage_and_parameter_are_input_errors(sample_copy, capsys):
     assert cli.main(["process", os.fspath(sample_copy), "--param", "calibrate.bogus=1"]) == 2
     assert "known parameters" in capsys.readouterr().err
     assert not (sample_copy.parent / "stage.usdrelight").exists()
+
+
+def test_params_lists_every_stage_parameter_as_param_reads_it(capsys):
+    """``usdrelight params``: one line per parameter of every stage, in pipeline order, whose value
+    ``--param`` parses back to the stage's default; an unknown stage is invalid input (exit 2)."""
+    from usdrelight.pipeline import load_stage_modules
+
+    assert cli.main(["params"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    expected = [(module.NAME, name, default) for module in load_stage_modules()
+                for name, default in module.DEFAULTS.items()]
+    assert len(lines) == len(expected)
+    for line, (stage, name, default) in zip(lines, expected):
+        assignment, _, help_text = line.partition("  ")
+        key, value = cli._parse_param(assignment)
+        assert key == f"{stage}.{name}" and value == default and type(value) is type(default)
+        assert help_text.strip(), line
+    assert cli.main(["params", "materials"]) == 0
+    assert all(line.startswith("materials.") for line in capsys.readouterr().out.splitlines())
+    assert cli.main(["params", "material"]) == 2
+    assert "valid stages: calibrate, radiance, materials, relight" in capsys.readouterr().err

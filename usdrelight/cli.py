@@ -61,6 +61,10 @@ def _build_parser() -> argparse.ArgumentParser:
     render.add_argument("--preview", type=Path, default=None, metavar="OUT.png", help="also write a PNG preview")
     render.add_argument("--seed", type=int, default=0, help="sampler seed (renders are deterministic per seed)")
 
+    params = commands.add_parser("params", parents=[common],
+                                 help="list the stages' parameters (--param STAGE.NAME=VALUE), defaults and meaning")
+    params.add_argument("stages", nargs="*", metavar="STAGE", help="only these stages (default: all, in order)")
+
     sample = commands.add_parser("sample", parents=[common], help="generate a synthetic capture with ground truth")
     sample.add_argument("name", nargs="?", help="sample name (room, or a variant: see --list)")
     sample.add_argument("out", type=Path, nargs="?", help="output folder")
@@ -154,6 +158,22 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_params(args: argparse.Namespace) -> int:
+    from usdrelight.errors import InputError
+    from usdrelight.pipeline import load_stage_modules
+    from usdrelight.stages.parameters import describe
+
+    modules = load_stage_modules()
+    names = [module.NAME for module in modules]
+    unknown = [name for name in args.stages if name not in names]
+    if unknown:
+        raise InputError(f"unknown stage(s) {', '.join(unknown)}", where="usdrelight params",
+                         fix=f"valid stages: {', '.join(names)}")
+    for line in describe([module for module in modules if not args.stages or module.NAME in args.stages]):
+        print(line)
+    return 0
+
+
 def _cmd_sample(args: argparse.Namespace) -> int:
     from usdrelight.errors import InputError
     from usdrelight.samplegen import SAMPLES, VARIANTS
@@ -188,7 +208,8 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-_COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "render": _cmd_render, "sample": _cmd_sample}
+_COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "render": _cmd_render, "sample": _cmd_sample,
+             "params": _cmd_params}
 
 
 def main(argv: list[str] | None = None) -> int:

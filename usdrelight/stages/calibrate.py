@@ -25,19 +25,21 @@ from usdrelight.io.image_reader import read_image
 from usdrelight.calibration import sphere_outline as outline_math
 from usdrelight.calibration import probe_pose as registration
 from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import ProbeData
 
 NAME = "calibrate"
 LAYER = "calibration.usda"
 REQUIRES = ()
-DEFAULTS = {
-    "seed": 0,  # RANSAC seed (runs are deterministic)
-    "ransac_threshold_px": 5.0,  # inlier threshold on the exact reprojection error (px)
-    "refine_distance": True,  # refine the camera distance D together with the pose
-    "refine_axis": True,  # refine the direction of the sphere (its pixel centre) too
-    "preview": False,  # write a PNG per probe (outline, clicked points, reprojections)
+PARAMETERS = {
+    "seed": Parameter(0, "RANSAC seed (runs are deterministic)"),
+    "ransac_threshold_px": Parameter(5.0, "inlier threshold on the exact reprojection error (px)"),
+    "refine_distance": Parameter(True, "refine the camera distance D together with the pose"),
+    "refine_axis": Parameter(True, "refine the direction of the sphere (its pixel centre) too"),
+    "preview": Parameter(False, "write a PNG per probe (outline, clicked points, reprojections)"),
 }
+DEFAULTS = defaults(PARAMETERS)
 
 
 def run(context: StageContext) -> StageReport:

@@ -57,18 +57,20 @@ from usdrelight.io.image_reader import read_image
 from usdrelight.radiance import probe_reflectance
 from usdrelight.radiance.probe_reflectance import FresnelFit
 from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import radiance_variants, tokens
 from usdrelight.usd.capture import CalibratedProbe, ProbeData, instance_root, read_calibration
 
 NAME = "radiance"
 LAYER = "radiance.usdc"  # proxy meshes hold large arrays: crate, not text
 REQUIRES = ("calibrate",)
-DEFAULTS = {
-    "latlong_width": 0,  # 0 = auto from the probe's resolution (see module docstring)
-    "texel_scale": 1.0,  # atlas texel size relative to the probe's footprint
-    "raycast_backend": "auto",  # auto | embree | numpy
-    "preview": True,
+PARAMETERS = {
+    "latlong_width": Parameter(0, "lat-long width in pixels; 0: from the probe's resolution (see the module docstring)"),
+    "texel_scale": Parameter(1.0, "atlas texel size relative to the probe's footprint"),
+    "raycast_backend": Parameter("auto", "auto | embree | numpy"),
+    "preview": Parameter(True, "write PNG previews of the stage's results"),
 }
+DEFAULTS = defaults(PARAMETERS)
 MIN_LATLONG_WIDTH, MAX_LATLONG_WIDTH = 64, 4096
 #: Above this fraction of back-facing hits the sphere centre is inside geometry or outside the scene.
 MAX_BACK_FACING_FRACTION = 0.5

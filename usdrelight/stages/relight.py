@@ -34,6 +34,7 @@ from usdrelight.optics.image_sampling import resample_image
 from usdrelight.errors import InputError
 from usdrelight.render import bridge, relight
 from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import lighting as lighting_usd
 from usdrelight.usd import radiance_outputs, tokens, triangle_ids
 from usdrelight.usd.lighting import DistantLighting, Lighting
@@ -42,14 +43,15 @@ from usdrelight.usd.radiance_variants import variant_prim
 NAME = "relight"
 LAYER = "relight.usda"
 REQUIRES = ("calibrate", "radiance", "materials")
-DEFAULTS = {
-    "spp": 64,  # samples per pixel of the renders of input views without a photograph
-    "score_spp": 256,  # samples per pixel of renders scored against a photograph (less noise)
-    "render_scale": 1.0,  # render resolution relative to each input view's photograph
-    "seed": 0,
-    "preview": True,  # side-by-side photo | render | error PNGs of the scored views
-    "unseen_sky": "fit",  # a probe's unseen distant radiance: "fit" (to the surfaces it saw) or "nearest"
+PARAMETERS = {
+    "spp": Parameter(64, "samples per pixel of the renders of input views without a photograph"),
+    "score_spp": Parameter(256, "samples per pixel of renders scored against a photograph (less noise)"),
+    "render_scale": Parameter(1.0, "render resolution relative to each input view's photograph"),
+    "seed": Parameter(0, "Mitsuba sampler seed of the scored renders (runs are deterministic)"),
+    "preview": Parameter(True, "side-by-side photo | render | error PNGs of the scored views"),
+    "unseen_sky": Parameter("fit", "a probe's unseen distant radiance: 'fit' (to the surfaces it saw) or 'nearest'"),
 }
+DEFAULTS = defaults(PARAMETERS)
 #: Relative error shown as the top of the false-colour scale.
 ERROR_PREVIEW_MAX = 0.2
 

@@ -13,9 +13,7 @@ For every surface marked ``relight:role = "estimate"``:
    pixel footprint (what still varies there is *patterned*, below). A refined triangle that no
    view shows with ``min_pixels`` takes the estimate of the rest of its source triangle for
    rendering and for the per-face primvar (as the source triangle had one), not for the coherent
-   estimate. Defaults: 0.1 m², 0.15, 24
-   pixels, 2 levels.
-   ``refine_max_depth = 0`` turns it off.
+   estimate. ``refine_max_depth = 0`` turns it off (defaults: ``PARAMETERS``, ``usdrelight params``).
 0b. **Estimation patches** (the reverse of the refinement, for scanned sets): an estimated triangle
    that every view can expect fewer than ``min_pixels`` pixels of is grouped with its small
    neighbours of the same cluster and normal into a *patch* at the views' pixel footprint
@@ -108,6 +106,7 @@ from usdrelight.reflectance.coherence import (OUTLIER_SIGMAS, choose_views, cohe
 from usdrelight.scene.raycast import RayCaster
 from usdrelight.scene.scene_mesh import SceneMesh
 from usdrelight.stages.context import StageContext, StageReport
+from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import tokens
 from usdrelight.usd.capture import read_capture
 from usdrelight.stages.materials.authoring import author_materials
@@ -123,23 +122,24 @@ from usdrelight.stages.materials.topology_refinement import MAX_REFINE_DEPTH, re
 NAME = "materials"
 LAYER = "materials.usda"
 REQUIRES = ("calibrate", "radiance")
-DEFAULTS = {
-    "initial_albedo": "eq2",  # "eq2" (paper eq. 2) or a grey level such as 0.5
-    "hemisphere_samples": 2048,  # importance samples per triangle for eq. 2
-    "refine_max_area": 0.1,  # m²: split estimated triangles larger than this (0: no area bound)
-    "refine_variance": 0.15,  # split where the radiance's relative std (noise removed) exceeds this (0: off)
-    "refine_min_pixels": 24,  # pixels a child must expect for a split by variance (the photo's footprint)
-    "refine_max_depth": 2,  # refinement levels (a triangle is cut at most twice per level); 0: no refinement
-    "min_pixels": 8,  # pixels of a view a triangle needs to be estimated from it
-    "patterned_threshold": 0.35,  # relative radiance std (noise removed) above which a triangle is "patterned"
-    "weighting": "distance",  # "distance" (paper), "distance+variance" or "equal" (baseline)
-    "iterations": 3,  # rendered refinement passes (section 5.2.1); 0 = initial estimate only
-    "tolerance": 0.005,  # stop when max over clusters of |E - 1| is below this
-    "render_spp": 64,  # Mitsuba samples per pixel of the re-rendered input views
-    "render_scale": 1.0,  # re-render resolution relative to the input views
-    "preview": True,  # convergence plots and error images (PNG)
-    "seed": 0,
+PARAMETERS = {
+    "initial_albedo": Parameter("eq2", '"eq2" (paper eq. 2) or a grey level such as 0.5'),
+    "hemisphere_samples": Parameter(2048, "importance samples per triangle for eq. 2"),
+    "refine_max_area": Parameter(0.1, "m²: split estimated triangles larger than this (0: no area bound)"),
+    "refine_variance": Parameter(0.15, "split where the radiance's relative std (noise removed) exceeds this (0: off)"),
+    "refine_min_pixels": Parameter(24, "pixels a child must expect for a split by variance (the photo's footprint)"),
+    "refine_max_depth": Parameter(2, "refinement levels (a triangle is cut at most twice per level); 0: no refinement"),
+    "min_pixels": Parameter(8, "pixels of a view a triangle needs to be estimated from it"),
+    "patterned_threshold": Parameter(0.35, 'relative radiance std (noise removed) above which a triangle is "patterned"'),
+    "weighting": Parameter("distance", '"distance" (paper), "distance+variance" or "equal" (baseline)'),
+    "iterations": Parameter(3, "rendered refinement passes (section 5.2.1); 0 = initial estimate only"),
+    "tolerance": Parameter(0.005, "stop when max over clusters of |E - 1| is below this"),
+    "render_spp": Parameter(64, "Mitsuba samples per pixel of the re-rendered input views"),
+    "render_scale": Parameter(1.0, "re-render resolution relative to the input views"),
+    "preview": Parameter(True, "convergence plots and error images (PNG)"),
+    "seed": Parameter(0, "seed of the hemisphere and pixel sampling (runs are deterministic)"),
 }
+DEFAULTS = defaults(PARAMETERS)
 #: Coherence weightings (section 5.2.2): the paper's 1/d, 1/d with the variance term it suggests,
 #: and equal weights (the baseline of the comparison).
 WEIGHTINGS = ("distance", "distance+variance", "equal")
