@@ -74,7 +74,7 @@ def test_noise_and_outliers_are_handled_and_refinement_beats_the_paper(placement
     """1 px click noise + 2 gross outliers (32 clicks). With a hand-measured outline (the usual
     workflow for noisy clicks) the centre error measured 4-15 mm; without one, the cone is fitted
     to the noisy clicks and D is less constrained (measured 10-24 mm). These are at the Cramér–Rao
-    bound of these captures (registration.sphere_center_lower_bound, 30 good clicks on 384² probes,
+    bound of these captures (probe_pose.sphere_center_lower_bound, 30 good clicks on 384² probes,
     sphere ~133 px in radius): √trace Cov(S) = 6-12 mm with an outline known to 0.3 px (4.6-8.7 mm
     were it exact), 8-30 mm without; the pipeline's RMS over 20 noise draws per probe was within
     ~10 % of it. So the issue's 1 cm target is not reachable on every probe at 1 px of noise. The

@@ -126,14 +126,14 @@ def test_sample_outline_from_correspondences_is_within_target(sample_truth):
     sample's exact clicks) is within the target of the truth (measured 0.002-0.007 px)."""
     from pxr import Usd
 
-    from usdrelight.calibration import probe_pose as registration
+    from usdrelight.calibration import probe_pose
     from usdrelight.usd.capture import read_capture
 
     probes = read_capture(Usd.Stage.Open(str(SAMPLE_DIR / "stage.usda"))).probes
     assert len(probes) == len(SAMPLE_PROBES)
     for probe in probes:
         entry = next(e for e in sample_truth["probes"].values() if e["prim"] == probe.path)
-        result = registration.calibrate_probe(probe.scene_points, probe.image_points, probe.intrinsics,
+        result = probe_pose.calibrate_probe(probe.scene_points, probe.image_points, probe.intrinsics,
                                               probe.sphere_radius, outline=None)
         sphere_camera = (result.sphere_center - result.camera_center) @ result.camera_rotation
         outline = SphereOutline(*project_sphere_outline(sphere_camera, probe.sphere_radius, probe.intrinsics))

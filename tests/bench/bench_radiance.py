@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from usdrelight.radiance import latlong_raster, latlong_registration as probe_registration
+from usdrelight.radiance import latlong_raster, latlong_registration
 from usdrelight.radiance.latlong_registration import grid_directions, naive_unwarp, register_probe
 from usdrelight.scene.raycast import RayCaster
 from usdrelight.scene.scene_mesh import SceneMesh
@@ -52,13 +52,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="pipeline threads (default: all cores)")
     args = parser.parse_args()
     if args.threads is not None:
-        probe_registration.PIPELINE_THREADS = max(1, args.threads)
+        latlong_registration.PIPELINE_THREADS = max(1, args.threads)
         latlong_raster.RASTER_THREADS = max(1, args.threads)
     width, height = args.width, args.width // 2
     probe, scene = true_probe_view(SAMPLE, "morning", args.probe_size)
     caster = RayCaster(scene)
     print(f"{width}x{height} lat-long from a {args.probe_size}² probe; {scene.triangle_count} triangles; "
-          f"ray casting: {caster.backend}; {probe_registration.PIPELINE_THREADS} pipeline thread(s), "
+          f"ray casting: {caster.backend}; {latlong_registration.PIPELINE_THREADS} pipeline thread(s), "
           f"{latlong_raster.RASTER_THREADS} rasterizer thread(s)")
 
     variants = {"rasterized": True, "ray-cast": False}  # position map: latlong_raster or Embree per pixel
@@ -75,7 +75,7 @@ def main() -> None:
         naive_times.append(time.perf_counter() - start)
         naive_cpu.append(time.process_time() - start_cpu)
         for name, rasterize in variants.items():
-            probe_registration.RASTERIZE_POSITION_MAP = rasterize
+            latlong_registration.RASTERIZE_POSITION_MAP = rasterize
             timings: dict = {}
             start, start_cpu = time.perf_counter(), time.process_time()
             register_probe(caster, scene.face_normals, probe, width, height, naive=False, distortion=False,
@@ -85,7 +85,7 @@ def main() -> None:
             full: dict = {}
             register_probe(caster, scene.face_normals, probe, width, height, timings=full)
             steps[name].append({**timings, "naive": full["naive"], "distortion": full["distortion"]})
-    probe_registration.RASTERIZE_POSITION_MAP = True
+    latlong_registration.RASTERIZE_POSITION_MAP = True
 
     naive_s = min(naive_times)
     n = width * height

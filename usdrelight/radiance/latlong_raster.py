@@ -1,6 +1,6 @@
 r"""Exact spherical rasterization of a triangle soup into a lat-long map seen from one point (numpy).
 
-The position map of radiance registration (probe_registration.py, paper section 4.3) casts one ray
+The position map of radiance registration (latlong_registration.py, paper section 4.3) casts one ray
 per lat-long pixel from the sphere centre S. Every one of those rays starts at S, so instead of
 casting them one by one, each triangle can be *rasterized* onto the sphere of directions around S,
 exactly, the way a GPU rasterizes a triangle onto the screen -- with the screen replaced by the

@@ -3,7 +3,7 @@
 Each observation is a patch of an estimated triangle (quarters of it, :data:`OBSERVATION_PATCHES`;
 on a scan a whole estimation patch) whose radiance the lighting's atlas measured: its quadrature
 points, normals, measured radiance and group (the cross-validation folds of
-geometry/sky_fit.fit_unseen_sky). :func:`unmeasured_radiance` gives the texels nothing measured
+sky/sky_fit.fit_unseen_sky). :func:`unmeasured_radiance` gives the texels nothing measured
 the radiance the renderer will give them under a fit (ρ Ē / π, on the side they are seen from).
 """
 

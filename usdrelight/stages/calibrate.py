@@ -23,7 +23,7 @@ from usdrelight.errors import CalibrationError
 from usdrelight.io import color, draw, ldr, preview
 from usdrelight.io.image_reader import read_image
 from usdrelight.calibration import sphere_outline as outline_math
-from usdrelight.calibration import probe_pose as registration
+from usdrelight.calibration import probe_pose
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import tokens
@@ -90,7 +90,7 @@ def _calibrate(probe: ProbeData, image, parameters):
     cone of tangent rays (D and the sphere's direction, section 4.1), refined with a prior.
 
     Not authored: the cone is fitted to the correspondences directly
-    (registration.estimate_cone_from_correspondences, then a free LM), and the outline is the
+    (probe_pose.estimate_cone_from_correspondences, then a free LM), and the outline is the
     projection of the fitted sphere. Why not from the photo's rim: a mirror sphere's rim is only a
     small brightness step (its reflectance) against what it reflects at grazing angles, and no
     image-based detector was sub-pixel on path-traced probes (docs/notes/rim-detector/
@@ -101,9 +101,9 @@ def _calibrate(probe: ProbeData, image, parameters):
     arguments = (probe.scene_points, probe.image_points, probe.intrinsics, probe.sphere_radius)
     if probe.sphere_center_pixel is not None and probe.sphere_radius_pixels is not None:
         center, radius = probe.sphere_center_pixel, probe.sphere_radius_pixels
-        result = registration.calibrate_probe(*arguments, outline=(center, radius), **common)
+        result = probe_pose.calibrate_probe(*arguments, outline=(center, radius), **common)
         return result, outline_math.SphereOutline.circle(center, radius), False
-    result = registration.calibrate_probe(*arguments, outline=None, **common)
+    result = probe_pose.calibrate_probe(*arguments, outline=None, **common)
     outline = _predicted_outline(probe, result)
     _check_sphere_in_photo(probe, image, outline)
     return result, outline, True

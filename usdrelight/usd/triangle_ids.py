@@ -2,7 +2,7 @@
 
 Every scene mesh (a UsdGeomMesh that is neither a radiance proxy nor a virtual object) owns a run
 of global triangle ids, in stage order, its faces fan-triangulated: the numbering of
-``geometry/scene_mesh.SceneMesh``, the radiance stage's atlas, the materials stage's estimates
+``scene/scene_mesh.SceneMesh``, the radiance stage's atlas, the materials stage's estimates
 and the Mitsuba bridge's triangle ids. This module says which ids a mesh owns, which are
 estimated, which share an estimation patch, and reads a primvar per triangle corner.
 """
