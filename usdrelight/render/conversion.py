@@ -19,6 +19,7 @@ from pxr import Usd, UsdGeom, UsdLux
 from usdrelight.render.mitsuba_env import select_variant
 
 logger = logging.getLogger(__name__)
+
 #: Extra key of a bridge scene dict: {"shapes": {shape key: (t,) int64 global triangle ids}, ...}.
 META_KEY = "usdrelight"
 #: Triangle id of virtual objects (``relight:role = "virtual"`` meshes, UsdGeomSphere) in
@@ -27,6 +28,7 @@ VIRTUAL_ID = -2
 
 
 def mitsuba():
+    """The ``mitsuba`` module with usdrelight's variant selected (render/mitsuba_env.py)."""
     select_variant()
     import mitsuba as mi
 
@@ -35,6 +37,8 @@ def mitsuba():
 
 @dataclass
 class SceneBuild:
+    """The Mitsuba scene dict being built from a stage, and what the converters need to know."""
+
     stage: Usd.Stage
     lights: str  # "usdlux" or a probe path
     light_roots: tuple[str, ...] | None = None  # "usdlux": only UsdLux lights under these prims

@@ -18,6 +18,7 @@ from usdrelight.errors import UnsupportedShading
 from usdrelight.render.conversion import mitsuba, rgb
 
 logger = logging.getLogger(__name__)
+
 #: Albedo of meshes without a bound material.
 DEFAULT_ALBEDO = (0.5, 0.5, 0.5)
 #: Mitsuba's principled BSDF: F0 = 0.08 · specular.
