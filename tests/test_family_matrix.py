@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from usdrelight.samplegen import matrix
+from usdrelight.samplegen import VARIANTS, matrix
 from usdrelight.usd import tokens
 
 pytestmark = pytest.mark.slow
@@ -149,3 +149,36 @@ def test_a_scan_tessellated_4_cubed_gives_the_clusters_and_albedos_of_the_modell
             assert scan.clusters[name]["error"] < ALBEDO_CI, (name, scan.clusters[name])
             difference = np.max(np.abs(np.subtract(scan.clusters[name]["albedo"], cluster["albedo"])))
             assert difference < TESSELLATED_ALBEDO, (name, scan.clusters[name]["albedo"], cluster["albedo"])
+
+
+#: Every variant, the plain room included, on a seed that no constant was chosen on and that the
+#: accuracy tests above do not use, at the generator's quick quality (96 px probes, 32 spp): every
+#: stage runs (relight included: a closed room's relight crashed once), and nothing impossible is
+#: authored. No accuracy bound at this quality beyond the exact-click calibration: it is the
+#: family's no-crash net for layouts the tests above never see.
+UNSEEN_SEED = 7
+QUICK_QUALITY = {"quick": True, "scale": 1.0, "spp": 32}
+
+
+@pytest.fixture(scope="module")
+def unseen_rows(tmp_path_factory):
+    cache: dict = {}
+
+    def row(variant: str) -> matrix.CaptureScore:
+        if variant not in cache:
+            stage = matrix.generate(variant, tmp_path_factory.mktemp(f"unseen_{variant}"), seed=UNSEEN_SEED,
+                                    quality=QUICK_QUALITY)
+            cache[variant] = matrix.process_and_score(stage, variant=variant, seed=UNSEEN_SEED)
+        return cache[variant]
+    return row
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_every_variant_on_an_unseen_seed_runs_every_stage_and_authors_nothing_impossible(unseen_rows, variant):
+    scored = unseen_rows(variant)
+    assert not scored.nan_albedo and 0.0 <= scored.max_albedo <= 1.0, scored.max_albedo
+    for name, cluster in scored.clusters.items():
+        assert cluster["status"] == cluster["expected"], (name, cluster)
+        assert (cluster["albedo"] is not None) == (cluster["status"] == tokens.ESTIMATE_STATUS_ESTIMATED), name
+    assert scored.calibration_m and max(scored.calibration_m.values()) < CALIBRATION_M, scored.calibration_m
+    assert np.isfinite(scored.relit_triangle_median), "the relight stage scored no comparison view"
