@@ -8,7 +8,7 @@ materials; a few minutes). Then, in the same run:
 * a 640 x 480 render of the relight input view under the lighting at the relight stage's default
   spp, timed end to end (scene build + render + triangle ids) and in samples per second (issue
   target: < 30 s here), with the distant radiance the stage renders with (a probe lighting's
-  fitted unseen sky and sun, stages/relight.lighting_environment, timed apart: the relight stage makes it
+  fitted unseen sky and sun, stages/relight/sky_estimate.lighting_environment, timed apart: the relight stage makes it
   once per lighting and authors it; ``usdrelight render`` reads it);
 * noise against spp: 320 x 240 renders at 4 ... 256 spp against a 1024-spp reference of the same
   scene; the relative RMS error over the estimated surfaces should fall as 1 / sqrt(spp).

@@ -111,7 +111,7 @@ def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: in
     """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second).
 
     Triangle ids: global capture ids, -1 background, :data:`bridge.VIRTUAL_ID` virtual objects.
-    environment : see :func:`lighting_scene` (stages/relight.lighting_environment makes it,
+    environment : see :func:`lighting_scene` (stages/relight/sky_estimate.lighting_environment makes it,
         usd/lighting.read_distant_lighting reads what the stage authored)
     """
     scene_dict = lighting_scene(stage, lighting, camera, width, height, spp, environment=environment)
