@@ -519,3 +519,25 @@ def test_refined_meshes_look_the_atlas_up_where_their_parents_do(processed_room)
         expected = np.einsum("tj,tjk->tk", w, proxy.st[parent])
         np.testing.assert_allclose(atlas.corner_st[ids].mean(axis=1), expected, atol=1e-5)
     print(f"{refined} refined mesh(es) checked against their proxies")
+
+
+def test_render_without_lighting_renders_a_plain_stage_under_its_own_lights(tmp_path, capsys):
+    """``usdrelight render`` on a stage with no ``lighting`` VariantSet (any USD scene): its own UsdLux
+    lights, here a constant dome of radiance L over a diffuse plane, so every pixel on the plane
+    is ρ L (the plane sees the dome's whole upper hemisphere: E = π L, L_out = ρ E / π)."""
+    from usdrelight import cli
+    from usdrelight.io.exr import read_exr
+
+    stage = _stage(tmp_path)
+    albedo, radiance = np.array([0.2, 0.5, 0.8]), 1.5
+    plane = _quad(stage, "/World/Plane", half=50.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", albedo))
+    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
+    _camera(stage, "/World/Cam", (0.0, 2.0, 0.0), (0.0, 0.0, -1.0))
+    stage.GetRootLayer().Save()
+    out = tmp_path / "render.exr"
+    assert cli.main(["render", stage.GetRootLayer().realPath, "--camera", "/World/Cam", "-o", str(out),
+                     "--spp", "64", "--resolution", "24", "18", "-q"]) == 0
+    assert "the stage's own lights" in capsys.readouterr().out
+    image = read_exr(out).rgb()
+    np.testing.assert_allclose(image[12:].reshape(-1, 3).mean(axis=0), albedo * radiance, rtol=MC_TOLERANCE)

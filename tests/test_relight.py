@@ -376,3 +376,13 @@ def test_virtual_objects_shadow_the_floor_and_the_edited_box_turns_to_clay(proce
     # estimated white box ~ (0.82, 0.81, 0.82); clay (0.72, 0.55, 0.45): blue / red drops to ~0.6
     assert base_ratio[2] / base_ratio[0] > 0.85
     assert edited_ratio[2] / edited_ratio[0] < 0.75
+
+
+def test_a_result_with_lighting_variants_needs_lighting_named(processed_room, tmp_path, capsys):
+    """Without ``--lighting``, a stage with a ``lighting`` VariantSet is not rendered under a guess:
+    invalid input (exit 2) naming every variant, and nothing written."""
+    out = tmp_path / "out.exr"
+    assert _render(_result(processed_room), out) == 2
+    err = capsys.readouterr().err
+    assert "--lighting" in err and all(name in err for name in ("morning", "evening", "night", "relight", "StudioRig"))
+    assert not out.exists()

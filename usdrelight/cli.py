@@ -53,7 +53,9 @@ def _build_parser() -> argparse.ArgumentParser:
                                  help="render any camera of a processed stage under one of its lighting variants")
     render.add_argument("stage", type=Path, help="OUTDIR/result.usda, or a layer over it (virtual objects, edits)")
     render.add_argument("--camera", required=True, metavar="PRIM", help="path of a UsdGeomCamera prim")
-    render.add_argument("--lighting", required=True, metavar="NAME", help="a variant of the 'lighting' VariantSet")
+    render.add_argument("--lighting", default=None, metavar="NAME",
+                        help="a variant of the 'lighting' VariantSet (needed where the stage has them; without "
+                             "them the stage renders under its own UsdLux lights)")
     render.add_argument("-o", "--out", type=Path, required=True, metavar="OUT.exr", help="the render (linear EXR)")
     render.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
     render.add_argument("--resolution", type=int, nargs=2, metavar=("W", "H"), default=None,

@@ -20,6 +20,7 @@ reports progress. The result is deterministic for a fixed (seed, spp).
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Callable
 
@@ -30,6 +31,8 @@ from usdrelight.errors import InputError, StageOrderError
 from usdrelight.render import bridge
 from usdrelight.usd import tokens, triangle_ids
 from usdrelight.usd.lighting import DistantLighting, Lighting, read_distant_lighting
+
+logger = logging.getLogger(__name__)
 
 #: Samples per pixel of one progressive pass.
 PASS_SPP = 16
@@ -139,12 +142,20 @@ def camera_resolution(stage: Usd.Stage, camera: str, width: int | None = None) -
     return width, max(1, int(round(width / aspect)))
 
 
-def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: int = 64,
+#: What :func:`render_view` reports as the lighting of a stage rendered under its own lights.
+STAGE_LIGHTS = "(the stage's own lights)"
+
+
+def render_view(stage_path, camera: str, lighting_name: str | None, out_path, *, spp: int = 64,
                 resolution: tuple[int, int] | None = None, preview_path=None, seed: int = 0,
                 progress: Callable[[str], None] | None = None) -> dict:
     """``usdrelight render``: render ``camera`` of a processed stage under a ``lighting`` variant.
 
-    stage_path : ``OUTDIR/result.usda``, or any layer over it (virtual objects, material edits)
+    stage_path : ``OUTDIR/result.usda``, or any layer over it (virtual objects, material edits); or
+        any stage without a ``lighting`` VariantSet, rendered under its own UsdLux lights and
+        emissive materials (``lighting_name`` None)
+    lighting_name : a ``lighting`` variant; None only on a stage that has none (InputError naming
+        the variants otherwise)
     out_path : the EXR to write (atomically); preview_path : optional PNG (OCIO display view)
     returns {"width", "height", "spp", "seconds", "samples_per_second", "lighting", "virtual_pixels"}
     """
@@ -168,18 +179,48 @@ def render_view(stage_path, camera: str, lighting_name: str, out_path, *, spp: i
     bridge.camera_prim(stage, camera)
     width, height = resolution if resolution is not None else camera_resolution(stage, camera)
     started = time.perf_counter()
-    with lighting_selected(stage, lighting_name) as lighting:
-        if progress is not None:
-            progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
-                     f"{width}x{height} @ {spp} spp")
-        environment = read_distant_lighting(stage, lighting)
-        image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height), int(spp),
-                                                         int(seed), progress, environment=environment)
+    if lighting_name is None:
+        image, ids, samples_per_second = _render_stage_lights(stage, camera, int(width), int(height), int(spp),
+                                                              int(seed), progress)
+        name = STAGE_LIGHTS
+    else:
+        with lighting_selected(stage, lighting_name) as lighting:
+            if progress is not None:
+                progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
+                         f"{width}x{height} @ {spp} spp")
+            environment = read_distant_lighting(stage, lighting)
+            image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height),
+                                                             int(spp), int(seed), progress, environment=environment)
+        name = lighting.name
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_exr(out_path, image)
     if preview_path is not None:
         finite = np.all(np.isfinite(image), axis=-1)
         preview.write_preview_png(preview_path, image, exposure=preview.auto_exposure(image, finite))
     return {"width": int(width), "height": int(height), "spp": int(spp), "seconds": time.perf_counter() - started,
-            "samples_per_second": samples_per_second, "lighting": lighting.name,
+            "samples_per_second": samples_per_second, "lighting": name,
             "virtual_pixels": int(np.sum(ids == bridge.VIRTUAL_ID))}
+
+
+def _render_stage_lights(stage: Usd.Stage, camera: str, width: int, height: int, spp: int, seed: int,
+                         progress: Callable[[str], None] | None):
+    """(image, triangle ids, samples per second) of ``stage`` under every UsdLux light and emissive
+    material it holds (the bridge's ``usdlux`` mode, no rig selected). A stage with ``lighting``
+    variants must name one: InputError listing them."""
+    from pxr import UsdLux
+
+    from usdrelight.usd.capture import scene_prims
+    from usdrelight.usd.lighting import authored_lightings
+
+    names = authored_lightings(stage)
+    if names:
+        raise InputError("the stage has 'lighting' variants: say which one to render under",
+                         where=stage.GetRootLayer().identifier, fix=f"pass --lighting NAME, one of: {', '.join(names)}")
+    if not any(prim.HasAPI(UsdLux.LightAPI) for prim in scene_prims(stage.GetPseudoRoot())):
+        logger.warning("%s holds no UsdLux light: only emissive materials light the render",
+                       stage.GetRootLayer().identifier)
+    if progress is not None:
+        progress(f"render: {camera} under the stage's own lights, {width}x{height} @ {spp} spp")
+    scene_dict = bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux")
+    image, samples_per_second = render_progressive(scene_dict, spp, seed, progress)
+    return image, bridge.render_triangle_ids(scene_dict), samples_per_second
