@@ -73,13 +73,20 @@ def _camera(stage, path, center, target, *, focal=20.0, aperture=(36.0, 27.0), u
 # analytic renders
 # ---------------------------------------------------------------------------------------------
 
-def test_diffuse_plane_under_a_constant_dome_renders_albedo_times_radiance(tmp_path):
+def _plane_under_a_constant_dome(tmp_path: Path):
+    """(stage, albedo, L): a diffuse plane under a constant DomeLight of radiance L, seen by /World/Cam;
+    every pixel on the plane is ρ L (it sees the dome's whole upper hemisphere: E = π L)."""
     stage = _stage(tmp_path)
     albedo, radiance = np.array([0.2, 0.5, 0.8]), 1.5
     plane = _quad(stage, "/World/Plane", half=50.0)
     UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", albedo))
     UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
     _camera(stage, "/World/Cam", (0.0, 2.0, 0.0), (0.0, 0.0, -1.0))
+    return stage, albedo, radiance
+
+
+def test_diffuse_plane_under_a_constant_dome_renders_albedo_times_radiance(tmp_path):
+    stage, albedo, radiance = _plane_under_a_constant_dome(tmp_path)
     scene = bridge.build_scene(stage, camera="/World/Cam", width=24, height=18, spp=64,
                                integrator={"type": "path", "max_depth": 3})
     image = bridge.render(scene, 64, seed=1)
@@ -523,17 +530,11 @@ def test_refined_meshes_look_the_atlas_up_where_their_parents_do(processed_room)
 
 def test_render_without_lighting_renders_a_plain_stage_under_its_own_lights(tmp_path, capsys):
     """``usdrelight render`` on a stage with no ``lighting`` VariantSet (any USD scene): its own UsdLux
-    lights, here a constant dome of radiance L over a diffuse plane, so every pixel on the plane
-    is ρ L (the plane sees the dome's whole upper hemisphere: E = π L, L_out = ρ E / π)."""
+    lights, here a constant dome over a diffuse plane (:func:`_plane_under_a_constant_dome`: ρ L)."""
     from usdrelight import cli
     from usdrelight.io.exr import read_exr
 
-    stage = _stage(tmp_path)
-    albedo, radiance = np.array([0.2, 0.5, 0.8]), 1.5
-    plane = _quad(stage, "/World/Plane", half=50.0)
-    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", albedo))
-    UsdLux.DomeLight.Define(stage, "/World/Sky").CreateIntensityAttr(radiance)
-    _camera(stage, "/World/Cam", (0.0, 2.0, 0.0), (0.0, 0.0, -1.0))
+    stage, albedo, radiance = _plane_under_a_constant_dome(tmp_path)
     stage.GetRootLayer().Save()
     out = tmp_path / "render.exr"
     assert cli.main(["render", stage.GetRootLayer().realPath, "--camera", "/World/Cam", "-o", str(out),

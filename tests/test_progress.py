@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import logging
 import os
-import sys
 
 import pytest
 
@@ -71,7 +70,6 @@ def test_nothing_is_shown_when_the_logger_is_quiet(logger):
     assert logger.lines.records == []
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="needs a Linux pseudo-terminal")
 def test_on_a_terminal_a_bar_is_drawn_and_log_lines_go_above_it(logger):
     import fcntl
     import struct

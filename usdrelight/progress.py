@@ -22,10 +22,10 @@ import sys
 from typing import IO, Iterator
 
 #: Counted work with more items than this logs every ceil(total / PLAIN_LINES)-th item only.
-PLAIN_LINES = 20
+PLAIN_LINES = 20  # display only
 #: Characters of the bar itself; the description, count and times come before it, the current
 #: item's label and notes after it, cut at the terminal's width.
-BAR_WIDTH = 24
+BAR_WIDTH = 24  # display only
 
 
 def is_terminal(stream: IO[str]) -> bool:

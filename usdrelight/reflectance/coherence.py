@@ -53,7 +53,7 @@ def coherence_weights(weighting: str, distance: np.ndarray, extrapolated: np.nda
 
 #: x₀ of the extrapolated-sky factor 1 / (1 + (x / x₀)²) (:func:`distance_weights`,
 #: :func:`illumination_cluster_weights`, :func:`measured_light_share`).
-EXTRAPOLATED_SHARE_SCALE = 0.1
+EXTRAPOLATED_SHARE_SCALE = 0.1  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 
 
 def distance_weights(distance: np.ndarray, extrapolated: np.ndarray) -> np.ndarray:
@@ -106,12 +106,12 @@ def illumination_cluster_weights(weights: np.ndarray, distance: np.ndarray, extr
 #: Pixels of one independent eq. 2 measurement in :func:`illumination_cluster_weights`: a footprint
 #: patch (patches.PATCH_PIXEL_FACTOR x the default min_pixels), the unit a scan's surfaces are
 #: estimated in.
-INDEPENDENT_PIXELS = 16.0  # derived (2 x 8 pixels), not tuned
+INDEPENDENT_PIXELS = 16.0  # derived (2 x 8 pixels), not tuned; checked on 2 captures only, not across the family
 
 
 #: Triangles whose estimate lies further than this many robust standard deviations (1.4826 MAD)
 #: from the cluster's weighted median are left out of the coherent estimate.
-OUTLIER_SIGMAS = 3.0
+OUTLIER_SIGMAS = 3.0  # a 3 σ test on a measured σ, not tuned
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -146,11 +146,11 @@ def coherent_albedo(albedo: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray
 #: Robust standard deviation (1.4826 MAD) of one eq. 2 estimate's log below which estimates are not
 #: told apart: the floor of :func:`explained_estimates`' tolerance, and its value where too few
 #: triangles are seen twice to measure it (eq. 2's hemisphere sampling alone is a few % per triangle).
-MIN_LOG_SPREAD = 0.02
+MIN_LOG_SPREAD = 0.02  # eq. 2's Monte Carlo error floor, not tuned
 
 
 #: Pairs of estimates needed to measure that spread from the capture itself.
-MIN_SPREAD_PAIRS = 8
+MIN_SPREAD_PAIRS = 8  # a minimum sample for a spread, not tuned
 
 
 def explained_estimates(estimates: np.ndarray, candidates: np.ndarray,

@@ -42,7 +42,7 @@ from usdrelight.optics.camera import project_points
 #: A patch of small triangles aims at this many times ``min_pixels`` pixels (its grid cell holds
 #: 1-4 times that face-on): enough that border fragments rarely fall below ``min_pixels``, small
 #: enough that a patch stays a few pixels across (well inside one surface's lighting).
-PATCH_PIXEL_FACTOR = 2  # chosen a priori from the rule above, not tuned
+PATCH_PIXEL_FACTOR = 2  # a priori, not tuned; checked on 2 captures only, not across the family
 #: Adjacent small triangles whose normals differ by more than this are not grouped: a box's edge
 #: or a wall's corner separates patches, a scan's noise (a few degrees) does not.
 MAX_NORMAL_ANGLE_DEGREES = 30.0  # not tuned: backprojection.CREASE_DEGREES, the crease the radiance stage uses

@@ -27,7 +27,7 @@ from usdrelight.optics.camera import project_points
 from usdrelight.optics.image_sampling import bilinear_sample
 
 #: Hemisphere samples per point for the initial estimate (stratified, cosine-weighted).
-DEFAULT_HEMISPHERE_SAMPLES = 1024
+DEFAULT_HEMISPHERE_SAMPLES = 1024  # Monte Carlo budget, not tuned
 
 
 @dataclass
@@ -274,7 +274,7 @@ def irradiance_importance(field: RadianceField, points: np.ndarray, normals: np.
 
 
 #: Resolution of the (filled) distant map integrated explicitly for irradiance.
-DISTANT_INTEGRATION_WIDTH = 128
+DISTANT_INTEGRATION_WIDTH = 128  # quadrature budget, not tuned
 
 
 def filled_distant_map(distant: DistantRadiance, width: int = DISTANT_INTEGRATION_WIDTH) -> tuple[np.ndarray, np.ndarray]:

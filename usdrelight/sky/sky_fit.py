@@ -27,18 +27,18 @@ from usdrelight.optics import latlong
 
 #: Width of the coarse lat-long grid (height = width / 2) of the unseen sky's unknowns: 5.6° cells.
 #: Coarser cells blur a sun's window patch.
-SKY_FIT_GRID_WIDTH = 64
+SKY_FIT_GRID_WIDTH = 64  # resolution budget, not tuned
 #: Candidate penalty weights (relative to the data term's mean diagonal): smoothness (first
 #: differences between cells) and ridge (shrinkage towards 0), chosen by cross-validation.
-SKY_FIT_SMOOTHNESS = (1e-4, 1e-2)
-SKY_FIT_RIDGE = (0.0, 1e-2, 1e-1)
+SKY_FIT_SMOOTHNESS = (1e-4, 1e-2)  # candidates only: cross-validation picks per capture
+SKY_FIT_RIDGE = (0.0, 1e-2, 1e-1)  # candidates only: cross-validation picks per capture
 #: Folds of the cross-validation when the caller gives no grouping (or a single group).
-SKY_FIT_FOLDS = 5
+SKY_FIT_FOLDS = 5  # the usual k-fold choice, not tuned
 #: Surface-light samples per observation point (irradiance_importance): on most patches the unseen
 #: sky is a small share of the irradiance, and E_s's Monte Carlo error must stay below it.
-SKY_FIT_SURFACE_SAMPLES = 512
+SKY_FIT_SURFACE_SAMPLES = 512  # Monte Carlo budget, not tuned
 #: Observations whose surface irradiance is known for less than this share of its power are left out.
-SKY_FIT_MIN_KNOWN = 0.8
+SKY_FIT_MIN_KNOWN = 0.8  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 #: Compact source (a sun the grid smears, :func:`_compact_source_search`): coarse candidates (integration
 #: grid pixels) given a joint solve, per ranking; refinement levels (7 x 7 directions each, the
 #: step a third of the previous one, from a third of an integration pixel: 0.94°, 0.31°, 0.10°)
@@ -46,27 +46,27 @@ SKY_FIT_MIN_KNOWN = 0.8
 #: error by SKY_SOURCE_MIN_CV_GAIN, or, not raising it, lowers the fit's relative RMS residual by
 #: the share SKY_SOURCE_MIN_GAIN and the amount SKY_SOURCE_MIN_DROP, or carries most of the light of
 #: the patches it lights (SKY_SOURCE_MIN_CARRIED).
-SKY_SOURCE_CANDIDATES = 8
-SKY_SOURCE_REFINE_LEVELS = 3
-SKY_SOURCE_REFINE_SOLVES = 8
-SKY_SOURCE_MIN_CV_GAIN = 0.2
-SKY_SOURCE_MIN_GAIN = 0.1
-SKY_SOURCE_MIN_DROP = 0.02
+SKY_SOURCE_CANDIDATES = 8  # search budget, not tuned
+SKY_SOURCE_REFINE_LEVELS = 3  # search budget (0.1° final step), not tuned
+SKY_SOURCE_REFINE_SOLVES = 8  # search budget, not tuned
+SKY_SOURCE_MIN_CV_GAIN = 0.2  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
+SKY_SOURCE_MIN_GAIN = 0.1  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
+SKY_SOURCE_MIN_DROP = 0.02  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 #: ... or, not raising it, carries at least this share of the unseen light of the rows it lights (a
 #: sun's window patch is lit mostly by the sun; a spurious point fitted to a residual carries little).
-SKY_SOURCE_MIN_CARRIED = 0.5
+SKY_SOURCE_MIN_CARRIED = 0.5  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 #: Shrinkage of the source's amplitude in the cross-validation, relative to its column's squared
 #: norm over all rows. A source that lights one plane only (a sun's window patch on one wall) is
 #: unconstrained when that plane is held out; without shrinkage a single row lit by its edge set
 #: the amplitude.
-SKY_SOURCE_CV_RIDGE = 1e-2
+SKY_SOURCE_CV_RIDGE = 1e-2  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 #: Subdivision of an observed patch for the compact source's columns (4² points, 8² per triangle of
 #: OBSERVATION_PATCHES² patches): a sun's window patch has sharp edges across the triangles, and a
 #: coarse quadrature's error in a patch's lit share biases the amplitude (relative residuals weigh
 #: an over-predicted dim patch more than an under-predicted bright one).
-SKY_SOURCE_SUBDIVISION = 4
+SKY_SOURCE_SUBDIVISION = 4  # quadrature budget, not tuned
 #: A row whose points the kept source lights in a share within (this, 1 - this) is an edge row.
-SKY_SOURCE_EDGE = 0.05
+SKY_SOURCE_EDGE = 0.05  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 
 
 @dataclass

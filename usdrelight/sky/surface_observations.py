@@ -30,20 +30,20 @@ class SurfaceObservations:
     triangle: np.ndarray  # (g,) the triangle of each patch
 #: Atlas look-ups per candidate patch: their mean is the patch's radiance (the noise of single
 #: probe texels averages out).
-OBSERVATION_LOOKUPS = 256
+OBSERVATION_LOOKUPS = 256  # Monte Carlo budget, not tuned
 #: A patch is observed when at least this share of its look-ups was measured.
-OBSERVATION_MIN_MEASURED = 0.9
+OBSERVATION_MIN_MEASURED = 0.9  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 #: Each estimated triangle offers the fit the patches of its n-fold subdivision (n² of them), each
 #: observed on its own: a triangle measured only in part (e.g. one the view frames in part, with
 #: the rest only the probe's blurrier texels, or none) still constrains the sky through the
 #: patches measured all over.
-OBSERVATION_PATCHES = 2
+OBSERVATION_PATCHES = 2  # quadrature budget, not tuned
 #: Subdivision of an observed patch into n² sub-triangles whose centroids carry its geometry:
 #: a quadrature of the patch's mean sky visibility (a window's light has sharp edges; random
 #: points would add their sampling error to the fit, stratified ones much less). 2² per quarter
 #: triangle (16 per triangle) rendered the sample within 0.3 % (per triangle) of 3² (36), at 60 % of
 #: the cost.
-OBSERVATION_SUBDIVISION = 2
+OBSERVATION_SUBDIVISION = 2  # quadrature budget, not tuned
 
 
 def subdivision_centroids(n: int) -> np.ndarray:
@@ -202,8 +202,8 @@ def _triangle_observations(scene: SceneMesh, atlas: Atlas, triangles: np.ndarray
 #: Quadrature of :func:`unmeasured_radiance` (subdivision², centroids) and surface-light samples per
 #: point: an unmeasured triangle's radiance only enters the fit through its neighbours' irradiance
 #: integrals, which average its Monte Carlo error further.
-UNMEASURED_SUBDIVISION = 2
-UNMEASURED_SURFACE_SAMPLES = 128
+UNMEASURED_SUBDIVISION = 2  # quadrature budget, not tuned
+UNMEASURED_SURFACE_SAMPLES = 128  # Monte Carlo budget, not tuned
 
 
 def unmeasured_radiance(field: RadianceField, triangles: np.ndarray, albedo: np.ndarray, triangle_power: np.ndarray,

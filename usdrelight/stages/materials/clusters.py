@@ -77,7 +77,7 @@ def cluster_status(clusters: dict, estimated: np.ndarray, shown: np.ndarray) -> 
 #: A cluster is patterned when more than this share of its estimated area is in patterned triangles:
 #: a shadow edge or a sun patch makes a few triangles vary (lighting, not a pattern), and a pattern
 #: at the triangles' scale leaves uniform the triangles inside one of its parts.
-PATTERNED_CLUSTER_SHARE = 0.25
+PATTERNED_CLUSTER_SHARE = 0.25  # tuned on the committed sample, not yet re-chosen across the family (docs/limits.md)
 
 
 def patterned_share(patterned: np.ndarray, areas: np.ndarray) -> float:

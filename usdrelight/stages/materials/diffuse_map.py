@@ -20,7 +20,7 @@ from usdrelight.stages.materials.observation import Observation
 
 #: A texel is visible from its view when nothing lies on the segment to it before this fraction of
 #: its distance (its own surface is at the end of the segment).
-VISIBILITY_MARGIN = 1e-4
+VISIBILITY_MARGIN = 1e-4  # numeric margin, not tuned
 
 
 @dataclass

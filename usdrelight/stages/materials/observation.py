@@ -30,7 +30,7 @@ from usdrelight.usd.capture import InputView, ProbeData, read_calibration
 
 #: A view pixel darker than this fraction of the view's 99th-percentile luminance is "black": at the
 #: noise floor of any camera (a 14-bit raw file spans ~1e4 over its noise), no radiance measurement.
-BLACK_RELATIVE = 1e-4
+BLACK_RELATIVE = 1e-4  # a sensor noise floor, not tuned
 
 
 @dataclass
@@ -135,7 +135,7 @@ def pixel_hits(caster: RayCaster, view):
 
 #: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
 #: (:func:`initial_estimate`), the hemisphere samples shared among them.
-IRRADIANCE_POINTS = 4  # not tuned: the same sample budget, spread over a patch's pixels
+IRRADIANCE_POINTS = 4  # not tuned (same sample budget, spread); checked on 1 capture only, not across the family
 
 
 def _sample_pixels(unit: np.ndarray, pixel: np.ndarray, units: int, seed: int) -> np.ndarray:

@@ -25,7 +25,7 @@ from usdrelight.stages.materials.topology_refinement import Lineage
 
 #: A rendered iteration whose error (max over clusters of |E - 1|) exceeds the best one so far by
 #: this factor is diverging (E oscillates, or the renders are too noisy for the update).
-DIVERGENCE_FACTOR = 1.5
+DIVERGENCE_FACTOR = 1.5  # a judgement, not tuned; not checked across the family
 
 
 def iteration_decision(score: float, best_score: float, tolerance: float) -> str:

@@ -22,10 +22,10 @@ from usdrelight.stages.materials.observation import black_triangles, pixel_hits
 
 
 #: Most refinement levels accepted (each level can cut a triangle into 4).
-MAX_REFINE_DEPTH = 8
+MAX_REFINE_DEPTH = 8  # a bound on the parameter, not tuned
 #: A refined mesh read back must match the refinement to this fraction of the scene's size (the
 #: points are authored as float32).
-READ_BACK_TOLERANCE = 1e-5
+READ_BACK_TOLERANCE = 1e-5  # float32 rounding, not tuned
 
 
 @dataclass

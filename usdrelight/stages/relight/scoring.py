@@ -15,7 +15,7 @@ from usdrelight.stages.context import StageContext
 
 
 #: Relative error shown as the top of the false-colour scale.
-ERROR_PREVIEW_MAX = 0.2
+ERROR_PREVIEW_MAX = 0.2  # display scale only
 
 
 def render_resolution(image_size: tuple[int, int], scale: float) -> tuple[int, int]:

@@ -18,7 +18,7 @@ from usdrelight.usd.lighting import DistantLighting, Lighting
 
 #: Refits of the unseen sky with the estimated surfaces' unmeasured texels lit by the previous fit
 #: (:func:`unseen_sky`).
-UNMEASURED_PASSES = 1
+UNMEASURED_PASSES = 1  # chosen on the committed sample, not re-chosen across the family
 
 
 def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
