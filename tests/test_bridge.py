@@ -138,6 +138,139 @@ def test_dome_latlong_orientation_matches_the_openexr_convention(tmp_path):
         np.testing.assert_allclose(image[1, 1, :2], expected, atol=1.5 / H)
 
 
+@pytest.mark.parametrize("normalize", [True, False])
+def test_distant_light_irradiance_is_intensity_exposure_colour_cos(tmp_path, normalize):
+    """UsdLux DistantLight on a diffuse plane: E = intensity · 2^exposure · color · cos θ with
+    ``normalize`` (the angle only spreads it), π sin²(angle / 2) times that without; the plane's
+    radiance is ρ E / π."""
+    stage = _stage(tmp_path)
+    albedo = 0.7
+    plane = _quad(stage, "/World/Plane", half=50.0)
+    UsdShade.MaterialBindingAPI.Apply(plane.GetPrim()).Bind(_diffuse_material(stage, "/World/Mat", (albedo,) * 3))
+    light = UsdLux.DistantLight.Define(stage, "/World/Sun")
+    intensity, exposure, color, angle, tilt = 3.0, -1.5, np.array([1.0, 0.6, 0.3]), 4.0, 35.0
+    light.CreateIntensityAttr(intensity)
+    light.CreateExposureAttr(exposure)
+    light.CreateColorAttr(Gf.Vec3f(*color.tolist()))
+    light.CreateAngleAttr(angle)
+    light.CreateNormalizeAttr(normalize)
+    light.AddRotateXOp().Set(-90.0 + tilt)  # local -Z (travel) -> world -Y tilted by θ = tilt
+    _camera(stage, "/World/Cam", (0.0, 2.0, 0.0), (0.0, 0.0, -1.0))
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=16, height=12, spp=16,
+                               integrator={"type": "direct"})
+    image = bridge.render(scene, 16, seed=1)
+    E = intensity * 2.0 ** exposure * color * math.cos(math.radians(tilt))
+    if not normalize:
+        E = E * math.pi * math.sin(math.radians(angle) / 2) ** 2
+    np.testing.assert_allclose(image[8:].reshape(-1, 3).mean(axis=0), albedo * E / math.pi, rtol=1e-3)
+
+
+def test_dome_light_radiance_is_intensity_exposure_colour(tmp_path):
+    """A constant DomeLight's radiance is intensity · 2^exposure · color: a diffuse plane under it is
+    ρ L (E = π L over its hemisphere)."""
+    stage, albedo, radiance = _plane_under_a_constant_dome(tmp_path)
+    dome = UsdLux.DomeLight(stage.GetPrimAtPath("/World/Sky"))
+    dome.CreateExposureAttr(1.0)
+    dome.CreateColorAttr(Gf.Vec3f(0.5, 1.0, 0.25))
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=24, height=18, spp=64,
+                               integrator={"type": "path", "max_depth": 3})
+    image = bridge.render(scene, 64, seed=1)
+    expected = albedo * radiance * 2.0 * np.array([0.5, 1.0, 0.25])
+    np.testing.assert_allclose(image[12:].reshape(-1, 3).mean(axis=0), expected, rtol=MC_TOLERANCE)
+
+
+@pytest.mark.parametrize("up_axis", ["Y", "Z"])
+def test_an_authored_dome_lights_the_stage_from_above_on_either_up_axis(tmp_path, up_axis):
+    """usd/lighting_prims.author_dome with a lat-long texture bright (L) in the upper hemisphere and
+    black below, on a Y-up and a Z-up stage: a plane facing up is lit by the whole bright
+    hemisphere (radiance ρ L), a plane facing down by nothing. A dome not turned for Z up would
+    light each by half."""
+    from usdrelight.usd.lighting_prims import DOME_ROTATION, author_dome
+
+    height, L, albedo = 16, 2.0, 0.5
+    sky = np.zeros((height, 2 * height, 3), np.float32)
+    sky[: height // 2] = L  # the lat-long's top rows: the +Y pole's hemisphere in its own frame
+    write_exr(tmp_path / "sky.exr", sky)
+    stage = _stage(tmp_path)
+    UsdGeom.SetStageUpAxis(stage, up_axis)
+    up = DOME_ROTATION[up_axis] @ np.array([0.0, 1.0, 0.0])
+    assert np.allclose(up, [0, 0, 1] if up_axis == "Z" else [0, 1, 0])
+    parent = UsdGeom.Xform.Define(stage, "/World/Rig")
+    parent.AddRotateYOp().Set(30.0)  # a parent rotation the dome must undo
+    author_dome(stage, Sdf.Path("/World/Rig/Sky"), "sky.exr", tokens.LIGHTING_ROLE_DISTANT)
+    # two small one-sided planes through the origin: up-facing at +1 along the side axis, down-facing at -1
+    side = np.array([1.0, 0.0, 0.0])
+    tangent = np.cross(up, side)
+    material = _diffuse_material(stage, "/World/Mat", (albedo,) * 3)
+    for name, offset, normal in (("Up", 1.0, up), ("Down", -1.0, -up)):
+        centre = offset * side
+        a, b = 0.4 * side, 0.4 * tangent
+        corners = [centre - a - b, centre + a - b, centre + a + b, centre - a + b]
+        if np.dot(np.cross(corners[1] - corners[0], corners[2] - corners[0]), normal) < 0:
+            corners = corners[::-1]
+        mesh = UsdGeom.Mesh.Define(stage, f"/World/{name}")
+        mesh.CreatePointsAttr([Gf.Vec3f(*map(float, c)) for c in corners])
+        mesh.CreateFaceVertexCountsAttr([4])
+        mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+        UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+        _camera(stage, f"/World/Cam{name}", centre + 2.0 * normal, centre, focal=200.0, aperture=(2.0, 2.0),
+                up=tuple(side))
+        image = bridge.render(bridge.build_scene(stage, camera=f"/World/Cam{name}", width=8, height=8, spp=256,
+                                                 integrator={"type": "direct"}), 256, seed=3)
+        centre_pixels = image[2:6, 2:6].reshape(-1, 3).mean(axis=0)
+        if name == "Up":
+            np.testing.assert_allclose(centre_pixels, albedo * L, rtol=0.05)
+        else:
+            assert centre_pixels.max() < 0.02 * albedo * L
+
+
+def test_a_textured_emissive_surface_shows_its_texels_and_holes_hide_faces(tmp_path):
+    """UsdPreviewSurface ``emissiveColor`` from a UsdUVTexture (raw EXR, st faceVarying): a black
+    quad seen head-on shows the texel each pixel's st looks up (USD's t = 0 at the image's bottom
+    row); a face listed in the mesh's ``holeIndices`` is not rendered."""
+    colours = np.array([[(1, 0, 0), (0, 1, 0)], [(0, 0, 1), (1, 1, 0)]], np.float32)  # [top/bottom][left/right]
+    texture = np.repeat(np.repeat(colours, 8, axis=0), 8, axis=1)  # 16 x 16: blocks wider than the bilinear blend
+    write_exr(tmp_path / "emission.exr", texture)
+    stage = _stage(tmp_path)
+    mesh = UsdGeom.Mesh.Define(stage, "/World/Panel")  # two quads in z = 0 facing +Z: x in [-1, 0] and [0, 1]
+    mesh.CreatePointsAttr([(-1, -1, 0), (0, -1, 0), (0, 1, 0), (-1, 1, 0), (1, -1, 0), (1, 1, 0)])
+    mesh.CreateFaceVertexCountsAttr([4, 4])
+    mesh.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 1, 4, 5, 2])
+    st = UsdGeom.PrimvarsAPI(mesh).CreatePrimvar("st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.faceVarying)
+    st.Set(Vt.Vec2fArray([(0, 0), (0.5, 0), (0.5, 1), (0, 1), (0.5, 0), (1, 0), (1, 1), (0.5, 1)]))
+    material = UsdShade.Material.Define(stage, "/World/Emit")
+    surface = UsdShade.Shader.Define(stage, "/World/Emit/Surface")
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0, 0, 0))
+    reader = UsdShade.Shader.Define(stage, "/World/Emit/St")
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+    tex = UsdShade.Shader.Define(stage, "/World/Emit/Texture")
+    tex.CreateIdAttr("UsdUVTexture")
+    tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath("emission.exr"))
+    tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
+    tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+    surface.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(tex.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
+    _camera(stage, "/World/Cam", (0.0, 0.0, 10.0), (0.0, 0.0, 0.0), focal=40.0, aperture=(8.0, 8.0))  # 2 x 2 units
+    scene = bridge.build_scene(stage, camera="/World/Cam", width=8, height=8, spp=4,
+                               integrator={"type": "direct"}, rfilter="box")
+    image = bridge.render(scene, 4)
+    # pixel rows 0-3 are the top (y > 0, t > 0.5: the image's top row), columns 0-3 the left (x < 0)
+    quads = {(1, 1): colours[0, 0], (1, 5): colours[0, 1], (5, 1): colours[1, 0], (5, 5): colours[1, 1]}
+    for (row, column), expected in quads.items():
+        np.testing.assert_allclose(image[row:row + 2, column:column + 2].reshape(-1, 3).mean(axis=0), expected,
+                                   atol=0.02)
+    mesh.CreateHoleIndicesAttr([1])
+    image = bridge.render(bridge.build_scene(stage, camera="/World/Cam", width=8, height=8, spp=4,
+                                             integrator={"type": "direct"}, rfilter="box"), 4)
+    assert image[:, 4:].max() == 0.0 and image[:, :4].max() > 0.5
+
+
 # ---------------------------------------------------------------------------------------------
 # cameras
 # ---------------------------------------------------------------------------------------------

@@ -9,12 +9,16 @@ see :mod:`usdrelight.render.bridge`.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import logging
+import os
 from dataclasses import dataclass, field
 from functools import singledispatch
+from typing import Callable, Iterator
 
 import numpy as np
-from pxr import Usd, UsdGeom, UsdLux
+from pxr import Sdf, Usd, UsdGeom, UsdLux
 
 from usdrelight.render.mitsuba_env import select_variant
 
@@ -81,6 +85,31 @@ _SCHEMAS = (UsdGeom.Mesh, UsdGeom.Sphere, UsdGeom.Camera, UsdLux.RectLight, UsdL
             UsdLux.DistantLight, UsdLux.DomeLight, UsdLux.DomeLight_1, UsdLux.CylinderLight)
 #: Prim types that carry no renderable content of their own (no warning).
 _STRUCTURAL = {"", "Xform", "Scope", "Material", "Shader", "NodeGraph", "GeomSubset", "Camera"}
+
+
+#: How asset paths (textures) become files while a scene is built: see :func:`assets_resolved_by`.
+_ASSET_RESOLVER: contextvars.ContextVar[Callable[[Sdf.AssetPath], str | None] | None] = \
+    contextvars.ContextVar("usdrelight_asset_resolver", default=None)
+
+
+@contextlib.contextmanager
+def assets_resolved_by(resolver: Callable[[Sdf.AssetPath], str | None] | None) -> Iterator[None]:
+    """Resolve asset paths with ``resolver`` (Sdf.AssetPath -> file path, or None for USD's own
+    resolution) while converting prims in the block. A stage run renders its own output layer before
+    it is published, when its assets still lie in the staging folder (stages/context.StageContext)."""
+    token = _ASSET_RESOLVER.set(resolver)
+    try:
+        yield
+    finally:
+        _ASSET_RESOLVER.reset(token)
+
+
+def asset_file(asset: Sdf.AssetPath) -> str:
+    """The file of an authored asset path: the active resolver's (:func:`assets_resolved_by`), else
+    USD's resolved path, else the path as authored."""
+    resolver = _ASSET_RESOLVER.get()
+    found = resolver(asset) if resolver is not None else None
+    return os.fspath(found or asset.resolvedPath or asset.path)
 
 
 def typed(prim: Usd.Prim):

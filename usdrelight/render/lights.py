@@ -17,7 +17,7 @@ import numpy as np
 from pxr import Sdf, Usd, UsdLux
 
 from usdrelight.usd.capture import world_pose
-from usdrelight.render.conversion import SceneBuild, convert, mitsuba, mitsuba_transform, rgb, world_matrix
+from usdrelight.render.conversion import SceneBuild, asset_file, convert, mitsuba, mitsuba_transform, rgb, world_matrix
 
 logger = logging.getLogger(__name__)
 
@@ -139,7 +139,7 @@ def _dome(light, build: SceneBuild, pole: str) -> None:
     if texture_format not in ("latlong", "automatic"):
         logger.warning("%s: texture format %s is not supported (latlong only): skipped", light.GetPath(), texture_format)
         return
-    resolved = file_attr.resolvedPath or file_attr.path
+    resolved = asset_file(file_attr)
     color = L / max(L.max(), 1e-30) if L.max() > 0 else np.ones(3)
     emitter = {"type": "envmap", "to_world": mitsuba_transform(to_world), "scale": float(L.max())}
     if np.allclose(color, 1.0):

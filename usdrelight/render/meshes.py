@@ -12,6 +12,7 @@ import logging
 import numpy as np
 from pxr import Sdf, UsdGeom, UsdLux, UsdShade
 
+from usdrelight.usd import tokens
 from usdrelight.usd.capture import Problem, _read_mesh, triangle_corner_indices
 from usdrelight.usd.triangle_ids import as_stage, face_corner_values, is_radiance_proxy, mesh_offsets, scene_meshes
 from usdrelight.render.conversion import SceneBuild, VIRTUAL_ID, convert, mitsuba, rgb, world_matrix
@@ -34,11 +35,14 @@ def _(mesh: UsdGeom.Mesh, build: SceneBuild) -> None:
         return
     if path in build.mesh_offsets:
         global_ids = build.mesh_offsets[path] + np.arange(len(data.triangles), dtype=np.int64)
-    else:  # a virtual object: no capture triangle ids
-        global_ids = np.full(len(data.triangles), VIRTUAL_ID, dtype=np.int64)
+    else:  # a virtual object (no capture triangle ids) or a lighting's NeutralRadiance mesh
+        global_ids = _source_triangles(mesh, data.triangle_faces, build.mesh_offsets.get("", 0))
     keep = np.ones(len(global_ids), dtype=bool)
     if build.removed_triangles is not None:
         keep &= ~np.isin(global_ids, build.removed_triangles)
+    holes = mesh.GetHoleIndicesAttr().Get()
+    if holes:  # faces made invisible (UsdGeomMesh.holeIndices)
+        keep &= ~np.isin(data.triangle_faces, np.asarray(holes, dtype=np.int64))
     corners = triangle_corner_indices(mesh)
     albedo = build.albedo.get(path)
     if albedo is not None:
@@ -56,15 +60,36 @@ def _(mesh: UsdGeom.Mesh, build: SceneBuild) -> None:
             emission = None  # the probe's radiance replaces every emitter of the stage
         elif prim.HasAPI(UsdLux.MeshLightAPI):
             in_rig = build.light_roots is None or any(prim.GetPath().HasPrefix(Sdf.Path(r)) for r in build.light_roots)
-            emission = mesh_light_radiance(prim, data.points_world, data.triangles) if in_rig else None
+            radiance = mesh_light_radiance(prim, data.points_world, data.triangles) if in_rig else None
+            emission = None if radiance is None else rgb(radiance)
         attributes = {"face_albedo": albedo[local]} if albedo is not None else {}
         st = face_corner_values(mesh, corners, texture_st_name(material)) if uses_uv else None
         uv = st[local] if st is not None else None
         shape = make_mesh(f"{path}_{suffix}" if suffix else path, data.points_world, data.triangles[local],
                           uv=uv, bsdf=bsdf,
-                          emitter=None if emission is None else {"type": "area", "radiance": rgb(emission)},
+                          emitter=None if emission is None else {"type": "area", "radiance": emission},
                           attributes=attributes)
         build.add(f"{path}_{suffix}" if suffix else path, shape, global_ids[local])
+
+
+def _source_triangles(mesh: UsdGeom.Mesh, triangle_faces: np.ndarray, triangle_count: int) -> np.ndarray:
+    """(t,) ids of a mesh that owns no capture triangle ids: the global ids its
+    ``relight:lighting:sourceTriangle`` primvar gives each face (a lighting's NeutralRadiance mesh,
+    usd/lighting_prims.py; ids outside the capture are ignored), else :data:`VIRTUAL_ID`."""
+    ids = np.full(len(triangle_faces), VIRTUAL_ID, dtype=np.int64)
+    primvar = UsdGeom.PrimvarsAPI(mesh).GetPrimvar(tokens.LIGHTING_SOURCE_TRIANGLE_PRIMVAR.removeprefix("primvars:"))
+    values = primvar.Get() if primvar and primvar.HasValue() else None
+    if values is None or primvar.GetInterpolation() != UsdGeom.Tokens.uniform:
+        return ids
+    values = np.asarray(values, dtype=np.int64)
+    if len(values) != int(triangle_faces.max(initial=-1)) + 1:
+        logger.warning("%s: %s has %d values for %d faces: ignored", mesh.GetPath(),
+                       tokens.LIGHTING_SOURCE_TRIANGLE_PRIMVAR, len(values), int(triangle_faces.max(initial=-1)) + 1)
+        return ids
+    source = values[triangle_faces]
+    inside = (source >= 0) & (source < triangle_count)
+    ids[inside] = source[inside]
+    return ids
 
 
 def _material_pieces(mesh: UsdGeom.Mesh, triangle_faces: np.ndarray) -> list[tuple[str, np.ndarray, object]]:
@@ -117,7 +142,7 @@ def _(sphere: UsdGeom.Sphere, build: SceneBuild) -> None:
     bsdf, emission, _ = material_bsdf(material)
     shape = {"type": "sphere", "center": matrix[:3, 3].tolist(), "radius": radius, "bsdf": bsdf}
     if emission is not None and build.lights == "usdlux":
-        shape["emitter"] = {"type": "area", "radiance": rgb(emission)}
+        shape["emitter"] = {"type": "area", "radiance": emission}
     build.add(str(prim.GetPath()), shape, np.array([VIRTUAL_ID]))
 
 

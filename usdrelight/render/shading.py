@@ -2,20 +2,19 @@
 
 Only ``diffuseColor`` authored -> ``diffuse``; a specular input authored -> ``principled``
 (specular = F0 / 0.08, F0 = ((ior - 1) / (ior + 1))²); ``opacity`` < 1 -> ``mask``; a constant
-``emissiveColor`` -> emitted radiance. UsdUVTexture ``file`` -> ``bitmap`` (``raw`` -> raw).
+``emissiveColor`` (a value or a texture) -> emitted radiance. UsdUVTexture ``file`` -> ``bitmap`` (``raw`` -> raw).
 Unbound meshes render ``diffuse`` :data:`DEFAULT_ALBEDO`. See :mod:`usdrelight.render.bridge`.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 
 import numpy as np
 from pxr import UsdShade
 
 from usdrelight.errors import UnsupportedShading
-from usdrelight.render.conversion import mitsuba, rgb
+from usdrelight.render.conversion import asset_file, mitsuba, rgb
 
 logger = logging.getLogger(__name__)
 
@@ -46,7 +45,7 @@ def _texture(shader: UsdShade.Shader, output: str, *, scalar: bool = False) -> d
     if shader.GetIdAttr().Get() != "UsdUVTexture":
         raise UnsupportedShading(f"cannot convert texture node {shader.GetPath()} ({shader.GetIdAttr().Get()})")
     asset = shader.GetInput("file").Get()
-    path = os.fspath(asset.resolvedPath or asset.path)
+    path = asset_file(asset)
     space = shader.GetInput("sourceColorSpace").Get() if shader.GetInput("sourceColorSpace") else "auto"
     wrap = shader.GetInput("wrapS").Get() if shader.GetInput("wrapS") else "repeat"
     wrap_mode = {"clamp": "clamp", "mirror": "mirror", "repeat": "repeat", "black": "clamp"}.get(wrap or "repeat",
@@ -80,8 +79,9 @@ def _float_input(shader, name: str, default: float) -> float | dict:
     return float(default if value is None else value)
 
 
-def _preview_surface(shader: UsdShade.Shader, face_albedo: bool) -> tuple[dict, np.ndarray | None, bool]:
-    """(bsdf dict, emitted radiance (3,) or None, uses texture coordinates)."""
+def _preview_surface(shader: UsdShade.Shader, face_albedo: bool) -> tuple[dict, dict | None, bool]:
+    """(bsdf dict, emitted radiance as a Mitsuba texture dict (``rgb`` or ``bitmap``) or None, uses
+    texture coordinates)."""
     authored = {i.GetBaseName() for i in shader.GetInputs() if i.HasConnectedSource() or i.GetAttr().HasAuthoredValue()}
     diffuse = {"type": "mesh_attribute", "name": "face_albedo"} if face_albedo else _color_input(
         shader, "diffuseColor", (0.18, 0.18, 0.18))
@@ -105,9 +105,10 @@ def _preview_surface(shader: UsdShade.Shader, face_albedo: bool) -> tuple[dict, 
     if opacity_source is not None or (opacity is not None and float(opacity) < 1.0):
         bsdf = {"type": "mask", "opacity": _float_input(shader, "opacity", 1.0), "bsdf": bsdf}
     emission, emission_source, _ = _input_value(shader, "emissiveColor")
-    if emission_source is not None:
-        logger.warning("%s: textured emissiveColor is not converted", shader.GetPath())
-    emitted = np.asarray(emission, dtype=np.float64) if emission is not None and np.any(emission) else None
+    if emission_source is not None:  # emitted radiance = the texture (UsdPreviewSurface: no scale)
+        emitted = _color_input(shader, "emissiveColor", (0.0, 0.0, 0.0))
+    else:
+        emitted = rgb(emission) if emission is not None and np.any(emission) else None
     return bsdf, emitted, uses_uv
 
 
@@ -134,8 +135,9 @@ SHADERS = {"UsdPreviewSurface": _preview_surface}
 
 
 def material_bsdf(material: UsdShade.Material | None, *, double_sided: bool = False,
-                  face_albedo: bool = False) -> tuple[dict, np.ndarray | None, bool]:
-    """(Mitsuba bsdf dict, emitted radiance or None, uses uv) of a bound material (None: the default)."""
+                  face_albedo: bool = False) -> tuple[dict, dict | None, bool]:
+    """(Mitsuba bsdf dict, emitted radiance as a Mitsuba texture dict or None, uses uv) of a bound
+    material (None: the default)."""
     bsdf, emission, uses_uv = (
         {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "face_albedo"}} if face_albedo
         else diffuse_bsdf(DEFAULT_ALBEDO)), None, False
