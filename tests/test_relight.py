@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import usdrelight  # noqa: F401  (schemas)
-from pxr import Sdf, Usd, UsdGeom
+from pxr import Sdf, Usd, UsdGeom, UsdLux
 
 from usdrelight.cli import main
 from usdrelight.errors import InputError
@@ -235,11 +235,10 @@ def test_a_relighting_probe_that_is_not_calibrated_is_reported(processed_room, t
     assert "/Room/Capture/Probes/relight" in err and "not calibrated" in err
 
 
-def test_render_reads_the_distant_radiance_the_relight_stage_authored(processed_room):
-    """The unseen sky is the relight stage's estimate, authored in each probe variant (an EXR and,
-    for a kept sun, a UsdLux DistantLight); ``usdrelight render`` reads it and fits nothing: its
-    render equals one under the stage's own estimate made again (same seed, same spp)."""
-    from usdrelight.render import relight
+def test_each_probe_variant_holds_its_estimated_distant_radiance_as_a_dome_light(processed_room):
+    """The unseen sky is the relight stage's estimate, authored in each probe variant: an EXR
+    (``relight:lighting:distantRadiance``), the same file as the texture of the variant's UsdLux
+    DomeLight, and for a kept sun a UsdLux DistantLight; made again, the estimate is the same."""
     from usdrelight.stages.relight import lighting_environment
 
     stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
@@ -251,6 +250,11 @@ def test_render_reads_the_distant_radiance_the_relight_stage_authored(processed_
             height, width, channels = authored.radiance.shape
             assert (width, channels) == (2 * height, 3)
             assert np.all(np.isfinite(authored.radiance)) and authored.radiance.min() >= 0.0
+            dome = UsdLux.DomeLight(stage.GetPrimAtPath(scope.GetPath().AppendChild(tokens.LIGHTING_DISTANT_LIGHT)))
+            assert dome and dome.GetTextureFormatAttr().Get() == UsdLux.Tokens.latlong
+            assert dome.GetPrim().GetAttribute(tokens.LIGHTING_ROLE).Get() == tokens.LIGHTING_ROLE_DISTANT
+            assert dome.GetTextureFileAttr().Get().resolvedPath == \
+                scope.GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE).Get().resolvedPath
     with lighting_usd.lighting_selected(stage, "relight") as lighting:
         estimated, sky = lighting_environment(stage, lighting)
         authored = lighting_usd.read_distant_lighting(stage, lighting)
@@ -259,11 +263,125 @@ def test_render_reads_the_distant_radiance_the_relight_stage_authored(processed_
         if estimated.source_direction is not None:
             np.testing.assert_allclose(authored.source_direction, estimated.source_direction, atol=1e-6)
             np.testing.assert_allclose(authored.source_irradiance, estimated.source_irradiance, rtol=1e-6)
-        renders = [relight.render_lighting(stage, lighting, "/Room/Capture/Views/relight", 48, 36, 8, seed=3,
-                                           environment=environment)[0] for environment in (authored, estimated)]
-    np.testing.assert_allclose(renders[0], renders[1], rtol=1e-4, atol=1e-6)
     with lighting_usd.lighting_selected(stage, "StudioRig") as lighting:
         assert lighting_usd.read_distant_lighting(stage, lighting) is None
+
+
+def test_probe_variants_hold_their_lighting_as_plain_usd(processed_room):
+    """Each probe variant: the neutral surfaces' radiance on one emissive UsdPreviewSurface mesh (a
+    UsdUVTexture of the filled atlas, black diffuse) whose faces are exactly the neutral triangles,
+    their source meshes hidden, the estimated ones visible; an inactive ProbeDome at the sphere
+    centre; the relighting rig hidden. The capture's triangle numbering is the same under every
+    lighting as in the materials stage's result."""
+    from pxr import UsdShade
+
+    from usdrelight.usd.capture import world_pose
+
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    materials_stage = Usd.Stage.Open(os.fspath(processed_room / "stage.usda"))
+    materials_stage.GetRootLayer()  # the capture alone: its own numbering (mesh order) is the reference
+    reference = triangle_ids.mesh_offsets(materials_stage)
+    estimated = triangle_ids.estimated_triangles(stage)
+    for name in LIGHTINGS:
+        with lighting_usd.lighting_selected(stage, name) as lighting:
+            assert list(triangle_ids.mesh_offsets(stage)) == list(reference)  # same meshes, same order
+            if lighting.kind != tokens.LIGHTING_KIND_PROBE:
+                continue
+            scope = lighting_usd.lighting_scope(stage)
+            mesh = UsdGeom.Mesh(stage.GetPrimAtPath(scope.AppendChild(tokens.LIGHTING_NEUTRAL_RADIANCE)
+                                                    .AppendChild("Surfaces")))
+            ids = np.asarray(mesh.GetPrim().GetAttribute(tokens.LIGHTING_SOURCE_TRIANGLE_PRIMVAR).Get())
+            np.testing.assert_array_equal(np.sort(ids), np.flatnonzero(~estimated))
+            shader = UsdShade.MaterialBindingAPI(mesh.GetPrim()).ComputeBoundMaterial()[0].ComputeSurfaceSource()[0]
+            assert tuple(shader.GetInput("diffuseColor").Get()) == (0.0, 0.0, 0.0)
+            texture = UsdShade.Shader(shader.GetInput("emissiveColor").GetConnectedSource()[0].GetPrim())
+            assert texture.GetIdAttr().Get() == "UsdUVTexture" and texture.GetInput("sourceColorSpace").Get() == "raw"
+            assert read_exr(texture.GetInput("file").Get().resolvedPath).rgb().max() > 0
+            offsets = triangle_ids.mesh_offsets(stage)
+            for path, first in offsets.items():
+                if not path:
+                    continue
+                visible = UsdGeom.Imageable(stage.GetPrimAtPath(path)).ComputeVisibility() != UsdGeom.Tokens.invisible
+                assert visible == bool(estimated[first]), path  # the sample's meshes are wholly one or the other
+            dome = stage.GetPrimAtPath(scope.AppendChild(tokens.LIGHTING_PROBE_DOME))
+            assert dome and not dome.IsActive()
+            assert dome.GetAttribute(tokens.LIGHTING_ROLE).Get() == tokens.LIGHTING_ROLE_PROBE_DOME
+            translation = np.array(UsdGeom.Xformable(dome).GetLocalTransformation().ExtractTranslation())
+            np.testing.assert_allclose(translation, world_pose(stage.GetPrimAtPath(lighting.source))[1], atol=1e-6)
+            assert UsdGeom.Imageable(stage.GetPrimAtPath("/Room/Lighting/StudioRig")).ComputeVisibility() == \
+                UsdGeom.Tokens.invisible
+
+
+def _triangle_sums(image: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    triangles = np.unique(ids[ids >= 0])
+    order = np.searchsorted(triangles, ids[ids >= 0])
+    sums = np.zeros((len(triangles), 3))
+    np.add.at(sums, order, image[ids >= 0])
+    return triangles, sums.sum(axis=1)
+
+
+def test_each_lighting_flattened_and_stripped_renders_the_relight_stages_image(processed_room, tmp_path):
+    """Issue 22: every lighting variant, flattened with it selected (``usdrelight flatten --strip``:
+    no ``relight:*`` property, no ``Relight*`` API schema left), renders with ``usdrelight render``
+    (its own UsdLux lights and emissive materials) to the relight stage's image of a view: the mean
+    per-triangle difference is under 1 % (the relighting view: scored at 256 spp under the
+    relighting probe, 16 spp under the others)."""
+    stage = Usd.Stage.Open(os.fspath(_result(processed_room)))
+    for name in sorted(LIGHTINGS):
+        with lighting_usd.lighting_selected(stage, name):
+            view = "relight"
+            render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(view))
+            reference = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
+            spp = int(render.GetAttribute(tokens.RENDER_SPP).Get())
+            ids = bridge.render_triangle_ids(stage, f"/Room/Capture/Views/{view}", reference.shape[1],
+                                             reference.shape[0])
+        flattened = tmp_path / f"{name}.usda"
+        assert main(["flatten", os.fspath(_result(processed_room)), "--lighting", name, "-o", os.fspath(flattened),
+                     "--strip"]) == 0
+        layer = Sdf.Layer.FindOrOpen(os.fspath(flattened))
+        leftovers = []
+
+        def visit(path):
+            spec = layer.GetObjectAtPath(path)
+            if path.IsPropertyPath() and "relight" in path.name.split(":"):
+                leftovers.append(str(path))
+            elif path.IsPrimPath() and any(s.startswith("Relight") for s in
+                                           spec.GetInfo("apiSchemas").GetAddedOrExplicitItems()):
+                leftovers.append(str(path))
+
+        layer.Traverse(Sdf.Path.absoluteRootPath, visit)
+        assert leftovers == []
+        assert not Usd.Stage.Open(layer).GetDefaultPrim().GetVariantSets().GetNames()  # no variants left
+        out = tmp_path / f"{name}.exr"
+        assert main(["render", os.fspath(flattened), "--camera", f"/Room/Capture/Views/{view}", "-o", os.fspath(out),
+                     "--spp", str(spp), "--resolution", str(reference.shape[1]), str(reference.shape[0])]) == 0
+        image = read_exr(out).rgb()
+        triangles, rendered = _triangle_sums(image, ids)
+        _, expected = _triangle_sums(reference, ids)
+        lit = expected > 0
+        assert lit.sum() > 50
+        difference = np.abs(rendered[lit] - expected[lit]) / expected[lit]
+        assert difference.mean() < 0.01, (name, view, difference.mean())
+
+
+def test_validate_wants_a_light_in_every_lighting_variant(processed_room, tmp_path):
+    """``usdrelight validate`` on the result: no error; a layer over it that deactivates a probe
+    variant's lights and emitters: an error naming that variant."""
+    from usdrelight.usd.validate import validate
+
+    findings = validate(_result(processed_room))
+    assert not [f for f in findings if f.severity == "error"], findings
+    layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "dark.usda"))
+    layer.subLayerPaths = [os.fspath(_result(processed_room))]
+    layer.Save()
+    stage = Usd.Stage.Open(layer)
+    with lighting_usd.lighting_selected(stage, "night"):
+        scope = stage.GetPrimAtPath(lighting_usd.lighting_scope(stage))
+        for child in scope.GetChildren():
+            child.SetActive(False)
+    stage.Save()
+    errors = [f for f in validate(tmp_path / "dark.usda") if f.severity == "error"]
+    assert len(errors) == 1 and "'night'" in errors[0].message and "no UsdLux light" in errors[0].message
 
 
 def test_an_authored_unseen_source_reads_back_as_the_source_it_was(tmp_path):
@@ -291,18 +409,23 @@ def test_an_authored_unseen_source_reads_back_as_the_source_it_was(tmp_path):
     assert scope.GetAttribute(tokens.LIGHTING_UNSEEN_SKY).Get() == "fit"
 
 
-def test_a_result_relit_without_its_distant_radiance_asks_for_the_relight_stage(processed_room, tmp_path, capsys):
+def test_a_result_relit_without_plain_lighting_asks_for_the_relight_stage(processed_room, tmp_path, capsys):
+    """A probe variant without lights or emitters (a result relit by an older usdrelight): the
+    render command exits 2 asking for the relight stage, and writes nothing."""
     layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "old.usda"))
     layer.subLayerPaths = [os.fspath(_result(processed_room))]
     layer.Save()
     stage = Usd.Stage.Open(layer)
     with lighting_usd.lighting_selected(stage, "relight"):
-        stage.GetPrimAtPath(lighting_usd.lighting_scope(stage)).GetAttribute(tokens.LIGHTING_DISTANT_RADIANCE).Block()
+        scope = stage.GetPrimAtPath(lighting_usd.lighting_scope(stage))
+        for child in scope.GetChildren():
+            if child.GetName() != tokens.LIGHTING_RENDERS_SCOPE:
+                child.SetActive(False)
     stage.Save()
     out = tmp_path / "out.exr"
     assert _render(tmp_path / "old.usda", out, "--lighting", "relight") == 2
     err = capsys.readouterr().err
-    assert tokens.LIGHTING_DISTANT_RADIANCE in err and "relight stage" in err
+    assert "older usdrelight" in err and "--stages relight" in err
     assert not out.exists()
 
 

@@ -63,6 +63,15 @@ def _build_parser() -> argparse.ArgumentParser:
     render.add_argument("--preview", type=Path, default=None, metavar="OUT.png", help="also write a PNG preview")
     render.add_argument("--seed", type=int, default=0, help="sampler seed (renders are deterministic per seed)")
 
+    flatten = commands.add_parser("flatten", parents=[common],
+                                  help="one lighting variant of a result as a single plain-USD layer (any renderer)")
+    flatten.add_argument("stage", type=Path, help="OUTDIR/result.usda, or a layer over it")
+    flatten.add_argument("--lighting", default=None, metavar="NAME",
+                         help="the 'lighting' variant to keep (needed where the stage has them)")
+    flatten.add_argument("-o", "--out", type=Path, required=True, metavar="OUT.usda", help="the flattened layer")
+    flatten.add_argument("--strip", action="store_true",
+                         help="remove every relight:* property and Relight* API schema (plain UsdGeom/UsdShade/UsdLux)")
+
     params = commands.add_parser("params", parents=[common],
                                  help="list the stages' parameters (--param STAGE.NAME=VALUE), defaults and meaning")
     params.add_argument("stages", nargs="*", metavar="STAGE", help="only these stages (default: all, in order)")
@@ -160,6 +169,22 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_flatten(args: argparse.Namespace) -> int:
+    from usdrelight.usd import layers
+    from usdrelight.usd.lighting import authored_lightings
+    from usdrelight.usd.plain_export import flatten_lighting, write_flattened
+    from usdrelight.errors import InputError
+
+    stage = layers.open_stage(args.stage, what="result stage")
+    names = authored_lightings(stage)
+    if names and args.lighting is None:
+        raise InputError("the stage has 'lighting' variants: say which one to keep", where=str(args.stage),
+                         fix=f"pass --lighting NAME, one of: {', '.join(names)}")
+    out = write_flattened(flatten_lighting(stage, args.lighting, strip=args.strip), args.out)
+    print(f"flatten: {out} (lighting '{args.lighting}'{', relight:* stripped' if args.strip else ''})")
+    return EXIT_OK
+
+
 def _cmd_params(args: argparse.Namespace) -> int:
     from usdrelight.errors import InputError
     from usdrelight.pipeline import load_stage_modules
@@ -211,7 +236,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 
 
 _COMMANDS = {"process": _cmd_process, "validate": _cmd_validate, "render": _cmd_render, "sample": _cmd_sample,
-             "params": _cmd_params}
+             "params": _cmd_params, "flatten": _cmd_flatten}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -2,14 +2,14 @@
 
     python tests/bench/bench_relight.py [--result OUTDIR/result.usda] [--lighting relight]
 
-Without ``--result`` it first processes a copy of the committed sample (calibrate, radiance,
-materials; a few minutes). Then, in the same run:
+Without ``--result`` it first processes a copy of the committed sample (every stage, the relight
+stage's own renders at 1 spp; a few minutes). Then, in the same run, with the lighting's variant
+selected (its lighting as plain UsdLux / UsdPreviewSurface, as the relight stage and ``usdrelight
+render`` render it):
 
 * a 640 x 480 render of the relight input view under the lighting at the relight stage's default
   spp, timed end to end (scene build + render + triangle ids) and in samples per second (issue
-  target: < 30 s here), with the distant radiance the stage renders with (a probe lighting's
-  fitted unseen sky and sun, stages/relight/sky_estimate.lighting_environment, timed apart: the relight stage makes it
-  once per lighting and authors it; ``usdrelight render`` reads it);
+  target: < 30 s here);
 * noise against spp: 320 x 240 renders at 4 ... 256 spp against a 1024-spp reference of the same
   scene; the relative RMS error over the estimated surfaces should fall as 1 / sqrt(spp).
 
@@ -19,6 +19,7 @@ Timings never gate tests: the machine is shared and noisy.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import tempfile
 import time
@@ -37,8 +38,9 @@ def _result(argument: str | None) -> Path:
 
     folder = Path(tempfile.mkdtemp(prefix="bench_relight_")) / "room"
     shutil.copytree(SAMPLE, folder, ignore=shutil.ignore_patterns("*.usdrelight"))
-    print(f"processing a copy of the sample in {folder} (calibrate, radiance, materials) ...", flush=True)
-    process(folder / "stage.usda", stages=["calibrate", "radiance", "materials"])
+    print(f"processing a copy of the sample in {folder} (every stage; the relight stage's own renders at 1 spp) ...",
+          flush=True)
+    process(folder / "stage.usda", parameters={"relight.spp": 1, "relight.score_spp": 1, "relight.preview": False})
     return folder / "stage.usdrelight" / "result.usda"
 
 
@@ -54,28 +56,22 @@ def main() -> None:
     from usdrelight.render import bridge, relight
     from usdrelight.usd import triangle_ids
     from usdrelight.render.mitsuba_env import select_variant
-    from usdrelight.stages.relight import DEFAULTS, lighting_environment
-    from usdrelight.usd.lighting import find_lightings
+    from usdrelight.stages.relight import DEFAULTS
+    from usdrelight.usd.lighting import lighting_selected
 
     stage = Usd.Stage.Open(str(_result(arguments.result)))
-    lighting = next(l for l in find_lightings(stage) if l.name == arguments.lighting)
+    scope = contextlib.ExitStack()  # the variant stays selected for the whole run
+    lighting = scope.enter_context(lighting_selected(stage, arguments.lighting))
     print(f"Mitsuba variant: {select_variant()}; lighting '{lighting.name}' ({lighting.kind})")
-
-    # the distant radiance as the relight stage and `usdrelight render` use it: the fitted unseen sky
-    # (and sun) of a probe lighting, computed once per lighting (None for a rig)
-    started = time.perf_counter()
-    environment, _ = lighting_environment(stage, lighting)
-    if environment is not None:
-        print(f"unseen-sky fit: {time.perf_counter() - started:.1f} s (once per lighting, not per render)")
-    relight.render_lighting(stage, lighting, VIEW, 64, 48, 4, environment=environment)  # JIT warm-up, not timed
+    relight.render_lighting(stage, lighting, VIEW, 64, 48, 4)  # JIT warm-up, not timed
     spp = int(DEFAULTS["spp"])
     started = time.perf_counter()
-    _, _, rate = relight.render_lighting(stage, lighting, VIEW, 640, 480, spp, environment=environment)
+    _, _, rate = relight.render_lighting(stage, lighting, VIEW, 640, 480, spp)
     seconds = time.perf_counter() - started
     print(f"640x480 @ {spp} spp: {seconds:.1f} s end to end (target < 30 s), render {rate / 1e6:.2f} M samples/s")
 
     width, height = 320, 240
-    scene = relight.lighting_scene(stage, lighting, VIEW, width, height, 1024, environment=environment)
+    scene = relight.lighting_scene(stage, lighting, VIEW, width, height, 1024)
     ids = bridge.render_triangle_ids(scene)
     estimated = triangle_ids.estimated_triangles(stage)
     mask = (ids >= 0) & (ids < len(estimated)) & estimated[np.clip(ids, 0, None)]

@@ -16,7 +16,8 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
   so triangle k of mesh m is the global triangle id of :class:`~usdrelight.scene.scene_mesh.SceneMesh`
   (meshes in stage order, ``RelightRadiance`` proxies left out). Left-handed meshes are re-wound;
   normals are the face normals of the winding (no smoothing). ``doubleSided`` wraps the BSDF in
-  ``twosided``. A ``materialBind`` GeomSubset becomes its own Mitsuba shape; every shape keeps the
+  ``twosided``; ``holeIndices`` faces are left out. A lighting variant's NeutralRadiance mesh
+  (usd/lighting_prims.py) reports its source triangles' ids (``relight:lighting:sourceTriangle``). A ``materialBind`` GeomSubset becomes its own Mitsuba shape; every shape keeps the
   global ids of its triangles in the scene's metadata (:data:`META_KEY`).
 * **Cameras**: Mitsuba ``perspective`` sensor, ``to_world = T(C) . [R . diag(-1, 1, -1)]``,
   ``fov_axis = "x"``, fov from ``horizontalAperture`` and ``focalLength`` (square pixels).
@@ -37,13 +38,17 @@ Conventions (each one is checked by ``tests/test_bridge.py``):
   ``roughness``, ``specularColor``/``useSpecularWorkflow``, ``ior`` or ``clearcoat`` authored ->
   ``principled`` (base_color, metallic, roughness, specular = F0 / 0.08 with
   F0 = ((ior - 1) / (ior + 1))², clearcoat). ``opacity`` < 1 or a connected opacity -> ``mask``.
-  ``emissiveColor`` (a value) -> an ``area`` emitter. UsdUVTexture ``file`` -> ``bitmap``:
+  ``emissiveColor`` (a value or a UsdUVTexture) -> an ``area`` emitter (one-sided). UsdUVTexture ``file`` -> ``bitmap``:
   ``raw`` -> raw; ``sRGB`` / ``auto`` -> Mitsuba's own decoding (sRGB for 8-bit, linear for float
   EXR/HDR: the UsdUVTexture ``auto`` rule), looked up with the primvar named by the ``varname`` of
   the ``UsdPrimvarReader_float2`` feeding its ``st`` (``st`` without one, :func:`texture_st_name`;
   faceVarying, vertex or varying). Unbound meshes: ``diffuse`` 0.5 grey
   (:data:`DEFAULT_ALBEDO`).
-* **Back-projected radiance** (paper §5.2.1): the probe's proxy meshes become ONE merged ``area``
+* **Asset paths** resolve through USD (``resolvedPath``), or through the resolver a stage run sets
+  for its own unpublished layer (:func:`~usdrelight.render.conversion.assets_resolved_by`).
+* **Back-projected radiance** (paper §5.2.1; ``lights=<probe>``, the materials stage's renders;
+  the relight stage renders the same through its variants' plain USD): the probe's proxy meshes
+  become ONE merged ``area``
   emitter (one-sided along the source winding; ``two_sided=True`` adds a reversed copy, see
   :func:`radiance_emitters`) textured with the atlas (``raw``, no sRGB),
   with a black BSDF. In ``lights=<probe>`` mode the emitting triangles are *removed* from the

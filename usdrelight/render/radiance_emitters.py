@@ -7,14 +7,12 @@ refined mesh through its lineage; the probe's distant radiance (or a fitted sky)
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import numpy as np
 from pxr import Sdf, UsdGeom
 
-from usdrelight.usd import tokens
-from usdrelight.usd.radiance_outputs import distant_radiance_map, probe_asset, probe_prim, proxy_meshes, proxy_on_stage
-from usdrelight.usd.triangle_ids import as_stage, mesh_offsets
+from usdrelight.usd.radiance_outputs import distant_radiance_map, filled_atlas_radiance, probe_prim, proxy_triangles
+from usdrelight.usd.triangle_ids import as_stage
 from usdrelight.render.conversion import META_KEY, mitsuba, mitsuba_transform
 from usdrelight.render.lights import Y_POLE_TO_Z_UP
 from usdrelight.render.meshes import make_mesh
@@ -38,28 +36,10 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
     stage = as_stage(stage)
     probe_path = str(probe_path)
     prim = probe_prim(stage, probe_path)
-    offsets = mesh_offsets(stage)
-    points, faces, st, ids = [], [], [], []
-    base = 0
-    for proxy in proxy_meshes(stage, probe_path):
-        mapped = proxy_on_stage(stage, proxy, offsets)
-        if mapped is None:
-            logger.warning("%s: proxy of %s without a source mesh or st: skipped", probe_path, proxy.source)
-            continue
-        global_ids, corners, corner_st, _ = mapped
-        keep = np.ones(len(global_ids), dtype=bool) if triangles is None else np.isin(global_ids, triangles)
-        if not keep.any():
-            continue
-        tri_points = corners[keep].reshape(-1, 3)
-        points.append(tri_points)
-        faces.append(base + np.arange(len(tri_points)).reshape(-1, 3))
-        st.append(corner_st[keep])
-        ids.append(global_ids[keep])
-        base += len(tri_points)
-    if not points:
-        raise ValueError(f"{probe_path}: none of the requested triangles has a radiance proxy")
-    points, faces, st, ids = (np.concatenate(a) for a in (points, faces, st, ids))
-    atlas = _atlas_bitmap(probe_asset(prim, tokens.RADIANCE_ATLAS))
+    ids, corners, st = proxy_triangles(stage, probe_path, triangles)
+    points = corners.reshape(-1, 3)
+    faces = np.arange(len(points)).reshape(-1, 3)
+    atlas = mitsuba().Bitmap(filled_atlas_radiance(prim))
     emitter = {"type": "area", "radiance": {"type": "bitmap", "bitmap": atlas, "raw": True,
                                             "wrap_mode": "clamp"}, "sampling_weight": float(sampling_weight)}
     black = diffuse_bsdf((0.0, 0.0, 0.0))
@@ -74,15 +54,6 @@ def radiance_emitters(stage, probe_path, *, triangles=None, two_sided: bool = Fa
         shape.set_id(key)
     result[META_KEY] = {"shapes": shapes}
     return result
-
-
-def _atlas_bitmap(path: Path):
-    """The atlas as a float32 ``mi.Bitmap``: the radiance stage's estimate where the texel is unknown
-    (backprojection.fill_unknown; an atlas without it: 0 where A says unknown)."""
-    from usdrelight.radiance.backprojection import atlas_values
-    from usdrelight.io.exr import read_exr
-
-    return mitsuba().Bitmap(atlas_values(read_exr(path).channels, filled=True)[0])
 
 
 def distant_environment(stage, probe_path, *, sampling_weight: float = 1.0, fill_unseen: bool = False,

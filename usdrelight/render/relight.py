@@ -3,15 +3,15 @@
 Shared by the relight stage (which renders every input view under every lighting) and the
 ``usdrelight render`` command (any camera, any lighting variant of a result stage).
 
-* Probe lighting: ``bridge.build_scene(lights=<probe>)`` with the *neutral* triangles (every
-  triangle not marked ``estimate``) as black emitters textured with the probe's back-projected
-  radiance, and the probe's distant radiance as the environment: as the sphere saw it, and in the
-  directions it did not see as the relight stage estimated it (usd/lighting.DistantLighting, read
-  from the lighting's variant: a render fits nothing; a sun among them as a ``directional`` light). Estimated surfaces render with the Material the materials
-  stage bound (the coherent albedo of their cluster, section 5.2.2); virtual objects and material
-  edits in stronger layers render with their own materials.
-* Rig lighting: ``bridge.build_scene(lights="usdlux", light_roots=[<rig>])``: the rig's UsdLux
-  lights only; neutral surfaces reflect with their authored material or the bridge's default.
+A lighting variant holds its lighting as plain USD (usd/lighting_prims.py), and a render is the
+bridge's generic one (``bridge.build_scene(lights="usdlux")``) with the variant selected: the
+UsdLux lights and emissive materials the variant shows, and nothing read from ``relight:*``
+attributes. Under a probe lighting that is the DomeLight of its distant radiance (the unseen sky
+filled as the relight stage estimated it), the DistantLight of a sun the sphere did not see, and
+the neutral surfaces as one black mesh emitting the probe's back-projected radiance (section
+5.2.1); estimated surfaces render with the Material the materials stage bound (the coherent albedo
+of their cluster, section 5.2.2); virtual objects and material edits in stronger layers render with
+their own materials. Under a rig: the rig's UsdLux lights, every other light hidden by the variant.
 
 Renders accumulate ``passes`` independent Mitsuba renders (seed = seed · passes + pass): the
 average of independent box-filtered renders is a render with their summed spp, and each pass
@@ -29,8 +29,9 @@ from pxr import Usd, UsdGeom
 
 from usdrelight.errors import InputError, StageOrderError
 from usdrelight.render import bridge
-from usdrelight.usd import tokens, triangle_ids
-from usdrelight.usd.lighting import DistantLighting, Lighting, read_distant_lighting
+from usdrelight.usd import tokens
+from usdrelight.render.conversion import assets_resolved_by
+from usdrelight.usd.lighting import Lighting
 
 logger = logging.getLogger(__name__)
 
@@ -67,26 +68,33 @@ def check_lighting(stage: Usd.Stage, lighting: Lighting) -> None:
                                  fix="fix inputs:texture:file (relative paths are relative to the layer authoring it)")
 
 
-def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
-                   environment: DistantLighting | None = None) -> dict:
-    """The Mitsuba scene dict of ``stage`` under ``lighting`` seen from ``camera``.
+def check_lighting_prims(stage: Usd.Stage, lighting: Lighting) -> None:
+    """The selected variant of a probe ``lighting`` holds its lighting as plain USD (a stage relit by
+    an older usdrelight holds none: StageOrderError)."""
+    from usdrelight.usd.lighting import lighting_scope
+    from usdrelight.usd.lighting_prims import lighting_emitters
 
-    environment : a probe lighting's distant radiance (its map, and its compact source as a
-        directional light); None: the nearest-seen extrapolation (radiance_field.filled_distant_map)
+    if lighting.kind != tokens.LIGHTING_KIND_PROBE:
+        return
+    if not lighting_emitters(stage, lighting_scope(stage)):
+        raise StageOrderError(f"lighting '{lighting.name}' holds no UsdLux light and no emissive surface: the stage "
+                              "was relit by an older usdrelight", where=str(lighting_scope(stage)),
+                              fix="run 'usdrelight process --force --stages relight' on the capture")
+
+
+def lighting_scene(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int, *,
+                   asset_resolver=None) -> dict:
+    """The Mitsuba scene dict of ``stage``, with ``lighting``'s variant selected, seen from ``camera``:
+    the bridge's generic conversion of what the variant shows (module docstring).
+
+    asset_resolver : Sdf.AssetPath -> file or None (render/conversion.assets_resolved_by), for a
+        stage rendering its own layer before publication
     """
     bridge.camera_prim(stage, camera)
     check_lighting(stage, lighting)
-    if lighting.kind == tokens.LIGHTING_KIND_PROBE:
-        neutral = np.flatnonzero(~triangle_ids.estimated_triangles(stage))
-        scene = bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights=lighting.source,
-                                   emitter_triangles=neutral, fill_unseen_sky=True,
-                                   environment=None if environment is None else environment.radiance)
-        if environment is not None and environment.source_direction is not None:
-            scene["unseen_sky_source"] = bridge.directional_light(environment.source_direction,
-                                                                  environment.source_irradiance)
-        return scene
-    return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux",
-                              light_roots=[lighting.source])
+    check_lighting_prims(stage, lighting)
+    with assets_resolved_by(asset_resolver):
+        return bridge.build_scene(stage, camera=camera, width=width, height=height, spp=spp, lights="usdlux")
 
 
 def render_progressive(scene_dict: dict, spp: int, seed: int = 0,
@@ -109,15 +117,14 @@ def render_progressive(scene_dict: dict, spp: int, seed: int = 0,
 
 
 def render_lighting(stage: Usd.Stage, lighting: Lighting, camera: str, width: int, height: int, spp: int,
-                    seed: int = 0, progress: Callable[[str], None] | None = None, *,
-                    environment=None):
-    """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second).
+                    seed: int = 0, progress: Callable[[str], None] | None = None, *, asset_resolver=None):
+    """(image (H, W, 3) float32, triangle ids (H, W) int64, samples per second) of ``stage`` with
+    ``lighting``'s variant selected (:func:`lighting_scene`).
 
-    Triangle ids: global capture ids, -1 background, :data:`bridge.VIRTUAL_ID` virtual objects.
-    environment : see :func:`lighting_scene` (stages/relight/sky_estimate.lighting_environment makes it,
-        usd/lighting.read_distant_lighting reads what the stage authored)
+    Triangle ids: global capture ids (the NeutralRadiance mesh reports its source triangles), -1
+    background, :data:`bridge.VIRTUAL_ID` virtual objects.
     """
-    scene_dict = lighting_scene(stage, lighting, camera, width, height, spp, environment=environment)
+    scene_dict = lighting_scene(stage, lighting, camera, width, height, spp, asset_resolver=asset_resolver)
     image, samples_per_second = render_progressive(scene_dict, spp, seed, progress)
     ids = bridge.render_triangle_ids(scene_dict)
     return image, ids, samples_per_second
@@ -188,9 +195,8 @@ def render_view(stage_path, camera: str, lighting_name: str | None, out_path, *,
             if progress is not None:
                 progress(f"render: {camera} under '{lighting.name}' ({lighting.kind} {lighting.source}), "
                          f"{width}x{height} @ {spp} spp")
-            environment = read_distant_lighting(stage, lighting)
             image, ids, samples_per_second = render_lighting(stage, lighting, camera, int(width), int(height),
-                                                             int(spp), int(seed), progress, environment=environment)
+                                                             int(spp), int(seed), progress)
         name = lighting.name
     out_path.parent.mkdir(parents=True, exist_ok=True)
     write_exr(out_path, image)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, TypeVar
@@ -52,6 +53,20 @@ class StageContext:
         """(path to write now, asset path to author in the layer) for an output file."""
         self.staging_dir.mkdir(parents=True, exist_ok=True)
         return self.staging_dir / file_name, relative_asset_path(self.asset_dir / file_name, self.layer_path)
+
+    def staged_file(self, asset) -> str | None:
+        """The file an asset path authored in this stage's layer (by :meth:`asset`) names while the
+        stage runs (it lies in ``staging_dir`` until publication); None for any other asset path
+        (render/conversion.assets_resolved_by takes this as its resolver)."""
+        path = getattr(asset, "path", asset)
+        if not path or os.path.isabs(path):
+            return None
+        try:
+            relative = (self.layer_path.parent / path).resolve().relative_to(self.asset_dir.resolve())
+        except ValueError:
+            return None
+        staged = self.staging_dir / relative
+        return os.fspath(staged) if staged.is_file() else None
 
     def progress(self, message: str) -> None:
         """Free text about the work in hand: a note on the innermost open :meth:`steps` (shown on its

@@ -437,7 +437,8 @@ def _check_roles(root: Usd.Prim, meshes: list[MeshData], problems: list[Problem]
     instructions: estimate it, or treat it as known emitted radiance)."""
     for prim in scene_prims(root):
         is_subset = prim.IsA(UsdGeom.Subset)
-        if not (prim.IsA(UsdGeom.Mesh) or is_subset) or prim.HasAPI(tokens.RADIANCE_PROXY_API):
+        if not (prim.IsA(UsdGeom.Mesh) or is_subset) or prim.HasAPI(tokens.RADIANCE_PROXY_API) or \
+                prim.HasAPI(tokens.LIGHTING_ROLE_API):
             continue
         where = str(prim.GetPath())
         cluster, role, applied = _material_opinion(prim)
@@ -528,8 +529,8 @@ def _scan(stage: Usd.Stage) -> tuple[Capture, list[Problem]]:
                                 "author metersPerUnit in the root layer", severity="warning"))
     checked: set = set()
     for prim in scene_prims(root):
-        if prim.HasAPI(tokens.RADIANCE_PROXY_API):
-            continue  # the radiance stage's proxies carry radiance; they are not scene geometry
+        if prim.HasAPI(tokens.RADIANCE_PROXY_API) or prim.HasAPI(tokens.LIGHTING_ROLE_API):
+            continue  # the radiance stage's proxies and a lighting variant's emitters are not scene geometry
         if prim.IsA(UsdGeom.Mesh) or prim.GetTypeName() == tokens.LIGHT_PROBE or (
                 prim.IsA(UsdGeom.Camera) and prim.HasAPI(tokens.CAPTURE_API)):
             _check_time_samples(prim, checked, problems)

@@ -138,6 +138,41 @@ def proxy_on_stage(stage: Usd.Stage, proxy: ProxyMesh, offsets: dict):
     return offsets[proxy.source] + np.arange(len(parent)), data.points_world[data.triangles], corner_st, radiance
 
 
+def proxy_triangles(stage, probe_path, triangles=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(global ids (t,), corner points (t, 3, 3) world, corner st (t, 3, 2)) of the probe's proxy
+    triangles on the composed stage's numbering (:func:`proxy_on_stage`), in proxy order; only the
+    global ids in ``triangles`` if given. A proxy without a source mesh or st is skipped (warning).
+    ValueError where none of the requested triangles has a proxy."""
+    stage = as_stage(stage)
+    offsets = mesh_offsets(stage)
+    ids, corners, st = [], [], []
+    for proxy in proxy_meshes(stage, str(probe_path)):
+        mapped = proxy_on_stage(stage, proxy, offsets)
+        if mapped is None:
+            logger.warning("%s: proxy of %s without a source mesh or st: skipped", probe_path, proxy.source)
+            continue
+        global_ids, proxy_corners, corner_st, _ = mapped
+        keep = np.ones(len(global_ids), dtype=bool) if triangles is None else np.isin(global_ids, triangles)
+        if keep.any():
+            ids.append(global_ids[keep])
+            corners.append(proxy_corners[keep])
+            st.append(corner_st[keep])
+    if not ids:
+        raise ValueError(f"{probe_path}: none of the requested triangles has a radiance proxy")
+    return np.concatenate(ids), np.concatenate(corners), np.concatenate(st)
+
+
+def filled_atlas_radiance(probe: Usd.Prim) -> np.ndarray:
+    """(h, w, 3) float32 the probe's atlas as renderers read it: the measured radiance, and the
+    radiance stage's estimate where the texel is unknown (backprojection.fill_unknown; an atlas
+    without it: 0 where A says unknown)."""
+    from usdrelight.radiance.backprojection import atlas_values
+    from usdrelight.io.exr import read_exr
+
+    return np.ascontiguousarray(atlas_values(read_exr(probe_asset(probe, tokens.RADIANCE_ATLAS)).channels,
+                                             filled=True)[0], dtype=np.float32)
+
+
 def radiance_atlas(stage, probe_path) -> RadianceAtlas:
     """The probe's atlas with every capture triangle's corner st (NaN for triangles without a proxy);
     refined meshes are looked up through their lineage (:func:`proxy_on_stage`)."""
@@ -181,6 +216,26 @@ def seen_distant_radiance(stage, probe_path):
         mask &= latlong.channels["A"] > 0.5
     rgb = np.where(mask[..., None], latlong.rgb(), 0.0).astype(np.float32)
     return DistantRadiance(rgb, mask, str(UsdGeom.GetStageUpAxis(stage)))
+
+
+def probe_latlong(stage, probe_path) -> np.ndarray:
+    """(H, 2H, 3) float32 the probe's whole corrected lat-long from its sphere centre (near and
+    distant scene; stage axes, the probe's convention), the directions it did not see (behind the
+    sphere, A = 0) filled with the nearest seen radiance (radiance_field.filled_distant_map at the
+    map's own width)."""
+    from usdrelight.reflectance.radiance_field import DistantRadiance, filled_distant_map
+    from usdrelight.io.exr import read_exr
+
+    stage = as_stage(stage)
+    latlong = read_exr(probe_asset(probe_prim(stage, str(probe_path)), tokens.RADIANCE_LATLONG))
+    rgb = np.nan_to_num(latlong.rgb().astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+    valid = latlong.channels["A"] > 0.5 if latlong.has("A") else np.ones(rgb.shape[:2], dtype=bool)
+    valid &= np.all(np.isfinite(latlong.rgb()), axis=-1)
+    if valid.all() or not valid.any():
+        return np.clip(rgb, 0.0, None)
+    filled = filled_distant_map(DistantRadiance(np.where(valid[..., None], rgb, 0.0), valid,
+                                                str(UsdGeom.GetStageUpAxis(stage))), width=rgb.shape[1])[0]
+    return np.clip(np.asarray(filled, dtype=np.float32), 0.0, None)
 
 
 def distant_radiance_map(stage, probe_path, *, fill_unseen: bool = False) -> np.ndarray:

@@ -102,6 +102,19 @@ LIGHTING_DISTANT_RADIANCE = "relight:lighting:distantRadiance"
 LIGHTING_UNSEEN_SKY = "relight:lighting:unseenSky"  # token: how the unseen sky was filled ("fit"/"nearest")
 #: the UsdLux DistantLight under RelightLighting: the compact source (a sun) the sphere did not see
 LIGHTING_UNSEEN_SOURCE = "UnseenSource"
+# A probe lighting as plain UsdLux / UsdPreviewSurface (usd/lighting_prims.py), under RelightLighting:
+LIGHTING_ROLE_API = "RelightLightingRoleAPI"
+LIGHTING_ROLE = "relight:lighting:role"  # token: which part of the lighting a prim is
+LIGHTING_ROLE_DISTANT = "distantRadiance"  # the DomeLight of the distant radiance (unseen sky filled)
+LIGHTING_ROLE_UNSEEN_SOURCE = "unseenSource"  # the DistantLight of a sun the sphere did not see
+LIGHTING_ROLE_NEUTRAL = "neutralRadiance"  # the emissive mesh of the neutral surfaces' radiance
+LIGHTING_ROLE_PROBE_DOME = "probeDome"  # the probe's whole lat-long from its centre (inactive)
+LIGHTING_DISTANT_LIGHT = "DistantRadiance"  # prim names under RelightLighting
+LIGHTING_NEUTRAL_RADIANCE = "NeutralRadiance"
+LIGHTING_PROBE_DOME = "ProbeDome"
+#: uniform int on the NeutralRadiance mesh: the capture's global id of each of its triangles (as the
+#: relight stage numbered them; the bridge reports them in triangle-id renders)
+LIGHTING_SOURCE_TRIANGLE_PRIMVAR = "primvars:relight:lighting:sourceTriangle"
 RENDER_CAMERA = "relight:render:camera"
 RENDER_IMAGE = "relight:render:image"
 RENDER_PREVIEW = "relight:render:preview"

@@ -36,11 +36,19 @@ def is_radiance_proxy(prim: Usd.Prim) -> bool:
         p.name == tokens.RADIANCE_SCOPE for p in prim.GetPath().GetAncestorsRange())
 
 
+def is_lighting_geometry(prim: Usd.Prim) -> bool:
+    """A prim of a lighting variant (under ``RelightLighting``: the NeutralRadiance emitter mesh),
+    not of the captured set."""
+    return prim.HasAPI(tokens.LIGHTING_ROLE_API) or any(
+        p.name == tokens.LIGHTING_SCOPE for p in prim.GetPath().GetAncestorsRange())
+
+
 def scene_meshes(stage: Usd.Stage) -> list[Usd.Prim]:
     """The UsdGeomMesh prims that own global triangle ids, in stage order (no radiance proxies, no
-    virtual objects: the numbering is the capture's, :class:`~usdrelight.scene.scene_mesh.SceneMesh`)."""
+    lighting geometry, no virtual objects: the numbering is the capture's,
+    :class:`~usdrelight.scene.scene_mesh.SceneMesh`)."""
     return [p for p in scene_prims(stage.GetPseudoRoot())
-            if p.IsA(UsdGeom.Mesh) and not is_radiance_proxy(p) and not is_virtual(p)]
+            if p.IsA(UsdGeom.Mesh) and not is_radiance_proxy(p) and not is_lighting_geometry(p) and not is_virtual(p)]
 
 
 def estimated_triangles(stage: Usd.Stage) -> np.ndarray:

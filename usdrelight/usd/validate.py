@@ -65,6 +65,33 @@ def validate_stage(stage: Usd.Stage) -> list[Finding]:
         return findings
     for problem in capture.find_problems(stage):
         findings.append(Finding(problem.severity, problem.where, f"{problem.message} -- {problem.fix}", "usdrelight"))
+    return findings + lighting_findings(stage)
+
+
+def lighting_findings(stage: Usd.Stage) -> list[Finding]:
+    """An error for each ``lighting`` variant that holds no light: with it selected, neither its
+    RelightLighting scope nor its rig shows a UsdLux light or an emissive surface
+    (usd/lighting_prims.lighting_emitters)."""
+    from usdrelight.errors import InputError
+    from usdrelight.usd import tokens
+    from usdrelight.usd.lighting import authored_lightings, lighting_scope, read_selected_lighting
+    from usdrelight.usd.lighting_prims import lighting_emitters
+    from usdrelight.usd.radiance_variants import variant_selected
+
+    findings = []
+    for name in authored_lightings(stage):
+        with variant_selected(stage, tokens.LIGHTING_VARIANT_SET, name):
+            scope = lighting_scope(stage)
+            try:
+                lighting = read_selected_lighting(stage, name)
+            except InputError as err:  # an unreadable variant is itself a finding
+                findings.append(Finding("error", str(scope), f"lighting variant '{name}': {err}", "usdrelight"))
+                continue
+            root = lighting.source if lighting.kind == tokens.LIGHTING_KIND_RIG else scope
+            if not lighting_emitters(stage, root):
+                findings.append(Finding("error", str(root), f"lighting variant '{name}' holds no UsdLux light and no "
+                                        "emissive surface: no renderer gets any light from it -- rerun "
+                                        "'usdrelight process --force --stages relight'", "usdrelight"))
     return findings
 
 

@@ -15,11 +15,14 @@ PSNR, separately over the estimated and the neutral surfaces (usdrelight/io/comp
 side-by-side PNG photo | render | error.
 
 Authors, in ``relight.usda`` only: the VariantSet ``lighting`` on the default prim, one variant per
-lighting, each defining ``RelightLighting`` (what lights it; for a probe its distant radiance with
-the unseen sky filled, an EXR, and the compact source the sphere did not see as a UsdLux
-DistantLight: ``usdrelight render`` reads them and never fits) and ``RelightLighting/Renders/<view>``
-(the renders and scores), and hiding the other rigs; the selection (the first relighting probe, else
-the first lighting).
+lighting, each defining ``RelightLighting``: what lights it as plain USD that any renderer reads
+(usd/lighting_prims.py; for a probe the DomeLight of its distant radiance with the unseen sky
+filled, the DistantLight of a sun the sphere did not see, the neutral surfaces as an emissive mesh
+textured with the back-projected atlas and their source meshes hidden, an inactive ProbeDome), and
+``RelightLighting/Renders/<view>`` (the renders and scores); every other rig and light hidden; the
+selection (the first relighting probe, else the first lighting). Each variant's lighting is authored
+first and its views are rendered from it through the bridge's generic UsdLux path, as
+``usdrelight render`` and any other renderer see it.
 
 This module orchestrates; each step is one module of this package: :mod:`.sky_estimate` (a probe
 lighting's distant radiance, the unseen sky fitted), :mod:`.scoring` (renders on disk, scores
@@ -32,13 +35,12 @@ from __future__ import annotations
 import numpy as np
 from pxr import Usd, UsdGeom
 
-from usdrelight.io.exr import write_exr
 from usdrelight.render import relight
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.stages.parameters import Parameter, defaults
 from usdrelight.usd import lighting as lighting_usd
 from usdrelight.usd import tokens, triangle_ids
-from usdrelight.stages.relight.authoring import author_lightings
+from usdrelight.stages.relight.authoring import author_lighting, author_renders, lighting_variants, select_default
 from usdrelight.stages.relight.scoring import (read_photo, render_figures, render_resolution, score_line, score_render,
                                                write_render)
 from usdrelight.stages.relight.sky_estimate import lighting_environment, sky_line
@@ -72,45 +74,44 @@ def run(context: StageContext) -> StageReport:
                                "anything?): estimated surfaces render with their authored or default material")
     estimated = triangle_ids.estimated_triangles(stage)
     views = context.capture.views
-    renders: dict[str, list[dict]] = {}
-    environments: dict[str, tuple[lighting_usd.DistantLighting, str]] = {}  # name: (estimate, its EXR asset)
+    rigs = [lighting for lighting in lightings if lighting.kind == tokens.LIGHTING_KIND_RIG]
+    variant_set = lighting_variants(context, lightings)
     step = context.steps(len(lightings) * len(views), "renders")
     for number, lighting in enumerate(lightings, 1):
-        renders[lighting.name] = []
         environment, sky = lighting_environment(stage, lighting, method=str(context.parameters["unseen_sky"]),
                                                 seed=int(context.parameters["seed"]))
         if sky is not None:
             report.lines.append(sky_line(lighting, sky, UsdGeom.GetStageUpAxis(stage)))
-        if environment is not None:
-            path, asset = context.asset(f"{lighting.name}_distant_radiance.exr")
-            write_exr(path, environment.radiance)
-            environments[lighting.name] = (environment, asset)
-        for view in views:
-            scored = lighting.input_view == view.path
-            spp = int(context.parameters["score_spp" if scored else "spp"])
-            width, height = render_resolution(view.image_size, float(context.parameters["render_scale"]))
-            step(f"lighting {number}/{len(lightings)} '{lighting.name}': {view.path} {width}x{height} @ {spp} spp")
-            image, ids, samples_per_second = relight.render_lighting(
-                stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
-                progress=step.detail, environment=environment)
-            entry = {"view": view.path, "spp": spp, "resolution": (width, height),
-                     "samples_per_second": samples_per_second}
-            photo = read_photo(view, width, height) if scored else None
-            entry.update(write_render(context, lighting, view.path, image, photo))
-            if scored:
-                entry.update(score_render(context, lighting, view.path, image, photo, ids, estimated))
-                report.lines.append(score_line(lighting, view.path, entry))
-                report.previews += [entry["comparison_png"]] if entry.get("comparison_png") else []
-            renders[lighting.name].append(entry)
+        author_lighting(context, variant_set, lighting, environment, estimated, rigs)
+        entries = []
+        with lighting_usd.lighting_selected(stage, lighting.name):
+            for view in views:
+                scored = lighting.input_view == view.path
+                spp = int(context.parameters["score_spp" if scored else "spp"])
+                width, height = render_resolution(view.image_size, float(context.parameters["render_scale"]))
+                step(f"lighting {number}/{len(lightings)} '{lighting.name}': {view.path} {width}x{height} @ {spp} spp")
+                image, ids, samples_per_second = relight.render_lighting(
+                    stage, lighting, view.path, width, height, spp, int(context.parameters["seed"]),
+                    progress=step.detail, asset_resolver=context.staged_file)
+                entry = {"view": view.path, "spp": spp, "resolution": (width, height),
+                         "samples_per_second": samples_per_second}
+                photo = read_photo(view, width, height) if scored else None
+                entry.update(write_render(context, lighting, view.path, image, photo))
+                if scored:
+                    entry.update(score_render(context, lighting, view.path, image, photo, ids, estimated))
+                    report.lines.append(score_line(lighting, view.path, entry))
+                    report.previews += [entry["comparison_png"]] if entry.get("comparison_png") else []
+                entries.append(entry)
+        author_renders(context, variant_set, lighting, entries)
         report.figures[lighting.name] = {"kind": lighting.kind, "source": lighting.source,
-                                         "renders": [render_figures(entry) for entry in renders[lighting.name]]}
+                                         "renders": [render_figures(entry) for entry in entries]}
         if sky is not None and sky.source_direction is not None:  # the fitted sun (sky_fit.fit_unseen_sky)
             report.figures[lighting.name]["unseen_sun"] = {"direction": sky.source_direction.tolist(),
                                                            "irradiance": sky.source_irradiance.tolist()}
-        rates = [entry["samples_per_second"] for entry in renders[lighting.name]]
+        rates = [entry["samples_per_second"] for entry in entries]
         report.lines.append(f"lighting '{lighting.name}' ({lighting.kind} {lighting.source}): {len(views)} view(s), "
                             f"{np.median(rates) / 1e6:.2f} M samples/s")
     step.close()
-    author_lightings(context, lightings, renders, environments)
+    select_default(variant_set, lightings)
     report.headline = f"{len(lightings)} lighting(s) x {len(views)} view(s) rendered"
     return report
