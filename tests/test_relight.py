@@ -371,6 +371,7 @@ def test_validate_wants_a_light_in_every_lighting_variant(processed_room, tmp_pa
 
     findings = validate(_result(processed_room))
     assert not [f for f in findings if f.severity == "error"], findings
+    # (the new layer itself lacks stage metadata: USD's own validators say so; only ours count here)
     layer = Sdf.Layer.CreateNew(os.fspath(tmp_path / "dark.usda"))
     layer.subLayerPaths = [os.fspath(_result(processed_room))]
     layer.Save()
@@ -380,7 +381,7 @@ def test_validate_wants_a_light_in_every_lighting_variant(processed_room, tmp_pa
         for child in scope.GetChildren():
             child.SetActive(False)
     stage.Save()
-    errors = [f for f in validate(tmp_path / "dark.usda") if f.severity == "error"]
+    errors = [f for f in validate(tmp_path / "dark.usda") if f.severity == "error" and f.source == "usdrelight"]
     assert len(errors) == 1 and "'night'" in errors[0].message and "no UsdLux light" in errors[0].message
 
 

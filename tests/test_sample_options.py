@@ -29,6 +29,7 @@ VARIANT = "chrome"
 OPTIONS = {
     "plain": {}, "cm": {"units": "cm"}, "z_up": {"up_axis": "Z"},
     "ldr_png": {"ldr_views": True}, "ldr_jpeg": {"ldr_views": "jpeg"},
+    "cm_z_up": {"units": "cm", "up_axis": "Z"},
 }
 #: Stage units per metre and the generator-to-stage rotation each option states (the test's own copy).
 FRAMES = {
@@ -461,3 +462,44 @@ def test_truth_stage_dome_turns_with_a_z_up_room(captures):
     world = _world(dome)
     # rotateY is a float opinion: its angle is rounded to float32
     np.testing.assert_allclose(world[:3, :3].T, rotation @ np.asarray(envmap["to_world"])[:3, :3], atol=1e-6)
+
+
+#: The relit views of the plain and the centimetre Z-up capture, per triangle: the renders use the
+#: same sampler sequences in a rotated, scaled frame, so they differ only by float32 geometry and
+#: the estimates' solver round-off (measured on the room seed 3: median 0.7 %, mean 1.5 %).
+RELIT_TRIANGLE_MEDIAN, RELIT_TRIANGLE_MEAN = 0.01, 0.03
+
+
+def test_relit_images_agree_across_units_and_axes(captures, tmp_path):
+    """Issue 22: the centimetre Z-up capture, processed through every stage, renders the relighting
+    view under the relighting probe's plain-USD lighting (its DomeLight turned for Z up) as the plain
+    capture does: per-triangle sums (triangles of >= 20 pixels) within RELIT_TRIANGLE_MEDIAN
+    (median) and RELIT_TRIANGLE_MEAN (mean)."""
+    from pxr import Sdf
+
+    from usdrelight.usd import lighting as lighting_usd
+
+    parameters = {"relight.spp": 1, "relight.score_spp": 64, "relight.preview": False, "materials.preview": False,
+                  "radiance.preview": False, "calibrate.preview": False}
+    renders = {}
+    for option in ("plain", "cm_z_up"):
+        result = usdrelight.process(captures(option) / "stage.usda", out_dir=tmp_path / option, parameters=parameters)
+        stage = _stage(result.result_path)
+        with lighting_usd.lighting_selected(stage, "relight") as lighting:
+            assert lighting.input_view is not None
+            render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(Sdf.Path(lighting.input_view).name))
+            image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
+            ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
+        renders[option] = (image, ids.astype(np.int64))
+    (image, ids), (other, other_ids) = renders["plain"], renders["cm_z_up"]
+    assert np.mean(ids == other_ids) > 0.999
+    triangles, counts = np.unique(ids[ids >= 0], return_counts=True)
+    big = triangles[counts >= 20]
+    sums = np.array([image[ids == k].sum() for k in big])
+    other_sums = np.array([other[ids == k].sum() for k in big])
+    lit = sums > 0
+    difference = np.abs(other_sums[lit] - sums[lit]) / sums[lit]
+    print(f"relit view, cm + Z up against plain: {lit.sum()} triangles, per-triangle median "
+          f"{np.median(difference):.2%}, mean {difference.mean():.2%}")
+    assert lit.sum() > 20
+    assert np.median(difference) < RELIT_TRIANGLE_MEDIAN and difference.mean() < RELIT_TRIANGLE_MEAN
