@@ -376,9 +376,10 @@ def test_validate_wants_a_light_in_every_lighting_variant(processed_room, tmp_pa
     layer.subLayerPaths = [os.fspath(_result(processed_room))]
     layer.Save()
     stage = Usd.Stage.Open(layer)
-    with lighting_usd.lighting_selected(stage, "night"):
-        scope = stage.GetPrimAtPath(lighting_usd.lighting_scope(stage))
-        for child in scope.GetChildren():
+    variant_set = stage.GetPrimAtPath("/Room").GetVariantSets().GetVariantSet(tokens.LIGHTING_VARIANT_SET)
+    variant_set.SetVariantSelection("night")
+    with variant_set.GetVariantEditContext():  # opinions inside the 'night' variant only
+        for child in stage.GetPrimAtPath(lighting_usd.lighting_scope(stage)).GetChildren():
             child.SetActive(False)
     stage.Save()
     errors = [f for f in validate(tmp_path / "dark.usda") if f.severity == "error" and f.source == "usdrelight"]
