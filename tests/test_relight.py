@@ -511,3 +511,17 @@ def test_a_result_with_lighting_variants_needs_lighting_named(processed_room, tm
     err = capsys.readouterr().err
     assert "--lighting" in err and all(name in err for name in ("morning", "evening", "night", "relight", "StudioRig"))
     assert not out.exists()
+
+
+@pytest.mark.parametrize("arguments, out_name, message", [
+    ([], "flat.usda", "--lighting NAME"),
+    (["--lighting", "noon"], "flat.usda", "unknown lighting 'noon'"),
+    (["--lighting", "relight"], "flat.exr", "must be a USD file"),
+])
+def test_flatten_bad_input_exits_2_and_writes_nothing(processed_room, tmp_path, capsys, arguments, out_name, message):
+    """``usdrelight flatten`` on a result with variants wants one named; an unknown name or a
+    non-USD output is invalid input naming what to do; nothing is written."""
+    out = tmp_path / out_name
+    assert main(["flatten", os.fspath(_result(processed_room)), "-o", os.fspath(out), *arguments]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
