@@ -43,7 +43,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, UsdShade, Vt
+from pxr import Gf, Sdf, UsdGeom, UsdShade, Vt
 
 from usdrelight.errors import StageOrderError
 from usdrelight.radiance.backprojection import (FILLED_CHANNELS, SOURCE_UNKNOWN, Backprojection, ViewImage, backproject,
@@ -58,7 +58,7 @@ from usdrelight.radiance import probe_reflectance
 from usdrelight.radiance.probe_reflectance import FresnelFit
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.stages.parameters import Parameter, defaults
-from usdrelight.usd import radiance_variants, tokens
+from usdrelight.usd import lighting_prims, radiance_variants, tokens
 from usdrelight.usd.capture import CalibratedProbe, ProbeData, instance_root, read_calibration
 
 NAME = "radiance"
@@ -516,7 +516,7 @@ def _author_probe_proxies(context: StageContext, scene: SceneMesh, group_path: S
                           projected: Backprojection) -> None:
     stage = context.stage
     UsdGeom.Scope.Define(stage, group_path)
-    material = _emission_material(stage, group_path.AppendChild("RadianceMaterial"),
+    material = lighting_prims.emission_material(stage, group_path.AppendChild("RadianceMaterial"),
                                   stage.GetPrimAtPath(probe.path).GetAttribute(tokens.RADIANCE_ATLAS).Get().path)
     corner_uvs = projected.atlas.corner_uvs()
     for mesh_index, mesh_path in enumerate(scene.mesh_paths):
@@ -540,26 +540,3 @@ def _author_probe_proxies(context: StageContext, scene: SceneMesh, group_path: S
         prim.CreateRelationship(tokens.RADIANCE_SOURCE_MESH, custom=False).SetTargets([Sdf.Path(mesh_path)])
         prim.CreateRelationship(tokens.RADIANCE_PROBE_REL, custom=False).SetTargets([Sdf.Path(probe.path)])
         UsdShade.MaterialBindingAPI.Apply(prim).Bind(material)
-
-
-def _emission_material(stage: Usd.Stage, path: Sdf.Path, atlas_asset: str) -> UsdShade.Material:
-    """A UsdPreviewSurface showing the atlas as emission (black diffuse: a 'black emitter', §5.2.1)."""
-    material = UsdShade.Material.Define(stage, path)
-    surface = UsdShade.Shader.Define(stage, path.AppendChild("PreviewSurface"))
-    surface.CreateIdAttr("UsdPreviewSurface")
-    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0, 0, 0))
-    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
-    reader = UsdShade.Shader.Define(stage, path.AppendChild("StReader"))
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
-    texture = UsdShade.Shader.Define(stage, path.AppendChild("RadianceTexture"))
-    texture.CreateIdAttr("UsdUVTexture")
-    # From inside a variant of the radiance layer the asset path stays relative to that layer.
-    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(atlas_asset))
-    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
-    texture.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
-    texture.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
-    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    surface.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-    return material

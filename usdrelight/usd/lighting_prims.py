@@ -123,24 +123,7 @@ def author_neutral_radiance(stage: Usd.Stage, path: Sdf.Path, surfaces: NeutralS
                            Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
         Vt.IntArray.FromNumpy(surfaces.ids.astype(np.int32)))
     _apply_role(mesh.GetPrim(), tokens.LIGHTING_ROLE_NEUTRAL)
-    material = UsdShade.Material.Define(stage, path.AppendChild("Radiance"))
-    surface = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("PreviewSurface"))
-    surface.CreateIdAttr("UsdPreviewSurface")
-    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.0, 0.0, 0.0))
-    reader = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("StReader"))
-    reader.CreateIdAttr("UsdPrimvarReader_float2")
-    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
-    texture = UsdShade.Shader.Define(stage, material.GetPath().AppendChild("RadianceTexture"))
-    texture.CreateIdAttr("UsdUVTexture")
-    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(atlas_asset))
-    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
-    texture.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
-    texture.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
-    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-    reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
-    texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
-    surface.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
-    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    material = emission_material(stage, path.AppendChild("Radiance"), atlas_asset)
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
 
 
@@ -154,6 +137,34 @@ def keep_mesh_order(stage: Usd.Stage) -> None:
     for prim in scene_meshes(stage):
         if not prim.IsInstanceProxy():  # (Usd.Stage.OverridePrim authors nothing on a defined prim)
             Sdf.CreatePrimInLayer(target.GetLayer(), target.MapToSpecPath(prim.GetPath()))
+
+
+def emission_material(stage: Usd.Stage, path: Sdf.Path, atlas_asset: str) -> UsdShade.Material:
+    """A UsdPreviewSurface at ``path`` emitting a radiance atlas (the EXR ``atlas_asset``, raw,
+    clamped, looked up with the ``st`` primvar) over a black diffuse: the paper's "black emitter"
+    (section 5.2.1). The radiance stage's proxies and the lighting variants' NeutralRadiance mesh
+    bind it."""
+    material = UsdShade.Material.Define(stage, path)
+    surface = UsdShade.Shader.Define(stage, path.AppendChild("PreviewSurface"))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).Set(Gf.Vec3f(0.0, 0.0, 0.0))
+    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(1.0)
+    reader = UsdShade.Shader.Define(stage, path.AppendChild("StReader"))
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+    texture = UsdShade.Shader.Define(stage, path.AppendChild("RadianceTexture"))
+    texture.CreateIdAttr("UsdUVTexture")
+    # authored inside a variant, the asset path stays relative to the authoring layer
+    texture.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(Sdf.AssetPath(atlas_asset))
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    texture.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("clamp")
+    texture.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("clamp")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+    texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+    surface.CreateInput("emissiveColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(texture.ConnectableAPI(), "rgb")
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    return material
 
 
 def hide_neutral_sources(stage: Usd.Stage, neutral: np.ndarray) -> None:
