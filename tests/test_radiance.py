@@ -842,3 +842,42 @@ def test_an_unmeasured_face_reads_the_light_of_its_own_side():
     # without a viewer (e.g. a caller that knows no side) the atlas reads as filled
     values, _ = sided.lookup(np.array([1]), np.array([[0.3, 0.3]]))
     assert values[0] == pytest.approx(np.full(3, 9.0))
+
+
+def test_eq2_irradiance_reads_a_fitted_unseen_sky_and_its_compact_source():
+    """radiance_field.irradiance_importance with DistantRadiance.unseen (the materials stage's fitted
+    unseen sky): a 1 m square (normal +z) alone under a sky of radiance 1 in the directions the sphere
+    saw (x > 0) and 3 in the others, and a sun of E⊥ = 2 at 60° from the normal among the unseen
+    ones. Each half of the upper hemisphere gives π L / 2, so E = π (1 + 3) / 2 + 2 cos 60° = 2π + 1
+    exactly, of which (3π/2 + 1) / (2π + 1) was guessed. The nearest-seen extrapolation (no
+    ``unseen``) continues the seen sky (E ≈ π): the light the materials stage's box front face lost on
+    hidden-surface seed 7."""
+    from usdrelight.reflectance.radiance_field import DistantRadiance, RadianceField, irradiance_importance
+
+    scene = SceneMesh.from_arrays([("/Square", _quad((-0.5, -0.5, 0.0), (1, 0, 0), (0, 1, 0)).reshape(-1, 3),
+                                    np.arange(6).reshape(-1, 3))])
+    caster = RayCaster(scene)
+    width = 256
+    directions = latlong.latlong_pixels_to_directions(
+        np.stack(np.meshgrid(np.arange(width) + 0.5, np.arange(width // 2) + 0.5), axis=-1).reshape(-1, 2),
+        width, width // 2, up_axis="Z").reshape(width // 2, width, 3)
+    seen = directions[..., 0] > 0
+    radiance = np.where(seen[..., None], 1.0, 0.0).astype(np.float32) * np.ones(3, np.float32)
+    fitted = np.full((width // 2, width, 3), 3.0, np.float32)
+    sun = np.array([-np.sin(np.radians(60.0)), 0.0, np.cos(np.radians(60.0))])  # x < 0: unseen
+    points = np.array([[0.0, 0.0, 1e-4], [0.3, -0.2, 1e-4]])
+    normals = np.tile([0.0, 0.0, 1.0], (2, 1))
+
+    def irradiance(distant):
+        field = RadianceField(scene, caster, None, None, distant)
+        total, _, guessed = irradiance_importance(field, points, normals, np.ones(2), samples=64)
+        return total, guessed
+
+    total, guessed = irradiance(DistantRadiance(radiance, seen, "Z", unseen=fitted, source_direction=sun,
+                                                source_irradiance=np.full(3, 2.0)))
+    exact = 2.0 * np.pi + 1.0
+    print(f"E {total[:, 0]} (exact {exact:.4f}), guessed {guessed} (exact {(1.5 * np.pi + 1) / exact:.4f})")
+    np.testing.assert_allclose(total, exact, rtol=0.01)
+    np.testing.assert_allclose(guessed, (1.5 * np.pi + 1.0) / exact, rtol=0.01)
+    nearest, _ = irradiance(DistantRadiance(radiance, seen, "Z"))
+    np.testing.assert_allclose(nearest, np.pi, rtol=0.02)

@@ -102,6 +102,13 @@ class DistantRadiance:
     radiance: np.ndarray  # (H, W, 3) float32
     valid: np.ndarray  # (H, W) bool (distant and valid)
     up_axis: str = "Y"
+    # an estimate of the directions the sphere did not see (sky_fit.fit_unseen_sky's map on the same
+    # grid, read where ``valid`` is False) and of a compact source among them (a sun: its unit
+    # direction, towards it, and its irradiance (3,) on a plane facing it); None: the nearest-seen
+    # extrapolation (:func:`filled_distant_map`) and no source
+    unseen: np.ndarray | None = None
+    source_direction: np.ndarray | None = None
+    source_irradiance: np.ndarray | None = None
 
     def lookup(self, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         height, width = self.valid.shape
@@ -293,8 +300,11 @@ def filled_distant_map(distant: DistantRadiance, width: int = DISTANT_INTEGRATIO
     valid = distant.valid[: height * factor, : width * factor].reshape(height, factor, width, factor)
     radiance = distant.radiance[: height * factor, : width * factor].reshape(height, factor, width, factor, 3)
     count = valid.sum(axis=(1, 3))
-    total = (radiance * valid[..., None]).sum(axis=(1, 3))
     seen = count > 0
+    if distant.unseen is not None:  # an estimate of the unseen directions: the block's mean over all its pixels
+        unseen = distant.unseen[: height * factor, : width * factor].reshape(height, factor, width, factor, 3)
+        return np.where(valid[..., None], radiance, unseen).mean(axis=(1, 3)), seen
+    total = (radiance * valid[..., None]).sum(axis=(1, 3))
     filled = np.where(seen[..., None], total / np.maximum(count, 1)[..., None], 0.0)
     known = seen.copy()
     if not known.any():
@@ -369,16 +379,24 @@ def _distant_irradiance(field: RadianceField, points: np.ndarray, normals: np.nd
     filled, seen = filled_distant_map(field.distant)
     height, width = filled.shape[:2]
     lit = np.flatnonzero(np.any(filled > 0, axis=2).ravel())
-    if lit.size == 0:
-        return np.zeros((len(points), 3)), np.zeros((len(points), 3))
-    point_index, pixel_index, weight = sky_visibility(field.caster, points, normals, width,
-                                                      up_axis=field.distant.up_axis, pixels=lit)
+    point_index, pixel_index, weight = (sky_visibility(field.caster, points, normals, width,
+                                                       up_axis=field.distant.up_axis, pixels=lit) if lit.size else
+                                        (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0)))
     contribution = filled.reshape(-1, 3)[pixel_index] * weight[:, None]
     result = np.zeros((len(points), 3))
     extrapolated = np.zeros((len(points), 3))
     np.add.at(result, point_index, contribution)
     unseen_rows = ~seen.ravel()[pixel_index]
     np.add.at(extrapolated, point_index[unseen_rows], contribution[unseen_rows])
+    source = field.distant.source_direction
+    if source is not None:  # the compact source (a guess: the sphere did not see it): E⊥ max(0, n·d) V
+        source = np.asarray(source, dtype=np.float64)
+        cos_p = normals @ source
+        lit = np.flatnonzero(cos_p > 0)
+        lit = lit[~field.caster.occluded(points[lit], np.broadcast_to(source, (lit.size, 3)), np.inf, t_min=1e-4)]
+        sun = cos_p[lit, None] * np.asarray(field.distant.source_irradiance, dtype=np.float64)[None]
+        result[lit] += sun
+        extrapolated[lit] += sun
     return result, extrapolated
 
 
