@@ -138,8 +138,14 @@ PARAMETERS = {
     "render_scale": Parameter(1.0, "re-render resolution relative to the input views"),
     "preview": Parameter(True, "convergence plots and error images (PNG)"),
     "seed": Parameter(0, "seed of the hemisphere and pixel sampling (runs are deterministic)"),
+    "unseen_sky": Parameter("nearest", '"nearest": the nearest seen sky; "fit" / "fit+source": the sky the spheres '
+                            'did not see fitted to a first estimate (+ a sun), then everything estimated again '
+                            'with it (experimental: see docs/notes/2026-12-22-capture-family.md)'),
 }
 DEFAULTS = defaults(PARAMETERS)
+#: The unseen sky of eq. 2 and the rendered iterations: the nearest seen sky, or fitted to a first
+#: estimate (without or with a compact source, a sun) and everything estimated again with it.
+UNSEEN_SKY = ("nearest", "fit", "fit+source")
 #: Coherence weightings (section 5.2.2): the paper's 1/d, 1/d with the variance term it suggests,
 #: and equal weights (the baseline of the comparison).
 WEIGHTINGS = ("distance", "distance+variance", "equal")
@@ -186,8 +192,36 @@ def run(context: StageContext) -> StageReport:
     # below, arrays of length P and the clusters' members are patches; clusters_t: their triangles
     clusters_t, clusters = clusters, {name: patches.of(members) for name, members in clusters.items()}
     estimated = np.bincount(patches.of_triangle, estimated, patches.count) > 0
-    unit_count = patches.count
 
+    distant = [o.field.distant for o in observations]
+    refit = context.parameters["unseen_sky"] != "nearest" and any(d is not None and d.valid.any() for d in distant)
+    # a first estimate with the nearest-seen sky (eq. 2 only: the rendered iterations are the second
+    # pass's), whose albedos the unseen sky is then fitted to
+    coherent = _estimate(context, scene, observations, patches, clusters, clusters_t, estimated, lineage,
+                         min_pixels, StageReport() if refit else report, caster,
+                         0 if refit else int(context.parameters["iterations"]))
+    if refit:
+        lines = _fit_unseen_skies(context, observations)
+        for line in lines:
+            context.progress(line)
+        report.lines += lines
+        coherent = _estimate(context, scene, observations, patches, clusters, clusters_t, estimated, lineage,
+                             min_pixels, report, caster, int(context.parameters["iterations"]))
+    report.headline = (f"{len(coherent)} material cluster(s) estimated"
+                       + (f", {report.figures['iteration_stop']['reason']}" if "iteration_stop" in report.figures else ""))
+    return report
+
+
+def _estimate(context: StageContext, scene: SceneMesh, observations: list, patches, clusters: dict, clusters_t: dict,
+              estimated: np.ndarray, lineage, min_pixels: int, report: StageReport, caster: RayCaster,
+              iterations: int) -> dict:
+    """Steps 1-5 of the module docstring on the observations (patches): eq. 2 from every view, the
+    explained-light tests and the view each patch is estimated from, the rendered iterations, the
+    patterned clusters' maps and the coherent albedos, authored; the report's lines and figures
+    filled. ``iterations``: rendered passes (0: eq. 2 only). returns {cluster: coherent albedo}."""
+    unit_count = patches.count
+    for observation in observations:
+        observation.extrapolated, observation.unexplained = None, None
     # ---- initial estimate (eq. 2) from every view that shows a triangle, then the view it is
     # estimated from: one whose captured light explains it (section 5.1's illumination clusters) ----
     counts = np.stack([o.count for o in observations])  # (views, T) usable pixels
@@ -304,7 +338,6 @@ def run(context: StageContext) -> StageReport:
                                           pixels[triangles])
                   for name, triangles in clusters.items()}
     history = {name: [value] for name, value in coherent.items()}
-    iterations = int(context.parameters["iterations"])
     if iterations > 0 and coherent:
         measured = {name: measured_light_share(extrapolated[triangles])
                     for name, triangles in clusters.items() if not report.figures.get(name, {}).get("patterned")}
@@ -339,12 +372,49 @@ def run(context: StageContext) -> StageReport:
     author_materials(context, scene, clusters_t, coherent, patches.expand(albedo), history, lineage, maps, status, patches)
     if context.parameters["preview"]:
         report.previews += convergence_plots(context, history)
-    report.headline = (f"{len(coherent)} material cluster(s) estimated"
-                       + (f", {report.figures['iteration_stop']['reason']}" if "iteration_stop" in report.figures else ""))
-    return report
+    return coherent
+
+
+def _fit_unseen_skies(context: StageContext, observations: list) -> list[str]:
+    """Each condition's sky in the directions its sphere did not see, fitted to the estimated surfaces
+    it saw lit with the albedos just authored (sky/sky_fit.fit_unseen_sky, as the relight stage fits
+    it: usdrelight/stages/relight/sky_estimate.unseen_sky); the observations' radiance fields then
+    read it instead of the nearest-seen extrapolation (radiance_field.DistantRadiance.unseen), in
+    eq. 2 and in the rendered iterations. returns the report's lines."""
+    from types import SimpleNamespace
+
+    from pxr import Usd
+
+    from usdrelight.reflectance.radiance_field import DistantRadiance
+    from usdrelight.stages.relight.sky_estimate import sky_line, unseen_sky
+
+    lines, fitted = [], {}
+    reader = Usd.Stage.Open(context.stage.GetRootLayer())  # radiance_outputs_of: the readers select variants
+    for observation in observations:
+        seen = observation.field.distant
+        if seen is None or not seen.valid.any():
+            continue
+        path = observation.probe.path
+        if path not in fitted:
+            fitted[path] = unseen_sky(reader, path, seed=int(context.parameters["seed"]),
+                                      compact_source=context.parameters["unseen_sky"] == "fit+source")
+        sky = fitted[path]
+        lines.append("materials: " + sky_line(SimpleNamespace(name=Sdf.Path(path).name), sky,
+                                              seen.up_axis))
+        if sky.observations == 0 or not np.isfinite(sky.weights[0]):
+            continue  # nothing constrains it: the nearest-seen extrapolation stays
+        kept = sky.source_direction is not None and np.any(sky.source_irradiance > 0)
+        observation.field.distant = DistantRadiance(seen.radiance, seen.valid, seen.up_axis,
+                                                    unseen=np.asarray(sky.radiance, dtype=np.float32),
+                                                    source_direction=sky.source_direction if kept else None,
+                                                    source_irradiance=sky.source_irradiance if kept else None)
+    return lines
 
 
 def _check_parameters(parameters: dict) -> None:
+    if parameters["unseen_sky"] not in UNSEEN_SKY:
+        raise InputError(f"unknown unseen_sky {parameters['unseen_sky']!r}", where="materials.unseen_sky",
+                         fix="use one of " + ", ".join(repr(m) for m in UNSEEN_SKY))
     if parameters["weighting"] not in WEIGHTINGS:
         raise InputError(f"unknown weighting {parameters['weighting']!r}", where="materials.weighting",
                          fix="use one of " + ", ".join(repr(w) for w in WEIGHTINGS))

@@ -199,9 +199,15 @@ def _render_view(context: StageContext, scene: SceneMesh, observation, albedo, n
             continue  # neutral meshes render as emitters
         per_mesh[mesh_path] = np.where(np.isfinite(albedo[ids]), albedo[ids], 0.5)  # unestimated: grey
     spp = int(context.parameters["render_spp"])
+    distant = observation.field.distant
+    # the unseen sky as eq. 2 reads it: fitted (materials._fit_unseen_skies) or the nearest seen
+    environment = None if distant is None or distant.unseen is None else \
+        np.where(distant.valid[..., None], distant.radiance, distant.unseen).astype(np.float32)
     scene_dict = bridge.build_scene(context.stage, camera=view.path, width=render_width, height=render_height,
                                     spp=spp, lights=observation.probe.path, albedo=per_mesh,
-                                    emitter_triangles=neutral, fill_unseen_sky=True)
+                                    emitter_triangles=neutral, fill_unseen_sky=True, environment=environment)
+    if environment is not None and distant.source_direction is not None:
+        scene_dict["unseen_sky_source"] = bridge.directional_light(distant.source_direction, distant.source_irradiance)
     rendered = bridge.render(scene_dict, spp, int(context.parameters["seed"]))
     ids = bridge.render_triangle_ids(scene_dict)
     photo = observation.field.view.radiance

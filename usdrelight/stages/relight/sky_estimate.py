@@ -21,7 +21,7 @@ from usdrelight.usd.lighting import DistantLighting, Lighting
 UNMEASURED_PASSES = 1  # chosen on the committed sample, not re-chosen across the family
 
 
-def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
+def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0, compact_source: bool = True):
     """``sky_fit.SkyFit``: the probe's distant radiance, the directions it did not see fitted to
     the estimated surfaces it saw lit (sky_fit.fit_unseen_sky; paper sections 4.4, 5.2.1).
 
@@ -37,7 +37,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
     against itself. Surface irradiance: every surface's atlas radiance; a neutral surface's unknown
     texels as filled (they are rendered so), an estimated surface's as the renderer will light them
     -- ρ Ē / π under a first fit, on the side they are seen from -- and the sky fitted again
-    (:data:`UNMEASURED_PASSES` refits).
+    (:data:`UNMEASURED_PASSES` refits). ``compact_source``: also fit a sun (sky_fit.fit_unseen_sky).
     """
     from usdrelight.radiance.backprojection import SOURCE_PROBE, SOURCE_UNKNOWN, SOURCE_VIEW
     from usdrelight.reflectance.radiance_field import Atlas, DistantRadiance, RadianceField, SidedAtlas
@@ -102,6 +102,7 @@ def unseen_sky(stage: Usd.Stage, probe_path: str, *, seed: int = 0):
         field = RadianceField(scene, caster, None, surfaces, seen_distant)
         return fit_unseen_sky(field, observations.points, observations.normals, observations.group,
                               observations.radiance, albedo[observations.triangle], power, fold=fold, seed=seed,
+                              compact_source=compact_source,
                               source_quadrature=(dense.points, dense.normals, dense.group))
 
     sky = fit(atlas)
