@@ -71,7 +71,16 @@ def test_outputs_are_authored_with_the_documented_names(processed_room):
 
 
 def test_proxies_show_each_probe_in_a_variant(processed_room):
+    """Under a rig's lighting (a probe's lighting variant hides the neutral meshes too, behind its
+    NeutralRadiance emitter) the set is as modelled until a probe's radiance variant is selected."""
+    from usdrelight.usd.lighting import lighting_selected
+
     stage = _result(processed_room)
+    with lighting_selected(stage, "StudioRig"):
+        _check_proxy_variants(stage)
+
+
+def _check_proxy_variants(stage):
     holder = stage.GetDefaultPrim()
     root = holder.GetChild(tokens.RADIANCE_SCOPE)
     variant_set = holder.GetVariantSets().GetVariantSet(tokens.RADIANCE_VARIANT_SET)
