@@ -466,7 +466,8 @@ def test_truth_stage_dome_turns_with_a_z_up_room(captures):
 
 #: The relit views of the plain and the centimetre Z-up capture, per triangle: the renders use the
 #: same sampler sequences in a rotated, scaled frame, so they differ only by float32 geometry and
-#: the estimates' solver round-off (measured on the room seed 3: median 0.7 %, mean 1.5 %).
+#: the estimates' solver round-off. Bounds set from the room, seed 3 (median 0.7 %, mean 1.5 %);
+#: checked here on the chrome variant, seed 0, which did not choose them.
 RELIT_TRIANGLE_MEDIAN, RELIT_TRIANGLE_MEAN = 0.01, 0.03
 
 

@@ -57,7 +57,8 @@ class NeutralSurfaces:
     st: np.ndarray
 
 
-def _apply_role(prim: Usd.Prim, role: str) -> None:
+def apply_role(prim: Usd.Prim, role: str) -> None:
+    """RelightLightingRoleAPI with ``relight:lighting:role = role`` on ``prim``."""
     prim.ApplyAPI(tokens.LIGHTING_ROLE_API)
     prim.CreateAttribute(tokens.LIGHTING_ROLE, Sdf.ValueTypeNames.Token, custom=False,
                          variability=Sdf.VariabilityUniform).Set(role)
@@ -80,7 +81,8 @@ def _world_rotation_op(stage: Usd.Stage, prim: UsdGeom.Xformable, world_rotation
     prim.MakeMatrixXform().Set(Gf.Matrix4d(local.T.tolist()))  # Gf is row-vector: the transpose
 
 
-#: The dome's world rotation: UsdLux's lat-long has the +Y pole; a Z-up stage turns it +90° about +X.
+#: The dome's world rotation: UsdLux's lat-long has the +Y pole; a Z-up stage turns it +90° about +X
+#: (geometry of the convention, not tuned).
 DOME_ROTATION = {"Y": np.eye(3), "Z": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])}
 
 
@@ -96,7 +98,7 @@ def author_dome(stage: Usd.Stage, path: Sdf.Path, texture_asset: str, role: str,
     light.CreateExposureAttr().Set(0.0)
     light.CreateColorAttr().Set(Gf.Vec3f(1.0, 1.0, 1.0))
     _world_rotation_op(stage, light, DOME_ROTATION[str(UsdGeom.GetStageUpAxis(stage))], translation)
-    _apply_role(light.GetPrim(), role)
+    apply_role(light.GetPrim(), role)
     if not active:
         light.GetPrim().SetActive(False)
     return light
@@ -122,7 +124,7 @@ def author_neutral_radiance(stage: Usd.Stage, path: Sdf.Path, surfaces: NeutralS
     primvars.CreatePrimvar(tokens.LIGHTING_SOURCE_TRIANGLE_PRIMVAR.removeprefix("primvars:"),
                            Sdf.ValueTypeNames.IntArray, UsdGeom.Tokens.uniform).Set(
         Vt.IntArray.FromNumpy(surfaces.ids.astype(np.int32)))
-    _apply_role(mesh.GetPrim(), tokens.LIGHTING_ROLE_NEUTRAL)
+    apply_role(mesh.GetPrim(), tokens.LIGHTING_ROLE_NEUTRAL)
     material = emission_material(stage, path.AppendChild("Radiance"), atlas_asset)
     UsdShade.MaterialBindingAPI.Apply(mesh.GetPrim()).Bind(material)
 

@@ -70,9 +70,7 @@ def _author_probe_lighting(context: StageContext, lighting, environment, estimat
                                    tokens.LIGHTING_ROLE_DISTANT)
     unseen = stage.GetPrimAtPath(scope_path.AppendChild(tokens.LIGHTING_UNSEEN_SOURCE))
     if unseen:
-        unseen.ApplyAPI(tokens.LIGHTING_ROLE_API)
-        unseen.CreateAttribute(tokens.LIGHTING_ROLE, Sdf.ValueTypeNames.Token, custom=False,
-                               variability=Sdf.VariabilityUniform).Set(tokens.LIGHTING_ROLE_UNSEEN_SOURCE)
+        lighting_prims.apply_role(unseen, tokens.LIGHTING_ROLE_UNSEEN_SOURCE)
     probe = radiance_outputs.probe_prim(stage, lighting.source)
     neutral = ~np.asarray(estimated, dtype=bool)
     if neutral.any():
