@@ -170,7 +170,7 @@ def test_the_comparison_photo_never_enters_a_relighting_probes_radiance(processe
     """The relighting score compares a render under LP_r with its photograph I_r: I_r must not have
     lit the scene. A capture probe's atlas fills what the sphere missed from its own input view
     (§5.2.1); a relighting probe's holds sphere texels only, and the unseen-sky fit observes only
-    those (stages/relight/sky_estimate.unseen_sky)."""
+    those (stages/unseen_sky.unseen_sky)."""
     from usdrelight.radiance.backprojection import SOURCE_PROBE, SOURCE_VIEW
     from usdrelight.usd.capture import read_capture
 

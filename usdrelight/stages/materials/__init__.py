@@ -378,7 +378,7 @@ def _estimate(context: StageContext, scene: SceneMesh, observations: list, patch
 def _fit_unseen_skies(context: StageContext, observations: list) -> list[str]:
     """Each condition's sky in the directions its sphere did not see, fitted to the estimated surfaces
     it saw lit with the albedos just authored (sky/sky_fit.fit_unseen_sky, as the relight stage fits
-    it: usdrelight/stages/relight/sky_estimate.unseen_sky); the observations' radiance fields then
+    it: usdrelight/stages/unseen_sky.unseen_sky); the observations' radiance fields then
     read it instead of the nearest-seen extrapolation (radiance_field.DistantRadiance.unseen), in
     eq. 2 and in the rendered iterations. returns the report's lines."""
     from types import SimpleNamespace
@@ -386,7 +386,7 @@ def _fit_unseen_skies(context: StageContext, observations: list) -> list[str]:
     from pxr import Usd
 
     from usdrelight.reflectance.radiance_field import DistantRadiance
-    from usdrelight.stages.relight.sky_estimate import sky_line, unseen_sky
+    from usdrelight.stages.unseen_sky import sky_line, unseen_sky
 
     lines, fitted = [], {}
     reader = Usd.Stage.Open(context.stage.GetRootLayer())  # radiance_outputs_of: the readers select variants

@@ -43,7 +43,8 @@ from usdrelight.usd import tokens, triangle_ids
 from usdrelight.stages.relight.authoring import author_lighting, author_renders, lighting_variants, select_default
 from usdrelight.stages.relight.scoring import (read_photo, render_figures, render_resolution, score_line, score_render,
                                                write_render)
-from usdrelight.stages.relight.sky_estimate import lighting_environment, sky_line
+from usdrelight.stages.relight.sky_estimate import lighting_environment
+from usdrelight.stages.unseen_sky import sky_line
 
 
 NAME = "relight"
