@@ -217,15 +217,21 @@ def test_view_pixel_counts_and_unobserved_clusters(generated, name):
     folder = generated(name)
     truth = _truth(folder)
     cluster_of = _cluster_of_triangle(truth)
+    from usdrelight.stages.materials import PARAMETERS
+
+    # the input views only: the relighting view is the comparison photo, never estimated from
     counts: dict[str, int] = {}
-    for image in _view_triangle_images(folder, truth).values():
+    for condition, image in _view_triangle_images(folder, truth).items():
+        if truth["conditions"][condition]["usage"] != "estimate":
+            continue
         clusters, number = np.unique(cluster_of[image[image >= 0]], return_counts=True)
         for cluster, n in zip(clusters, number):
             counts[cluster] = counts.get(cluster, 0) + int(n)
     for cluster, entry in truth["materials"].items():
         assert entry["view_pixel_count"] == counts.get(cluster, 0), cluster
     estimated = {c for c, e in truth["materials"].items() if e["role"] == "estimate"}
-    assert set(truth["unobserved_clusters"]) == {c for c in estimated if counts.get(c, 0) == 0}
+    observable = PARAMETERS["min_pixels"].default  # the materials stage's rule for "unobserved"
+    assert set(truth["unobserved_clusters"]) == {c for c in estimated if counts.get(c, 0) < observable}
     assert truth["unobserved_clusters"] == (["orange_wall"] if name == "hidden-surface" else [])
 
 

@@ -29,8 +29,10 @@ wall no view sees. Their truth.json adds fields (the room's keeps exactly its ow
 ``uncaptured_sun_conditions``; per probe ``reflectance_model`` (mirror or conductor: eta, k and a
 reflectance table against the incidence angle), ``reflectance_authored``, ``outline_radius_px``;
 per condition ``sun`` (the HDRI's brightest texel's direction, the triangles it lights directly,
-whether the probe sees it) and ``distant_radiance``; per material ``view_pixel_count``,
-``probe_pixel_count``, ``seen_by_views`` and, for estimated clusters, ``expected_status``.
+whether the probe sees it) and ``distant_radiance``; per material ``view_pixel_count`` (in the
+input views; the relighting view is not estimated from), ``probe_pixel_count``, ``seen_by_views``
+and, for estimated clusters, ``expected_status`` (``unobserved`` below the materials stage's
+``min_pixels``).
 
 The capture options (``units``, ``up_axis``, ``ldr_views`` of :func:`generate_room`) change how the
 same room is authored: in centimetres, Z-up (:mod:`stage_frame`), or with 8-bit input views

@@ -433,16 +433,24 @@ def _add_family_fields(document: dict, surfaces: list[Surface], layout: Layout, 
         "environment": any(c.hdri is not None for c in layout.conditions) and layout.window_x is not None,
         "lamp_count": len(layout.lamps),
     }
-    view_pixels = cluster_pixel_counts(surfaces, list(extras["view_triangles"].values()))
+    from usdrelight.stages.materials import PARAMETERS as MATERIALS_PARAMETERS
+
+    # only the input views estimate (a relighting condition's view is the comparison photo I_r), and
+    # a surface they show in fewer pixels than the materials stage's min_pixels cannot be estimated
+    # (its documented rule for "unobserved"), however many the relighting view shows
+    estimating = [name for name, condition in document["conditions"].items() if condition["usage"] == "estimate"]
+    view_pixels = cluster_pixel_counts(surfaces, [image for name, image in extras["view_triangles"].items()
+                                                  if name in estimating])
     probe_pixels = cluster_pixel_counts(surfaces, list(extras["probe_triangles"].values()))
+    observable = int(MATERIALS_PARAMETERS["min_pixels"].default)
     unobserved = []
     for cluster, entry in document["materials"].items():
         entry["view_pixel_count"] = view_pixels[cluster]
         entry["probe_pixel_count"] = probe_pixels[cluster]
         entry["seen_by_views"] = view_pixels[cluster] > 0
         if entry["role"] == "estimate":
-            entry["expected_status"] = "estimated" if view_pixels[cluster] > 0 else "unobserved"
-            if view_pixels[cluster] == 0:
+            entry["expected_status"] = "estimated" if view_pixels[cluster] >= observable else "unobserved"
+            if view_pixels[cluster] < observable:
                 unobserved.append(cluster)
     document["unobserved_clusters"] = unobserved
     sunlit_estimate = {name: c["sun"]["sunlit_estimated_triangles"] for name, c in document["conditions"].items()
