@@ -4,7 +4,7 @@ Each subpackage has a layer; a module may import from its own layer and the laye
 never above (lazy imports inside functions count: they are dependencies all the same; imports
 under ``if TYPE_CHECKING:`` are annotations only and do not). The layers, bottom to top:
 
-0. ``errors``, ``atomic``: what every module may use;
+0. ``errors``, ``atomic``, ``run_lock``: what every module may use;
 1. ``io`` (image files and colour), ``optics`` (camera, mirror sphere, Alhazen, lat-long maps);
 2. ``scene`` (the capture's triangles, ray casting);
 3. ``calibration`` (the probe's pose, paper 4.1-4.2), ``radiance`` (lat-long registration and
@@ -28,7 +28,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "usdrelight"
 LAYERS = {
-    "errors": 0, "atomic": 0,
+    "errors": 0, "atomic": 0, "run_lock": 0,
     "io": 1, "optics": 1,
     "scene": 2,
     "calibration": 3, "radiance": 3,

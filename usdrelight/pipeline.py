@@ -28,6 +28,7 @@ from pxr import Sdf, Usd
 
 import usdrelight
 from usdrelight.errors import InputError, StageOrderError
+from usdrelight.run_lock import exclusive_run
 from usdrelight.stages import STAGE_MODULES
 from usdrelight.stages.context import StageContext, StageReport
 from usdrelight.usd import capture as capture_contract
@@ -366,7 +367,8 @@ def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = N
     stages : names of the stages to run (default: all, in pipeline order)
     force : rerun stages even when their inputs are unchanged
     parameters : ``{"calibrate.seed": 1}`` or ``{"calibrate": {"seed": 1}}``
-    Raises InputError (nothing written) for invalid input.
+    Raises InputError (nothing written) for invalid input, run_lock.OutputLocked (nothing written)
+    when another run holds ``out_dir``.
     """
     stage_path = Path(stage_path).resolve()
     out_dir = Path(out_dir).resolve() if out_dir is not None else default_out_dir(stage_path).resolve()
@@ -378,15 +380,16 @@ def process(stage_path: str | os.PathLike, out_dir: str | os.PathLike | None = N
     capture_contract.read_capture(open_user_stage(stage_path))
 
     outcomes: list[StageOutcome] = []
-    for module in modules:
-        earlier = [out_dir / m.LAYER for m in modules[: modules.index(module)] if (out_dir / m.LAYER).is_file()]
-        if module not in selected:
-            continue
-        outcomes.append(_run_stage(module, stage_path, out_dir, earlier, by_stage[module.NAME], force))
-    published = [out_dir / m.LAYER for m in modules if (out_dir / m.LAYER).is_file()]
-    result_path = write_result_layer(out_dir, stage_path, published)
-    sections = [(m.NAME, published_previews(out_dir / m.LAYER)) for m in modules]
-    sheet = write_preview_sheet(out_dir, stage_path, sections)
+    with exclusive_run(out_dir):  # one run per OUTDIR (run_lock.py): _remove_leftovers relies on it
+        for module in modules:
+            earlier = [out_dir / m.LAYER for m in modules[: modules.index(module)] if (out_dir / m.LAYER).is_file()]
+            if module not in selected:
+                continue
+            outcomes.append(_run_stage(module, stage_path, out_dir, earlier, by_stage[module.NAME], force))
+        published = [out_dir / m.LAYER for m in modules if (out_dir / m.LAYER).is_file()]
+        result_path = write_result_layer(out_dir, stage_path, published)
+        sections = [(m.NAME, published_previews(out_dir / m.LAYER)) for m in modules]
+        sheet = write_preview_sheet(out_dir, stage_path, sections)
     return ProcessResult(out_dir, result_path, outcomes, sheet, [p for _, previews in sections for p in previews])
 
 
