@@ -29,13 +29,22 @@ VARIANT = "chrome"
 OPTIONS = {
     "plain": {}, "cm": {"units": "cm"}, "z_up": {"up_axis": "Z"},
     "ldr_png": {"ldr_views": True}, "ldr_jpeg": {"ldr_views": "jpeg"},
+    "site": {"yaw_degrees": 37.0, "offset": (250.0, 3.0, -120.0)},
     "cm_z_up": {"units": "cm", "up_axis": "Z"},
+    "cm_z_up_site": {"units": "cm", "up_axis": "Z", "yaw_degrees": -58.0, "offset": (31000.0, -8000.0, 420.0)},
 }
-#: Stage units per metre and the generator-to-stage rotation each option states (the test's own copy).
+#: A turn of 37° about +Y (the generator's up): a site's walls at an angle to the axes.
+_YAW_37 = np.array([[np.cos(np.radians(37.0)), 0.0, np.sin(np.radians(37.0))], [0.0, 1.0, 0.0],
+                    [-np.sin(np.radians(37.0)), 0.0, np.cos(np.radians(37.0))]])
+#: Stage units per metre, the generator-to-stage rotation and the offset (stage units) each option
+#: states (the test's own copy): p_stage = scale * rotation @ p + offset.
 FRAMES = {
-    "plain": (1.0, np.eye(3)), "cm": (100.0, np.eye(3)),
-    "z_up": (1.0, np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])),
+    "plain": (1.0, np.eye(3), np.zeros(3)), "cm": (100.0, np.eye(3), np.zeros(3)),
+    "z_up": (1.0, np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]), np.zeros(3)),
+    "site": (1.0, _YAW_37, np.array([250.0, 3.0, -120.0])),
 }
+#: The options whose layers and truth are the plain ones under a change of frame.
+FRAME_OPTIONS = ["cm", "z_up", "site"]
 #: Relative agreement of calibrated sphere centres across a change of units or axes (the issue's 1e-3).
 CENTRE_RTOL = 1e-3
 #: float32 points scaled or rotated, against the float32 of the scaled float64 points.
@@ -190,7 +199,7 @@ def test_option_stage_is_a_valid_capture(captures, option):
     errors = [str(f) for f in usdrelight.validate(folder / "stage.usda") if f.severity == "error"]
     assert not errors
     capture = read_capture(_stage(folder / "stage.usda"))
-    scale, _ = FRAMES.get(option, (1.0, None))
+    scale = FRAMES.get(option, (1.0, None, None))[0]
     assert capture.meters_per_unit == pytest.approx(1.0 / scale)
     assert capture.up_axis == ("Z" if option == "z_up" else "Y")
     assert len(capture.probes) == len(capture.views) == 4
@@ -199,20 +208,20 @@ def test_option_stage_is_a_valid_capture(captures, option):
 # --- centimetres and Z up: the plain layers under the change of frame --------------------------
 
 
-@pytest.mark.parametrize("option", ["cm", "z_up"])
+@pytest.mark.parametrize("option", FRAME_OPTIONS)
 def test_layers_are_the_plain_layers_in_the_new_frame(captures, option):
     """Mesh points (virtual objects' included), camera and light poses, clipping ranges, light and
-    sphere sizes, probe radii, correspondences: scale x rotation of the plain stage's; intrinsics,
-    clicked pixels and every image file unchanged."""
+    sphere sizes, probe radii, correspondences: scale x rotation (+ offset) of the plain stage's;
+    intrinsics, clicked pixels and every image file unchanged."""
     from pxr import UsdGeom, UsdLux
 
-    scale, rotation = FRAMES[option]
+    scale, rotation, offset = FRAMES[option]
     plain_dir, other_dir = captures("plain"), captures(option)
     plain, other = _composed(plain_dir), _composed(other_dir)
     plain_points, other_points = _world_mesh_points(plain), _world_mesh_points(other)
     assert plain_points.keys() == other_points.keys() and "/Room/Virtual/ClayBlob" in plain_points
     for path, points in plain_points.items():
-        np.testing.assert_allclose(other_points[path], scale * points @ rotation.T, rtol=POINT_RTOL,
+        np.testing.assert_allclose(other_points[path], scale * points @ rotation.T + offset, rtol=POINT_RTOL,
                                    atol=POINT_RTOL * scale, err_msg=path)
     checked = {"camera": 0, "light": 0, "probe": 0, "sphere": 0}
     for prim in plain.Traverse():
@@ -222,8 +231,9 @@ def test_layers_are_the_plain_layers_in_the_new_frame(captures, option):
         if posed or prim.HasAPI(UsdLux.LightAPI) and not prim.IsA(UsdGeom.Mesh):
             world, world_other = _world(prim), _world(twin)  # row vectors: M[:3, :3] = R^T, M[3, :3] = t
             np.testing.assert_allclose(world_other[:3, :3], world[:3, :3] @ rotation.T, atol=1e-9, err_msg=str(path))
-            np.testing.assert_allclose(world_other[3, :3], scale * world[3, :3] @ rotation.T, atol=1e-9 * scale,
-                                       err_msg=str(path))
+            if not prim.IsA(UsdLux.DomeLight):  # a dome's position is meaningless (and not offset)
+                np.testing.assert_allclose(world_other[3, :3], scale * world[3, :3] @ rotation.T + offset,
+                                           atol=1e-9 * scale, err_msg=str(path))
             checked["camera" if prim.IsA(UsdGeom.Camera) else "light"] += 1
         if prim.IsA(UsdGeom.Camera):
             for name in ("focalLength", "horizontalAperture", "verticalAperture"):
@@ -236,7 +246,7 @@ def test_layers_are_the_plain_layers_in_the_new_frame(captures, option):
                 scale * prim.GetAttribute(tokens.SPHERE_RADIUS).Get(), rel=1e-12)
             points = np.asarray(prim.GetAttribute(tokens.SCENE_POINTS).Get(), dtype=np.float64)
             np.testing.assert_allclose(np.asarray(twin.GetAttribute(tokens.SCENE_POINTS).Get(), dtype=np.float64),
-                                       scale * points @ rotation.T, rtol=POINT_RTOL, atol=POINT_RTOL * scale)
+                                       scale * points @ rotation.T + offset, rtol=POINT_RTOL, atol=POINT_RTOL * scale)
             np.testing.assert_array_equal(np.asarray(prim.GetAttribute(tokens.IMAGE_POINTS).Get()),
                                           np.asarray(twin.GetAttribute(tokens.IMAGE_POINTS).Get()))
             checked["probe"] += 1
@@ -245,7 +255,8 @@ def test_layers_are_the_plain_layers_in_the_new_frame(captures, option):
                 assert twin.GetAttribute(name).Get() == pytest.approx(scale * prim.GetAttribute(name).Get())
         if prim.IsA(UsdGeom.Sphere):
             assert twin.GetAttribute("radius").Get() == pytest.approx(scale * prim.GetAttribute("radius").Get())
-            np.testing.assert_allclose(_world(twin)[3, :3], scale * _world(prim)[3, :3] @ rotation.T, atol=1e-9 * scale)
+            np.testing.assert_allclose(_world(twin)[3, :3], scale * _world(prim)[3, :3] @ rotation.T + offset,
+                                       atol=1e-9 * scale)
             checked["sphere"] += 1
     # 4 posed views; the rig's soft box and dome; 4 probes; the chrome ball
     assert checked == {"camera": 4, "light": 2, "probe": 4, "sphere": 1}
@@ -254,24 +265,25 @@ def test_layers_are_the_plain_layers_in_the_new_frame(captures, option):
 
 
 def test_z_up_rotation_is_proper_and_takes_y_to_z():
-    _, rotation = FRAMES["z_up"]
+    _, rotation, _ = FRAMES["z_up"]
     assert np.linalg.det(rotation) == pytest.approx(1.0)
     np.testing.assert_array_equal(rotation @ [0.0, 1.0, 0.0], [0.0, 0.0, 1.0])
     np.testing.assert_allclose(rotation @ rotation.T, np.eye(3))
 
 
-@pytest.mark.parametrize("option", ["cm", "z_up"])
+@pytest.mark.parametrize("option", FRAME_OPTIONS)
 def test_truth_stays_in_metres_y_up_and_records_the_frame(captures, option):
     """truth.json: the plain truth (metres, Y up) plus ``stage_frame``, which maps the true view
     cameras and sphere centres onto the stage's cameras and correspondences."""
     from pxr import UsdGeom
 
-    scale, rotation = FRAMES[option]
+    scale, rotation, offset = FRAMES[option]
     plain, truth = _truth(captures("plain")), _truth(captures(option))
     frame = truth["stage_frame"]
     assert frame["units"] == frame["meters_per_unit"] == pytest.approx(1.0 / scale)
     assert frame["scale"] == scale
-    np.testing.assert_array_equal(frame["rotation"], rotation)
+    np.testing.assert_allclose(frame["rotation"], rotation, atol=1e-15)
+    np.testing.assert_array_equal(frame.get("offset", np.zeros(3)), offset)
     assert truth["probes"] == plain["probes"] and truth["views"] == plain["views"]
     assert truth["room"] == plain["room"] and truth["conditions"] == plain["conditions"]
     stage = _stage(captures(option) / "stage.usda")
@@ -295,14 +307,16 @@ def test_true_probe_view_is_in_stage_coordinates(captures):
     """scoring.true_probe_view on the centimetre and Z-up stages: the same probe as
     on the plain stage, mapped into the stage's frame (its scene read from that stage)."""
     plain_probe, plain_scene = scoring.true_probe_view(captures("plain"), "morning")
-    for option in ("cm", "z_up"):
-        scale, rotation = FRAMES[option]
+    for option in FRAME_OPTIONS:
+        scale, rotation, offset = FRAMES[option]
         probe, scene = scoring.true_probe_view(captures(option), "morning")
-        np.testing.assert_allclose(probe.sphere_center, scale * rotation @ plain_probe.sphere_center, atol=1e-9 * scale)
-        np.testing.assert_allclose(probe.camera_center, scale * rotation @ plain_probe.camera_center, atol=1e-9 * scale)
+        np.testing.assert_allclose(probe.sphere_center, scale * rotation @ plain_probe.sphere_center + offset,
+                                   atol=1e-9 * scale)
+        np.testing.assert_allclose(probe.camera_center, scale * rotation @ plain_probe.camera_center + offset,
+                                   atol=1e-9 * scale)
         np.testing.assert_allclose(probe.camera_rotation, rotation @ plain_probe.camera_rotation, atol=1e-12)
         assert probe.sphere_radius == pytest.approx(scale * plain_probe.sphere_radius)
-        np.testing.assert_allclose(scene.vertices, scale * plain_scene.vertices @ rotation.T, rtol=POINT_RTOL,
+        np.testing.assert_allclose(scene.vertices, scale * plain_scene.vertices @ rotation.T + offset, rtol=POINT_RTOL,
                                    atol=POINT_RTOL * scale)
 
 
@@ -393,37 +407,42 @@ def _radiance_maps(result) -> dict[str, tuple]:
     return maps
 
 
-@pytest.mark.parametrize("option", ["cm", "z_up"])
+@pytest.mark.parametrize("option", FRAME_OPTIONS)
 def test_calibrate_and_radiance_agree_across_units_and_axes(captures, processed, option):
-    """The calibrated sphere and camera centres of the cm / Z-up stage, mapped back to metres Y up,
+    """The calibrated sphere and camera centres of the cm / Z-up / site stage, mapped back to metres Y up,
     are the plain stage's within 1e-3 relative; the lat-long radiance maps (each in its stage's
-    dome convention) are the same; the position maps are the plain ones mapped into the frame, and
+    dome convention; a yaw turns them) are the same; the position maps are the plain ones mapped into the frame, and
     score the same against the ray-traced truth (scoring.score_registration)."""
-    scale, rotation = FRAMES[option]
+    scale, rotation, offset = FRAMES[option]
     plain, other = processed("plain"), processed(option)
     assert [o.status for o in other.outcomes] == ["ran", "ran"]
     reference, calibrated = _calibrated(plain), _calibrated(other)
     assert reference.keys() == calibrated.keys()
     for path, (centre, camera) in calibrated.items():
-        back = (centre @ rotation) / scale
+        back = ((centre - offset) @ rotation) / scale
         error = np.linalg.norm(back - reference[path][0]) / np.linalg.norm(reference[path][0])
         print(f"{option} {path}: |dS| / |S| = {error:.2e}, |dS| = {np.linalg.norm(back - reference[path][0]):.2e} m")
         assert error < CENTRE_RTOL, path
-        np.testing.assert_allclose((camera @ rotation) / scale, reference[path][1], rtol=CENTRE_RTOL)
+        np.testing.assert_allclose(((camera - offset) @ rotation) / scale, reference[path][1], rtol=CENTRE_RTOL)
     truth = _truth(captures(option))
     plain_maps, maps = _radiance_maps(plain), _radiance_maps(other)
+    turned = OPTIONS[option].get("yaw_degrees", 0.0) != 0.0  # the world-fixed lat-long grid turns with a yaw
     for path, (latlong, xyz, pixels, valid) in maps.items():
         latlong_ref, xyz_ref, pixels_ref, valid_ref = plain_maps[path]
-        assert latlong.shape == latlong_ref.shape and (valid == valid_ref).mean() > 0.999, path
-        both = valid & valid_ref
-        np.testing.assert_allclose(latlong[both], latlong_ref[both], rtol=1e-3, atol=1e-4 * latlong_ref.max())
-        np.testing.assert_allclose(xyz[both], scale * xyz_ref[both] @ rotation.T, rtol=1e-3, atol=1e-4 * scale)
+        assert latlong.shape == latlong_ref.shape, path
+        if not turned:  # else only the registration scores compare
+            assert (valid == valid_ref).mean() > 0.999, path
+            both = valid & valid_ref
+            np.testing.assert_allclose(latlong[both], latlong_ref[both], rtol=1e-3, atol=1e-4 * latlong_ref.max())
+            np.testing.assert_allclose(xyz[both], scale * xyz_ref[both] @ rotation.T + offset, rtol=1e-3,
+                                       atol=1e-4 * scale)
         name, entry = scoring.probe_truth(truth, path)
         score = scoring.score_registration(captures(option), entry, xyz, pixels, valid)
         score_ref = scoring.score_registration(captures("plain"), entry, xyz_ref, pixels_ref, valid_ref)
         print(f"{option} {name}: registration median {score.median_m * 1000:.3f} mm "
               f"(plain {score_ref.median_m * 1000:.3f} mm)")
-        assert score.median_m == pytest.approx(score_ref.median_m, rel=0.01, abs=1e-5), name
+        # a turned grid's pixels look along other directions: its median is of another sample of them
+        assert score.median_m == pytest.approx(score_ref.median_m, rel=0.05 if turned else 0.01, abs=1e-5), name
 
 
 def test_ldr_views_give_the_hdr_calibration_and_probe_reflectance(processed):
@@ -451,7 +470,7 @@ def test_truth_stage_dome_turns_with_a_z_up_room(captures):
 
     from usdrelight.samplegen.room_truth_usd import LIGHTS_SCOPE, write_truth_stage
 
-    _, rotation = FRAMES["z_up"]
+    _, rotation, _ = FRAMES["z_up"]
     folder = captures("z_up")
     truth = _truth(folder)
     name = next(n for n, c in truth["conditions"].items() if any(light["type"] == "envmap" for light in c["lights"]))
@@ -471,28 +490,51 @@ def test_truth_stage_dome_turns_with_a_z_up_room(captures):
 RELIT_TRIANGLE_MEDIAN, RELIT_TRIANGLE_MEAN = 0.01, 0.03
 
 
-def test_relit_images_agree_across_units_and_axes(captures, tmp_path):
-    """Issue 22: the centimetre Z-up capture, processed through every stage, renders the relighting
-    view under the relighting probe's plain-USD lighting (its DomeLight turned for Z up) as the plain
-    capture does: per-triangle sums (triangles of >= 20 pixels) within RELIT_TRIANGLE_MEDIAN
-    (median) and RELIT_TRIANGLE_MEAN (mean)."""
+#: The same bounds for a capture whose room is also turned about its up axis (a site's yaw): the
+#: world-fixed lat-long grids and hemisphere samples then turn against the room, so every estimate
+#: is another Monte Carlo realisation of itself. Measured 1.1 % / 4.5 % on the chrome variant,
+#: seed 0, at cm + Z up + yaw -58° (the only capture measured): bounds at about twice that.
+TURNED_RELIT_TRIANGLE_MEDIAN, TURNED_RELIT_TRIANGLE_MEAN = 0.03, 0.08
+
+
+@pytest.fixture(scope="module")
+def relit_renders(captures, tmp_path_factory):
+    """{option: (relit view (h, w, 3), triangle ids (h, w))} of the relighting view under the
+    relighting probe's plain-USD lighting, every stage run once per option on first use."""
     from pxr import Sdf
 
     from usdrelight.usd import lighting as lighting_usd
 
     parameters = {"relight.spp": 1, "relight.score_spp": 64, "relight.preview": False, "materials.preview": False,
                   "radiance.preview": False, "calibrate.preview": False}
-    renders = {}
-    for option in ("plain", "cm_z_up"):
-        result = usdrelight.process(captures(option) / "stage.usda", out_dir=tmp_path / option, parameters=parameters)
-        stage = _stage(result.result_path)
-        with lighting_usd.lighting_selected(stage, "relight") as lighting:
-            assert lighting.input_view is not None
-            render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(Sdf.Path(lighting.input_view).name))
-            image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
-            ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
-        renders[option] = (image, ids.astype(np.int64))
-    (image, ids), (other, other_ids) = renders["plain"], renders["cm_z_up"]
+    cache: dict = {}
+
+    def get(option: str):
+        if option not in cache:
+            result = usdrelight.process(captures(option) / "stage.usda", out_dir=tmp_path_factory.mktemp(f"relit_{option}"),
+                                        parameters=parameters)
+            stage = _stage(result.result_path)
+            with lighting_usd.lighting_selected(stage, "relight") as lighting:
+                assert lighting.input_view is not None
+                render = stage.GetPrimAtPath(lighting_usd.renders_scope(stage).AppendChild(
+                    Sdf.Path(lighting.input_view).name))
+                image = read_exr(render.GetAttribute(tokens.RENDER_IMAGE).Get().resolvedPath).rgb()
+                ids = read_exr(render.GetAttribute(tokens.SCORE_ERROR_IMAGE).Get().resolvedPath).channels["triangle"]
+            cache[option] = (image, ids.astype(np.int64))
+        return cache[option]
+
+    return get
+
+
+@pytest.mark.parametrize("option, median_bound, mean_bound", [
+    ("cm_z_up", RELIT_TRIANGLE_MEDIAN, RELIT_TRIANGLE_MEAN),
+    ("cm_z_up_site", TURNED_RELIT_TRIANGLE_MEDIAN, TURNED_RELIT_TRIANGLE_MEAN)])
+def test_relit_images_agree_across_units_and_axes(relit_renders, option, median_bound, mean_bound):
+    """Issue 22: the centimetre Z-up capture (and the same one turned and moved like a site's
+    scan), processed through every stage, renders the relighting view under the relighting probe's
+    plain-USD lighting (its DomeLight turned for Z up and the yaw) as the plain capture does:
+    per-triangle sums (triangles of >= 20 pixels) within the bounds (median, mean)."""
+    (image, ids), (other, other_ids) = relit_renders("plain"), relit_renders(option)
     assert np.mean(ids == other_ids) > 0.999
     triangles, counts = np.unique(ids[ids >= 0], return_counts=True)
     big = triangles[counts >= 20]
@@ -500,7 +542,7 @@ def test_relit_images_agree_across_units_and_axes(captures, tmp_path):
     other_sums = np.array([other[ids == k].sum() for k in big])
     lit = sums > 0
     difference = np.abs(other_sums[lit] - sums[lit]) / sums[lit]
-    print(f"relit view, cm + Z up against plain: {lit.sum()} triangles, per-triangle median "
+    print(f"relit view, {option} against plain: {lit.sum()} triangles, per-triangle median "
           f"{np.median(difference):.2%}, mean {difference.mean():.2%}")
     assert lit.sum() > 20
-    assert np.median(difference) < RELIT_TRIANGLE_MEDIAN and difference.mean() < RELIT_TRIANGLE_MEAN
+    assert np.median(difference) < median_bound and difference.mean() < mean_bound

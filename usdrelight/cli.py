@@ -87,6 +87,10 @@ def _build_parser() -> argparse.ArgumentParser:
     sample.add_argument("--centimetres", action="store_true",
                         help="a stage in centimetres (metersPerUnit 0.01); the photographs do not change")
     sample.add_argument("--z-up", action="store_true", help="a Z-up stage: the same room turned (x, y, z) -> (x, -z, y)")
+    sample.add_argument("--yaw", type=float, default=0.0, metavar="DEGREES",
+                        help="the room turned about its up axis (walls at an angle to the axes); the photographs do not change")
+    sample.add_argument("--offset", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                        help="the room moved by this offset in stage units (a site's coordinates)")
     sample.add_argument("--ldr-views", nargs="?", const="png", default=None, choices=("png", "jpeg"),
                         help="input views as 8-bit sRGB photographs with clipped highlights (default format png)")
     sample.add_argument("--tessellate", type=int, default=0, metavar="K",
@@ -230,6 +234,10 @@ def _cmd_sample(args: argparse.Namespace) -> int:
         options["ldr_views"] = args.ldr_views
     if args.tessellate:
         options["tessellate"] = args.tessellate
+    if args.yaw:
+        options["yaw_degrees"] = args.yaw
+    if args.offset is not None:
+        options["offset"] = tuple(args.offset)
     stage_path = SAMPLES[args.name](args.out, seed=args.seed, quick=args.quick, progress=log.info, **options)
     print(f"sample stage: {stage_path}")
     return EXIT_OK

@@ -318,18 +318,18 @@ def variant_layout(name: str, seed: int, *, locked_off: bool | None = None, hdri
 def generate_variant(name: str, out_dir, *, seed: int = 0, scale: float = 1.0, spp: int | None = None,
                      quick: bool = False, progress=None, hdri_dir=None, locked_off: bool | None = None,
                      units: str = "m", up_axis: str = "Y", ldr_views: bool | str = False,
-                     tessellate: int = 0) -> Path:
+                     tessellate: int = 0, yaw_degrees: float = 0.0, offset=(0.0, 0.0, 0.0)) -> Path:
     """Generate variant ``name`` into ``out_dir`` (see :func:`usdrelight.samplegen.room.generate_room`);
     returns the path of ``stage.usda``. locked_off : None keeps the variant's default; units
-    ("m" | "cm"), up_axis ("Y" | "Z"), ldr_views (False | True | "png" | "jpeg") and tessellate (0 or
-    k: 4^k scan-like triangles per modelled one) are the capture options of generate_room, the same
-    room and photographs authored otherwise."""
+    ("m" | "cm"), up_axis ("Y" | "Z"), ldr_views (False | True | "png" | "jpeg"), tessellate (0 or
+    k: 4^k scan-like triangles per modelled one), yaw_degrees and offset (a site's placement) are the
+    capture options of generate_room, the same room and photographs authored otherwise."""
     from usdrelight.samplegen.room import generate_room
 
     layout = variant_layout(name, seed, locked_off=locked_off, hdri_dir=hdri_dir)
     return generate_room(out_dir, seed=seed, scale=scale, spp=spp, quick=quick, progress=progress, hdri_dir=hdri_dir,
                          layout=layout, units=units, up_axis=up_axis, ldr_views=ldr_views,
-                         tessellate=tessellate)
+                         tessellate=tessellate, yaw_degrees=yaw_degrees, offset=offset)
 
 
 def variant_generators() -> dict[str, Callable[..., Path]]:

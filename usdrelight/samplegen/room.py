@@ -163,6 +163,8 @@ def generate_room(
     layout: Layout | None = None,
     units: str = "m",
     up_axis: str = "Y",
+    yaw_degrees: float = 0.0,
+    offset=(0.0, 0.0, 0.0),
     ldr_views: bool | str = False,
     tessellate: int = 0,
 ) -> Path:
@@ -182,6 +184,9 @@ def generate_room(
         in the layers is in that unit, the photographs are the same (stage_frame.StageFrame)
     up_axis : "Y" (default) or "Z": the stage's ``upAxis``; a Z-up stage is the same room turned by
         (x, y, z) -> (x, -z, y) (points, poses, correspondences, the rig's lights)
+    yaw_degrees, offset : the room turned about its up axis by this angle and moved by ``offset``
+        (stage units) -- a set in a site's coordinates (stage_frame.StageFrame); the photographs
+        are the same
     ldr_views : False (default: half-float EXR views), True or "png" (8-bit sRGB PNG), "jpeg":
         input views as a camera's 8-bit photographs whose brightest pixels clip, with the exposure
         authored as ``relight:exposure`` (ldr_views.py); the HDR renders go to
@@ -196,7 +201,7 @@ def generate_room(
     is not the default, and on every variant but the committed room.
     """
     layout = layout or ROOM_LAYOUT
-    frame = StageFrame(units=units, up_axis=up_axis)
+    frame = StageFrame(units=units, up_axis=up_axis, yaw_degrees=yaw_degrees, offset=offset)
     ldr_format = ldr_format_name(ldr_views)
     started = time.perf_counter()
 

@@ -278,7 +278,7 @@ def write_virtual_objects_layer(path: Path, view: Pose, layout: Layout | None = 
     UsdShade.MaterialBindingAPI.Apply(ball.GetPrim()).Bind(materials["Chrome"])
     blob = trimesh.creation.icosphere(subdivisions=2, radius=CLAY_BLOB_RADIUS)
     mesh = UsdGeom.Mesh.Define(stage, "/Room/Virtual/ClayBlob")
-    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(frame.points(np.asarray(blob.vertices)).astype(np.float32)))
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(frame.local_points(np.asarray(blob.vertices)).astype(np.float32)))
     mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(blob.faces), 3, dtype=np.int32)))
     mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.asarray(blob.faces, dtype=np.int32).ravel()))
     mesh.AddTranslateOp().Set(Gf.Vec3d(*map(float, frame.points(blob_center))))

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from usdrelight.io.exr import read_exr
-from usdrelight.samplegen.stage_frame import frame_from_truth
+from usdrelight.samplegen.stage_frame import frame_from_truth, offset_from_truth
 
 
 def load_truth(sample_dir: Path) -> dict:
@@ -27,15 +27,15 @@ def load_truth(sample_dir: Path) -> dict:
 
 def stage_points_to_truth(truth: dict, points: np.ndarray) -> np.ndarray:
     """(..., 3) float64 metres in the truth's Y-up frame of (..., 3) stage points:
-    p_truth = rotationᵀ p_stage / scale (truth.json's ``stage_frame``; none: unchanged)."""
+    p_truth = rotationᵀ (p_stage − offset) / scale (truth.json's ``stage_frame``; none: unchanged)."""
     scale, rotation = frame_from_truth(truth)
-    return (np.asarray(points, dtype=np.float64) @ rotation) / scale
+    return ((np.asarray(points, dtype=np.float64) - offset_from_truth(truth)) @ rotation) / scale
 
 
 def truth_points_to_stage(truth: dict, points: np.ndarray) -> np.ndarray:
-    """(..., 3) float64 stage coordinates of (..., 3) truth points (metres, Y up): scale · rotation · p."""
+    """(..., 3) float64 stage coordinates of (..., 3) truth points (metres, Y up): scale · rotation · p + offset."""
     scale, rotation = frame_from_truth(truth)
-    return scale * (np.asarray(points, dtype=np.float64) @ rotation.T)
+    return scale * (np.asarray(points, dtype=np.float64) @ rotation.T) + offset_from_truth(truth)
 
 
 def probe_truth(truth: dict, probe_path: str) -> tuple[str, dict]:

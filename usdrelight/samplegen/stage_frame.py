@@ -5,13 +5,16 @@ The generator builds every room in its own frame: metres, +Y up (:mod:`room_scen
 layers are written, so that a capture in centimetres or Z-up shows the same room in the same
 photographs (the images never change with the frame):
 
-    p_stage = scale · rotation · p_generator        (points, (3,) metres -> stage units)
-    d_stage = rotation · d_generator                (directions, unit-free)
-    R_stage = rotation · R_generator                (camera rotations, world-from-camera)
+    p_stage = scale · rotation · p_generator + offset   (points, (3,) metres -> stage units)
+    d_stage = rotation · d_generator                     (directions, unit-free)
+    R_stage = rotation · R_generator                     (camera rotations, world-from-camera)
 
-``scale`` = 1 / metersPerUnit. ``rotation`` is the identity for Y up and, for Z up, the proper
-(right-handed) rotation by +90° about +X, (x, y, z) -> (x, −z, y): generator +Y becomes stage +Z,
-as a ``DomeLight`` with a Y pole turns on a Z-up stage (optics/latlong.py's module docstring).
+``scale`` = 1 / metersPerUnit. ``rotation`` = U · Y(yaw): a turn by ``yaw_degrees`` about the
+generator's up axis (+Y), then U, the identity for Y up and, for Z up, the proper (right-handed)
+rotation by +90° about +X, (x, y, z) -> (x, −z, y): generator +Y becomes stage +Z, as a
+``DomeLight`` with a Y pole turns on a Z-up stage (optics/latlong.py's module docstring).
+``offset`` (stage units) places the room away from the origin. Yaw and offset are how a set
+scanned in a site's coordinates arrives: walls at any angle to the axes, the origin far away.
 Focal lengths and apertures stay in millimetres (USD's custom; the optics use their ratio only).
 
 truth.json stays in the generator's frame (metres, Y up) and records the frame as
@@ -45,8 +48,15 @@ class StageFrame:
 
     units: str = "m"
     up_axis: str = "Y"
+    yaw_degrees: float = 0.0
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
+        offset = tuple(float(v) for v in np.asarray(self.offset, dtype=np.float64).reshape(3))
+        if not all(np.isfinite(offset)) or not np.isfinite(self.yaw_degrees):
+            raise ValueError(f"yaw and offset must be finite, got {self.yaw_degrees!r}, {self.offset!r}")
+        object.__setattr__(self, "offset", offset)
+        object.__setattr__(self, "yaw_degrees", float(self.yaw_degrees))
         if self.units not in METERS_PER_UNIT:
             raise ValueError(f"stage units must be one of {sorted(METERS_PER_UNIT)}, got {self.units!r}")
         if self.up_axis not in UP_AXIS_ROTATIONS:
@@ -54,8 +64,8 @@ class StageFrame:
 
     @property
     def is_default(self) -> bool:
-        """Metres and Y up: the generator's frame."""
-        return self.units == "m" and self.up_axis == "Y"
+        """Metres, Y up, no yaw, no offset: the generator's frame."""
+        return self.units == "m" and self.up_axis == "Y" and self.yaw_degrees == 0.0 and not any(self.offset)
 
     @property
     def meters_per_unit(self) -> float:
@@ -68,11 +78,20 @@ class StageFrame:
 
     @property
     def rotation(self) -> np.ndarray:
-        """(3, 3) float64 generator-to-stage rotation (det +1)."""
-        return UP_AXIS_ROTATIONS[self.up_axis].copy()
+        """(3, 3) float64 generator-to-stage rotation (det +1): U · Y(yaw)."""
+        yaw = np.radians(self.yaw_degrees)
+        about_up = np.array([[np.cos(yaw), 0.0, np.sin(yaw)], [0.0, 1.0, 0.0], [-np.sin(yaw), 0.0, np.cos(yaw)]])
+        return UP_AXIS_ROTATIONS[self.up_axis] @ about_up
 
     def points(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) float64 stage coordinates of (..., 3) generator points (metres, Y up)."""
+        if self.is_default:
+            return points
+        return self.scale * (np.asarray(points, dtype=np.float64) @ self.rotation.T) + np.asarray(self.offset)
+
+    def local_points(self, points: np.ndarray) -> np.ndarray:
+        """(..., 3) float64 stage coordinates of (..., 3) points local to a prim whose translation is
+        authored separately (rotated and scaled, not offset)."""
         if self.is_default:
             return points
         return self.scale * (np.asarray(points, dtype=np.float64) @ self.rotation.T)
@@ -105,9 +124,10 @@ class StageFrame:
         """truth.json's ``stage_frame``: how a scorer maps truth (metres, Y up) into the stage."""
         return {
             "units": self.meters_per_unit, "meters_per_unit": self.meters_per_unit, "up_axis": self.up_axis,
-            "scale": self.scale, "rotation": self.rotation.tolist(),
+            "scale": self.scale, "rotation": self.rotation.tolist(), "yaw_degrees": self.yaw_degrees,
+            "offset": list(self.offset),
             "rule": "truth positions are metres in the generator's Y-up frame; in the stage: "
-                    "p_stage = scale * rotation @ p_truth, d_stage = rotation @ d_truth, camera rotation "
+                    "p_stage = scale * rotation @ p_truth + offset, d_stage = rotation @ d_truth, camera rotation "
                     "(world-from-camera) R_stage = rotation @ R_truth; scale = 1 / metersPerUnit; "
                     "pixels, intrinsics (mm) and radiance do not change",
         }
@@ -118,8 +138,15 @@ DEFAULT_FRAME = StageFrame()
 
 
 def frame_from_truth(truth: dict) -> tuple[float, np.ndarray]:
-    """(scale, (3, 3) rotation) of a truth.json's ``stage_frame`` (absent: metres, Y up: (1, I))."""
+    """(scale, (3, 3) rotation) of a truth.json's ``stage_frame`` (absent: metres, Y up: (1, I));
+    the translation is :func:`offset_from_truth`."""
     entry = truth.get("stage_frame")
     if entry is None:
         return 1.0, np.eye(3)
     return float(entry["scale"]), np.asarray(entry["rotation"], dtype=np.float64)
+
+
+def offset_from_truth(truth: dict) -> np.ndarray:
+    """(3,) the stage_frame's offset in stage units (absent: 0)."""
+    entry = truth.get("stage_frame") or {}
+    return np.asarray(entry.get("offset", (0.0, 0.0, 0.0)), dtype=np.float64)
