@@ -394,3 +394,31 @@ def test_a_diverging_iteration_stops_keeps_the_best_iterate_and_says_so(sample_c
         assert len(material.GetAttribute(tokens.ESTIMATE_HISTORY).Get()) == 1
         shader = UsdShade.Shader(material.GetChild("PreviewSurface"))
         assert np.allclose(shader.GetInput("diffuseColor").Get(), entry["albedo"])
+
+
+def test_a_mesh_the_views_see_from_behind_its_winding_is_counted_as_reversed():
+    """observation.back_facing_pixels: a camera at the origin looking down -z at two 1 m squares 2 m
+    away, the left one wound towards the camera (normal +z), the right one reversed (normal -z).
+    Every pixel of the right square sees the back of its triangles, none of the left one's; the
+    pixel counts are the squares' projected areas (ray casting, exact within a pixel row)."""
+    from usdrelight.optics.camera import look_at_rotation
+    from usdrelight.scene.raycast import RayCaster
+    from usdrelight.scene.scene_mesh import SceneMesh
+    from usdrelight.stages.materials.observation import back_facing_pixels
+    from usdrelight.usd.capture import CameraData, InputView
+
+    def square(x0, reversed_winding):
+        corners = np.array([[x0, -0.5, -2.0], [x0 + 1.0, -0.5, -2.0], [x0 + 1.0, 0.5, -2.0], [x0, 0.5, -2.0]])
+        faces = np.array([[0, 1, 2], [0, 2, 3]])
+        return corners, faces[:, ::-1] if reversed_winding else faces
+
+    scene = SceneMesh.from_arrays([("/Set/Front", *square(-1.0, False)), ("/Set/Reversed", *square(0.0, True))])
+    rotation = look_at_rotation(np.zeros(3), np.array([0.0, 0.0, -1.0]))
+    width, height = 200, 100
+    camera = CameraData("/Set/Camera", focal_length=18.0, horizontal_aperture=36.0, vertical_aperture=18.0,
+                        camera_rotation=rotation, camera_center=np.zeros(3))
+    view = InputView("/Set/View", camera, Path("unused.exr"), "lin_rec709", 0.0, (width, height))
+    shown, back = back_facing_pixels(scene, RayCaster(scene), view)
+    # the image spans 4 m x 2 m at 2 m (focal 18 mm, 36 x 18 mm): 50 px per metre, a square 50 x 50 px
+    assert back[0] == 0 and back[1] == shown[1]
+    assert abs(int(shown[0]) - 2500) <= 100 and abs(int(shown[1]) - 2500) <= 100

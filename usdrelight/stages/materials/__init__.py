@@ -114,7 +114,8 @@ from usdrelight.stages.materials.clusters import (PATTERNED_CLUSTER_SHARE, STATU
                                                   estimated_triangles, estimation_units, material_clusters,
                                                   patterned_share)
 from usdrelight.stages.materials.diffuse_map import patterned_diffuse_map
-from usdrelight.stages.materials.observation import initial_estimate, observe, read_photo, unusable_observations
+from usdrelight.stages.materials.observation import (back_facing_pixels, initial_estimate, observe, read_photo,
+                                                     unusable_observations)
 from usdrelight.stages.materials.render_compare import convergence_plots, iterate
 from usdrelight.stages.materials.topology_refinement import MAX_REFINE_DEPTH, refine_estimated_meshes
 
@@ -189,6 +190,7 @@ def run(context: StageContext) -> StageReport:
                                  "patches": int(patches.of(np.flatnonzero(estimated)).size)}
     observations = [observe(context, scene, caster, probe, view, photos[view.path], patches)
                     for probe, view in pairs]
+    report.lines += _reversed_meshes(context, scene, caster, [view for _, view in pairs], min_pixels)
     # below, arrays of length P and the clusters' members are patches; clusters_t: their triangles
     clusters_t, clusters = clusters, {name: patches.of(members) for name, members in clusters.items()}
     estimated = np.bincount(patches.of_triangle, estimated, patches.count) > 0
@@ -373,6 +375,38 @@ def _estimate(context: StageContext, scene: SceneMesh, observations: list, patch
     if context.parameters["preview"]:
         report.previews += convergence_plots(context, history)
     return coherent
+
+
+def _reversed_meshes(context: StageContext, scene: SceneMesh, caster: RayCaster, views: list,
+                     min_pixels: int) -> list[str]:
+    """Warnings (the report's lines, also logged) for single-sided meshes that the input views see
+    mostly from behind their winding's normal (observation.back_facing_pixels): a camera sees a
+    surface's front, so their winding or ``orientation`` is reversed, and eq. 2, the one-sided
+    emitters and the renders would light the side that faces away (measured on the room sample
+    with the box's winding reversed: its albedo 0.2 off, the relit view 15 % per triangle). The
+    rule is the majority of the pixels, at least ``min_pixels`` of them."""
+    from pxr import UsdGeom
+
+    shown = np.zeros(len(scene.mesh_paths), dtype=np.int64)
+    back = np.zeros_like(shown)
+    for view in views:
+        seen, behind = back_facing_pixels(scene, caster, view)
+        shown += seen
+        back += behind
+    lines = []
+    for index in np.flatnonzero((shown >= min_pixels) & (2 * back > shown)):
+        path = scene.mesh_paths[index]
+        prim = context.stage.GetPrimAtPath(path)
+        if prim.IsA(UsdGeom.Mesh) and UsdGeom.Mesh(prim).GetDoubleSidedAttr().Get():
+            continue  # both sides are its surface, as authored
+        line = (f"materials: {path}: {back[index] / shown[index]:.0%} of the {int(shown[index])} pixels the input "
+                "views show of it see the back of its triangles (the winding's normal points away from the "
+                "cameras): its winding or orientation is reversed, and its light is gathered and rendered on the "
+                "wrong side -- reverse its faceVertexIndices, author orientation = \"leftHanded\", or "
+                "doubleSided = true")
+        context.logger.warning("%s", line)
+        lines.append(line)
+    return lines
 
 
 def _fit_unseen_skies(context: StageContext, observations: list) -> list[str]:

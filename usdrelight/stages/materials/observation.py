@@ -133,6 +133,23 @@ def pixel_hits(caster: RayCaster, view):
     return caster.intersect(origins, directions)
 
 
+def back_facing_pixels(scene: SceneMesh, caster: RayCaster, view) -> tuple[np.ndarray, np.ndarray]:
+    """Per mesh of ``scene``: the view's pixels that show it (M,) and those of them whose centre ray
+    meets a triangle from behind its winding's normal (M,) -- a camera cannot see a surface's back,
+    so a mesh mostly seen that way has its winding (or its ``orientation``) reversed."""
+    width, height = view.image_size
+    ys, xs = np.mgrid[0:height, 0:width]
+    pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
+    origins, directions = pixel_rays_world(pixels, view.camera.intrinsics(width, height), view.camera.camera_rotation,
+                                           view.camera.camera_center)
+    hits = caster.intersect(origins, directions)
+    triangle = hits.triangle[hits.hit]
+    back = np.einsum("ij,ij->i", directions[hits.hit], scene.face_normals[triangle]) > 0.0
+    mesh = scene.mesh_of_triangle[triangle]
+    count = len(scene.mesh_paths)
+    return np.bincount(mesh, minlength=count), np.bincount(mesh[back], minlength=count)
+
+
 #: Pixels per unit (triangle or patch) at whose surface points eq. 2's irradiance is gathered
 #: (:func:`initial_estimate`), the hemisphere samples shared among them.
 IRRADIANCE_POINTS = 4  # not tuned (same sample budget, spread); checked on 1 capture only, not across the family
