@@ -354,7 +354,7 @@ def table(rows: list[CaptureScore]) -> str:
             f"{1e3 * float(np.median(list(row.registration_m.values()))) if row.registration_m else float('nan'):.2f} | "
             f"{max(errors, default=float('nan')):.3f} | {statuses} | {row.max_albedo:.3f} | "
             f"{100 * row.relit_triangle_median:.1f} % | {100 * row.relit_block_mean:.1f} % | "
-            f"{sum(row.seconds.values()):.0f} |")
+            + (f"{sum(row.seconds.values()):.0f} |" if row.seconds else "– |"))
     return "\n".join(lines)
 
 
