@@ -382,9 +382,8 @@ def _reversed_meshes(context: StageContext, scene: SceneMesh, caster: RayCaster,
     """Warnings (the report's lines, also logged) for single-sided meshes that the input views see
     mostly from behind their winding's normal (observation.back_facing_pixels): a camera sees a
     surface's front, so their winding or ``orientation`` is reversed, and eq. 2, the one-sided
-    emitters and the renders would light the side that faces away (measured on the room sample
-    with the box's winding reversed: its albedo 0.2 off, the relit view 15 % per triangle). The
-    rule is the majority of the pixels, at least ``min_pixels`` of them."""
+    emitters and the renders would light the side that faces away (docs/limits.md). The rule is
+    the majority of the pixels, at least ``min_pixels`` of them. Warned, not corrected."""
     from pxr import UsdGeom
 
     shown = np.zeros(len(scene.mesh_paths), dtype=np.int64)
@@ -402,8 +401,8 @@ def _reversed_meshes(context: StageContext, scene: SceneMesh, caster: RayCaster,
         line = (f"materials: {path}: {back[index] / shown[index]:.0%} of the {int(shown[index])} pixels the input "
                 "views show of it see the back of its triangles (the winding's normal points away from the "
                 "cameras): its winding or orientation is reversed, and its light is gathered and rendered on the "
-                "wrong side -- reverse its faceVertexIndices, author orientation = \"leftHanded\", or "
-                "doubleSided = true")
+                "wrong side -- reverse its faceVertexIndices, author the other orientation (rightHanded <-> "
+                "leftHanded), or doubleSided = true")
         context.logger.warning("%s", line)
         lines.append(line)
     return lines
