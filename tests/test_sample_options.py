@@ -493,7 +493,8 @@ RELIT_TRIANGLE_MEDIAN, RELIT_TRIANGLE_MEAN = 0.01, 0.03
 #: The same bounds for a capture whose room is also turned about its up axis (a site's yaw): the
 #: world-fixed lat-long grids and hemisphere samples then turn against the room, so every estimate
 #: is another Monte Carlo realisation of itself. Measured 1.1 % / 4.5 % on the chrome variant,
-#: seed 0, at cm + Z up + yaw -58° (the only capture measured): bounds at about twice that.
+#: seed 0, at cm + Z up + yaw -58°: bounds at about twice that -- chosen on that one capture, not
+#: across the family, and not yet checked on a seed that did not choose them.
 TURNED_RELIT_TRIANGLE_MEDIAN, TURNED_RELIT_TRIANGLE_MEAN = 0.03, 0.08
 
 

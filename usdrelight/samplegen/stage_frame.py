@@ -87,7 +87,7 @@ class StageFrame:
         """(..., 3) float64 stage coordinates of (..., 3) generator points (metres, Y up)."""
         if self.is_default:
             return points
-        return self.scale * (np.asarray(points, dtype=np.float64) @ self.rotation.T) + np.asarray(self.offset)
+        return self.local_points(points) + np.asarray(self.offset)
 
     def local_points(self, points: np.ndarray) -> np.ndarray:
         """(..., 3) float64 stage coordinates of (..., 3) points local to a prim whose translation is

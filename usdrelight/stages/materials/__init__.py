@@ -393,6 +393,7 @@ def _reversed_meshes(context: StageContext, scene: SceneMesh, caster: RayCaster,
         shown += seen
         back += behind
     lines = []
+    # a majority of the pixels (a rule, not tuned), at least min_pixels (the stage's own "seen")
     for index in np.flatnonzero((shown >= min_pixels) & (2 * back > shown)):
         path = scene.mesh_paths[index]
         prim = context.stage.GetPrimAtPath(path)

@@ -135,16 +135,13 @@ def pixel_hits(caster: RayCaster, view):
 
 def back_facing_pixels(scene: SceneMesh, caster: RayCaster, view) -> tuple[np.ndarray, np.ndarray]:
     """Per mesh of ``scene``: the view's pixels that show it (M,) and those of them whose centre ray
-    meets a triangle from behind its winding's normal (M,) -- a camera cannot see a surface's back,
-    so a mesh mostly seen that way has its winding (or its ``orientation``) reversed."""
-    width, height = view.image_size
-    ys, xs = np.mgrid[0:height, 0:width]
-    pixels = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1)
-    origins, directions = pixel_rays_world(pixels, view.camera.intrinsics(width, height), view.camera.camera_rotation,
-                                           view.camera.camera_center)
-    hits = caster.intersect(origins, directions)
+    (:func:`pixel_hits`) meets a triangle from behind its winding's normal (M,) -- a camera cannot
+    see a surface's back, so a mesh mostly seen that way has its winding (or its ``orientation``)
+    reversed."""
+    hits = pixel_hits(caster, view)
     triangle = hits.triangle[hits.hit]
-    back = np.einsum("ij,ij->i", directions[hits.hit], scene.face_normals[triangle]) > 0.0
+    towards_camera = view.camera.camera_center - hits.points[hits.hit]
+    back = np.einsum("ij,ij->i", towards_camera, scene.face_normals[triangle]) < 0.0
     mesh = scene.mesh_of_triangle[triangle]
     count = len(scene.mesh_paths)
     return np.bincount(mesh, minlength=count), np.bincount(mesh[back], minlength=count)
